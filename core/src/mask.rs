@@ -1,0 +1,260 @@
+//! Binary masks: centre of mass, bounding box, connected components, Dice, surfaces.
+
+use nalgebra::Point3;
+use ndarray::Array3;
+
+use crate::volume::Grid;
+
+/// A binary mask over voxel indices `[i, j, k]`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mask {
+    bits: Array3<bool>,
+}
+
+/// Inclusive voxel-index bounds of a mask's true voxels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BoundingBox {
+    pub min: [usize; 3],
+    pub max: [usize; 3],
+}
+
+impl BoundingBox {
+    /// Number of voxels along each axis (max − min + 1).
+    pub fn extent(&self) -> [usize; 3] {
+        std::array::from_fn(|a| self.max[a] - self.min[a] + 1)
+    }
+
+    pub fn centre(&self) -> Point3<f64> {
+        Point3::new(
+            (self.min[0] + self.max[0]) as f64 / 2.0,
+            (self.min[1] + self.max[1]) as f64 / 2.0,
+            (self.min[2] + self.max[2]) as f64 / 2.0,
+        )
+    }
+}
+
+const NEIGHBOURS: [[i64; 3]; 6] = [
+    [1, 0, 0],
+    [-1, 0, 0],
+    [0, 1, 0],
+    [0, -1, 0],
+    [0, 0, 1],
+    [0, 0, -1],
+];
+
+impl Mask {
+    pub fn new(bits: Array3<bool>) -> Self {
+        Self { bits }
+    }
+
+    /// Voxels where `values >= threshold`.
+    pub fn threshold(values: &Array3<f32>, threshold: f32) -> Self {
+        Self::new(values.mapv(|v| v >= threshold))
+    }
+
+    /// Voxels whose label equals `label`.
+    pub fn from_labels<T: PartialEq + Copy>(labels: &Array3<T>, label: T) -> Self {
+        Self::new(labels.mapv(|v| v == label))
+    }
+
+    pub fn bits(&self) -> &Array3<bool> {
+        &self.bits
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        let d = self.bits.dim();
+        [d.0, d.1, d.2]
+    }
+
+    pub fn count(&self) -> usize {
+        self.bits.iter().filter(|&&b| b).count()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        !self.bits.iter().any(|&b| b)
+    }
+
+    /// Mean voxel index of the true voxels, or `None` for an empty mask.
+    pub fn centre_of_mass(&self) -> Option<Point3<f64>> {
+        let mut sum = [0f64; 3];
+        let mut n = 0usize;
+        for ((i, j, k), &b) in self.bits.indexed_iter() {
+            if b {
+                sum[0] += i as f64;
+                sum[1] += j as f64;
+                sum[2] += k as f64;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| Point3::new(sum[0] / n as f64, sum[1] / n as f64, sum[2] / n as f64))
+    }
+
+    /// Centre of mass mapped through the grid's affine to world mm.
+    pub fn centre_of_mass_world(&self, grid: &Grid) -> Option<Point3<f64>> {
+        self.centre_of_mass().map(|c| grid.voxel_to_world(c))
+    }
+
+    pub fn bounding_box(&self) -> Option<BoundingBox> {
+        let mut min = [usize::MAX; 3];
+        let mut max = [0usize; 3];
+        let mut any = false;
+        for ((i, j, k), &b) in self.bits.indexed_iter() {
+            if b {
+                any = true;
+                for (a, v) in [i, j, k].into_iter().enumerate() {
+                    min[a] = min[a].min(v);
+                    max[a] = max[a].max(v);
+                }
+            }
+        }
+        any.then_some(BoundingBox { min, max })
+    }
+
+    /// The largest 6-connected component (ties go to the one met first in
+    /// index order). An empty mask stays empty.
+    pub fn largest_component(&self) -> Mask {
+        let (nx, ny, nz) = self.bits.dim();
+        let mut label = Array3::<u32>::zeros((nx, ny, nz));
+        let mut stack: Vec<[usize; 3]> = Vec::new();
+        let mut best = (0u32, 0usize);
+        let mut next = 0u32;
+        for ((i, j, k), &b) in self.bits.indexed_iter() {
+            if !b || label[[i, j, k]] != 0 {
+                continue;
+            }
+            next += 1;
+            let mut size = 0usize;
+            label[[i, j, k]] = next;
+            stack.push([i, j, k]);
+            while let Some(p) = stack.pop() {
+                size += 1;
+                for n in NEIGHBOURS {
+                    let q = [p[0] as i64 + n[0], p[1] as i64 + n[1], p[2] as i64 + n[2]];
+                    if q[0] < 0 || q[1] < 0 || q[2] < 0 {
+                        continue;
+                    }
+                    let q = [q[0] as usize, q[1] as usize, q[2] as usize];
+                    if q[0] >= nx || q[1] >= ny || q[2] >= nz {
+                        continue;
+                    }
+                    if self.bits[q] && label[q] == 0 {
+                        label[q] = next;
+                        stack.push(q);
+                    }
+                }
+            }
+            if size > best.1 {
+                best = (next, size);
+            }
+        }
+        let keep = best.0;
+        Mask::new(label.mapv(|l| keep != 0 && l == keep))
+    }
+
+    /// True voxels with at least one 6-neighbour that is false or outside the grid.
+    pub fn surface_voxels(&self) -> Vec<[usize; 3]> {
+        let (nx, ny, nz) = self.bits.dim();
+        let dims = [nx as i64, ny as i64, nz as i64];
+        let mut out = Vec::new();
+        for ((i, j, k), &b) in self.bits.indexed_iter() {
+            if !b {
+                continue;
+            }
+            let on_surface = NEIGHBOURS.iter().any(|n| {
+                let q = [i as i64 + n[0], j as i64 + n[1], k as i64 + n[2]];
+                (0..3).any(|a| q[a] < 0 || q[a] >= dims[a])
+                    || !self.bits[[q[0] as usize, q[1] as usize, q[2] as usize]]
+            });
+            if on_surface {
+                out.push([i, j, k]);
+            }
+        }
+        out
+    }
+}
+
+/// Dice overlap 2|A∩B| / (|A| + |B|); two empty masks agree perfectly (1.0).
+/// Returns `None` when the shapes differ.
+pub fn dice(a: &Mask, b: &Mask) -> Option<f64> {
+    if a.dims() != b.dims() {
+        return None;
+    }
+    let (mut inter, mut na, mut nb) = (0usize, 0usize, 0usize);
+    for (&x, &y) in a.bits.iter().zip(b.bits.iter()) {
+        na += x as usize;
+        nb += y as usize;
+        inter += (x && y) as usize;
+    }
+    Some(if na + nb == 0 {
+        1.0
+    } else {
+        2.0 * inter as f64 / (na + nb) as f64
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mask_from(points: &[[usize; 3]], dims: [usize; 3]) -> Mask {
+        let mut bits = Array3::from_elem((dims[0], dims[1], dims[2]), false);
+        for p in points {
+            bits[*p] = true;
+        }
+        Mask::new(bits)
+    }
+
+    #[test]
+    fn largest_component_uses_six_connectivity() {
+        // A 3-voxel line, and 4 voxels touching only diagonally (not 6-connected).
+        let m = mask_from(
+            &[
+                [0, 0, 0],
+                [1, 0, 0],
+                [2, 0, 0],
+                [4, 4, 4],
+                [5, 5, 4],
+                [4, 5, 5],
+                [5, 4, 5],
+            ],
+            [6, 6, 6],
+        );
+        let l = m.largest_component();
+        assert_eq!(l.count(), 3);
+        assert!(l.bits()[[1, 0, 0]]);
+        assert!(
+            Mask::new(Array3::from_elem((2, 2, 2), false))
+                .largest_component()
+                .is_empty()
+        );
+    }
+
+    #[test]
+    fn centre_of_mass_and_bbox() {
+        let m = mask_from(&[[1, 2, 3], [3, 2, 1]], [5, 5, 5]);
+        assert_eq!(m.centre_of_mass(), Some(Point3::new(2.0, 2.0, 2.0)));
+        let b = m.bounding_box().expect("non-empty");
+        assert_eq!(b.min, [1, 2, 1]);
+        assert_eq!(b.max, [3, 2, 3]);
+        assert_eq!(b.extent(), [3, 1, 3]);
+        assert_eq!(mask_from(&[], [2, 2, 2]).centre_of_mass(), None);
+    }
+
+    #[test]
+    fn dice_values() {
+        let a = mask_from(&[[0, 0, 0], [1, 0, 0]], [2, 2, 2]);
+        let b = mask_from(&[[1, 0, 0], [1, 1, 0]], [2, 2, 2]);
+        assert_eq!(dice(&a, &b), Some(0.5));
+        assert_eq!(dice(&a, &a), Some(1.0));
+        assert_eq!(dice(&a, &mask_from(&[], [2, 2, 3])), None);
+    }
+
+    #[test]
+    fn surface_of_a_cube_excludes_the_core() {
+        let mut bits = Array3::from_elem((5, 5, 5), false);
+        bits.slice_mut(ndarray::s![1..4, 1..4, 1..4]).fill(true);
+        let s = Mask::new(bits).surface_voxels();
+        assert_eq!(s.len(), 27 - 1);
+        assert!(!s.contains(&[2, 2, 2]));
+    }
+}

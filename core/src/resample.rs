@@ -1,0 +1,273 @@
+//! Resampling, cropping and padding of volumes, with affines kept exact.
+
+use nalgebra::{Matrix4, Point3, Vector3};
+use ndarray::Array3;
+
+use crate::volume::{Grid, Volume, VolumeError};
+
+/// Sample positions this close to a voxel centre snap onto it, so that
+/// resampling onto a permuted or shifted copy of a grid reproduces voxels exactly.
+const SNAP: f64 = 1e-7;
+
+fn snap(x: f64) -> f64 {
+    let r = x.round();
+    if (x - r).abs() < SNAP { r } else { x }
+}
+
+/// Trilinear interpolation at continuous voxel coordinates; `fill` outside.
+/// A point is inside when it lies within the convex hull of the voxel centres.
+pub fn trilinear(data: &Array3<f32>, p: [f64; 3], fill: f32) -> f32 {
+    let (nx, ny, nz) = data.dim();
+    let x = snap(p[0]);
+    let y = snap(p[1]);
+    let z = snap(p[2]);
+    if !(x >= 0.0 && y >= 0.0 && z >= 0.0)
+        || x > (nx - 1) as f64
+        || y > (ny - 1) as f64
+        || z > (nz - 1) as f64
+    {
+        return fill;
+    }
+    let (x0, y0, z0) = (x.floor() as usize, y.floor() as usize, z.floor() as usize);
+    let (fx, fy, fz) = (
+        (x - x0 as f64) as f32,
+        (y - y0 as f64) as f32,
+        (z - z0 as f64) as f32,
+    );
+    let x1 = (x0 + 1).min(nx - 1);
+    let y1 = (y0 + 1).min(ny - 1);
+    let z1 = (z0 + 1).min(nz - 1);
+    let lerp = |a: f32, b: f32, t: f32| if t == 0.0 { a } else { a + (b - a) * t };
+    let c00 = lerp(data[[x0, y0, z0]], data[[x1, y0, z0]], fx);
+    let c10 = lerp(data[[x0, y1, z0]], data[[x1, y1, z0]], fx);
+    let c01 = lerp(data[[x0, y0, z1]], data[[x1, y0, z1]], fx);
+    let c11 = lerp(data[[x0, y1, z1]], data[[x1, y1, z1]], fx);
+    let c0 = lerp(c00, c10, fy);
+    let c1 = lerp(c01, c11, fy);
+    lerp(c0, c1, fz)
+}
+
+impl Volume {
+    /// Trilinear resampling onto `target`; points outside the source get `fill`.
+    pub fn resample_to(&self, target: &Grid, fill: f32) -> Volume {
+        // Target voxel → source voxel is affine, so step it incrementally.
+        let m: Matrix4<f64> = self.grid().inverse_affine() * target.affine();
+        let d = target.dims();
+        let col = |c: usize| Vector3::new(m[(0, c)], m[(1, c)], m[(2, c)]);
+        let (di, dj, dk, o) = (col(0), col(1), col(2), col(3));
+        let mut out = Array3::<f32>::zeros((d[0], d[1], d[2]));
+        let src = self.data();
+        for i in 0..d[0] {
+            for j in 0..d[1] {
+                let row = o + di * i as f64 + dj * j as f64;
+                for k in 0..d[2] {
+                    let p = row + dk * k as f64;
+                    out[[i, j, k]] = trilinear(src, [p.x, p.y, p.z], fill);
+                }
+            }
+        }
+        Volume::from_parts(out, target.clone())
+    }
+
+    /// Resamples to isotropic `spacing` mm with the same direction cosines and the
+    /// same field-of-view centre; the grid grows to cover the original extent.
+    pub fn resample_isotropic(&self, spacing: f64, fill: f32) -> Result<Volume, VolumeError> {
+        let ext = self.grid().extent();
+        let dims = ext.map(|e| ((e / spacing).round() as usize).max(1));
+        let grid = Grid::centred(dims, &self.direction(), [spacing; 3], self.grid().centre())?;
+        Ok(self.resample_to(&grid, fill))
+    }
+
+    /// Crops or pads (with `fill`) symmetrically about the centre to `dims`.
+    /// When the size difference is odd, the extra voxel is cut from (or added at) the end.
+    pub fn crop_or_pad(&self, dims: [usize; 3], fill: f32) -> Result<Volume, VolumeError> {
+        let old = self.dims();
+        let start: [i64; 3] =
+            std::array::from_fn(|a| (old[a] as i64 - dims[a] as i64).div_euclid(2));
+        self.extract_box(start, dims, fill)
+    }
+
+    /// The voxels `start .. start + dims` (which may reach outside, filled with
+    /// `fill`) as a new volume whose affine places them where they were.
+    pub fn extract_box(
+        &self,
+        start: [i64; 3],
+        dims: [usize; 3],
+        fill: f32,
+    ) -> Result<Volume, VolumeError> {
+        if dims.contains(&0) {
+            return Err(VolumeError::ZeroDim(dims));
+        }
+        let old = self.dims();
+        let src = self.data();
+        let out = Array3::from_shape_fn((dims[0], dims[1], dims[2]), |(i, j, k)| {
+            let s = [
+                start[0] + i as i64,
+                start[1] + j as i64,
+                start[2] + k as i64,
+            ];
+            if (0..3).all(|a| s[a] >= 0 && (s[a] as usize) < old[a]) {
+                src[[s[0] as usize, s[1] as usize, s[2] as usize]]
+            } else {
+                fill
+            }
+        });
+        let mut affine = *self.affine();
+        let shift = self.voxel_to_world(Point3::new(
+            start[0] as f64,
+            start[1] as f64,
+            start[2] as f64,
+        ));
+        affine[(0, 3)] = shift.x;
+        affine[(1, 3)] = shift.y;
+        affine[(2, 3)] = shift.z;
+        Ok(Volume::from_parts(out, Grid::new(dims, affine)?))
+    }
+
+    /// Crops to a box aligned with the volume's own axes, centred on the world
+    /// point `centre`, `size_mm` long along each voxel axis. Outside is `fill`.
+    pub fn crop_world(
+        &self,
+        centre: Point3<f64>,
+        size_mm: [f64; 3],
+        fill: f32,
+    ) -> Result<Volume, VolumeError> {
+        let c = self.world_to_voxel(centre);
+        let s = self.spacing();
+        let dims: [usize; 3] =
+            std::array::from_fn(|a| ((size_mm[a] / s[a]).round() as usize).max(1));
+        let start: [i64; 3] =
+            std::array::from_fn(|a| (c[a] - (dims[a] as f64 - 1.0) / 2.0).round() as i64);
+        self.extract_box(start, dims, fill)
+    }
+
+    pub(crate) fn from_parts(data: Array3<f32>, grid: Grid) -> Volume {
+        debug_assert_eq!(
+            {
+                let d = data.dim();
+                [d.0, d.1, d.2]
+            },
+            grid.dims()
+        );
+        let mut v = Volume::zeros(grid);
+        *v.data_mut() = data;
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Rotation3};
+    use proptest::prelude::*;
+
+    fn test_volume(dims: [usize; 3], seed: u64) -> Volume {
+        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+        let data = Array3::from_shape_fn((dims[0], dims[1], dims[2]), |_| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 33) as f32) / (1u64 << 31) as f32
+        });
+        let dir = Rotation3::from_euler_angles(0.4, 0.1, -0.7).into_inner();
+        let grid = Grid::centred(dims, &dir, [1.5, 2.0, 2.5], Point3::new(3.0, -4.0, 10.0))
+            .expect("valid grid");
+        Volume::new(data, *grid.affine()).expect("valid volume")
+    }
+
+    /// A signed permutation of voxel axes: target axis a reads source axis perm[a], maybe flipped.
+    fn permuted_grid(src: &Grid, perm: [usize; 3], flip: [bool; 3]) -> (Grid, Matrix4<f64>) {
+        let d = src.dims();
+        let mut p = Matrix4::zeros();
+        p[(3, 3)] = 1.0;
+        for a in 0..3 {
+            let s = perm[a];
+            if flip[a] {
+                p[(s, a)] = -1.0;
+                p[(s, 3)] = (d[s] - 1) as f64;
+            } else {
+                p[(s, a)] = 1.0;
+            }
+        }
+        let dims = [d[perm[0]], d[perm[1]], d[perm[2]]];
+        (Grid::new(dims, src.affine() * p).expect("valid"), p)
+    }
+
+    proptest! {
+        #[test]
+        fn resampling_onto_a_90_degree_permuted_grid_is_exact(
+            perm_idx in 0usize..6, flips in proptest::array::uniform3(any::<bool>()), seed in any::<u64>()
+        ) {
+            const PERMS: [[usize; 3]; 6] = [[0,1,2],[0,2,1],[1,0,2],[1,2,0],[2,0,1],[2,1,0]];
+            let perm = PERMS[perm_idx];
+            let v = test_volume([5, 6, 7], seed);
+            let (grid, p) = permuted_grid(v.grid(), perm, flips);
+            let r = v.resample_to(&grid, -1.0);
+            let rd = r.dims();
+            for i in 0..rd[0] { for j in 0..rd[1] { for k in 0..rd[2] {
+                let s = p.transform_point(&Point3::new(i as f64, j as f64, k as f64));
+                let src = [s.x as usize, s.y as usize, s.z as usize];
+                prop_assert_eq!(r.data()[[i, j, k]], v.data()[src]);
+            }}}
+            // Same world points: the voxel centres coincide.
+            let c = Point3::new(1.0, 2.0, 3.0);
+            let w = r.voxel_to_world(c);
+            prop_assert!((v.voxel_to_world(p.transform_point(&c)) - w).norm() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn isotropic_resampling_keeps_centre_and_direction() {
+        let v = test_volume([8, 6, 4], 3);
+        let r = v.resample_isotropic(1.0, 0.0).expect("resample");
+        assert_eq!(r.dims(), [12, 12, 10]);
+        assert!((r.grid().centre() - v.grid().centre()).norm() < 1e-9);
+        assert!((r.direction() - v.direction()).norm() < 1e-12);
+        assert_eq!(r.spacing().map(|s| (s * 1e9).round() / 1e9), [1.0; 3]);
+    }
+
+    #[test]
+    fn trilinear_reproduces_linear_fields() {
+        let data = Array3::from_shape_fn((4, 5, 6), |(i, j, k)| (2 * i + 3 * j) as f32 - k as f32);
+        let v = trilinear(&data, [1.25, 2.5, 3.75], f32::NAN);
+        assert!((v - (2.5 + 7.5 - 3.75)).abs() < 1e-5);
+        assert_eq!(trilinear(&data, [3.0, 4.0, 5.0], 0.0), 6.0 + 12.0 - 5.0);
+        assert_eq!(trilinear(&data, [3.01, 0.0, 0.0], -9.0), -9.0);
+        assert_eq!(trilinear(&data, [-0.01, 0.0, 0.0], -9.0), -9.0);
+    }
+
+    #[test]
+    fn crop_and_pad_keep_world_positions() {
+        let v = test_volume([6, 7, 8], 11);
+        let c = v.crop_or_pad([4, 9, 8], -1.0).expect("crop");
+        assert_eq!(c.dims(), [4, 9, 8]);
+        // voxel (0,1,0) of the result is source voxel (1,0,0)
+        assert_eq!(c.data()[[0, 1, 0]], v.data()[[1, 0, 0]]);
+        assert_eq!(c.data()[[0, 0, 0]], -1.0);
+        let w = c.voxel_to_world(Point3::new(0.0, 1.0, 0.0));
+        assert!((w - v.voxel_to_world(Point3::new(1.0, 0.0, 0.0))).norm() < 1e-9);
+        let back = c.resample_to(v.grid(), -1.0);
+        assert_eq!(back.data()[[1, 0, 0]], v.data()[[1, 0, 0]]);
+    }
+
+    #[test]
+    fn crop_world_centres_the_box() {
+        let g = Grid::centred(
+            [20, 20, 20],
+            &Matrix3::identity(),
+            [2.0; 3],
+            Point3::origin(),
+        )
+        .expect("grid");
+        let v = Volume::zeros(g);
+        let c = v
+            .crop_world(Point3::new(4.0, 0.0, -4.0), [10.0, 10.0, 10.0], 0.0)
+            .expect("crop");
+        assert_eq!(c.dims(), [5, 5, 5]);
+        let off = c.grid().centre() - Point3::new(4.0, 0.0, -4.0);
+        assert!(
+            off.iter().all(|d| d.abs() <= 1.0 + 1e-9),
+            "centre off by {off:?}"
+        );
+    }
+}
