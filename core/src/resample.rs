@@ -271,3 +271,73 @@ mod tests {
         );
     }
 }
+
+/// Separable Gaussian smoothing with per-axis σ in voxels (edges clamp).
+pub fn gaussian_smooth_voxels(data: &Array3<f32>, sigma_vox: [f64; 3]) -> Array3<f32> {
+    let mut out = data.clone();
+    for (axis, &sigma) in sigma_vox.iter().enumerate() {
+        if sigma < 0.05 {
+            continue;
+        }
+        let radius = (3.0 * sigma).ceil() as i64;
+        let taps: Vec<f32> = (-radius..=radius)
+            .map(|x| (-(x * x) as f64 / (2.0 * sigma * sigma)).exp() as f32)
+            .collect();
+        let norm: f32 = taps.iter().sum();
+        let taps: Vec<f32> = taps.iter().map(|t| t / norm).collect();
+        let src = out.clone();
+        let n = src.len_of(ndarray::Axis(axis)) as i64;
+        for (mut dst_lane, src_lane) in out
+            .lanes_mut(ndarray::Axis(axis))
+            .into_iter()
+            .zip(src.lanes(ndarray::Axis(axis)))
+        {
+            for i in 0..n {
+                let mut acc = 0.0f32;
+                for (t, w) in taps.iter().enumerate() {
+                    let j = (i + t as i64 - radius).clamp(0, n - 1);
+                    acc += w * src_lane[j as usize];
+                }
+                dst_lane[i as usize] = acc;
+            }
+        }
+    }
+    out
+}
+
+impl Volume {
+    /// Resamples onto `target` after a Gaussian prefilter wherever the target
+    /// is coarser than the source, so downsampling does not alias: along each
+    /// source axis σ = √(t² − s²)/2.355 mm takes the resolution from s to t.
+    pub fn resample_antialiased(&self, target: &Grid, fill: f32) -> Volume {
+        let t = target.spacing().iter().cloned().fold(0.0, f64::max);
+        let s = self.spacing();
+        let sigma_vox: [f64; 3] =
+            std::array::from_fn(|a| ((t * t - s[a] * s[a]).max(0.0)).sqrt() / 2.355 / s[a]);
+        if sigma_vox.iter().all(|&x| x < 0.05) {
+            return self.resample_to(target, fill);
+        }
+        let smoothed = Volume::from_parts(
+            gaussian_smooth_voxels(self.data(), sigma_vox),
+            self.grid().clone(),
+        );
+        smoothed.resample_to(target, fill)
+    }
+}
+
+#[cfg(test)]
+mod smoothing_tests {
+    use super::*;
+
+    #[test]
+    fn smoothing_preserves_constants_and_mass() {
+        let c = Array3::from_elem((6, 7, 8), 2.5f32);
+        let s = gaussian_smooth_voxels(&c, [1.0, 2.0, 0.5]);
+        assert!(s.iter().all(|&v| (v - 2.5).abs() < 1e-5));
+        let mut d = Array3::<f32>::zeros((21, 21, 21));
+        d[[10, 10, 10]] = 1.0;
+        let s = gaussian_smooth_voxels(&d, [1.5, 1.5, 1.5]);
+        assert!((s.sum() - 1.0).abs() < 1e-4);
+        assert!(s[[10, 10, 10]] < 0.1 && s[[10, 10, 10]] > s[[11, 10, 10]]);
+    }
+}

@@ -134,6 +134,12 @@ impl Grid {
         self.inverse.transform_point(&world)
     }
 
+    /// ‖DᵀD − I‖ of the direction cosines: 0 for orthogonal voxel axes, larger with shear.
+    pub fn axis_skew(&self) -> f64 {
+        let d = self.direction();
+        (d.transpose() * d - Matrix3::identity()).norm()
+    }
+
     /// World position of the grid's central point ((dims − 1)/2 in voxels).
     pub fn centre(&self) -> Point3<f64> {
         self.voxel_to_world(Point3::new(

@@ -1,0 +1,177 @@
+//! One navigator's trip through E(3)-Pose: preprocess, segment, centre of
+//! mass, crop, equivariant rotation, pose. Pure computation on a backend;
+//! no I/O and no async, so the server runs it on its worker threads.
+
+use std::time::{Duration, Instant};
+
+use e3pose_core::axes::{AxisError, AxisEstimate, rotation_from_axes};
+use e3pose_core::mask::Mask;
+use e3pose_core::nalgebra::{Matrix4, Vector3};
+use e3pose_core::{Grid, Pose, Volume, VolumeError};
+use e3pose_kernels::{Backend, KernelError};
+use ndarray::Axis;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Preprocessing parameters; they travel with the model bundle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PreprocessConfig {
+    /// Grid the U-Net runs on (voxels) and its isotropic spacing (mm).
+    pub unet_dims: [usize; 3],
+    pub unet_spacing_mm: f64,
+    /// Brain posterior threshold (the method uses 0.9) and eyes (0.8).
+    pub brain_threshold: f32,
+    pub eye_threshold: f32,
+    /// The brain's share of the rotation crop's side (0.6 in the method).
+    pub crop_fraction: f64,
+    /// Side of the cubic E3CNN input (64 for the paper model).
+    pub e3cnn_size: usize,
+}
+
+/// Sanity limits on what the pipeline accepts as input.
+pub const MAX_AXIS_SKEW: f64 = 1e-3;
+
+#[derive(Debug, Error)]
+pub enum PipelineError {
+    #[error("navigator voxel axes are not orthogonal (skew {0:.2e}); an MRI volume's must be")]
+    SkewedAxes(f64),
+    #[error("no brain found: no voxel reached the brain threshold {0}")]
+    NoBrain(f32),
+    #[error("network failed: {0}")]
+    Network(#[from] KernelError),
+    #[error("rotation could not be recovered: {0}")]
+    Axes(#[from] AxisError),
+    #[error("invalid geometry: {0}")]
+    Geometry(#[from] VolumeError),
+    #[error("network input grid {backend:?} differs from the preprocessing grid {config:?}")]
+    GridMismatch {
+        backend: [usize; 3],
+        config: [usize; 3],
+    },
+}
+
+/// Wall time of each stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageTimings {
+    pub preprocess: Duration,
+    pub segment: Duration,
+    pub crop: Duration,
+    pub rotate: Duration,
+    pub total: Duration,
+}
+
+/// What the pipeline learnt from one navigator.
+#[derive(Debug, Clone)]
+pub struct PoseEstimate {
+    /// Head frame → world (LPS mm).
+    pub pose: Pose,
+    /// Brain voxels kept (largest component) on the U-Net grid, and their volume.
+    pub brain_voxels: usize,
+    pub brain_volume_ml: f64,
+    /// Eye voxels above the eye threshold on the U-Net grid.
+    pub eye_voxels: usize,
+    /// Rotation recovery diagnostics (raw output norms, sign flip, residual).
+    pub axes: AxisEstimate,
+    /// Grid of the U-Net input and the brain mask on it.
+    pub unet_grid: Grid,
+    pub brain_mask: Mask,
+    /// Grid of the E3CNN crop.
+    pub crop_grid: Grid,
+    pub timings: StageTimings,
+}
+
+/// Runs the whole method on one volume.
+pub fn estimate_pose(
+    backend: &mut dyn Backend,
+    config: &PreprocessConfig,
+    volume: &Volume,
+) -> Result<PoseEstimate, PipelineError> {
+    let t0 = Instant::now();
+    if backend.unet_input_dims() != config.unet_dims {
+        return Err(PipelineError::GridMismatch {
+            backend: backend.unet_input_dims(),
+            config: config.unet_dims,
+        });
+    }
+    let skew = volume.grid().axis_skew();
+    if skew > MAX_AXIS_SKEW {
+        return Err(PipelineError::SkewedAxes(skew));
+    }
+    let direction = volume.direction();
+
+    // 1. Intensities to [0, 1], resample onto the U-Net grid about the FOV
+    //    centre (this is the method's resample + crop/pad), rescale again.
+    let mut normalised = volume.clone();
+    normalised.rescale_unit();
+    let unet_grid = Grid::centred(
+        config.unet_dims,
+        &direction,
+        [config.unet_spacing_mm; 3],
+        volume.grid().centre(),
+    )?;
+    let mut unet_input = normalised.resample_antialiased(&unet_grid, 0.0);
+    unet_input.rescale_unit();
+    let t1 = Instant::now();
+
+    // 2. Segment; brain = posterior ≥ threshold, largest 6-connected component.
+    let seg = backend.segment(unet_input.data())?;
+    let brain_p = seg.probabilities.index_axis(Axis(0), 1);
+    let brain_mask = Mask::new(brain_p.mapv(|p| p >= config.brain_threshold)).largest_component();
+    let eye_voxels = seg
+        .probabilities
+        .index_axis(Axis(0), 2)
+        .iter()
+        .filter(|&&p| p >= config.eye_threshold)
+        .count();
+    let (Some(com), Some(bbox)) = (
+        brain_mask.centre_of_mass_world(&unet_grid),
+        brain_mask.bounding_box(),
+    ) else {
+        return Err(PipelineError::NoBrain(config.brain_threshold));
+    };
+    let brain_voxels = brain_mask.count();
+    let brain_volume_ml = brain_voxels as f64 * config.unet_spacing_mm.powi(3) / 1000.0;
+    let t2 = Instant::now();
+
+    // 3. A cube about the brain, the brain filling `crop_fraction` of its side,
+    //    resampled from the full-resolution normalised volume.
+    let extent_mm = bbox.extent().iter().sum::<usize>() as f64 / 3.0 * config.unet_spacing_mm;
+    let side_mm = extent_mm / config.crop_fraction;
+    let n = config.e3cnn_size;
+    let crop_grid = Grid::centred([n; 3], &direction, [side_mm / n as f64; 3], com)?;
+    let mut crop = normalised.resample_antialiased(&crop_grid, 0.0);
+    crop.rescale_unit();
+    let t3 = Instant::now();
+
+    // 4. Equivariant CNN. Its vectors live in the crop's tensor axes; the
+    //    crop's direction cosines take them to world.
+    let raw = backend.rotation_axes(crop.data())?;
+    let to_world = |v: [f32; 3]| -> Vector3<f64> {
+        crop_grid.direction() * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+    };
+    let axes = rotation_from_axes(to_world(raw.e_x), to_world(raw.e_y), to_world(raw.e_z))?;
+    let t4 = Instant::now();
+
+    Ok(PoseEstimate {
+        pose: Pose::new(axes.rotation, com.coords),
+        brain_voxels,
+        brain_volume_ml,
+        eye_voxels,
+        axes,
+        unet_grid,
+        brain_mask,
+        crop_grid,
+        timings: StageTimings {
+            preprocess: t1 - t0,
+            segment: t2 - t1,
+            crop: t3 - t2,
+            rotate: t4 - t3,
+            total: t4 - t0,
+        },
+    })
+}
+
+/// The pose in voxel terms: head frame (mm) → the input volume's voxel indices.
+pub fn pose_in_voxels(volume: &Volume, pose: &Pose) -> Matrix4<f64> {
+    volume.grid().inverse_affine() * pose.to_matrix()
+}
