@@ -23,7 +23,7 @@ pub mod volume;
 
 pub use axes::{AxisError, AxisEstimate, rotation_from_axes};
 pub use geometry::{Orientation, Plane, Pose, PoseError, StackPlan, StackPlanError};
-pub use mask::{BoundingBox, Mask};
+pub use mask::{BoundingBox, Connectivity, Mask};
 pub use volume::{Grid, Volume, VolumeError};
 
 /// Re-exported so that downstream crates use the same linear algebra types.

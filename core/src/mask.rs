@@ -33,6 +33,35 @@ impl BoundingBox {
     }
 }
 
+/// Which voxels count as touching when finding connected components.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Connectivity {
+    /// Shared faces only.
+    Six,
+    /// Faces, edges and corners.
+    TwentySix,
+}
+
+impl Connectivity {
+    pub fn from_count(n: u32) -> Option<Self> {
+        match n {
+            6 => Some(Self::Six),
+            26 => Some(Self::TwentySix),
+            _ => None,
+        }
+    }
+
+    fn offsets(self) -> Vec<[i64; 3]> {
+        match self {
+            Self::Six => NEIGHBOURS.to_vec(),
+            Self::TwentySix => (-1..=1)
+                .flat_map(|a| (-1..=1).flat_map(move |b| (-1..=1).map(move |c| [a, b, c])))
+                .filter(|o| *o != [0, 0, 0])
+                .collect(),
+        }
+    }
+}
+
 const NEIGHBOURS: [[i64; 3]; 6] = [
     [1, 0, 0],
     [-1, 0, 0],
@@ -113,6 +142,12 @@ impl Mask {
     /// The largest 6-connected component (ties go to the one met first in
     /// index order). An empty mask stays empty.
     pub fn largest_component(&self) -> Mask {
+        self.largest_component_with(Connectivity::Six)
+    }
+
+    /// The largest connected component under the given connectivity.
+    pub fn largest_component_with(&self, connectivity: Connectivity) -> Mask {
+        let offsets = connectivity.offsets();
         let (nx, ny, nz) = self.bits.dim();
         let mut label = Array3::<u32>::zeros((nx, ny, nz));
         let mut stack: Vec<[usize; 3]> = Vec::new();
@@ -128,7 +163,7 @@ impl Mask {
             stack.push([i, j, k]);
             while let Some(p) = stack.pop() {
                 size += 1;
-                for n in NEIGHBOURS {
+                for n in &offsets {
                     let q = [p[0] as i64 + n[0], p[1] as i64 + n[1], p[2] as i64 + n[2]];
                     if q[0] < 0 || q[1] < 0 || q[2] < 0 {
                         continue;

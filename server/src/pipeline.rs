@@ -7,21 +7,24 @@ use std::time::{Duration, Instant};
 use e3pose_core::axes::{AxisError, AxisEstimate, rotation_from_axes};
 use e3pose_core::mask::Mask;
 use e3pose_core::nalgebra::{Matrix4, Vector3};
-use e3pose_core::{Grid, Pose, Volume, VolumeError};
+use e3pose_core::{Connectivity, Grid, Pose, Volume, VolumeError};
 use e3pose_kernels::{Backend, KernelError};
 use ndarray::Axis;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use thiserror::Error;
 
 /// Preprocessing parameters; they travel with the model bundle.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PreprocessConfig {
     /// Grid the U-Net runs on (voxels) and its isotropic spacing (mm).
     pub unet_dims: [usize; 3],
     pub unet_spacing_mm: f64,
-    /// Brain posterior threshold (the method uses 0.9) and eyes (0.8).
+    /// Brain posterior threshold (the method uses 0.9) and eyes (0.8); a
+    /// voxel belongs to a class when its posterior exceeds the threshold.
     pub brain_threshold: f32,
     pub eye_threshold: f32,
+    /// Connectivity of the kept brain component.
+    pub connectivity: Connectivity,
     /// The brain's share of the rotation crop's side (0.6 in the method).
     pub crop_fraction: f64,
     /// Side of the cubic E3CNN input (64 for the paper model).
@@ -116,12 +119,13 @@ pub fn estimate_pose(
     // 2. Segment; brain = posterior ≥ threshold, largest 6-connected component.
     let seg = backend.segment(unet_input.data())?;
     let brain_p = seg.probabilities.index_axis(Axis(0), 1);
-    let brain_mask = Mask::new(brain_p.mapv(|p| p >= config.brain_threshold)).largest_component();
+    let brain_mask = Mask::new(brain_p.mapv(|p| p > config.brain_threshold))
+        .largest_component_with(config.connectivity);
     let eye_voxels = seg
         .probabilities
         .index_axis(Axis(0), 2)
         .iter()
-        .filter(|&&p| p >= config.eye_threshold)
+        .filter(|&&p| p > config.eye_threshold)
         .count();
     let (Some(com), Some(bbox)) = (
         brain_mask.centre_of_mass_world(&unet_grid),

@@ -105,6 +105,7 @@ fn config() -> PreprocessConfig {
         unet_spacing_mm: 6.0,
         brain_threshold: 0.9,
         eye_threshold: 0.8,
+        connectivity: e3pose_core::Connectivity::Six,
         crop_fraction: 0.6,
         e3cnn_size: 32,
     }
