@@ -1,4 +1,15 @@
-//! The e3pose daemon as a library: the pose pipeline, and (in later modules)
-//! sessions, interfaces, recording and replay.
+//! The e3pose daemon as a library: the pose pipeline, sessions and their
+//! safety rules, the worker pool, the gRPC and HTTP interfaces, and MCAP recording.
 
+pub mod config;
+pub mod convert;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod model;
 pub mod pipeline;
+pub mod recorder;
+pub mod safety;
+pub mod serve;
+pub mod session;
+pub mod worker;

@@ -1,0 +1,13 @@
+//! The `e3pose.v1` wire types and services, generated from
+//! `proto/e3pose/v1/e3pose.proto`, plus the encoded FileDescriptorSet that
+//! serves gRPC reflection and names the MCAP schemas.
+
+#![allow(clippy::all, missing_debug_implementations)]
+
+pub mod v1 {
+    tonic::include_proto!("e3pose.v1");
+}
+
+/// The FileDescriptorSet of every e3pose .proto file (encoded).
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/e3pose_descriptor.bin"));

@@ -1,0 +1,318 @@
+//! The e3pose.v1 gRPC service (tonic): sessions, unary Estimate and the
+//! bidirectional scanner Stream. Handlers only route; compute runs on the
+//! worker pool.
+
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use e3pose_core::nalgebra::Point3;
+use e3pose_proto::v1;
+use e3pose_proto::v1::pose_feedback_server::PoseFeedback;
+use futures::Stream;
+use tokio::sync::{mpsc, oneshot};
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::convert::{InputError, plane_to_wire, stack_plan_from_wire};
+use crate::metrics::Metrics;
+use crate::recorder::{Recorder, unix_now_ns};
+use crate::session::{Session, Sessions};
+use crate::worker::{Job, JobResult, SubmitError, WorkerPool, finish};
+
+/// Recording settings.
+#[derive(Debug, Clone, Default)]
+pub struct RecordingSettings {
+    pub dir: Option<PathBuf>,
+    /// Record sessions that do not say otherwise.
+    pub by_default: bool,
+}
+
+/// Everything the handlers share.
+#[derive(Debug)]
+pub struct AppState {
+    pub sessions: Sessions,
+    pub pool: parking_lot::Mutex<Option<WorkerPool>>,
+    pub model_id: String,
+    pub backend: String,
+    pub metrics: Metrics,
+    pub recording: RecordingSettings,
+}
+
+impl AppState {
+    fn submit(&self, job: Job) -> Result<(), SubmitError> {
+        match self.pool.lock().as_ref() {
+            Some(pool) => pool.submit(job),
+            None => Err(SubmitError::ShuttingDown(Box::new(job))),
+        }
+    }
+
+    /// Closes every open session's recording (server shutdown).
+    pub fn close_all_sessions(&self, why: &str) {
+        for s in self.sessions.drain() {
+            close_session(&s, why);
+        }
+        self.metrics.sessions_open.set(0);
+    }
+}
+
+fn close_session(s: &Session, why: &str) -> Option<PathBuf> {
+    let recorder = s.recorder.lock().take();
+    recorder.map(|r| {
+        let path = r.path().to_path_buf();
+        r.close(&v1::SessionEnded {
+            session_id: s.id.clone(),
+            navigators: s.navigators.load(Ordering::Relaxed),
+            prescriptions: s.prescriptions.load(Ordering::Relaxed),
+            errors: s.errors.load(Ordering::Relaxed),
+            why: why.to_string(),
+        });
+        path
+    })
+}
+
+#[derive(Debug, Clone)]
+pub struct Service {
+    pub state: Arc<AppState>,
+}
+
+fn invalid(e: InputError) -> Status {
+    Status::invalid_argument(e.to_string())
+}
+
+impl Service {
+    fn session(&self, id: &str) -> Result<Arc<Session>, Status> {
+        if id.is_empty() {
+            return Err(Status::invalid_argument("navigator.session_id is empty"));
+        }
+        self.state.sessions.get(id).ok_or_else(|| {
+            Status::not_found(format!(
+                "unknown session {id:?} (start one with StartSession)"
+            ))
+        })
+    }
+
+    /// Queues a navigator; the receiver yields exactly one result.
+    fn enqueue(
+        &self,
+        session: Arc<Session>,
+        navigator: v1::Navigator,
+    ) -> oneshot::Receiver<JobResult> {
+        self.state.metrics.navigators.inc();
+        session.navigators.fetch_add(1, Ordering::Relaxed);
+        let (tx, rx) = oneshot::channel();
+        let job = Job {
+            session,
+            navigator,
+            enqueued: Instant::now(),
+            reply: tx,
+        };
+        if let Err(refused) = self.state.submit(job) {
+            let (job, why) = match refused {
+                SubmitError::Overloaded(j) => (j, "server overloaded"),
+                SubmitError::ShuttingDown(j) => (j, "server shutting down"),
+            };
+            let reply = job.session.unprocessed(job.navigator.index, why);
+            finish(&self.state.metrics, &job.session, &job.navigator, &reply);
+            let _ = job.reply.send(Ok(reply));
+        }
+        rx
+    }
+}
+
+type PrescriptionStream = Pin<Box<dyn Stream<Item = Result<v1::Prescription, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PoseFeedback for Service {
+    async fn start_session(
+        &self,
+        request: Request<v1::StartSessionRequest>,
+    ) -> Result<Response<v1::StartSessionResponse>, Status> {
+        let req = request.into_inner();
+        let plan = req
+            .plan
+            .as_ref()
+            .ok_or_else(|| invalid(InputError::Missing("plan")))?;
+        let plan = stack_plan_from_wire(plan).map_err(invalid)?;
+        let fov_centre = req
+            .initial_fov
+            .as_ref()
+            .and_then(|f| f.centre.as_ref())
+            .map(|c| Point3::new(c.x, c.y, c.z));
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        let record = req
+            .options
+            .as_ref()
+            .and_then(|o| o.record)
+            .unwrap_or(self.state.recording.by_default);
+        let recorder = match (&self.state.recording.dir, record) {
+            (Some(dir), true) => {
+                let dir = dir.clone();
+                let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
+                let sid = id.clone();
+                let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, dropped))
+                    .await
+                    .map_err(|e| Status::internal(format!("recorder task failed: {e}")))?
+                    .map_err(|e| Status::internal(e.to_string()))?;
+                Some(r)
+            }
+            _ => None,
+        };
+        let recording = recorder
+            .as_ref()
+            .map(|r| r.path().display().to_string())
+            .unwrap_or_default();
+        let planned: Vec<v1::Plane> = plan.slices.iter().map(plane_to_wire).collect();
+        let session = Arc::new(Session::new(
+            id.clone(),
+            plan,
+            self.state.model_id.clone(),
+            recorder,
+            fov_centre,
+        ));
+        session.record(|r| {
+            r.session_started(&v1::SessionStarted {
+                session_id: id.clone(),
+                request: Some(req.clone()),
+                model_id: self.state.model_id.clone(),
+                server_version: env!("CARGO_PKG_VERSION").into(),
+                started_unix_s: unix_now_ns() as f64 * 1e-9,
+                planned_slices: planned.clone(),
+            })
+        });
+        if let Err(s) = self.state.sessions.insert(session) {
+            close_session(&s, "refused: too many sessions");
+            return Err(Status::resource_exhausted("too many open sessions"));
+        }
+        self.state
+            .metrics
+            .sessions_open
+            .set(self.state.sessions.len() as i64);
+        tracing::info!(session = %id, slices = planned.len(), client = %req.client_name, "session started");
+        Ok(Response::new(v1::StartSessionResponse {
+            session_id: id,
+            model_id: self.state.model_id.clone(),
+            planned_slices: planned,
+            recording,
+        }))
+    }
+
+    async fn end_session(
+        &self,
+        request: Request<v1::EndSessionRequest>,
+    ) -> Result<Response<v1::EndSessionResponse>, Status> {
+        let id = request.into_inner().session_id;
+        let session = self
+            .state
+            .sessions
+            .remove(&id)
+            .ok_or_else(|| Status::not_found(format!("unknown session {id:?}")))?;
+        self.state
+            .metrics
+            .sessions_open
+            .set(self.state.sessions.len() as i64);
+        let s = session.clone();
+        let recording = tokio::task::spawn_blocking(move || close_session(&s, "ended by client"))
+            .await
+            .map_err(|e| Status::internal(format!("closing recording failed: {e}")))?;
+        tracing::info!(session = %id, "session ended");
+        Ok(Response::new(v1::EndSessionResponse {
+            navigators: session.navigators.load(Ordering::Relaxed),
+            prescriptions: session.prescriptions.load(Ordering::Relaxed),
+            recording: recording
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+        }))
+    }
+
+    async fn estimate(
+        &self,
+        request: Request<v1::Navigator>,
+    ) -> Result<Response<v1::Prescription>, Status> {
+        let nav = request.into_inner();
+        let session = self.session(&nav.session_id)?;
+        match self.enqueue(session, nav).await {
+            Ok(Ok(p)) => Ok(Response::new(p)),
+            Ok(Err(e)) => Err(invalid(e)),
+            Err(_) => Err(Status::unavailable("worker stopped before answering")),
+        }
+    }
+
+    type StreamStream = PrescriptionStream;
+
+    /// One reply per navigator. A navigator that cannot be used (unknown
+    /// session, invalid data) is answered in the stream with STATUS_ERROR and
+    /// the reason, and the stream stays open: one bad frame must not end a scan.
+    async fn stream(
+        &self,
+        request: Request<Streaming<v1::Navigator>>,
+    ) -> Result<Response<Self::StreamStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (out_tx, out_rx) = mpsc::channel::<Result<v1::Prescription, Status>>(64);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let mut pending = tokio::task::JoinSet::new();
+            loop {
+                let next = inbound.next().await;
+                let nav = match next {
+                    Some(Ok(nav)) => nav,
+                    Some(Err(status)) => {
+                        tracing::warn!(code = ?status.code(), message = %status.message(), "scanner stream broke off");
+                        break;
+                    }
+                    None => break,
+                };
+                let index = nav.index;
+                let session_id = nav.session_id.clone();
+                let session = match this.session(&session_id) {
+                    Ok(s) => s,
+                    Err(status) => {
+                        this.state
+                            .metrics
+                            .rejected
+                            .with_label_values(&[&format!("{:?}", status.code())])
+                            .inc();
+                        let reply = v1::Prescription {
+                            session_id,
+                            index,
+                            status: v1::Status::Error as i32,
+                            reason: status.message().to_string(),
+                            ..Default::default()
+                        };
+                        if out_tx.send(Ok(reply)).await.is_err() {
+                            break;
+                        }
+                        continue;
+                    }
+                };
+                let rx = this.enqueue(session, nav);
+                let tx = out_tx.clone();
+                pending.spawn(async move {
+                    let reply = match rx.await {
+                        Ok(Ok(p)) => p,
+                        Ok(Err(e)) => v1::Prescription {
+                            session_id,
+                            index,
+                            status: v1::Status::Error as i32,
+                            reason: format!("invalid navigator: {e}"),
+                            ..Default::default()
+                        },
+                        Err(_) => v1::Prescription {
+                            session_id,
+                            index,
+                            status: v1::Status::Error as i32,
+                            reason: "worker stopped before answering".into(),
+                            ..Default::default()
+                        },
+                    };
+                    let _ = tx.send(Ok(reply)).await;
+                });
+            }
+            while pending.join_next().await.is_some() {}
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out_rx))))
+    }
+}

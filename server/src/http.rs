@@ -1,0 +1,57 @@
+//! HTTP side: liveness, readiness and Prometheus metrics (axum).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use axum::Router;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use axum::routing::get;
+
+use crate::grpc::AppState;
+
+#[derive(Debug, Clone)]
+pub struct HttpState {
+    pub app: Arc<AppState>,
+    /// Set once the model is loaded and every backend has run a warm-up navigator.
+    pub ready: Arc<AtomicBool>,
+}
+
+pub fn router(state: HttpState) -> Router {
+    Router::new()
+        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .with_state(state)
+}
+
+async fn readyz(State(s): State<HttpState>) -> impl IntoResponse {
+    let ready = s.ready.load(Ordering::Acquire);
+    let body = serde_json::json!({
+        "ready": ready,
+        "model_id": s.app.model_id,
+        "backend": s.app.backend,
+        "sessions_open": s.app.sessions.len(),
+    });
+    let code = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (
+        code,
+        [(header::CONTENT_TYPE, "application/json")],
+        body.to_string(),
+    )
+}
+
+async fn metrics(State(s): State<HttpState>) -> impl IntoResponse {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        s.app.metrics.render(),
+    )
+}

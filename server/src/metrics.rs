@@ -1,0 +1,112 @@
+//! Prometheus metrics: per-stage latency, replies by status, queue depth.
+
+use prometheus::{
+    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
+    TextEncoder,
+};
+
+#[derive(Debug, Clone)]
+pub struct Metrics {
+    registry: Registry,
+    pub stage_seconds: HistogramVec,
+    pub replies: IntCounterVec,
+    pub navigators: IntCounter,
+    pub rejected: IntCounterVec,
+    pub queue_depth: IntGauge,
+    pub sessions_open: IntGauge,
+    pub recording_dropped: IntCounter,
+    pub backend_info: IntCounterVec,
+}
+
+/// Buckets from 1 ms to 2 s, dense around the 1 s budget.
+const BUCKETS: &[f64] = &[
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.75, 0.9,
+    1.0, 1.25, 1.5, 2.0,
+];
+
+impl Metrics {
+    pub fn new() -> Self {
+        let registry =
+            Registry::new_custom(Some("e3pose".into()), None).expect("static prefix is valid");
+        let stage_seconds = HistogramVec::new(
+            HistogramOpts::new("stage_seconds", "Wall time per pipeline stage (queue, decode, preprocess, segment, crop, rotate, total)")
+                .buckets(BUCKETS.to_vec()),
+            &["stage"],
+        )
+        .expect("static metric");
+        let replies = IntCounterVec::new(
+            Opts::new("replies_total", "Prescriptions sent, by status"),
+            &["status"],
+        )
+        .expect("static metric");
+        let navigators =
+            IntCounter::new("navigators_total", "Navigators received").expect("static metric");
+        let rejected = IntCounterVec::new(
+            Opts::new(
+                "rejected_total",
+                "Requests refused before processing, by gRPC code",
+            ),
+            &["code"],
+        )
+        .expect("static metric");
+        let queue_depth =
+            IntGauge::new("queue_depth", "Navigators waiting for a worker").expect("static metric");
+        let sessions_open = IntGauge::new("sessions_open", "Open sessions").expect("static metric");
+        let recording_dropped = IntCounter::new(
+            "recording_dropped_total",
+            "Messages the recorder could not keep up with",
+        )
+        .expect("static metric");
+        let backend_info = IntCounterVec::new(
+            Opts::new("backend_info", "The compute backend in use (value 1)"),
+            &["backend", "model"],
+        )
+        .expect("static metric");
+        for c in [
+            Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
+            Box::new(replies.clone()),
+            Box::new(navigators.clone()),
+            Box::new(rejected.clone()),
+            Box::new(queue_depth.clone()),
+            Box::new(sessions_open.clone()),
+            Box::new(recording_dropped.clone()),
+            Box::new(backend_info.clone()),
+        ] {
+            registry.register(c).expect("unique metric names");
+        }
+        Self {
+            registry,
+            stage_seconds,
+            replies,
+            navigators,
+            rejected,
+            queue_depth,
+            sessions_open,
+            recording_dropped,
+            backend_info,
+        }
+    }
+
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        if TextEncoder::new()
+            .encode(&self.registry.gather(), &mut buf)
+            .is_err()
+        {
+            return String::new();
+        }
+        String::from_utf8(buf).unwrap_or_default()
+    }
+
+    pub fn observe_stage(&self, stage: &str, seconds: f64) {
+        self.stage_seconds
+            .with_label_values(&[stage])
+            .observe(seconds);
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}

@@ -1,0 +1,221 @@
+//! MCAP recording of a session: every request, reply and error.
+//!
+//! The writer runs on its own thread behind a bounded channel, so recording
+//! never blocks a reply. Each exchange ends its chunk (zstd-compressed) and
+//! flushes, so a crash loses at most the exchange being written.
+
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use crossbeam_channel::{Sender, TrySendError, bounded};
+use e3pose_proto::{FILE_DESCRIPTOR_SET, v1};
+use prost::Message;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum RecorderError {
+    #[error("cannot create recording {path}: {source}")]
+    Create {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("MCAP: {0}")]
+    Mcap(#[from] mcap::McapError),
+}
+
+/// Topics and their message types, in channel-id order.
+pub const TOPICS: [(&str, &str); 5] = [
+    ("/session", "e3pose.v1.SessionStarted"),
+    ("/navigator", "e3pose.v1.Navigator"),
+    ("/prescription", "e3pose.v1.Prescription"),
+    ("/error", "e3pose.v1.RecordedError"),
+    ("/session_end", "e3pose.v1.SessionEnded"),
+];
+
+#[derive(Debug, Clone, Copy)]
+enum Topic {
+    Session = 0,
+    Navigator = 1,
+    Prescription = 2,
+    Error = 3,
+    End = 4,
+}
+
+#[derive(Debug)]
+enum Entry {
+    Message {
+        topic: Topic,
+        bytes: Vec<u8>,
+        log_time_ns: u64,
+        /// Finish the chunk after this message (end of an exchange).
+        flush: bool,
+    },
+}
+
+/// Messages waiting for the writer; beyond this a message is dropped and counted.
+pub const QUEUE_CAPACITY: usize = 512;
+
+/// One session's recording. Dropping it closes the file cleanly.
+#[derive(Debug)]
+pub struct Recorder {
+    path: PathBuf,
+    tx: Option<Sender<Entry>>,
+    thread: Option<JoinHandle<()>>,
+    dropped: Arc<AtomicU64>,
+}
+
+pub fn unix_now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+impl Recorder {
+    /// Creates `<dir>/<session_id>.mcap` (owner read/write only: it holds patient data).
+    pub fn create(
+        dir: &Path,
+        session_id: &str,
+        dropped: Arc<AtomicU64>,
+    ) -> Result<Recorder, RecorderError> {
+        let path = dir.join(format!("{session_id}.mcap"));
+        let create_err = |source| RecorderError::Create {
+            path: path.display().to_string(),
+            source,
+        };
+        std::fs::create_dir_all(dir).map_err(create_err)?;
+        let mut options = OpenOptions::new();
+        options.write(true).create_new(true);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::OpenOptionsExt;
+            options.mode(0o600);
+        }
+        let file = options.open(&path).map_err(create_err)?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("e3pose")
+            .library(concat!("e3pose ", env!("CARGO_PKG_VERSION")))
+            .chunk_size(Some(4 << 20))
+            .create(BufWriter::new(file))?;
+        let mut channels = Vec::with_capacity(TOPICS.len());
+        for (topic, ty) in TOPICS {
+            let schema = writer.add_schema(ty, "protobuf", FILE_DESCRIPTOR_SET)?;
+            channels.push(writer.add_channel(schema, topic, "protobuf", &BTreeMap::new())?);
+        }
+        writer.flush()?;
+        let (tx, rx) = bounded::<Entry>(QUEUE_CAPACITY);
+        let thread_path = path.clone();
+        let thread = std::thread::Builder::new()
+            .name(format!("mcap-{}", &session_id[..session_id.len().min(8)]))
+            .spawn(move || {
+                let mut sequence = 0u32;
+                let mut write = |writer: &mut mcap::Writer<BufWriter<File>>, e: Entry| -> Result<(), mcap::McapError> {
+                    let Entry::Message {
+                        topic,
+                        bytes,
+                        log_time_ns,
+                        flush,
+                    } = e;
+                    sequence = sequence.wrapping_add(1);
+                    writer.write_to_known_channel(
+                        &mcap::records::MessageHeader {
+                            channel_id: channels[topic as usize],
+                            sequence,
+                            log_time: log_time_ns,
+                            publish_time: log_time_ns,
+                        },
+                        &bytes,
+                    )?;
+                    if flush {
+                        writer.flush()?;
+                    }
+                    Ok(())
+                };
+                for entry in rx.iter() {
+                    if let Err(e) = write(&mut writer, entry) {
+                        tracing::error!(path = %thread_path.display(), error = %e, "recording write failed; recording stops");
+                        return;
+                    }
+                }
+                if let Err(e) = writer.finish() {
+                    tracing::error!(path = %thread_path.display(), error = %e, "closing recording failed");
+                }
+            })
+            .map_err(create_err)?;
+        Ok(Recorder {
+            path,
+            tx: Some(tx),
+            thread: Some(thread),
+            dropped,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn send(&self, topic: Topic, msg: &impl Message, flush: bool) {
+        let Some(tx) = &self.tx else { return };
+        let entry = Entry::Message {
+            topic,
+            bytes: msg.encode_to_vec(),
+            log_time_ns: unix_now_ns(),
+            flush,
+        };
+        match tx.try_send(entry) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(path = %self.path.display(), "recording queue full; message dropped");
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    pub fn session_started(&self, msg: &v1::SessionStarted) {
+        self.send(Topic::Session, msg, true);
+    }
+
+    pub fn navigator(&self, msg: &v1::Navigator) {
+        self.send(Topic::Navigator, msg, false);
+    }
+
+    pub fn prescription(&self, msg: &v1::Prescription) {
+        self.send(Topic::Prescription, msg, true);
+    }
+
+    pub fn error(&self, msg: &v1::RecordedError) {
+        self.send(Topic::Error, msg, true);
+    }
+
+    /// Writes the closing record and waits for the file to be finished.
+    pub fn close(mut self, end: &v1::SessionEnded) {
+        self.send(Topic::End, end, true);
+        self.shutdown();
+    }
+
+    fn shutdown(&mut self) {
+        self.tx.take();
+        if let Some(t) = self.thread.take()
+            && t.join().is_err()
+        {
+            tracing::error!(path = %self.path.display(), "recording thread panicked");
+        }
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}

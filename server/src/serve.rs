@@ -1,0 +1,144 @@
+//! Assembles and runs the daemon: worker pool, gRPC (with health and
+//! reflection), HTTP, and graceful shutdown that closes every recording.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use e3pose_proto::v1::pose_feedback_server::PoseFeedbackServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+
+use crate::config::Config;
+use crate::grpc::{AppState, RecordingSettings, Service};
+use crate::http::{HttpState, router};
+use crate::metrics::Metrics;
+use crate::model::Model;
+use crate::worker::{WorkerPool, WorkerSettings};
+
+/// A running server's addresses and a handle to stop it.
+#[derive(Debug)]
+pub struct Running {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub state: Arc<AppState>,
+    stop: tokio::sync::watch::Sender<bool>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl Running {
+    /// Stops accepting, finishes in-flight work, closes recordings.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        let _ = self.stop.send(true);
+        self.task.await?
+    }
+
+    /// Waits until the server stops by itself (it does not, short of an error).
+    pub async fn wait(self) -> anyhow::Result<()> {
+        self.task.await?
+    }
+
+    pub fn stopper(&self) -> tokio::sync::watch::Sender<bool> {
+        self.stop.clone()
+    }
+}
+
+/// Binds both listeners, starts the workers and serves in the background.
+pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
+    let metrics = Metrics::new();
+    let settings = WorkerSettings {
+        threads: config.workers.threads,
+        queue_capacity: config.workers.queue_capacity,
+        max_voxels: config.limits.max_voxels,
+        limits: config.safety.clone(),
+    };
+    let model_id = model.id.clone();
+    let pool = tokio::task::spawn_blocking({
+        let metrics = metrics.clone();
+        move || WorkerPool::start(model, settings, metrics)
+    })
+    .await??;
+    let backend = pool.backend_description.clone();
+    metrics
+        .backend_info
+        .with_label_values(&[&backend, &model_id])
+        .inc();
+    tracing::info!(model = %model_id, backend = %backend, threads = config.workers.threads, "workers ready");
+    let state = Arc::new(AppState {
+        sessions: Default::default(),
+        pool: parking_lot::Mutex::new(Some(pool)),
+        model_id,
+        backend,
+        metrics,
+        recording: RecordingSettings {
+            dir: Some(config.recording.dir.clone()),
+            by_default: config.recording.enabled,
+        },
+    });
+
+    let grpc_listener = TcpListener::bind(config.listen.grpc).await?;
+    let http_listener = TcpListener::bind(config.listen.http).await?;
+    let grpc_addr = grpc_listener.local_addr()?;
+    let http_addr = http_listener.local_addr()?;
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<PoseFeedbackServer<Service>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(e3pose_proto::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let max = config.limits.max_message_mib << 20;
+    let service = PoseFeedbackServer::new(Service {
+        state: state.clone(),
+    })
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
+
+    let ready = Arc::new(AtomicBool::new(true));
+    let (stop, stop_rx) = tokio::sync::watch::channel(false);
+    let http = axum::serve(
+        http_listener,
+        router(HttpState {
+            app: state.clone(),
+            ready: ready.clone(),
+        }),
+    );
+    let task_state = state.clone();
+    let task = tokio::spawn(async move {
+        let mut grpc_stop = stop_rx.clone();
+        let mut http_stop = stop_rx;
+        let grpc = tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(service)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
+                let _ = grpc_stop.wait_for(|s| *s).await;
+            });
+        let http = http.with_graceful_shutdown(async move {
+            let _ = http_stop.wait_for(|s| *s).await;
+        });
+        let (g, h) = tokio::join!(grpc, http);
+        ready.store(false, Ordering::Release);
+        // In-flight navigators finish, then every recording is closed.
+        let st = task_state.clone();
+        tokio::task::spawn_blocking(move || {
+            if let Some(mut pool) = st.pool.lock().take() {
+                pool.shutdown();
+            }
+            st.close_all_sessions("server shutdown");
+        })
+        .await?;
+        tracing::info!("server stopped");
+        g?;
+        h?;
+        Ok(())
+    });
+    Ok(Running {
+        grpc_addr,
+        http_addr,
+        state,
+        stop,
+        task,
+    })
+}

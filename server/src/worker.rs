@@ -1,0 +1,318 @@
+//! The compute pool: worker threads, each owning one backend, fed by a
+//! bounded queue that holds at most one waiting navigator per session.
+//!
+//! Overload policy: when a session's navigator is still waiting and a newer
+//! one arrives, the newer one takes its place and the older is answered at
+//! once (FALLBACK, "superseded"). When the queue is full, a new navigator is
+//! answered at once (FALLBACK or ERROR, "server overloaded"). Every navigator
+//! gets exactly one reply.
+
+use std::collections::{HashMap, VecDeque};
+use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use e3pose_kernels::Backend;
+use e3pose_proto::v1;
+use parking_lot::{Condvar, Mutex};
+use tokio::sync::oneshot;
+
+use crate::convert::{InputError, navigator_volume};
+use crate::metrics::Metrics;
+use crate::model::Model;
+use crate::pipeline::estimate_pose;
+use crate::recorder::unix_now_ns;
+use crate::safety::SafetyLimits;
+use crate::session::Session;
+
+/// What a navigator gets back.
+pub type JobResult = Result<v1::Prescription, InputError>;
+
+#[derive(Debug)]
+pub struct Job {
+    pub session: Arc<Session>,
+    pub navigator: v1::Navigator,
+    pub enqueued: Instant,
+    pub reply: oneshot::Sender<JobResult>,
+}
+
+#[derive(Default)]
+struct QueueState {
+    order: VecDeque<String>,
+    pending: HashMap<String, Job>,
+    closed: bool,
+}
+
+/// Settings shared by all workers.
+#[derive(Debug, Clone)]
+pub struct WorkerSettings {
+    pub threads: usize,
+    pub queue_capacity: usize,
+    pub max_voxels: u64,
+    pub limits: SafetyLimits,
+}
+
+struct Shared {
+    queue: Mutex<QueueState>,
+    ready: Condvar,
+    settings: WorkerSettings,
+    model: Model,
+    metrics: Metrics,
+}
+
+pub struct WorkerPool {
+    shared: Arc<Shared>,
+    threads: Vec<JoinHandle<()>>,
+    pub backend_description: String,
+}
+
+impl std::fmt::Debug for WorkerPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WorkerPool")
+            .field("threads", &self.threads.len())
+            .field("backend", &self.backend_description)
+            .finish()
+    }
+}
+
+/// Refused before it reached the queue.
+#[derive(Debug)]
+pub enum SubmitError {
+    Overloaded(Box<Job>),
+    ShuttingDown(Box<Job>),
+}
+
+impl WorkerPool {
+    /// Builds one backend per thread up front, so a model that cannot run
+    /// fails here, at start-up, and not on the first navigator.
+    pub fn start(
+        model: Model,
+        settings: WorkerSettings,
+        metrics: Metrics,
+    ) -> Result<Self, e3pose_kernels::KernelError> {
+        let threads = settings.threads.max(1);
+        let mut backends = Vec::with_capacity(threads);
+        for _ in 0..threads {
+            backends.push((model.factory)()?);
+        }
+        let backend_description = backends[0].describe();
+        let shared = Arc::new(Shared {
+            queue: Mutex::new(QueueState::default()),
+            ready: Condvar::new(),
+            settings,
+            model,
+            metrics,
+        });
+        let threads = backends
+            .into_iter()
+            .enumerate()
+            .map(|(i, backend)| {
+                let shared = shared.clone();
+                std::thread::Builder::new()
+                    .name(format!("e3pose-worker-{i}"))
+                    .spawn(move || worker_loop(&shared, backend))
+                    .map_err(|e| e3pose_kernels::KernelError::Device {
+                        backend: "worker",
+                        reason: format!("cannot spawn worker thread: {e}"),
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            shared,
+            threads,
+            backend_description,
+        })
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.shared.model
+    }
+
+    /// Queues a navigator. A waiting navigator of the same session is answered
+    /// as superseded. Fails when the queue is full or closed.
+    pub fn submit(&self, job: Job) -> Result<(), SubmitError> {
+        let mut q = self.shared.queue.lock();
+        if q.closed {
+            return Err(SubmitError::ShuttingDown(Box::new(job)));
+        }
+        let key = job.session.id.clone();
+        if let Some(old) = q.pending.remove(&key) {
+            let reply = old
+                .session
+                .unprocessed(old.navigator.index, "superseded by a newer navigator");
+            finish(&self.shared.metrics, &old.session, &old.navigator, &reply);
+            let _ = old.reply.send(Ok(reply));
+            q.pending.insert(key, job);
+            return Ok(());
+        }
+        if q.pending.len() >= self.shared.settings.queue_capacity {
+            return Err(SubmitError::Overloaded(Box::new(job)));
+        }
+        q.order.push_back(key.clone());
+        q.pending.insert(key, job);
+        self.shared.metrics.queue_depth.set(q.pending.len() as i64);
+        drop(q);
+        self.shared.ready.notify_one();
+        Ok(())
+    }
+
+    /// Stops taking work, lets the workers finish what is queued, joins them.
+    pub fn shutdown(&mut self) {
+        self.shared.queue.lock().closed = true;
+        self.shared.ready.notify_all();
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for WorkerPool {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
+    loop {
+        let job = {
+            let mut q = shared.queue.lock();
+            loop {
+                if let Some(key) = q.order.pop_front() {
+                    if let Some(job) = q.pending.remove(&key) {
+                        shared.metrics.queue_depth.set(q.pending.len() as i64);
+                        break job;
+                    }
+                    continue;
+                }
+                if q.closed {
+                    return;
+                }
+                shared.ready.wait(&mut q);
+            }
+        };
+        let Job {
+            session,
+            navigator,
+            enqueued,
+            reply,
+        } = job;
+        let run = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            process(shared, backend.as_mut(), &session, &navigator, enqueued)
+        }));
+        let result = match run {
+            Ok(r) => r,
+            Err(_) => {
+                tracing::error!(session = %session.id, index = navigator.index, "worker panicked; rebuilding its backend");
+                if let Ok(b) = (shared.model.factory)() {
+                    backend = b;
+                }
+                let p = session
+                    .unprocessed(navigator.index, "internal error while estimating the pose");
+                finish(&shared.metrics, &session, &navigator, &p);
+                Ok(p)
+            }
+        };
+        // The requester may have gone (stream closed); the reply is recorded anyway.
+        let _ = reply.send(result);
+    }
+}
+
+fn process(
+    shared: &Shared,
+    backend: &mut dyn Backend,
+    session: &Session,
+    navigator: &v1::Navigator,
+    enqueued: Instant,
+) -> JobResult {
+    let queue_s = enqueued.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    let volume = match navigator_volume(navigator, shared.settings.max_voxels) {
+        Ok(v) => v,
+        Err(e) => {
+            record_input_error(&shared.metrics, session, navigator, &e);
+            return Err(e);
+        }
+    };
+    let decode_s = t0.elapsed().as_secs_f64();
+    let outcome = estimate_pose(backend, &shared.model.preprocess, &volume);
+    let mut reply = session.prescribe(navigator.index, &outcome, &shared.settings.limits);
+    let m = &shared.metrics;
+    let mut timings = v1::StageTimings {
+        queue_ms: queue_s * 1e3,
+        decode_ms: decode_s * 1e3,
+        ..Default::default()
+    };
+    m.observe_stage("queue", queue_s);
+    m.observe_stage("decode", decode_s);
+    if let Ok(est) = &outcome {
+        let t = &est.timings;
+        timings.preprocess_ms = t.preprocess.as_secs_f64() * 1e3;
+        timings.segment_ms = t.segment.as_secs_f64() * 1e3;
+        timings.crop_ms = t.crop.as_secs_f64() * 1e3;
+        timings.rotate_ms = t.rotate.as_secs_f64() * 1e3;
+        for (stage, d) in [
+            ("preprocess", t.preprocess),
+            ("segment", t.segment),
+            ("crop", t.crop),
+            ("rotate", t.rotate),
+        ] {
+            m.observe_stage(stage, d.as_secs_f64());
+        }
+    }
+    let total = queue_s + t0.elapsed().as_secs_f64();
+    timings.total_ms = total * 1e3;
+    m.observe_stage("total", total);
+    reply.timings = Some(timings);
+    finish(m, session, navigator, &reply);
+    Ok(reply)
+}
+
+/// Counts and records a reply (with the navigator it answers).
+pub fn finish(
+    metrics: &Metrics,
+    session: &Session,
+    navigator: &v1::Navigator,
+    reply: &v1::Prescription,
+) {
+    let status = v1::Status::try_from(reply.status).unwrap_or(v1::Status::Unspecified);
+    metrics
+        .replies
+        .with_label_values(&[status.as_str_name()])
+        .inc();
+    session.count(reply);
+    session.record(|r| {
+        r.navigator(navigator);
+        r.prescription(reply);
+    });
+    if status != v1::Status::Ok {
+        tracing::info!(session = %session.id, index = reply.index, status = status.as_str_name(), reason = %reply.reason, "non-OK prescription");
+    }
+}
+
+/// Records an input that could not be decoded (the navigator and the error).
+pub fn record_input_error(
+    metrics: &Metrics,
+    session: &Session,
+    navigator: &v1::Navigator,
+    e: &InputError,
+) {
+    metrics
+        .rejected
+        .with_label_values(&["InvalidArgument"])
+        .inc();
+    session
+        .errors
+        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    tracing::warn!(session = %session.id, index = navigator.index, error = %e, "invalid navigator");
+    session.record(|r| {
+        r.navigator(navigator);
+        r.error(&v1::RecordedError {
+            session_id: session.id.clone(),
+            index: navigator.index,
+            code: "InvalidArgument".into(),
+            reason: e.to_string(),
+            unix_s: unix_now_ns() as f64 * 1e-9,
+        });
+    });
+}
