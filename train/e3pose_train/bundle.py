@@ -170,9 +170,24 @@ def _unet_ops_and_weights(unet: UNet):
 
 
 def clone_e3cnn(e3: E3CNN, dtype=torch.float64) -> E3CNN:
-    """A copy in ``dtype`` (e3nn's compiled modules do not deepcopy)."""
-    c = E3CNN(E3CNNConfig(**e3.config.to_dict()))
-    c.load_state_dict(e3.state_dict())
+    """A copy in ``dtype`` (e3nn's compiled modules do not deepcopy).
+
+    Built with ``dtype`` as the default dtype so that e3nn's constant buffers
+    (Clebsch-Gordan coefficients, lattice harmonics, radial embedding) are
+    computed in that precision, not computed in f32 and cast: f32 buffers
+    break exact lattice equivariance at the 1e-8 level."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        c = E3CNN(E3CNNConfig(**e3.config.to_dict()))
+    finally:
+        torch.set_default_dtype(old)
+    # parameters only: e3nn's persistent buffers (e.g. the Wigner-3j constants of
+    # the compiled tensor products) would carry the source model's f32 rounding
+    params = dict(e3.named_parameters())
+    missing, unexpected = c.load_state_dict({k: v for k, v in params.items()}, strict=False)
+    if unexpected or set(missing) & set(dict(c.named_parameters())):
+        raise AssertionError(f"clone mismatch: missing {missing}, unexpected {unexpected}")
     return c.to(dtype).eval()
 
 
