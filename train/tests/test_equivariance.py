@@ -110,6 +110,16 @@ def test_e3nn_l1_representation_is_R():
                           3**0.5 * v)
 
 
+def test_transform_volume_in_torch_terms():
+    """The lattice maps in plain tensor operations (for readers reproducing the test)."""
+    x = torch.rand(1, 2, 6, 6, 6, dtype=torch.float64)
+    assert torch.equal(transform_volume(x, R_of("rot90_z")), x.flip(3).transpose(2, 3))  # y[i,j,k] = x[j,n-1-i,k]
+    assert torch.equal(transform_volume(x, R_of("flip_x")), x.flip(2))
+    assert torch.equal(transform_volume(x, R_of("swap_xy")), x.transpose(2, 3))
+    assert torch.equal(transform_volume(x, R_of("cycle_xyz")), x.permute(0, 1, 4, 2, 3))  # y[i,j,k] = x[j,k,i]
+    assert torch.equal(transform_volume(x, R_of("inversion")), x.flip(2, 3, 4))
+
+
 @pytest.mark.parametrize("model", ["tiny", "three_levels"])
 @pytest.mark.parametrize("case", list(CASES))
 def test_output_vectors_rotate_f64(models, model, case):
@@ -203,12 +213,16 @@ def test_pooling_pseudoscalars_by_value_breaks_reflections(models, monkeypatch):
 
 
 def test_rotation_matrix_is_equivariant(e3_f64):
-    """End to end: R_hat(f') = R R_hat(f) diag(det R, 1, 1) ... which for proper R is R R_hat."""
+    """End to end, through the SVD + pseudovector-sign rule: for any lattice map R,
+    R_hat(f') = R R_hat(f) diag(det R, 1, 1) (det +1 in every case). This is
+    also the voxel-to-world rule of BUNDLE.md 5.4 when D is improper."""
     from e3pose_train.e3cnn import rotation_from_vectors
     x = torch.rand(1, 1, 12, 12, 12, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
     with torch.no_grad():
         Rh = rotation_from_vectors(e3_f64(x))[0]
-        for case in ("rot90_z", "cycle_xyz", "rot90_x"):
+        for case in CASES:
             R = R_of(case)
             Rh2 = rotation_from_vectors(e3_f64(transform_volume(x, R)))[0]
-            assert torch.allclose(Rh2, R @ Rh, atol=1e-9), case
+            D = torch.diag(torch.stack([torch.linalg.det(R), torch.tensor(1.0).double(), torch.tensor(1.0).double()]))
+            assert torch.allclose(Rh2, R @ Rh @ D, atol=1e-9), case
+            assert abs(torch.linalg.det(Rh2).item() - 1) < 1e-12
