@@ -40,8 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 
 from e3pose_train import reference  # noqa: E402
-from e3pose_train.bundle import (_e3cnn_ops_and_weights, _unet_ops_and_weights, load_bundle,  # noqa: E402
-                                 load_torch_models)
+from e3pose_train.bundle import (TORCH_STATE, _e3cnn_ops_and_weights, _unet_ops_and_weights,  # noqa: E402
+                                 load_bundle, load_torch_models)
 from e3pose_train.e3cnn import E3CNN, E3CNNConfig  # noqa: E402
 from e3pose_train.unet import UNet, UNetConfig  # noqa: E402
 
@@ -86,6 +86,9 @@ def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIA
     t0 = time.perf_counter()
     if bundle:
         manifest, W = load_bundle(bundle)
+        if not (Path(bundle) / TORCH_STATE).exists():
+            raise ValueError(f"{bundle} has no {TORCH_STATE}: the PyTorch variants cannot be rebuilt from "
+                             "dense kernels alone (export with include_torch_state=True)")
         unet, e3 = load_torch_models(bundle)
         config = f"bundle:{manifest['model_id']}"
     else:
