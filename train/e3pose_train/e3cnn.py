@@ -24,7 +24,6 @@ what an inference engine does.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections import OrderedDict
 from dataclasses import dataclass, field, asdict
 

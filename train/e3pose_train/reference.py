@@ -8,7 +8,6 @@ formulas. It is also the "same weights as Rust" PyTorch path in the bench.
 
 from __future__ import annotations
 
-import math
 import re
 from collections import OrderedDict
 

@@ -2,8 +2,6 @@
 interpreter (plain conv3d on the dense kernels, hand-written norm / gate /
 pool / heads), must reproduce the e3nn model's forward."""
 
-import copy
-import json
 
 import pytest
 import torch

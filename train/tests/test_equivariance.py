@@ -7,7 +7,6 @@ index coordinates), ``f'(a) = f(R^-1 a)`` gives 1o outputs ``R v`` and the 1e
 output ``det(R) R v``; hidden features transform by e3nn's ``D(R)`` per irrep.
 """
 
-import itertools
 
 import pytest
 import torch
