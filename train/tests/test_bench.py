@@ -21,8 +21,8 @@ def test_bench_runs_on_a_bundle_and_variants_agree():
     assert res["meta"]["config"] == "bundle:golden-tiny"
 
 
-def test_dense_mac_count_tiny():
-    _, e3 = bench_torch._models("tiny", None, 0)
+def test_dense_mac_count_tiny(tiny_models):
+    _, e3 = tiny_models
     # level 0 at 12^3: 1->23, 19->23; level 1 at 6^3: 19->29, 24->29, out 24->9; 126 taps incl. self-connection
     want = 126 * (12**3 * (23 * 1 + 23 * 19) + 6**3 * (29 * 19 + 29 * 24 + 9 * 24))
     assert bench_torch.e3cnn_dense_macs(e3) == want

@@ -12,8 +12,7 @@ from e3nn.nn import BatchNorm
 from conftest import rel_err
 from e3pose_train import reference as ref
 from e3pose_train.bundle import gate_segments
-from e3pose_train.e3cnn import (E3CNN, E3CNNConfig, VoxelConv, make_gate, equivariant_max_pool,
-                                output_heads, rotation_from_vectors)
+from e3pose_train.e3cnn import VoxelConv, make_gate, equivariant_max_pool, output_heads, rotation_from_vectors
 
 ALL_IRREPS = "2x0e+1x0o+1x1e+2x1o+1x2e+1x2o"
 
@@ -206,7 +205,11 @@ def test_rotation_rule():
 
 
 def test_train_mode_drops_cache(tiny_models):
-    e3 = E3CNN(E3CNNConfig.tiny())
-    e3.eval().cache_kernels()
-    e3.train()
-    assert all(c._cached is None for c in e3.convs())
+    _, e3 = tiny_models
+    e3.cache_kernels()
+    try:
+        e3.train()
+        assert all(c._cached is None for c in e3.convs())
+    finally:
+        e3.eval()
+        e3.clear_kernel_cache()
