@@ -1,5 +1,13 @@
 #!/usr/bin/env bash
-# The project's whole test suite: Rust (nextest) and, where present, the Python side.
+# The project's whole test suite: Rust (nextest), then the Python side
+# (PyTorch + e3nn: exporter, equivariance, golden fixtures).
+# The Python venv is .venv unless E3POSE_VENV names another.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+venv="${E3POSE_VENV:-.venv}"
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r train/requirements.txt
 cargo nextest run --workspace --no-fail-fast
+"$venv/bin/python" -m pytest train/tests -q
