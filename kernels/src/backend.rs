@@ -14,7 +14,7 @@ pub enum KernelError {
     #[error("input holds a non-finite value")]
     NonFiniteInput,
     #[error("model bundle is invalid: {0}")]
-    Bundle(String),
+    Bundle(#[from] crate::bundle::BundleError),
     #[error("backend {backend} failed: {reason}")]
     Device {
         backend: &'static str,

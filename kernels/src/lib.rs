@@ -6,5 +6,16 @@
 //! backend split. Every backend is checked against the CPU reference.
 
 pub mod backend;
+pub mod bundle;
+pub mod conv;
+pub mod cpu;
+pub mod graph;
+pub mod irreps;
+pub mod manifest;
+pub mod net;
+pub mod ops;
 
 pub use backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
+pub use bundle::{Bundle, BundleError, Tensor};
+pub use cpu::{CpuBackend, Engine};
+pub use net::{E3Cnn, UNet};

@@ -1,0 +1,362 @@
+//! Loading and validating a model bundle (`train/BUNDLE.md`, version 1).
+//!
+//! [`Bundle::load`] checks everything before anything runs: format and
+//! version, every op and irreps string, channel chaining, every named tensor
+//! (present, `F32`, the shape the spec implies, finite), and that equivariant
+//! kernels are zero wherever the selection rules say so. A bundle that fails
+//! any check is refused whole.
+
+use std::collections::HashMap;
+use std::path::{Component, Path, PathBuf};
+
+use thiserror::Error;
+
+use crate::graph::{self, E3Node, Graph, TensorReq, UnetNode};
+use crate::irreps::{IrrepsParseError, conv_path_allowed};
+use crate::manifest::{self, E3OpKind, Manifest};
+
+/// Why a bundle was refused.
+#[derive(Debug, Error)]
+pub enum BundleError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path} is not a valid version-1 manifest: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("format is {found:?}, expected {:?}", manifest::FORMAT)]
+    Format { found: String },
+    #[error(
+        "bundle version {found} is not supported (this engine reads version {})",
+        manifest::VERSION
+    )]
+    Version { found: u32 },
+    #[error("dtype {found:?} is not supported (only f32)")]
+    Dtype { found: String },
+    #[error("weights path {path:?} must be a plain file name inside the bundle")]
+    WeightsPath { path: String },
+    #[error("{path} is not a valid safetensors file: {reason}")]
+    Safetensors { path: PathBuf, reason: String },
+    #[error("tensor {name:?} is missing from the weights file")]
+    MissingTensor { name: String },
+    #[error("tensor {name:?} has dtype {dtype}, expected F32")]
+    TensorDtype { name: String, dtype: String },
+    #[error("tensor {name:?} has shape {found:?}, expected {expected:?}")]
+    TensorShape {
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    #[error("tensor {name:?} holds a non-finite value at flat index {index}")]
+    NonFinite { name: String, index: usize },
+    #[error(transparent)]
+    Irreps(#[from] IrrepsParseError),
+    #[error("{net} op {op}: {reason}")]
+    Graph {
+        net: &'static str,
+        op: usize,
+        reason: String,
+    },
+    #[error(
+        "{tensor}: block {block_in} ({ir_in}) -> block {block_out} ({ir_out}) is non-zero, but {why}"
+    )]
+    SelectionRule {
+        tensor: String,
+        block_in: usize,
+        block_out: usize,
+        ir_in: String,
+        ir_out: String,
+        why: &'static str,
+    },
+}
+
+/// A dense f32 tensor from the weights file, C-order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// A loaded, fully validated model bundle.
+#[derive(Debug, Clone)]
+pub struct Bundle {
+    dir: PathBuf,
+    manifest: Manifest,
+    tensors: HashMap<String, Tensor>,
+    pub(crate) unet: Graph<UnetNode>,
+    pub(crate) unet_logits: usize,
+    pub(crate) unet_probs: usize,
+    pub(crate) e3cnn: Graph<E3Node>,
+    pub(crate) e3cnn_output: usize,
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, BundleError> {
+    std::fs::read(path).map_err(|source| BundleError::Io {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+impl Bundle {
+    /// Loads the bundle in directory `dir`, refusing it whole on any problem.
+    pub fn load(dir: impl AsRef<Path>) -> Result<Self, BundleError> {
+        let dir = dir.as_ref().to_owned();
+        let mpath = dir.join("manifest.json");
+        let text = read(&mpath)?;
+        // Check format and version before the full schema, so an old or
+        // foreign file gets the message that explains it.
+        let head: serde_json::Value =
+            serde_json::from_slice(&text).map_err(|source| BundleError::Json {
+                path: mpath.clone(),
+                source,
+            })?;
+        let format = head
+            .get("format")
+            .and_then(|v| v.as_str())
+            .unwrap_or_default();
+        if format != manifest::FORMAT {
+            return Err(BundleError::Format {
+                found: format.to_owned(),
+            });
+        }
+        match head.get("version").and_then(serde_json::Value::as_u64) {
+            Some(v) if v == u64::from(manifest::VERSION) => {}
+            other => {
+                return Err(BundleError::Version {
+                    found: other.and_then(|v| u32::try_from(v).ok()).unwrap_or(0),
+                });
+            }
+        }
+        let manifest: Manifest =
+            serde_json::from_value(head).map_err(|source| BundleError::Json {
+                path: mpath.clone(),
+                source,
+            })?;
+        Self::from_manifest(dir, manifest)
+    }
+
+    fn from_manifest(dir: PathBuf, manifest: Manifest) -> Result<Self, BundleError> {
+        if manifest.dtype != "f32" {
+            return Err(BundleError::Dtype {
+                found: manifest.dtype.clone(),
+            });
+        }
+        let wname = Path::new(&manifest.weights);
+        let mut comps = wname.components();
+        if !matches!(
+            (comps.next(), comps.next()),
+            (Some(Component::Normal(_)), None)
+        ) {
+            return Err(BundleError::WeightsPath {
+                path: manifest.weights.clone(),
+            });
+        }
+        let wpath = dir.join(wname);
+        let bytes = read(&wpath)?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+            BundleError::Safetensors {
+                path: wpath.clone(),
+                reason: e.to_string(),
+            }
+        })?;
+        let shapes = |name: &str| st.tensor(name).ok().map(|t| t.shape().to_vec());
+
+        let mut reqs: Vec<TensorReq> = Vec::new();
+        let (unet, unet_logits, unet_probs) =
+            graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
+        let (e3cnn, e3cnn_output) = graph::build_e3cnn(&manifest.e3cnn, &mut reqs, &shapes)?;
+
+        let mut tensors = HashMap::with_capacity(reqs.len());
+        for req in &reqs {
+            if tensors.contains_key(&req.name) {
+                let t: &Tensor = &tensors[&req.name];
+                if t.shape != req.shape {
+                    return Err(BundleError::TensorShape {
+                        name: req.name.clone(),
+                        expected: req.shape.clone(),
+                        found: t.shape.clone(),
+                    });
+                }
+                continue;
+            }
+            let view = st
+                .tensor(&req.name)
+                .map_err(|_| BundleError::MissingTensor {
+                    name: req.name.clone(),
+                })?;
+            if view.dtype() != safetensors::Dtype::F32 {
+                return Err(BundleError::TensorDtype {
+                    name: req.name.clone(),
+                    dtype: format!("{:?}", view.dtype()),
+                });
+            }
+            if view.shape() != req.shape.as_slice() {
+                return Err(BundleError::TensorShape {
+                    name: req.name.clone(),
+                    expected: req.shape.clone(),
+                    found: view.shape().to_vec(),
+                });
+            }
+            let data: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+                return Err(BundleError::NonFinite {
+                    name: req.name.clone(),
+                    index,
+                });
+            }
+            tensors.insert(
+                req.name.clone(),
+                Tensor {
+                    shape: req.shape.clone(),
+                    data,
+                },
+            );
+        }
+        let bundle = Self {
+            dir,
+            manifest,
+            tensors,
+            unet,
+            unet_logits,
+            unet_probs,
+            e3cnn,
+            e3cnn_output,
+        };
+        bundle.check_selection_rules()?;
+        Ok(bundle)
+    }
+
+    /// Every e3conv kernel (and self-connection) block that is non-zero must
+    /// be allowed by the tensor-product selection rule and listed in
+    /// `nonzero_blocks` when the manifest gives it.
+    fn check_selection_rules(&self) -> Result<(), BundleError> {
+        let spec = &self.manifest.e3cnn;
+        for (op, node) in spec.ops.iter().zip(&self.e3cnn.nodes) {
+            let (
+                E3Node::Conv {
+                    kernel,
+                    self_connection,
+                    k,
+                    irreps_in,
+                    irreps_out,
+                },
+                E3OpKind::E3conv { nonzero_blocks, .. },
+            ) = (&node.kind, &op.kind)
+            else {
+                continue;
+            };
+            let taps = k * k * k;
+            let (ci, co) = (irreps_in.dim(), irreps_out.dim());
+            for (name, t, per) in [
+                (kernel, &self.tensors[kernel], taps),
+                (self_connection, &self.tensors[self_connection], 1),
+            ] {
+                for (jo, bo) in irreps_out.blocks().iter().enumerate() {
+                    for (ji, bi) in irreps_in.blocks().iter().enumerate() {
+                        let nonzero = (bo.offset..bo.offset + bo.dim()).any(|o| {
+                            let row = &t.data[o * ci * per..(o + 1) * ci * per];
+                            row[bi.offset * per..(bi.offset + bi.dim()) * per]
+                                .iter()
+                                .any(|&v| v != 0.0)
+                        });
+                        if !nonzero {
+                            continue;
+                        }
+                        let why = if !conv_path_allowed(bi.ir, bo.ir, spec.sh_lmax) {
+                            Some("the selection rules forbid it")
+                        } else if per == 1 && bi.ir != bo.ir {
+                            Some("a self-connection only joins equal irreps")
+                        } else if nonzero_blocks
+                            .as_ref()
+                            .is_some_and(|nz| !nz.contains(&[ji, jo]))
+                        {
+                            Some("nonzero_blocks does not list it")
+                        } else {
+                            None
+                        };
+                        if let Some(why) = why {
+                            return Err(BundleError::SelectionRule {
+                                tensor: name.clone(),
+                                block_in: ji,
+                                block_out: jo,
+                                ir_in: bi.ir.to_string(),
+                                ir_out: bo.ir.to_string(),
+                                why,
+                            });
+                        }
+                    }
+                }
+            }
+            debug_assert_eq!(self.tensors[kernel].data.len(), co * ci * taps);
+        }
+        Ok(())
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// A validated tensor by name.
+    pub fn tensor(&self, name: &str) -> Option<&Tensor> {
+        self.tensors.get(name)
+    }
+
+    /// The U-Net input grid.
+    pub fn unet_input_dims(&self) -> [usize; 3] {
+        self.unet.values[self.unet.input].dims
+    }
+
+    /// The E3CNN input cube side.
+    pub fn e3cnn_input_size(&self) -> usize {
+        self.e3cnn.values[self.e3cnn.input].dims[0]
+    }
+
+    /// Rough multiply-accumulate count of one forward of each network
+    /// (dense kernels, all taps): `(unet, e3cnn)`.
+    pub fn dense_macs(&self) -> (f64, f64) {
+        let unet = self
+            .unet
+            .nodes
+            .iter()
+            .map(|n| match &n.kind {
+                UnetNode::Conv { k, c_in, c_out, .. } => {
+                    (k * k * k * c_in * c_out) as f64
+                        * self.unet.values[n.output].dims.iter().product::<usize>() as f64
+                }
+                _ => 0.0,
+            })
+            .sum();
+        let e3 = self
+            .e3cnn
+            .nodes
+            .iter()
+            .map(|n| match &n.kind {
+                E3Node::Conv {
+                    k,
+                    irreps_in,
+                    irreps_out,
+                    ..
+                } => {
+                    (k * k * k * irreps_in.dim() * irreps_out.dim()) as f64
+                        * self.e3cnn.values[n.output].dims.iter().product::<usize>() as f64
+                }
+                _ => 0.0,
+            })
+            .sum();
+        (unet, e3)
+    }
+}

@@ -1,0 +1,216 @@
+//! `manifest.json` of a model bundle, format version 1 (`train/BUNDLE.md`).
+//! Unknown extra keys are ignored; unknown op types are refused.
+
+use serde::{Deserialize, Serialize};
+
+pub const FORMAT: &str = "e3pose-bundle";
+pub const VERSION: u32 = 1;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    pub model_id: String,
+    pub weights: String,
+    #[serde(default = "default_dtype")]
+    pub dtype: String,
+    #[serde(default)]
+    pub provenance: serde_json::Value,
+    pub preprocessing: Preprocessing,
+    pub unet: UnetSpec,
+    pub e3cnn: E3cnnSpec,
+}
+
+fn default_dtype() -> String {
+    "f32".to_owned()
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct IntensityRescale {
+    pub method: String,
+    pub out_min: f64,
+    pub out_max: f64,
+}
+
+/// Pipeline parameters (the networks do not apply them).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Preprocessing {
+    pub unet_grid: [usize; 3],
+    pub unet_spacing_mm: f64,
+    pub intensity_rescale: IntensityRescale,
+    pub rescale_before_resample: bool,
+    pub rescale_after_resample: bool,
+    pub brain_class: usize,
+    pub eye_class: usize,
+    pub brain_threshold: f64,
+    pub eye_threshold: f64,
+    pub brain_largest_component: bool,
+    pub component_connectivity: u32,
+    pub crop_fraction: f64,
+    pub e3cnn_input: [usize; 3],
+    pub e3cnn_rescale_after_crop: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct UnetOutputs {
+    pub logits: String,
+    pub probs: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct UnetSpec {
+    pub in_channels: usize,
+    pub classes: Vec<String>,
+    pub levels: usize,
+    pub features: Vec<usize>,
+    pub input_grid: [usize; 3],
+    #[serde(default)]
+    pub batchnorm_folded_eps: Option<f64>,
+    pub input: String,
+    pub outputs: UnetOutputs,
+    pub ops: Vec<UnetOp>,
+}
+
+/// One U-Net op: reads `inputs`, defines `output`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct UnetOp {
+    pub inputs: Vec<String>,
+    pub output: String,
+    #[serde(flatten)]
+    pub kind: UnetOpKind,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum UnetOpKind {
+    Conv3d {
+        weight: String,
+        #[serde(default)]
+        bias: Option<String>,
+        kernel_size: usize,
+        padding: usize,
+    },
+    Elu {
+        alpha: f64,
+    },
+    ChannelAffine {
+        scale: String,
+        shift: String,
+    },
+    Maxpool {
+        size: usize,
+    },
+    Upsample {
+        mode: String,
+        scale: usize,
+        align_corners: bool,
+    },
+    Concat,
+    Softmax,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ActConstants {
+    pub relu: f64,
+    pub tanh: f64,
+    pub sigmoid: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct E3cnnSpec {
+    pub input_grid: [usize; 3],
+    pub irreps_in: String,
+    pub levels: usize,
+    #[serde(default)]
+    pub hidden_irreps: Vec<String>,
+    pub sh_lmax: u32,
+    pub kernel_size: usize,
+    pub act_constants: ActConstants,
+    pub input: String,
+    pub output: String,
+    #[serde(default)]
+    pub output_convention: serde_json::Value,
+    pub ops: Vec<E3Op>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct E3Op {
+    pub inputs: Vec<String>,
+    pub output: String,
+    #[serde(flatten)]
+    pub kind: E3OpKind,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum E3OpKind {
+    E3conv {
+        kernel: String,
+        self_connection: String,
+        kernel_size: usize,
+        padding: usize,
+        irreps_in: String,
+        irreps_out: String,
+        #[serde(default)]
+        nonzero_blocks: Option<Vec<[usize; 2]>>,
+    },
+    E3norm {
+        irreps: String,
+        eps: f64,
+        weight: String,
+        bias: String,
+    },
+    Gate {
+        irreps_in: String,
+        irreps_out: String,
+        segments: Vec<GateSegment>,
+    },
+    E3pool {
+        irreps: String,
+        size: usize,
+    },
+    OutputHeads {
+        irreps: String,
+        heads: Vec<Head>,
+        eps: f64,
+    },
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum GateSegment {
+    Scalar {
+        act: ScalarAct,
+        in_start: usize,
+        out_start: usize,
+        count: usize,
+    },
+    Gated {
+        l: u32,
+        mul: usize,
+        in_start: usize,
+        gate_start: usize,
+        out_start: usize,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScalarAct {
+    Relu,
+    Tanh,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Head {
+    pub name: String,
+    pub irrep: String,
+    pub pool: HeadPool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadPool {
+    NormMax,
+    MeanUnit,
+}

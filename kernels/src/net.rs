@@ -1,0 +1,443 @@
+//! The two networks, compiled from a validated bundle for the CPU: packed
+//! convolutions, per-op parameters, and buffers allocated once (values share
+//! buffers when their lifetimes do not overlap).
+
+use crate::bundle::Bundle;
+use crate::conv::{ConvScratch, PackedConv};
+use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
+use crate::irreps::Irreps;
+use crate::manifest::{GateSegment, HeadPool, ScalarAct};
+use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
+
+/// Called after every op with the value it defined.
+pub type Observer<'a> = &'a mut dyn FnMut(&ValueInfo, &[f32]);
+
+/// Buffer assignment: value → slot, slots sized for their largest value.
+#[derive(Debug, Clone)]
+struct Slots {
+    of_value: Vec<usize>,
+    bufs: Vec<Vec<f32>>,
+}
+
+impl Slots {
+    fn plan<K>(g: &Graph<K>, keep: &[usize]) -> Self {
+        let nv = g.values.len();
+        // Last op that touches each value (its definition if nothing reads it).
+        let mut last_use = vec![0usize; nv];
+        for (i, node) in g.nodes.iter().enumerate() {
+            last_use[node.output] = i;
+            for &v in &node.inputs {
+                last_use[v] = last_use[v].max(i);
+            }
+        }
+        for &v in keep {
+            last_use[v] = usize::MAX;
+        }
+        let mut of_value = vec![usize::MAX; nv];
+        let mut sizes: Vec<usize> = Vec::new();
+        let mut free: Vec<usize> = Vec::new();
+        let take = |len: usize, free: &mut Vec<usize>, sizes: &mut Vec<usize>| {
+            // Prefer the free slot whose size is closest to what is needed.
+            let best = free
+                .iter()
+                .enumerate()
+                .min_by_key(|&(_, &s)| sizes[s].abs_diff(len))
+                .map(|(k, _)| k);
+            let s = match best {
+                Some(k) => free.swap_remove(k),
+                None => {
+                    sizes.push(0);
+                    sizes.len() - 1
+                }
+            };
+            sizes[s] = sizes[s].max(len);
+            s
+        };
+        of_value[g.input] = take(g.values[g.input].len(), &mut free, &mut sizes);
+        for (i, node) in g.nodes.iter().enumerate() {
+            // Taken before the inputs are released: an op never writes over its inputs.
+            of_value[node.output] = take(g.values[node.output].len(), &mut free, &mut sizes);
+            let mut done: Vec<usize> = node.inputs.clone();
+            done.push(node.output);
+            done.sort_unstable();
+            done.dedup();
+            for v in done {
+                if last_use[v] == i {
+                    free.push(of_value[v]);
+                }
+            }
+        }
+        Self {
+            of_value,
+            bufs: sizes.into_iter().map(|s| vec![0.0; s]).collect(),
+        }
+    }
+}
+
+fn copies_of(ir: &Irreps) -> Vec<IrrepCopy> {
+    ir.copies()
+        .map(|(offset, r)| IrrepCopy {
+            offset,
+            dim: r.dim(),
+            scalar: r.is_scalar(),
+        })
+        .collect()
+}
+
+/// The parity class of an irrep for packing convolutions: kernels from
+/// spherical harmonics of parity `(-1)^l` connect `0e` only to {0e, 1o, 2e…},
+/// `0o` only to {0o, 1e, 2o…}; ordering channels [0e | natural l>0 |
+/// unnatural l>0 | 0o] makes every output group read one contiguous range.
+fn class_keys(ir: &Irreps) -> Vec<u8> {
+    let mut keys = Vec::with_capacity(ir.dim());
+    for b in ir.blocks() {
+        let key = match (b.ir.l, b.ir.p == b.ir.sh_parity()) {
+            (0, true) => 0,
+            (_, true) => 1,
+            (0, false) => 3,
+            (_, false) => 2,
+        };
+        keys.extend(std::iter::repeat_n(key, b.dim()));
+    }
+    keys
+}
+
+/// Runs `node` with inputs read from their slots and the output slot taken out.
+fn with_io<K, R>(
+    slots: &mut Slots,
+    node: &Node<K>,
+    f: impl FnOnce(&[&[f32]], &mut [f32]) -> R,
+    out_len: usize,
+) -> R {
+    let os = slots.of_value[node.output];
+    let mut out = std::mem::take(&mut slots.bufs[os]);
+    let ins: Vec<&[f32]> = node
+        .inputs
+        .iter()
+        .map(|&v| &slots.bufs[slots.of_value[v]][..])
+        .collect();
+    let r = f(&ins, &mut out[..out_len]);
+    drop(ins);
+    slots.bufs[os] = out;
+    r
+}
+
+#[derive(Debug, Clone)]
+enum UnetOpC {
+    Conv(PackedConv),
+    Elu(f32),
+    Affine(Vec<f32>, Vec<f32>),
+    MaxPool,
+    Upsample,
+    Concat,
+    Softmax,
+}
+
+/// The segmentation U-Net on the CPU.
+#[derive(Debug, Clone)]
+pub struct UNet {
+    graph: Graph<UnetNode>,
+    ops: Vec<UnetOpC>,
+    slots: Slots,
+    scratch: ConvScratch,
+    probs: usize,
+    macs: f64,
+}
+
+fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
+    // Bundle::load has checked that every tensor a graph names exists.
+    b.tensor(name).map_or(&[], |t| &t.data[..])
+}
+
+impl UNet {
+    pub fn new(bundle: &Bundle) -> Self {
+        let graph = bundle.unet.clone();
+        let mut macs = 0.0;
+        let ops = graph
+            .nodes
+            .iter()
+            .map(|n| match &n.kind {
+                UnetNode::Conv {
+                    weight,
+                    bias,
+                    k,
+                    c_in,
+                    c_out,
+                } => {
+                    let conv = PackedConv::new(
+                        tensor(bundle, weight),
+                        None,
+                        bias.as_deref().map(|b| tensor(bundle, b)),
+                        *c_out,
+                        *c_in,
+                        *k,
+                        None,
+                    );
+                    macs += conv.macs_per_voxel() as f64
+                        * graph.values[n.output].dims.iter().product::<usize>() as f64;
+                    UnetOpC::Conv(conv)
+                }
+                UnetNode::Elu { alpha } => UnetOpC::Elu(*alpha),
+                UnetNode::Affine { scale, shift } => UnetOpC::Affine(
+                    tensor(bundle, scale).to_vec(),
+                    tensor(bundle, shift).to_vec(),
+                ),
+                UnetNode::MaxPool => UnetOpC::MaxPool,
+                UnetNode::Upsample => UnetOpC::Upsample,
+                UnetNode::Concat => UnetOpC::Concat,
+                UnetNode::Softmax => UnetOpC::Softmax,
+            })
+            .collect();
+        let slots = Slots::plan(&graph, &[bundle.unet_logits, bundle.unet_probs]);
+        Self {
+            graph,
+            ops,
+            slots,
+            scratch: ConvScratch::default(),
+            probs: bundle.unet_probs,
+            macs,
+        }
+    }
+
+    pub fn input_dims(&self) -> [usize; 3] {
+        self.graph.values[self.graph.input].dims
+    }
+
+    /// Multiply-adds issued per forward.
+    pub fn macs(&self) -> f64 {
+        self.macs
+    }
+
+    /// Runs the network on `input` (`[X, Y, Z]`, C-order); returns the
+    /// softmax probabilities `[classes, X, Y, Z]`.
+    pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> &[f32] {
+        let g = &self.graph;
+        let is = self.slots.of_value[g.input];
+        self.slots.bufs[is][..input.len()].copy_from_slice(input);
+        for (node, op) in g.nodes.iter().zip(&self.ops) {
+            let ov = &g.values[node.output];
+            let iv = &g.values[node.inputs[0]];
+            let n_in: usize = iv.dims.iter().product();
+            let scratch = &mut self.scratch;
+            with_io(
+                &mut self.slots,
+                node,
+                |ins, out| match op {
+                    UnetOpC::Conv(c) => c.forward(&ins[0][..iv.len()], iv.dims, out, scratch),
+                    UnetOpC::Elu(a) => ops::elu(&ins[0][..iv.len()], *a, out),
+                    UnetOpC::Affine(s, t) => {
+                        ops::channel_affine(&ins[0][..iv.len()], n_in, s, t, out)
+                    }
+                    UnetOpC::MaxPool => ops::maxpool2(&ins[0][..iv.len()], iv.dims, out),
+                    UnetOpC::Upsample => ops::upsample2(&ins[0][..iv.len()], iv.dims, out),
+                    UnetOpC::Concat => {
+                        let mut at = 0;
+                        for (k, &v) in node.inputs.iter().enumerate() {
+                            let len = g.values[v].len();
+                            out[at..at + len].copy_from_slice(&ins[k][..len]);
+                            at += len;
+                        }
+                    }
+                    UnetOpC::Softmax => {
+                        ops::softmax_channels(&ins[0][..iv.len()], iv.channels, n_in, out)
+                    }
+                },
+                ov.len(),
+            );
+            if let Some(obs) = observe.as_mut() {
+                obs(
+                    ov,
+                    &self.slots.bufs[self.slots.of_value[node.output]][..ov.len()],
+                );
+            }
+        }
+        let pv = &g.values[self.probs];
+        &self.slots.bufs[self.slots.of_value[self.probs]][..pv.len()]
+    }
+}
+
+#[derive(Debug, Clone)]
+enum E3OpC {
+    Conv(PackedConv),
+    Norm(Vec<NormCopy>, f32),
+    Gate(Vec<GateChan>, [f32; 3]),
+    Pool(Vec<IrrepCopy>),
+    Heads([HeadPool; 3], f32),
+}
+
+/// The E(3)-equivariant CNN on the CPU.
+#[derive(Debug, Clone)]
+pub struct E3Cnn {
+    graph: Graph<E3Node>,
+    ops: Vec<E3OpC>,
+    slots: Slots,
+    scratch: ConvScratch,
+    macs: f64,
+    macs_dense: f64,
+}
+
+fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
+    let mut chans = vec![GateChan::Relu { src: 0 }; c_out];
+    for seg in segments {
+        match *seg {
+            GateSegment::Scalar {
+                act,
+                in_start,
+                out_start,
+                count,
+            } => {
+                for j in 0..count {
+                    chans[out_start + j] = match act {
+                        ScalarAct::Relu => GateChan::Relu { src: in_start + j },
+                        ScalarAct::Tanh => GateChan::Tanh { src: in_start + j },
+                    };
+                }
+            }
+            GateSegment::Gated {
+                l,
+                mul,
+                in_start,
+                gate_start,
+                out_start,
+            } => {
+                let d = 2 * l as usize + 1;
+                for u in 0..mul {
+                    for m in 0..d {
+                        chans[out_start + u * d + m] = GateChan::Gated {
+                            src: in_start + u * d + m,
+                            gate: gate_start + u,
+                        };
+                    }
+                }
+            }
+        }
+    }
+    chans
+}
+
+impl E3Cnn {
+    pub fn new(bundle: &Bundle) -> Self {
+        let graph = bundle.e3cnn.clone();
+        let (mut macs, mut macs_dense) = (0.0, 0.0);
+        let ops = graph
+            .nodes
+            .iter()
+            .map(|n| match &n.kind {
+                E3Node::Conv {
+                    kernel,
+                    self_connection,
+                    k,
+                    irreps_in,
+                    irreps_out,
+                } => {
+                    let (ki, ko) = (class_keys(irreps_in), class_keys(irreps_out));
+                    let conv = PackedConv::new(
+                        tensor(bundle, kernel),
+                        Some(tensor(bundle, self_connection)),
+                        None,
+                        irreps_out.dim(),
+                        irreps_in.dim(),
+                        *k,
+                        Some((&ki, &ko)),
+                    );
+                    let nvox = graph.values[n.output].dims.iter().product::<usize>() as f64;
+                    macs += conv.macs_per_voxel() as f64 * nvox;
+                    macs_dense += (irreps_in.dim() * irreps_out.dim() * k * k * k) as f64 * nvox;
+                    E3OpC::Conv(conv)
+                }
+                E3Node::Norm {
+                    irreps,
+                    eps,
+                    weight,
+                    bias,
+                } => {
+                    let (w, b) = (tensor(bundle, weight), tensor(bundle, bias));
+                    let mut ib = 0;
+                    let copies = copies_of(irreps)
+                        .into_iter()
+                        .enumerate()
+                        .map(|(u, copy)| {
+                            let bias = copy.scalar.then(|| {
+                                ib += 1;
+                                b[ib - 1]
+                            });
+                            NormCopy {
+                                copy,
+                                weight: w[u],
+                                bias,
+                            }
+                        })
+                        .collect();
+                    E3OpC::Norm(copies, *eps)
+                }
+                E3Node::Gate {
+                    c_out,
+                    segments,
+                    consts,
+                } => E3OpC::Gate(gate_chans(*c_out, segments), *consts),
+                E3Node::Pool { irreps } => E3OpC::Pool(copies_of(irreps)),
+                E3Node::Heads { pools, eps } => E3OpC::Heads(*pools, *eps),
+            })
+            .collect();
+        let slots = Slots::plan(&graph, &[bundle.e3cnn_output]);
+        Self {
+            graph,
+            ops,
+            slots,
+            scratch: ConvScratch::default(),
+            macs,
+            macs_dense,
+        }
+    }
+
+    pub fn input_size(&self) -> usize {
+        self.graph.values[self.graph.input].dims[0]
+    }
+
+    /// Multiply-adds issued per forward (zero blocks skipped), and the dense count.
+    pub fn macs(&self) -> (f64, f64) {
+        (self.macs, self.macs_dense)
+    }
+
+    /// Runs the network on a cube `[S, S, S]`; returns the rows
+    /// `e_x, e_y, e_z`, component `k` along input axis `k`.
+    pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> [[f32; 3]; 3] {
+        let g = &self.graph;
+        let is = self.slots.of_value[g.input];
+        self.slots.bufs[is][..input.len()].copy_from_slice(input);
+        let mut result = [[0.0f32; 3]; 3];
+        for (node, op) in g.nodes.iter().zip(&self.ops) {
+            let ov = &g.values[node.output];
+            let iv = &g.values[node.inputs[0]];
+            let n_in: usize = iv.dims.iter().product();
+            let scratch = &mut self.scratch;
+            with_io(
+                &mut self.slots,
+                node,
+                |ins, out| {
+                    let x = &ins[0][..iv.len()];
+                    match op {
+                        E3OpC::Conv(c) => c.forward(x, iv.dims, out, scratch),
+                        E3OpC::Norm(copies, eps) => ops::e3norm(x, n_in, copies, *eps, out),
+                        E3OpC::Gate(chans, consts) => ops::gate(x, n_in, chans, *consts, out),
+                        E3OpC::Pool(copies) => ops::e3pool(x, iv.dims, copies, out),
+                        E3OpC::Heads(pools, eps) => {
+                            result = ops::output_heads(x, n_in, *pools, *eps);
+                            for (o, v) in out.iter_mut().zip(result.iter().flatten()) {
+                                *o = *v;
+                            }
+                        }
+                    }
+                },
+                ov.len(),
+            );
+            if let Some(obs) = observe.as_mut() {
+                obs(
+                    ov,
+                    &self.slots.bufs[self.slots.of_value[node.output]][..ov.len()],
+                );
+            }
+        }
+        result
+    }
+}

@@ -1,0 +1,303 @@
+//! The non-convolution ops of both networks, on `[C, X, Y, Z]` f32 slices
+//! (batch 1, Z fastest). Formulas: `train/BUNDLE.md` §4.1 and §5.2.
+
+use rayon::prelude::*;
+
+use crate::manifest::HeadPool;
+
+/// Elements below which an op runs on one thread.
+const PAR_MIN: usize = 1 << 15;
+
+fn plane_len(dims: [usize; 3]) -> usize {
+    dims[0] * dims[1] * dims[2]
+}
+
+/// `y = x` if `x > 0` else `alpha·(exp(x) − 1)`.
+pub fn elu(x: &[f32], alpha: f32, y: &mut [f32]) {
+    let f = |(o, &v): (&mut f32, &f32)| *o = if v > 0.0 { v } else { alpha * v.exp_m1() };
+    if x.len() >= PAR_MIN {
+        y.par_iter_mut().zip(x.par_iter()).for_each(f);
+    } else {
+        y.iter_mut().zip(x).for_each(f);
+    }
+}
+
+/// `y[c,·] = x[c,·]·scale[c] + shift[c]`.
+pub fn channel_affine(x: &[f32], n: usize, scale: &[f32], shift: &[f32], y: &mut [f32]) {
+    y.par_chunks_mut(n)
+        .zip(x.par_chunks(n))
+        .enumerate()
+        .for_each(|(c, (yo, xi))| {
+            let (s, t) = (scale[c], shift[c]);
+            for (o, &v) in yo.iter_mut().zip(xi) {
+                *o = v * s + t;
+            }
+        });
+}
+
+/// Plain max-pool 2 (stride 2) of every channel.
+pub fn maxpool2(x: &[f32], dims: [usize; 3], y: &mut [f32]) {
+    let n = plane_len(dims);
+    let od = dims.map(|d| d / 2);
+    let on = plane_len(od);
+    y.par_chunks_mut(on)
+        .zip(x.par_chunks(n))
+        .for_each(|(yo, xi)| {
+            for qx in 0..od[0] {
+                for qy in 0..od[1] {
+                    for qz in 0..od[2] {
+                        let mut m = f32::NEG_INFINITY;
+                        for dx in 0..2 {
+                            for dy in 0..2 {
+                                let base =
+                                    ((2 * qx + dx) * dims[1] + 2 * qy + dy) * dims[2] + 2 * qz;
+                                m = m.max(xi[base]).max(xi[base + 1]);
+                            }
+                        }
+                        yo[(qx * od[1] + qy) * od[2] + qz] = m;
+                    }
+                }
+            }
+        });
+}
+
+/// The 1D taps of trilinear ×2 upsampling with `align_corners = false`:
+/// output `t` reads `(1 − λ)·x[i0] + λ·x[i1]`.
+pub fn upsample_taps(n: usize) -> Vec<(usize, usize, f32)> {
+    (0..2 * n)
+        .map(|t| {
+            let s = ((t as f32 + 0.5) / 2.0 - 0.5).max(0.0);
+            let i0 = (s.floor() as usize).min(n - 1);
+            let i1 = (i0 + 1).min(n - 1);
+            (i0, i1, s - i0 as f32)
+        })
+        .collect()
+}
+
+/// Trilinear ×2 upsampling (PyTorch `align_corners=False`) of every channel.
+pub fn upsample2(x: &[f32], dims: [usize; 3], y: &mut [f32]) {
+    let n = plane_len(dims);
+    let od = dims.map(|d| 2 * d);
+    let on = plane_len(od);
+    let tx = upsample_taps(dims[0]);
+    let ty = upsample_taps(dims[1]);
+    let tz = upsample_taps(dims[2]);
+    y.par_chunks_mut(on)
+        .zip(x.par_chunks(n))
+        .for_each(|(yo, xi)| {
+            for (ox, &(x0, x1, lx)) in tx.iter().enumerate() {
+                for (oy, &(y0, y1, ly)) in ty.iter().enumerate() {
+                    let r00 = &xi[(x0 * dims[1] + y0) * dims[2]..][..dims[2]];
+                    let r01 = &xi[(x0 * dims[1] + y1) * dims[2]..][..dims[2]];
+                    let r10 = &xi[(x1 * dims[1] + y0) * dims[2]..][..dims[2]];
+                    let r11 = &xi[(x1 * dims[1] + y1) * dims[2]..][..dims[2]];
+                    let w00 = (1.0 - lx) * (1.0 - ly);
+                    let w01 = (1.0 - lx) * ly;
+                    let w10 = lx * (1.0 - ly);
+                    let w11 = lx * ly;
+                    let out = &mut yo[(ox * od[1] + oy) * od[2]..][..od[2]];
+                    for (o, &(z0, z1, lz)) in out.iter_mut().zip(&tz) {
+                        let a = w00 * r00[z0] + w01 * r01[z0] + w10 * r10[z0] + w11 * r11[z0];
+                        let b = w00 * r00[z1] + w01 * r01[z1] + w10 * r10[z1] + w11 * r11[z1];
+                        *o = (1.0 - lz) * a + lz * b;
+                    }
+                }
+            }
+        });
+}
+
+/// Softmax over channels at every voxel.
+pub fn softmax_channels(x: &[f32], c: usize, n: usize, y: &mut [f32]) {
+    for p in 0..n {
+        let m = (0..c)
+            .map(|k| x[k * n + p])
+            .fold(f32::NEG_INFINITY, f32::max);
+        let mut s = 0.0f32;
+        for k in 0..c {
+            let e = (x[k * n + p] - m).exp();
+            y[k * n + p] = e;
+            s += e;
+        }
+        let inv = 1.0 / s;
+        for k in 0..c {
+            y[k * n + p] *= inv;
+        }
+    }
+}
+
+/// One irrep copy for the norm and the pool: first channel, components, is it `0e`.
+#[derive(Debug, Clone, Copy)]
+pub struct IrrepCopy {
+    pub offset: usize,
+    pub dim: usize,
+    pub scalar: bool,
+}
+
+/// The per-copy parameters of an e3nn instance norm.
+#[derive(Debug, Clone, Copy)]
+pub struct NormCopy {
+    pub copy: IrrepCopy,
+    pub weight: f32,
+    /// `Some` only for `0e` copies.
+    pub bias: Option<f32>,
+}
+
+/// e3nn `BatchNorm(instance=True, normalization="component", reduce="mean")`:
+/// `0e` copies centred; every copy scaled by `weight / sqrt(mean_p mean_m x̃² + eps)`;
+/// `0e` copies get the bias.
+pub fn e3norm(x: &[f32], n: usize, copies: &[NormCopy], eps: f32, y: &mut [f32]) {
+    // Split `y` into the copies' channel ranges (copies tile the channels in order).
+    let mut rest: &mut [f32] = y;
+    let mut parts = Vec::with_capacity(copies.len());
+    for nc in copies {
+        let (head, tail) = rest.split_at_mut(nc.copy.dim * n);
+        parts.push((nc, head));
+        rest = tail;
+    }
+    parts.into_par_iter().for_each(|(nc, out)| {
+        let c = nc.copy;
+        let xs = &x[c.offset * n..(c.offset + c.dim) * n];
+        let mean = if c.scalar {
+            xs.iter().map(|&v| f64::from(v)).sum::<f64>() / n as f64
+        } else {
+            0.0
+        };
+        let sq: f64 = xs
+            .iter()
+            .map(|&v| {
+                let d = f64::from(v) - mean;
+                d * d
+            })
+            .sum();
+        let var = sq / (n * c.dim) as f64;
+        let scale = (f64::from(nc.weight) / (var + f64::from(eps)).sqrt()) as f32;
+        let mean = mean as f32;
+        let bias = nc.bias.unwrap_or(0.0);
+        for (o, &v) in out.iter_mut().zip(xs) {
+            *o = (v - mean) * scale + bias;
+        }
+    });
+}
+
+/// How one output channel of a gate is made.
+#[derive(Debug, Clone, Copy)]
+pub enum GateChan {
+    Relu { src: usize },
+    Tanh { src: usize },
+    Gated { src: usize, gate: usize },
+}
+
+/// e3nn `Gate`: normalised ReLU/tanh on scalars, sigmoid gates on the rest.
+/// `consts` are `[relu, tanh, sigmoid]` second-moment constants.
+pub fn gate(x: &[f32], n: usize, chans: &[GateChan], consts: [f32; 3], y: &mut [f32]) {
+    let [cr, ct, cs] = consts;
+    y.par_chunks_mut(n)
+        .zip(chans.par_iter())
+        .for_each(|(out, ch)| match *ch {
+            GateChan::Relu { src } => {
+                for (o, &v) in out.iter_mut().zip(&x[src * n..(src + 1) * n]) {
+                    *o = cr * v.max(0.0);
+                }
+            }
+            GateChan::Tanh { src } => {
+                for (o, &v) in out.iter_mut().zip(&x[src * n..(src + 1) * n]) {
+                    *o = ct * v.tanh();
+                }
+            }
+            GateChan::Gated { src, gate } => {
+                let g = &x[gate * n..(gate + 1) * n];
+                for ((o, &v), &gv) in out.iter_mut().zip(&x[src * n..(src + 1) * n]).zip(g) {
+                    *o = v * (cs / (1.0 + (-gv).exp()));
+                }
+            }
+        });
+}
+
+/// Equivariant max-pool 2: `0e` by value; every other copy (`0o` included)
+/// taken whole from the first window voxel of largest squared norm.
+pub fn e3pool(x: &[f32], dims: [usize; 3], copies: &[IrrepCopy], y: &mut [f32]) {
+    let n = plane_len(dims);
+    let od = dims.map(|d| d / 2);
+    let on = plane_len(od);
+    let mut rest: &mut [f32] = y;
+    let mut parts = Vec::with_capacity(copies.len());
+    for c in copies {
+        let (head, tail) = rest.split_at_mut(c.dim * on);
+        parts.push((c, head));
+        rest = tail;
+    }
+    let window = |qx: usize, qy: usize, qz: usize| {
+        let mut idx = [0usize; 8];
+        let mut k = 0;
+        for dx in 0..2 {
+            for dy in 0..2 {
+                for dz in 0..2 {
+                    idx[k] = ((2 * qx + dx) * dims[1] + 2 * qy + dy) * dims[2] + 2 * qz + dz;
+                    k += 1;
+                }
+            }
+        }
+        idx
+    };
+    parts.into_par_iter().for_each(|(c, out)| {
+        let xs = &x[c.offset * n..(c.offset + c.dim) * n];
+        for qx in 0..od[0] {
+            for qy in 0..od[1] {
+                for qz in 0..od[2] {
+                    let q = (qx * od[1] + qy) * od[2] + qz;
+                    let win = window(qx, qy, qz);
+                    if c.scalar {
+                        out[q] = win.iter().map(|&p| xs[p]).fold(f32::NEG_INFINITY, f32::max);
+                    } else {
+                        let mut best = win[0];
+                        let mut best_n = f32::NEG_INFINITY;
+                        for &p in &win {
+                            let s: f32 = (0..c.dim).map(|m| xs[m * n + p] * xs[m * n + p]).sum();
+                            if s > best_n {
+                                best_n = s;
+                                best = p;
+                            }
+                        }
+                        for m in 0..c.dim {
+                            out[m * on + q] = xs[m * n + best];
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// The output heads: row `r` pools channels `3r..3r+3` of `x` `[9, N]`.
+pub fn output_heads(x: &[f32], n: usize, pools: [HeadPool; 3], eps: f32) -> [[f32; 3]; 3] {
+    let mut out = [[0.0f32; 3]; 3];
+    for (r, pool) in pools.iter().enumerate() {
+        let v = |k: usize, p: usize| x[(3 * r + k) * n + p];
+        match pool {
+            HeadPool::NormMax => {
+                let mut best = 0;
+                let mut best_n = f32::NEG_INFINITY;
+                for p in 0..n {
+                    let s = v(0, p) * v(0, p) + v(1, p) * v(1, p) + v(2, p) * v(2, p);
+                    if s > best_n {
+                        best_n = s;
+                        best = p;
+                    }
+                }
+                out[r] = [v(0, best), v(1, best), v(2, best)];
+            }
+            HeadPool::MeanUnit => {
+                let mut acc = [0.0f64; 3];
+                for p in 0..n {
+                    let norm = (v(0, p) * v(0, p) + v(1, p) * v(1, p) + v(2, p) * v(2, p)).sqrt();
+                    let d = norm.max(eps);
+                    for (k, a) in acc.iter_mut().enumerate() {
+                        *a += f64::from(v(k, p) / d);
+                    }
+                }
+                out[r] = acc.map(|a| (a / n as f64) as f32);
+            }
+        }
+    }
+    out
+}
