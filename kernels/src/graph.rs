@@ -564,7 +564,14 @@ pub fn build_e3cnn(
                 eps,
                 weight,
                 bias,
+                normalization,
+                reduce,
             } => {
+                if normalization.as_deref().is_some_and(|n| n != "component")
+                    || reduce.as_deref().is_some_and(|r| r != "mean")
+                {
+                    return Err(b.err(i, format!("e3norm normalization {normalization:?} / reduce {reduce:?} is not supported (only component / mean)")));
+                }
                 let ir = parse_irreps(irreps)?;
                 check_dim(&ir, &b)?;
                 let eps = finite_f32(*eps, "eps", &b, i)?;

@@ -157,6 +157,10 @@ pub enum E3OpKind {
     E3norm {
         irreps: String,
         eps: f64,
+        #[serde(default)]
+        normalization: Option<String>,
+        #[serde(default)]
+        reduce: Option<String>,
         weight: String,
         bias: String,
     },

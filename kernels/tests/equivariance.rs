@@ -1,0 +1,123 @@
+//! O(3) equivariance of the Rust E3CNN under the 48 exact symmetries of the
+//! voxel cube (axis permutations and flips): the vectors `e_y, e_z` (`1o`)
+//! turn by `R`, the pseudovector `e_x` (`1e`) by `det(R)·R`. This pins the
+//! l = 1 component order: component `k` lies along input axis `k`.
+//! Uses the golden fixture bundle (e3nn-exported, equivariant kernels).
+
+#![allow(clippy::needless_range_loop)]
+
+use std::path::PathBuf;
+
+use e3pose_kernels::{Backend, Bundle, Engine};
+use ndarray::{Array3, Axis};
+
+fn bundle_dir() -> PathBuf {
+    std::env::var_os("E3POSE_GOLDEN_DIR")
+        .map_or_else(
+            || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../train/fixtures/golden"),
+            PathBuf::from,
+        )
+        .join("tiny")
+}
+
+/// Deterministic input in [0, 1] with no symmetry of its own.
+fn input(s: usize) -> Array3<f32> {
+    let mut state = 0x2545_f491_u32;
+    Array3::from_shape_fn((s, s, s), |_| {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        (state >> 8) as f32 / (1u32 << 24) as f32
+    })
+}
+
+/// The array moved by (perm, flips): new axis `k` is old axis `perm[k]`,
+/// then reversed where `flips[k]`. Returns it and `R` with `p' = R p`
+/// (coordinates about the cube centre).
+fn transform(x: &Array3<f32>, perm: [usize; 3], flips: [bool; 3]) -> (Array3<f32>, [[f32; 3]; 3]) {
+    let mut y = x.clone().permuted_axes(perm);
+    let mut r = [[0.0f32; 3]; 3];
+    for k in 0..3 {
+        r[k][perm[k]] = if flips[k] { -1.0 } else { 1.0 };
+        if flips[k] {
+            y.invert_axis(Axis(k));
+        }
+    }
+    (y.as_standard_layout().to_owned(), r)
+}
+
+fn apply(r: &[[f32; 3]; 3], v: [f32; 3], scale: f32) -> [f32; 3] {
+    let mut o = [0.0; 3];
+    for (k, ok) in o.iter_mut().enumerate() {
+        *ok = scale * (0..3).map(|j| r[k][j] * v[j]).sum::<f32>();
+    }
+    o
+}
+
+fn det(r: &[[f32; 3]; 3]) -> f32 {
+    r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
+}
+
+fn rel(a: [f32; 3], b: [f32; 3]) -> f32 {
+    let num = (0..3).map(|k| (a[k] - b[k]).abs()).fold(0.0f32, f32::max);
+    let den = b.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+    num / den
+}
+
+#[test]
+fn e3cnn_is_equivariant_under_the_cube_group() {
+    let bundle = Bundle::load(bundle_dir()).expect("fixture bundle loads");
+    let mut engine = Engine::cpu(&bundle).expect("cpu engine");
+    let x = input(engine.e3cnn_input_size());
+    let base = engine.rotation_axes(&x).expect("runs");
+    let perms = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
+    let mut worst = 0.0f32;
+    let mut count = 0;
+    for perm in perms {
+        for f in 0..8 {
+            let flips = [f & 1 != 0, f & 2 != 0, f & 4 != 0];
+            let (y, r) = transform(&x, perm, flips);
+            let d = det(&r);
+            let out = engine.rotation_axes(&y).expect("runs");
+            let checks = [
+                ("e_x (1e)", out.e_x, apply(&r, base.e_x, d)),
+                ("e_y (1o)", out.e_y, apply(&r, base.e_y, 1.0)),
+                ("e_z (1o)", out.e_z, apply(&r, base.e_z, 1.0)),
+            ];
+            for (name, got, want) in checks {
+                let e = rel(got, want);
+                worst = worst.max(e);
+                assert!(
+                    e < 1e-4,
+                    "perm {perm:?} flips {flips:?}: {name} {got:?}, expected {want:?} (rel {e:.2e})"
+                );
+            }
+            count += 1;
+        }
+    }
+    assert_eq!(count, 48);
+    eprintln!("worst relative error over the 48 cube symmetries: {worst:.2e}");
+}
+
+#[test]
+fn a_flip_negates_the_pseudovector_relative_to_the_vectors() {
+    // Mirror along axis 0 only: vectors flip their x component, the
+    // pseudovector flips y and z instead (det = −1).
+    let bundle = Bundle::load(bundle_dir()).expect("fixture bundle loads");
+    let mut engine = Engine::cpu(&bundle).expect("cpu engine");
+    let x = input(engine.e3cnn_input_size());
+    let a = engine.rotation_axes(&x).expect("runs");
+    let (y, _) = transform(&x, [0, 1, 2], [true, false, false]);
+    let b = engine.rotation_axes(&y).expect("runs");
+    assert!(rel(b.e_y, [-a.e_y[0], a.e_y[1], a.e_y[2]]) < 1e-4);
+    assert!(rel(b.e_x, [a.e_x[0], -a.e_x[1], -a.e_x[2]]) < 1e-4);
+}

@@ -1,0 +1,138 @@
+//! The Rust networks against the Python/e3nn golden fixtures
+//! (`train/fixtures/golden/<name>/`: a bundle plus `golden.safetensors`).
+//!
+//! Metric, per tensor: `max |a − b| / max |b|` (a = Rust, b = golden), must
+//! be ≤ 1e-4 for every stored value of both networks (every U-Net value the
+//! fixture keeps, every E3CNN value: each conv, norm, gate, pool, the output
+//! field and the pooled vectors).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use e3pose_kernels::{Bundle, E3Cnn, UNet};
+
+const MAX_REL: f32 = 1e-4;
+
+fn golden_root() -> PathBuf {
+    std::env::var_os("E3POSE_GOLDEN_DIR").map_or_else(
+        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../train/fixtures/golden"),
+        PathBuf::from,
+    )
+}
+
+fn fixtures() -> Vec<PathBuf> {
+    let root = golden_root();
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
+        .unwrap_or_else(|e| panic!("golden fixtures missing at {}: {e}", root.display()))
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.join("golden.safetensors").is_file())
+        .collect();
+    dirs.sort();
+    assert!(
+        !dirs.is_empty(),
+        "no golden fixture under {}",
+        root.display()
+    );
+    dirs
+}
+
+fn load_golden(dir: &std::path::Path) -> HashMap<String, (Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(dir.join("golden.safetensors")).expect("golden file");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden parses");
+    st.tensors()
+        .into_iter()
+        .map(|(name, v)| {
+            assert_eq!(v.dtype(), safetensors::Dtype::F32);
+            let data = v
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (name, (v.shape().to_vec(), data))
+        })
+        .collect()
+}
+
+/// `max |a − b| / max |b|`.
+fn rel_err(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let num = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    let den = b.iter().map(|y| y.abs()).fold(0.0f32, f32::max);
+    if den == 0.0 { num } else { num / den }
+}
+
+fn compare(
+    prefix: &str,
+    got: &HashMap<String, Vec<f32>>,
+    golden: &HashMap<String, (Vec<usize>, Vec<f32>)>,
+) -> usize {
+    let mut checked = 0;
+    let mut failures = Vec::new();
+    for (key, (_, want)) in golden {
+        let Some(name) = key.strip_prefix(prefix) else {
+            continue;
+        };
+        if name == "input" || name == "rotation" {
+            continue;
+        }
+        let have = got
+            .get(name)
+            .unwrap_or_else(|| panic!("the Rust {prefix} network never produced {name}"));
+        let e = rel_err(have, want);
+        eprintln!("{key:<24} rel err {e:.2e}");
+        if e.is_nan() || e > MAX_REL {
+            failures.push(format!("{key}: {e:.3e}"));
+        }
+        checked += 1;
+    }
+    assert!(
+        failures.is_empty(),
+        "values off the golden ones: {failures:?}"
+    );
+    checked
+}
+
+#[test]
+fn unet_matches_golden() {
+    for dir in fixtures() {
+        let bundle = Bundle::load(&dir).expect("golden bundle loads");
+        let golden = load_golden(&dir);
+        let mut net = UNet::new(&bundle);
+        let mut got = HashMap::new();
+        let input = &golden["unet.input"].1;
+        let mut obs = |v: &e3pose_kernels::graph::ValueInfo, d: &[f32]| {
+            got.insert(v.name.clone(), d.to_vec());
+        };
+        net.forward(input, Some(&mut obs));
+        let n = compare("unet.", &got, &golden);
+        assert!(n >= 5, "only {n} U-Net values compared");
+    }
+}
+
+#[test]
+fn e3cnn_matches_golden() {
+    for dir in fixtures() {
+        let bundle = Bundle::load(&dir).expect("golden bundle loads");
+        let golden = load_golden(&dir);
+        let mut net = E3Cnn::new(&bundle);
+        let mut got = HashMap::new();
+        let input = &golden["e3cnn.input"].1;
+        let mut obs = |v: &e3pose_kernels::graph::ValueInfo, d: &[f32]| {
+            got.insert(v.name.clone(), d.to_vec());
+        };
+        let out = net.forward(input, Some(&mut obs));
+        let n = compare("e3cnn.", &got, &golden);
+        assert!(n >= 8, "only {n} E3CNN values compared");
+        let want = &golden["e3cnn.vectors"].1;
+        let flat: Vec<f32> = out.iter().flatten().copied().collect();
+        assert!(
+            rel_err(&flat, want) <= MAX_REL,
+            "vectors {flat:?} vs {want:?}"
+        );
+    }
+}
