@@ -13,10 +13,12 @@
 use ndarray::{ArrayViewMut2, Axis};
 use rayon::prelude::*;
 
-/// Rows (output channels) of the register tile.
-pub const MR: usize = 12;
 /// Columns (output positions) of the register tile.
 pub const NR: usize = 32;
+/// Strips (of `NR` positions) that share one pass over the weights.
+const BLOCK: usize = 8;
+/// Extra zeros after the padded input, so the last strips may read past it.
+const SLACK: usize = 2 * NR;
 
 /// Which instruction set the microkernel was compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -41,12 +43,24 @@ impl Isa {
     }
 }
 
+/// How the microkernel reads the input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Straight from the zero-padded input: a strip is `NR` consecutive
+    /// positions of the padded grid (some fall in the padding and are
+    /// dropped). No copy; best for large planes.
+    Direct,
+    /// Through a packed im2col strip of `NR` real output positions; best for
+    /// small planes, where the padding would waste too much.
+    Packed,
+}
+
 #[derive(Debug, Clone)]
 struct Group {
     /// Range of input channels, in `in_order` positions, with a non-zero weight.
     ci0: usize,
     ci1: usize,
-    /// Packed weights: `[(ci1 - ci0) * taps][MR]`.
+    /// Packed weights: `[(ci1 - ci0) * taps][mr]`.
     a: Vec<f32>,
 }
 
@@ -57,16 +71,38 @@ pub struct PackedConv {
     c_out: usize,
     k: usize,
     taps: usize,
+    /// Rows of the register tile (4 or 12).
+    mr: usize,
     in_order: Vec<usize>,
-    /// Output channel of each packed row (`groups.len() * MR` rows); `None` for padding rows.
+    /// Output channel of each packed row (`groups.len() * mr` rows); `None` for padding rows.
     row_chan: Vec<Option<usize>>,
     groups: Vec<Group>,
     bias: Vec<f32>,
     chunk_ch: usize,
     isa: Isa,
+    mode: Option<Mode>,
     /// Multiply-adds per output voxel actually issued, and the dense count.
     macs_issued: usize,
     macs_dense: usize,
+}
+
+/// One strip: `NR` columns starting at `q0` (padded-grid index in direct
+/// mode, padded base of column 0 unused in packed mode), written out by `runs`.
+#[derive(Debug, Clone, Copy, Default)]
+struct Strip {
+    q0: usize,
+    run0: usize,
+    run1: usize,
+}
+
+/// Columns `j..j+len` of a strip go to output positions `out..out+len`
+/// (relative to the thread's part); `src` is the padded-grid base of column `j`.
+#[derive(Debug, Clone, Copy, Default)]
+struct Run {
+    j: usize,
+    out: usize,
+    src: usize,
+    len: usize,
 }
 
 /// Scratch memory of one worker thread.
@@ -74,6 +110,7 @@ pub struct PackedConv {
 struct ThreadScratch {
     bpack: Vec<f32>,
     ctile: Vec<f32>,
+    strips: Vec<Strip>,
     runs: Vec<Run>,
 }
 
@@ -83,13 +120,7 @@ pub struct ConvScratch {
     xpad: Vec<f32>,
     threads: Vec<ThreadScratch>,
     tap_off: Vec<usize>,
-}
-
-#[derive(Debug, Clone, Copy, Default)]
-struct Run {
-    dst: usize,
-    src: usize,
-    len: usize,
+    koff: Vec<usize>,
 }
 
 /// Stable order of indices `0..keys.len()` by key.
@@ -130,14 +161,22 @@ impl PackedConv {
             Some((ki, ko)) => (order_by(ki), order_by(ko)),
             None => ((0..c_in).collect(), (0..c_out).collect()),
         };
-        let n_groups = c_out.div_ceil(MR);
-        let mut row_chan = vec![None; n_groups * MR];
+        // Fewest padding rows, counting the 4-row tile as 20% slower per row
+        // (it loads B once per 4 rows instead of 12). LLVM keeps 12x32 and
+        // 4x32 tiles in registers; other shapes (8x32) it spills.
+        let mr = if (c_out.div_ceil(4) * 4) as f64 * 1.2 < (c_out.div_ceil(12) * 12) as f64 {
+            4
+        } else {
+            12
+        };
+        let n_groups = c_out.div_ceil(mr);
+        let mut row_chan = vec![None; n_groups * mr];
         let mut groups = Vec::with_capacity(n_groups);
         let mut macs_issued = 0;
         for g in 0..n_groups {
-            let rows: Vec<usize> = out_order[g * MR..((g + 1) * MR).min(c_out)].to_vec();
+            let rows: Vec<usize> = out_order[g * mr..((g + 1) * mr).min(c_out)].to_vec();
             for (r, &o) in rows.iter().enumerate() {
-                row_chan[g * MR + r] = Some(o);
+                row_chan[g * mr + r] = Some(o);
             }
             let nonzero = |pos: usize| {
                 let i = in_order[pos];
@@ -146,12 +185,12 @@ impl PackedConv {
             let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
             let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
             let ci1 = ci1.max(ci0);
-            let mut a = vec![0.0f32; (ci1 - ci0) * taps * MR];
+            let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
             for pos in ci0..ci1 {
                 let i = in_order[pos];
                 for t in 0..taps {
                     for (r, &o) in rows.iter().enumerate() {
-                        a[((pos - ci0) * taps + t) * MR + r] = w(o, i, t);
+                        a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
                     }
                 }
             }
@@ -164,12 +203,14 @@ impl PackedConv {
             c_out,
             k,
             taps,
+            mr,
             in_order,
             row_chan,
             groups,
             bias,
-            chunk_ch: (256 / taps).max(1),
+            chunk_ch: (512 / taps).max(1),
             isa: Isa::detect(),
+            mode: None,
             macs_issued,
             macs_dense: c_out * c_in * taps,
         }
@@ -199,11 +240,40 @@ impl PackedConv {
         self
     }
 
+    /// Forces a mode (tests compare them); by default it is chosen per call.
+    pub fn with_mode(mut self, mode: Mode) -> Self {
+        self.mode = Some(mode);
+        self
+    }
+
+    /// The mode a call on `dims` uses: direct unless the padded plane wastes
+    /// more than packing costs (about two row-equivalents per packed value).
+    pub fn mode_for(&self, dims: [usize; 3]) -> Mode {
+        if let Some(m) = self.mode {
+            return m;
+        }
+        let (y, z) = (dims[1], dims[2]);
+        let zp = z + 2 * (self.k / 2);
+        let plane = (y - 1) * zp + z;
+        let direct = (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64;
+        let rows = self.macs_issued as f64 / (self.c_in * self.taps) as f64;
+        let packed = 1.0 + 2.0 / rows.max(1.0);
+        if direct <= packed {
+            Mode::Direct
+        } else {
+            Mode::Packed
+        }
+    }
+
     /// `out[o, p] = bias[o] + Σ_i Σ_tap W[o, i, tap] · x[i, p + tap − k/2]`, zero padding.
     pub fn forward(&self, x: &[f32], dims: [usize; 3], out: &mut [f32], scratch: &mut ConvScratch) {
         let n: usize = dims.iter().product();
         assert_eq!(x.len(), self.c_in * n, "conv input size");
         assert_eq!(out.len(), self.c_out * n, "conv output size");
+        if n == 0 {
+            return;
+        }
+        let mode = self.mode_for(dims);
         let p = self.k / 2;
         let pd = dims.map(|d| d + 2 * p);
         let vp = pd[0] * pd[1] * pd[2];
@@ -216,192 +286,289 @@ impl PackedConv {
                 }
             }
         }
-        let n_strips = n.div_ceil(NR);
-        let n_threads = rayon::current_num_threads().clamp(1, n_strips.max(1));
+        scratch.koff.clear();
+        for &ch in &self.in_order {
+            for &t in &scratch.tap_off {
+                scratch.koff.push(ch * vp + t);
+            }
+        }
+        // Each thread owns a contiguous range of x planes.
+        let n_threads = rayon::current_num_threads().clamp(1, dims[0]);
         if scratch.threads.len() < n_threads {
             scratch
                 .threads
                 .resize_with(n_threads, ThreadScratch::default);
         }
-        // Split the strips evenly; each thread owns a contiguous position range.
+        let plane = dims[1] * dims[2];
         let mut parts = Vec::with_capacity(n_threads);
         let mut view =
             ArrayViewMut2::from_shape((self.c_out, n), out).expect("output shape checked above");
-        let mut start = 0;
+        let mut x0 = 0;
         for t in 0..n_threads {
-            let s1 = n_strips * (t + 1) / n_threads;
-            let end = (s1 * NR).min(n);
-            let (head, tail) = view.split_at(Axis(1), end - start);
-            parts.push((start, head));
+            let x1 = dims[0] * (t + 1) / n_threads;
+            let (head, tail) = view.split_at(Axis(1), (x1 - x0) * plane);
+            parts.push((x0, x1, head));
             view = tail;
-            start = end;
+            x0 = x1;
         }
-        let xpad = &scratch.xpad[..self.c_in * vp];
-        let tap_off = &scratch.tap_off[..];
+        let xpad = &scratch.xpad[..];
+        let koff = &scratch.koff[..];
         parts
             .into_par_iter()
             .zip(scratch.threads.par_iter_mut())
-            .for_each(|((p0, part), ts)| {
-                self.run_part(p0, part, dims, pd, xpad, tap_off, ts);
+            .for_each(|((x0, x1, part), ts)| {
+                ts.plan(mode, x0, x1, dims, pd);
+                self.run_part(mode, part, xpad, koff, ts);
             });
     }
 
-    #[allow(unsafe_code, clippy::too_many_arguments)]
+    #[allow(unsafe_code)]
     fn run_part(
         &self,
-        p0: usize,
+        mode: Mode,
         part: ArrayViewMut2<'_, f32>,
-        dims: [usize; 3],
-        pd: [usize; 3],
         xpad: &[f32],
-        tap_off: &[usize],
+        koff: &[usize],
         ts: &mut ThreadScratch,
     ) {
+        macro_rules! body {
+            ($fma:literal) => {
+                match self.mr {
+                    4 => run_part_body::<$fma, 4>(self, mode, part, xpad, koff, ts),
+                    _ => run_part_body::<$fma, 12>(self, mode, part, xpad, koff, ts),
+                }
+            };
+        }
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Isa::Avx512` is only chosen after runtime detection of
-            // avx512f and fma on this CPU (`Isa::detect`, or a test that
-            // checked the same); the function is otherwise safe code.
-            Isa::Avx512 if std::is_x86_feature_detected!("avx512f") => unsafe {
-                run_part_avx512(self, p0, part, dims, pd, xpad, tap_off, ts)
-            },
+            // SAFETY: the avx512 function is only entered after runtime
+            // detection of avx512f and fma on this CPU; it is otherwise safe code.
+            Isa::Avx512
+                if std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for avx2 and fma.
             Isa::Avx2
                 if std::is_x86_feature_detected!("avx2")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx2(self, p0, part, dims, pd, xpad, tap_off, ts) },
-            _ => run_part_body::<false>(self, p0, part, dims, pd, xpad, tap_off, ts),
+            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts) },
+            _ => body!(false),
+        }
+    }
+}
+
+impl ThreadScratch {
+    /// Lays out the strips of planes `x0..x1`.
+    fn plan(&mut self, mode: Mode, x0: usize, x1: usize, dims: [usize; 3], pd: [usize; 3]) {
+        self.strips.clear();
+        self.runs.clear();
+        let (y_n, z_n) = (dims[1], dims[2]);
+        let (yp, zp) = (pd[1], pd[2]);
+        match mode {
+            Mode::Direct => {
+                for x in x0..x1 {
+                    let qs = x * yp * zp;
+                    let qe = qs + (y_n - 1) * zp + z_n;
+                    let mut q0 = qs;
+                    while q0 < qe {
+                        let q1 = (q0 + NR).min(qe);
+                        let run0 = self.runs.len();
+                        let mut y = (q0 - qs) / zp;
+                        while y < y_n && qs + y * zp < q1 {
+                            let row = qs + y * zp;
+                            let (a, b) = (row.max(q0), (row + z_n).min(q1));
+                            if a < b {
+                                self.runs.push(Run {
+                                    j: a - q0,
+                                    out: ((x - x0) * y_n + y) * z_n + (a - row),
+                                    src: a,
+                                    len: b - a,
+                                });
+                            }
+                            y += 1;
+                        }
+                        self.strips.push(Strip {
+                            q0,
+                            run0,
+                            run1: self.runs.len(),
+                        });
+                        q0 = q1;
+                    }
+                }
+            }
+            Mode::Packed => {
+                let np = (x1 - x0) * y_n * z_n;
+                let mut s = 0;
+                while s < np {
+                    let nr = NR.min(np - s);
+                    let run0 = self.runs.len();
+                    let mut j = 0;
+                    while j < nr {
+                        let pl = s + j;
+                        let (x, y, z) = (x0 + pl / (y_n * z_n), (pl / z_n) % y_n, pl % z_n);
+                        let len = (z_n - z).min(nr - j);
+                        self.runs.push(Run {
+                            j,
+                            out: pl,
+                            src: (x * yp + y) * zp + z,
+                            len,
+                        });
+                        j += len;
+                    }
+                    self.strips.push(Strip {
+                        q0: 0,
+                        run0,
+                        run1: self.runs.len(),
+                    });
+                    s += nr;
+                }
+            }
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
 fn run_part_avx512(
     c: &PackedConv,
-    p0: usize,
+    mode: Mode,
     part: ArrayViewMut2<'_, f32>,
-    dims: [usize; 3],
-    pd: [usize; 3],
     xpad: &[f32],
-    tap_off: &[usize],
+    koff: &[usize],
     ts: &mut ThreadScratch,
 ) {
-    run_part_body::<true>(c, p0, part, dims, pd, xpad, tap_off, ts);
+    match c.mr {
+        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
+        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
 fn run_part_avx2(
     c: &PackedConv,
-    p0: usize,
+    mode: Mode,
     part: ArrayViewMut2<'_, f32>,
-    dims: [usize; 3],
-    pd: [usize; 3],
     xpad: &[f32],
-    tap_off: &[usize],
+    koff: &[usize],
     ts: &mut ThreadScratch,
 ) {
-    run_part_body::<true>(c, p0, part, dims, pd, xpad, tap_off, ts);
+    match c.mr {
+        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
+        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
+    }
 }
 
-/// The register-tile kernel: `acc[r][j] += Σ_k a[k][r] · b[k][j]`.
 #[inline(always)]
-fn microkernel<const FMA: bool>(a: &[f32], b: &[f32], acc: &mut [[f32; NR]; MR]) {
+fn fma_row<const FMA: bool>(c: &mut [f32; NR], av: f32, bk: &[f32; NR]) {
+    for j in 0..NR {
+        c[j] = if FMA {
+            av.mul_add(bk[j], c[j])
+        } else {
+            c[j] + av * bk[j]
+        };
+    }
+}
+
+/// Register tile over packed B: `acc[r][j] += Σ_k a[k][r] · b[k][j]`.
+#[inline(always)]
+fn microkernel_packed<const FMA: bool, const MR: usize>(
+    a: &[f32],
+    b: &[f32],
+    acc: &mut [[f32; NR]; MR],
+) {
     let mut c = *acc;
     for (ak, bk) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
         let Ok(bk) = <&[f32; NR]>::try_from(bk) else {
             continue;
         };
         for r in 0..MR {
-            let av = ak[r];
-            for j in 0..NR {
-                c[r][j] = if FMA {
-                    av.mul_add(bk[j], c[r][j])
-                } else {
-                    c[r][j] + av * bk[j]
-                };
-            }
+            fma_row::<FMA>(&mut c[r], ak[r], bk);
+        }
+    }
+    *acc = c;
+}
+
+/// Register tile straight from the padded input: row `k` of B is
+/// `src[koff[k] + q0 ..][..NR]`.
+#[inline(always)]
+fn microkernel_direct<const FMA: bool, const MR: usize>(
+    a: &[f32],
+    src: &[f32],
+    koff: &[usize],
+    q0: usize,
+    acc: &mut [[f32; NR]; MR],
+) {
+    let mut c = *acc;
+    for (ak, &off) in a.chunks_exact(MR).zip(koff) {
+        let s = off + q0;
+        let Some(Ok(bk)) = src.get(s..s + NR).map(<&[f32; NR]>::try_from) else {
+            continue;
+        };
+        for r in 0..MR {
+            fma_row::<FMA>(&mut c[r], ak[r], bk);
         }
     }
     *acc = c;
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn run_part_body<const FMA: bool>(
+fn run_part_body<const FMA: bool, const MR: usize>(
     cv: &PackedConv,
-    p0: usize,
+    mode: Mode,
     mut part: ArrayViewMut2<'_, f32>,
-    dims: [usize; 3],
-    pd: [usize; 3],
     xpad: &[f32],
-    tap_off: &[usize],
+    koff: &[usize],
     ts: &mut ThreadScratch,
 ) {
-    let np = part.ncols();
-    if np == 0 {
-        return;
-    }
     let taps = cv.taps;
-    let vp = pd[0] * pd[1] * pd[2];
     let kc = cv.chunk_ch * taps;
-    if ts.bpack.len() < kc * NR {
-        ts.bpack.resize(kc * NR, 0.0);
-    }
     let ng = cv.groups.len();
-    if ts.ctile.len() < ng * MR * NR {
-        ts.ctile.resize(ng * MR * NR, 0.0);
+    let tile_len = MR * NR;
+    if mode == Mode::Packed && ts.bpack.len() < BLOCK * kc * NR {
+        ts.bpack.resize(BLOCK * kc * NR, 0.0);
     }
-    let yz = dims[1] * dims[2];
-    let mut s = 0;
-    while s < np {
-        let nr = NR.min(np - s);
-        // Runs of consecutive z within one (x, y) row.
-        ts.runs.clear();
-        let mut j = 0;
-        while j < nr {
-            let p = p0 + s + j;
-            let (x, y, z) = (p / yz, (p / dims[2]) % dims[1], p % dims[2]);
-            let len = (dims[2] - z).min(nr - j);
-            ts.runs.push(Run {
-                dst: j,
-                src: (x * pd[1] + y) * pd[2] + z,
-                len,
-            });
-            j += len;
-        }
-        let full = ts.runs.len() == 1 && nr == NR;
-        ts.ctile[..ng * MR * NR].fill(0.0);
+    if ts.ctile.len() < BLOCK * ng * tile_len {
+        ts.ctile.resize(BLOCK * ng * tile_len, 0.0);
+    }
+    let ThreadScratch {
+        bpack,
+        ctile,
+        strips,
+        runs,
+    } = ts;
+    for block in strips.chunks(BLOCK) {
+        let nb = block.len();
+        ctile[..nb * ng * tile_len].fill(0.0);
         let mut cb0 = 0;
         while cb0 < cv.c_in {
             let cb1 = (cb0 + cv.chunk_ch).min(cv.c_in);
-            // Skip chunks no group reads.
             if !cv.groups.iter().any(|g| g.ci0 < cb1 && g.ci1 > cb0) {
                 cb0 = cb1;
                 continue;
             }
-            // Pack B: rows (channel, tap), NR positions each.
-            for cpos in cb0..cb1 {
-                let ch = cv.in_order[cpos];
-                let src = &xpad[ch * vp..(ch + 1) * vp];
-                for (t, &off) in tap_off.iter().enumerate() {
-                    let row = &mut ts.bpack[((cpos - cb0) * taps + t) * NR..][..NR];
-                    if full {
-                        let from = off + ts.runs[0].src;
-                        if let (Ok(dst), Ok(srcv)) = (
-                            <&mut [f32; NR]>::try_from(row),
-                            <&[f32; NR]>::try_from(&src[from..from + NR]),
-                        ) {
-                            *dst = *srcv;
-                        }
-                    } else {
-                        for r in &ts.runs {
-                            let from = off + r.src;
-                            row[r.dst..r.dst + r.len].copy_from_slice(&src[from..from + r.len]);
+            if mode == Mode::Packed {
+                for (si, st) in block.iter().enumerate() {
+                    let bp = &mut bpack[si * kc * NR..(si + 1) * kc * NR];
+                    let srun = &runs[st.run0..st.run1];
+                    let full = srun.len() == 1 && srun[0].len == NR;
+                    for kk in 0..(cb1 - cb0) * taps {
+                        let off = koff[cb0 * taps + kk];
+                        let row = &mut bp[kk * NR..(kk + 1) * NR];
+                        if full {
+                            let from = off + srun[0].src;
+                            if let (Ok(dst), Some(Ok(sv))) = (
+                                <&mut [f32; NR]>::try_from(row),
+                                xpad.get(from..from + NR).map(<&[f32; NR]>::try_from),
+                            ) {
+                                *dst = *sv;
+                            }
+                        } else {
+                            for r in srun {
+                                let from = off + r.src;
+                                row[r.j..r.j + r.len].copy_from_slice(&xpad[from..from + r.len]);
+                            }
                         }
                     }
                 }
@@ -413,29 +580,59 @@ fn run_part_body<const FMA: bool>(
                     continue;
                 }
                 let a = &grp.a[(lo - grp.ci0) * taps * MR..(hi - grp.ci0) * taps * MR];
-                let b = &ts.bpack[(lo - cb0) * taps * NR..(hi - cb0) * taps * NR];
-                let tile = &mut ts.ctile[g * MR * NR..(g + 1) * MR * NR];
-                let mut acc = [[0.0f32; NR]; MR];
-                for (r, row) in acc.iter_mut().enumerate() {
-                    row.copy_from_slice(&tile[r * NR..(r + 1) * NR]);
-                }
-                microkernel::<FMA>(a, b, &mut acc);
-                for (r, row) in acc.iter().enumerate() {
-                    tile[r * NR..(r + 1) * NR].copy_from_slice(row);
+                for (si, st) in block.iter().enumerate() {
+                    let tile = &mut ctile[(si * ng + g) * tile_len..][..tile_len];
+                    let mut acc = [[0.0f32; NR]; MR];
+                    for (row, t) in acc.iter_mut().zip(tile.chunks_exact(NR)) {
+                        if let Ok(t) = <&[f32; NR]>::try_from(t) {
+                            *row = *t;
+                        }
+                    }
+                    match mode {
+                        Mode::Packed => {
+                            let b = &bpack[si * kc * NR + (lo - cb0) * taps * NR
+                                ..si * kc * NR + (hi - cb0) * taps * NR];
+                            microkernel_packed::<FMA, MR>(a, b, &mut acc);
+                        }
+                        Mode::Direct => {
+                            microkernel_direct::<FMA, MR>(
+                                a,
+                                xpad,
+                                &koff[lo * taps..hi * taps],
+                                st.q0,
+                                &mut acc,
+                            );
+                        }
+                    }
+                    for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
+                        if let Ok(t) = <&mut [f32; NR]>::try_from(t) {
+                            *t = *row;
+                        }
+                    }
                 }
             }
             cb0 = cb1;
         }
-        for (rr, chan) in cv.row_chan.iter().enumerate() {
-            let Some(o) = *chan else { continue };
-            let bias = cv.bias[o];
-            let tile = &ts.ctile[rr * NR..rr * NR + nr];
-            let mut row = part.row_mut(o);
-            for (j, &v) in tile.iter().enumerate() {
-                row[s + j] = v + bias;
+        for (si, st) in block.iter().enumerate() {
+            for (rr, chan) in cv.row_chan.iter().enumerate() {
+                let Some(o) = *chan else { continue };
+                let bias = cv.bias[o];
+                let (g, r) = (rr / MR, rr % MR);
+                let tile = &ctile[(si * ng + g) * tile_len + r * NR..][..NR];
+                let mut row = part.row_mut(o);
+                let Some(row) = row.as_slice_mut() else {
+                    continue;
+                };
+                for run in &runs[st.run0..st.run1] {
+                    for (d, &v) in row[run.out..run.out + run.len]
+                        .iter_mut()
+                        .zip(&tile[run.j..run.j + run.len])
+                    {
+                        *d = v + bias;
+                    }
+                }
             }
         }
-        s += nr;
     }
 }
 
@@ -444,9 +641,10 @@ pub fn pad_into(x: &[f32], c: usize, dims: [usize; 3], p: usize, dst: &mut Vec<f
     let pd = dims.map(|d| d + 2 * p);
     let vp = pd[0] * pd[1] * pd[2];
     let n = dims[0] * dims[1] * dims[2];
-    if dst.len() < c * vp {
-        dst.resize(c * vp, 0.0);
+    if dst.len() < c * vp + SLACK {
+        dst.resize(c * vp + SLACK, 0.0);
     }
+    dst[c * vp..].fill(0.0);
     dst[..c * vp]
         .par_chunks_mut(vp)
         .zip(x.par_chunks(n))

@@ -2,7 +2,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use e3pose_kernels::conv::{ConvScratch, Isa, PackedConv};
+use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
 use e3pose_kernels::manifest::HeadPool;
 use e3pose_kernels::ops::{self, GateChan, IrrepCopy, NormCopy};
 
@@ -140,7 +140,10 @@ fn check_conv(
     let x = rng.vec(ci * n);
     let want = naive_conv(&x, &wfull, bias.then_some(&b[..]), ci, co, k, d);
     // Isa::Avx512 and Isa::Avx2 fall back to the generic code where the CPU lacks them.
-    for isa in [Isa::Avx512, Isa::Avx2, Isa::Generic] {
+    let cases = [Isa::Avx512, Isa::Avx2, Isa::Generic]
+        .into_iter()
+        .flat_map(|i| [(i, Mode::Direct), (i, Mode::Packed)]);
+    for (isa, mode) in cases {
         let conv = PackedConv::new(
             &w,
             Some(&centre_z),
@@ -150,7 +153,8 @@ fn check_conv(
             k,
             Some((&ki, &ko)),
         )
-        .with_isa(isa);
+        .with_isa(isa)
+        .with_mode(mode);
         if zero_blocks && co >= 48 {
             // Groups of 12 rows align with the classes: only allowed pairs are issued.
             assert!(
@@ -165,7 +169,7 @@ fn check_conv(
         let e = max_rel(&out, &want);
         assert!(
             e < 1e-5,
-            "conv {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
+            "conv {ci}->{co} k{k} {d:?} {isa:?} {mode:?}: rel err {e:.2e}"
         );
         // A second call reuses the scratch and gives the same answer.
         let mut again = vec![0.0; co * n];
