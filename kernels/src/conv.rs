@@ -1,0 +1,667 @@
+//! 3D "same" convolution as a blocked GEMM over (C_out × C_in·k³), with the
+//! im2col done strip by strip into a small packed buffer (never the whole
+//! matrix), weights packed once at build time, zero (o, i) channel pairs
+//! skipped, and both cores used by splitting the output positions.
+//!
+//! Layout: activations `[C, X, Y, Z]` (Z fastest). For the microkernel the
+//! input channels are visited in a build-time order (`in_order`) and output
+//! channels grouped `MR` at a time (`out_order`): with equivariant kernels
+//! the orders come from the irreps' parity classes, so every group of output
+//! channels reads one contiguous range of input channels and the blocks that
+//! the selection rules zero are never multiplied.
+
+use ndarray::{ArrayViewMut2, Axis};
+use rayon::prelude::*;
+
+/// Columns (output positions) of the register tile.
+pub const NR: usize = 32;
+/// Strips (of `NR` positions) that share one pass over the weights.
+const BLOCK: usize = 8;
+/// Extra zeros after the padded input, so the last strips may read past it.
+const SLACK: usize = 2 * NR;
+
+/// Which instruction set the microkernel was compiled for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Generic,
+}
+
+impl Isa {
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+                return Isa::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Generic
+    }
+}
+
+/// How the microkernel reads the input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Straight from the zero-padded input: a strip is `NR` consecutive
+    /// positions of the padded grid (some fall in the padding and are
+    /// dropped). No copy; best for large planes.
+    Direct,
+    /// Through a packed im2col strip of `NR` real output positions; best for
+    /// small planes, where the padding would waste too much.
+    Packed,
+}
+
+#[derive(Debug, Clone)]
+struct Group {
+    /// Range of input channels, in `in_order` positions, with a non-zero weight.
+    ci0: usize,
+    ci1: usize,
+    /// Packed weights: `[(ci1 - ci0) * taps][mr]`.
+    a: Vec<f32>,
+}
+
+/// A convolution with its weights packed for the microkernel.
+#[derive(Debug, Clone)]
+pub struct PackedConv {
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    taps: usize,
+    /// Rows of the register tile (4 or 12).
+    mr: usize,
+    in_order: Vec<usize>,
+    /// Output channel of each packed row (`groups.len() * mr` rows); `None` for padding rows.
+    row_chan: Vec<Option<usize>>,
+    groups: Vec<Group>,
+    bias: Vec<f32>,
+    chunk_ch: usize,
+    isa: Isa,
+    mode: Option<Mode>,
+    /// Multiply-adds per output voxel actually issued, and the dense count.
+    macs_issued: usize,
+    macs_dense: usize,
+}
+
+/// One strip: `NR` columns starting at `q0` (padded-grid index in direct
+/// mode, padded base of column 0 unused in packed mode), written out by `runs`.
+#[derive(Debug, Clone, Copy, Default)]
+struct Strip {
+    q0: usize,
+    run0: usize,
+    run1: usize,
+}
+
+/// Columns `j..j+len` of a strip go to output positions `out..out+len`
+/// (relative to the thread's part); `src` is the padded-grid base of column `j`.
+#[derive(Debug, Clone, Copy, Default)]
+struct Run {
+    j: usize,
+    out: usize,
+    src: usize,
+    len: usize,
+}
+
+/// Scratch memory of one worker thread.
+#[derive(Debug, Default, Clone)]
+struct ThreadScratch {
+    bpack: Vec<f32>,
+    ctile: Vec<f32>,
+    strips: Vec<Strip>,
+    runs: Vec<Run>,
+}
+
+/// Scratch memory for convolutions, owned by a network and reused.
+#[derive(Debug, Default, Clone)]
+pub struct ConvScratch {
+    xpad: Vec<f32>,
+    threads: Vec<ThreadScratch>,
+    tap_off: Vec<usize>,
+    koff: Vec<usize>,
+}
+
+/// Stable order of indices `0..keys.len()` by key.
+fn order_by(keys: &[u8]) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..keys.len()).collect();
+    idx.sort_by_key(|&i| keys[i]);
+    idx
+}
+
+impl PackedConv {
+    /// Packs `weight` `[c_out, c_in, k, k, k]` (plus `centre`, `[c_out, c_in]`,
+    /// added to the centre tap, e.g. a self-connection). `classes` optionally
+    /// gives a sort key per input and per output channel (channels with equal
+    /// keys stay in order); any order gives the same result, a good one makes
+    /// the zero blocks contiguous.
+    pub fn new(
+        weight: &[f32],
+        centre: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        c_out: usize,
+        c_in: usize,
+        k: usize,
+        classes: Option<(&[u8], &[u8])>,
+    ) -> Self {
+        let taps = k * k * k;
+        assert_eq!(weight.len(), c_out * c_in * taps, "weight size");
+        let centre_tap = (k / 2) * k * k + (k / 2) * k + k / 2;
+        let w = |o: usize, i: usize, t: usize| {
+            let mut v = weight[(o * c_in + i) * taps + t];
+            if t == centre_tap
+                && let Some(c) = centre
+            {
+                v += c[o * c_in + i];
+            }
+            v
+        };
+        let (in_order, out_order) = match classes {
+            Some((ki, ko)) => (order_by(ki), order_by(ko)),
+            None => ((0..c_in).collect(), (0..c_out).collect()),
+        };
+        // Fewest padding rows, counting the 4-row tile as 20% slower per row
+        // (it loads B once per 4 rows instead of 12). LLVM keeps 12x32 and
+        // 4x32 tiles in registers; other shapes (8x32) it spills.
+        let mr = if (c_out.div_ceil(4) * 4) as f64 * 1.2 < (c_out.div_ceil(12) * 12) as f64 {
+            4
+        } else {
+            12
+        };
+        let n_groups = c_out.div_ceil(mr);
+        let mut row_chan = vec![None; n_groups * mr];
+        let mut groups = Vec::with_capacity(n_groups);
+        let mut macs_issued = 0;
+        for g in 0..n_groups {
+            let rows: Vec<usize> = out_order[g * mr..((g + 1) * mr).min(c_out)].to_vec();
+            for (r, &o) in rows.iter().enumerate() {
+                row_chan[g * mr + r] = Some(o);
+            }
+            let nonzero = |pos: usize| {
+                let i = in_order[pos];
+                rows.iter().any(|&o| (0..taps).any(|t| w(o, i, t) != 0.0))
+            };
+            let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
+            let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
+            let ci1 = ci1.max(ci0);
+            let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
+            for pos in ci0..ci1 {
+                let i = in_order[pos];
+                for t in 0..taps {
+                    for (r, &o) in rows.iter().enumerate() {
+                        a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
+                    }
+                }
+            }
+            macs_issued += (ci1 - ci0) * taps * rows.len();
+            groups.push(Group { ci0, ci1, a });
+        }
+        let bias = bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec);
+        Self {
+            c_in,
+            c_out,
+            k,
+            taps,
+            mr,
+            in_order,
+            row_chan,
+            groups,
+            bias,
+            chunk_ch: (512 / taps).max(1),
+            isa: Isa::detect(),
+            mode: None,
+            macs_issued,
+            macs_dense: c_out * c_in * taps,
+        }
+    }
+
+    pub fn c_in(&self) -> usize {
+        self.c_in
+    }
+
+    pub fn c_out(&self) -> usize {
+        self.c_out
+    }
+
+    /// Fraction of the dense multiply-adds the kernel issues (zero blocks skipped).
+    pub fn density(&self) -> f64 {
+        self.macs_issued as f64 / self.macs_dense as f64
+    }
+
+    /// Multiply-adds issued per output voxel.
+    pub fn macs_per_voxel(&self) -> usize {
+        self.macs_issued
+    }
+
+    /// Forces an instruction set (tests compare them).
+    pub fn with_isa(mut self, isa: Isa) -> Self {
+        self.isa = isa;
+        self
+    }
+
+    /// Forces a mode (tests compare them); by default it is chosen per call.
+    pub fn with_mode(mut self, mode: Mode) -> Self {
+        self.mode = Some(mode);
+        self
+    }
+
+    /// The mode a call on `dims` uses: direct unless the padded plane wastes
+    /// more than packing costs (about two row-equivalents per packed value).
+    pub fn mode_for(&self, dims: [usize; 3]) -> Mode {
+        if let Some(m) = self.mode {
+            return m;
+        }
+        let (y, z) = (dims[1], dims[2]);
+        let zp = z + 2 * (self.k / 2);
+        let plane = (y - 1) * zp + z;
+        let direct = (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64;
+        let rows = self.macs_issued as f64 / (self.c_in * self.taps) as f64;
+        let packed = 1.0 + 2.0 / rows.max(1.0);
+        if direct <= packed {
+            Mode::Direct
+        } else {
+            Mode::Packed
+        }
+    }
+
+    /// `out[o, p] = bias[o] + Σ_i Σ_tap W[o, i, tap] · x[i, p + tap − k/2]`, zero padding.
+    pub fn forward(&self, x: &[f32], dims: [usize; 3], out: &mut [f32], scratch: &mut ConvScratch) {
+        let n: usize = dims.iter().product();
+        assert_eq!(x.len(), self.c_in * n, "conv input size");
+        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        if n == 0 {
+            return;
+        }
+        let mode = self.mode_for(dims);
+        let p = self.k / 2;
+        let pd = dims.map(|d| d + 2 * p);
+        let vp = pd[0] * pd[1] * pd[2];
+        pad_into(x, self.c_in, dims, p, &mut scratch.xpad);
+        scratch.tap_off.clear();
+        for a in 0..self.k {
+            for c in 0..self.k {
+                for e in 0..self.k {
+                    scratch.tap_off.push((a * pd[1] + c) * pd[2] + e);
+                }
+            }
+        }
+        scratch.koff.clear();
+        for &ch in &self.in_order {
+            for &t in &scratch.tap_off {
+                scratch.koff.push(ch * vp + t);
+            }
+        }
+        // Each thread owns a contiguous range of x planes.
+        let n_threads = rayon::current_num_threads().clamp(1, dims[0]);
+        if scratch.threads.len() < n_threads {
+            scratch
+                .threads
+                .resize_with(n_threads, ThreadScratch::default);
+        }
+        let plane = dims[1] * dims[2];
+        let mut parts = Vec::with_capacity(n_threads);
+        let mut view =
+            ArrayViewMut2::from_shape((self.c_out, n), out).expect("output shape checked above");
+        let mut x0 = 0;
+        for t in 0..n_threads {
+            let x1 = dims[0] * (t + 1) / n_threads;
+            let (head, tail) = view.split_at(Axis(1), (x1 - x0) * plane);
+            parts.push((x0, x1, head));
+            view = tail;
+            x0 = x1;
+        }
+        let xpad = &scratch.xpad[..];
+        let koff = &scratch.koff[..];
+        parts
+            .into_par_iter()
+            .zip(scratch.threads.par_iter_mut())
+            .for_each(|((x0, x1, part), ts)| {
+                ts.plan(mode, x0, x1, dims, pd);
+                self.run_part(mode, part, xpad, koff, ts);
+            });
+    }
+
+    #[allow(unsafe_code)]
+    fn run_part(
+        &self,
+        mode: Mode,
+        part: ArrayViewMut2<'_, f32>,
+        xpad: &[f32],
+        koff: &[usize],
+        ts: &mut ThreadScratch,
+    ) {
+        macro_rules! body {
+            ($fma:literal) => {
+                match self.mr {
+                    4 => run_part_body::<$fma, 4>(self, mode, part, xpad, koff, ts),
+                    _ => run_part_body::<$fma, 12>(self, mode, part, xpad, koff, ts),
+                }
+            };
+        }
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the avx512 function is only entered after runtime
+            // detection of avx512f and fma on this CPU; it is otherwise safe code.
+            Isa::Avx512
+                if std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above, for avx2 and fma.
+            Isa::Avx2
+                if std::is_x86_feature_detected!("avx2")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts) },
+            _ => body!(false),
+        }
+    }
+}
+
+impl ThreadScratch {
+    /// Lays out the strips of planes `x0..x1`.
+    fn plan(&mut self, mode: Mode, x0: usize, x1: usize, dims: [usize; 3], pd: [usize; 3]) {
+        self.strips.clear();
+        self.runs.clear();
+        let (y_n, z_n) = (dims[1], dims[2]);
+        let (yp, zp) = (pd[1], pd[2]);
+        match mode {
+            Mode::Direct => {
+                for x in x0..x1 {
+                    let qs = x * yp * zp;
+                    let qe = qs + (y_n - 1) * zp + z_n;
+                    let mut q0 = qs;
+                    while q0 < qe {
+                        let q1 = (q0 + NR).min(qe);
+                        let run0 = self.runs.len();
+                        let mut y = (q0 - qs) / zp;
+                        while y < y_n && qs + y * zp < q1 {
+                            let row = qs + y * zp;
+                            let (a, b) = (row.max(q0), (row + z_n).min(q1));
+                            if a < b {
+                                self.runs.push(Run {
+                                    j: a - q0,
+                                    out: ((x - x0) * y_n + y) * z_n + (a - row),
+                                    src: a,
+                                    len: b - a,
+                                });
+                            }
+                            y += 1;
+                        }
+                        self.strips.push(Strip {
+                            q0,
+                            run0,
+                            run1: self.runs.len(),
+                        });
+                        q0 = q1;
+                    }
+                }
+            }
+            Mode::Packed => {
+                let np = (x1 - x0) * y_n * z_n;
+                let mut s = 0;
+                while s < np {
+                    let nr = NR.min(np - s);
+                    let run0 = self.runs.len();
+                    let mut j = 0;
+                    while j < nr {
+                        let pl = s + j;
+                        let (x, y, z) = (x0 + pl / (y_n * z_n), (pl / z_n) % y_n, pl % z_n);
+                        let len = (z_n - z).min(nr - j);
+                        self.runs.push(Run {
+                            j,
+                            out: pl,
+                            src: (x * yp + y) * zp + z,
+                            len,
+                        });
+                        j += len;
+                    }
+                    self.strips.push(Strip {
+                        q0: 0,
+                        run0,
+                        run1: self.runs.len(),
+                    });
+                    s += nr;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn run_part_avx512(
+    c: &PackedConv,
+    mode: Mode,
+    part: ArrayViewMut2<'_, f32>,
+    xpad: &[f32],
+    koff: &[usize],
+    ts: &mut ThreadScratch,
+) {
+    match c.mr {
+        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
+        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn run_part_avx2(
+    c: &PackedConv,
+    mode: Mode,
+    part: ArrayViewMut2<'_, f32>,
+    xpad: &[f32],
+    koff: &[usize],
+    ts: &mut ThreadScratch,
+) {
+    match c.mr {
+        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
+        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
+    }
+}
+
+#[inline(always)]
+fn fma_row<const FMA: bool>(c: &mut [f32; NR], av: f32, bk: &[f32; NR]) {
+    for j in 0..NR {
+        c[j] = if FMA {
+            av.mul_add(bk[j], c[j])
+        } else {
+            c[j] + av * bk[j]
+        };
+    }
+}
+
+/// Register tile over packed B: `acc[r][j] += Σ_k a[k][r] · b[k][j]`.
+#[inline(always)]
+fn microkernel_packed<const FMA: bool, const MR: usize>(
+    a: &[f32],
+    b: &[f32],
+    acc: &mut [[f32; NR]; MR],
+) {
+    let mut c = *acc;
+    for (ak, bk) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
+        let Ok(bk) = <&[f32; NR]>::try_from(bk) else {
+            continue;
+        };
+        for r in 0..MR {
+            fma_row::<FMA>(&mut c[r], ak[r], bk);
+        }
+    }
+    *acc = c;
+}
+
+/// Register tile straight from the padded input: row `k` of B is
+/// `src[koff[k] + q0 ..][..NR]`.
+#[inline(always)]
+fn microkernel_direct<const FMA: bool, const MR: usize>(
+    a: &[f32],
+    src: &[f32],
+    koff: &[usize],
+    q0: usize,
+    acc: &mut [[f32; NR]; MR],
+) {
+    let mut c = *acc;
+    for (ak, &off) in a.chunks_exact(MR).zip(koff) {
+        let s = off + q0;
+        let Some(Ok(bk)) = src.get(s..s + NR).map(<&[f32; NR]>::try_from) else {
+            continue;
+        };
+        for r in 0..MR {
+            fma_row::<FMA>(&mut c[r], ak[r], bk);
+        }
+    }
+    *acc = c;
+}
+
+#[inline(always)]
+fn run_part_body<const FMA: bool, const MR: usize>(
+    cv: &PackedConv,
+    mode: Mode,
+    mut part: ArrayViewMut2<'_, f32>,
+    xpad: &[f32],
+    koff: &[usize],
+    ts: &mut ThreadScratch,
+) {
+    let taps = cv.taps;
+    let kc = cv.chunk_ch * taps;
+    let ng = cv.groups.len();
+    let tile_len = MR * NR;
+    if mode == Mode::Packed && ts.bpack.len() < BLOCK * kc * NR {
+        ts.bpack.resize(BLOCK * kc * NR, 0.0);
+    }
+    if ts.ctile.len() < BLOCK * ng * tile_len {
+        ts.ctile.resize(BLOCK * ng * tile_len, 0.0);
+    }
+    let ThreadScratch {
+        bpack,
+        ctile,
+        strips,
+        runs,
+    } = ts;
+    for block in strips.chunks(BLOCK) {
+        let nb = block.len();
+        ctile[..nb * ng * tile_len].fill(0.0);
+        let mut cb0 = 0;
+        while cb0 < cv.c_in {
+            let cb1 = (cb0 + cv.chunk_ch).min(cv.c_in);
+            if !cv.groups.iter().any(|g| g.ci0 < cb1 && g.ci1 > cb0) {
+                cb0 = cb1;
+                continue;
+            }
+            if mode == Mode::Packed {
+                for (si, st) in block.iter().enumerate() {
+                    let bp = &mut bpack[si * kc * NR..(si + 1) * kc * NR];
+                    let srun = &runs[st.run0..st.run1];
+                    let full = srun.len() == 1 && srun[0].len == NR;
+                    for kk in 0..(cb1 - cb0) * taps {
+                        let off = koff[cb0 * taps + kk];
+                        let row = &mut bp[kk * NR..(kk + 1) * NR];
+                        if full {
+                            let from = off + srun[0].src;
+                            if let (Ok(dst), Some(Ok(sv))) = (
+                                <&mut [f32; NR]>::try_from(row),
+                                xpad.get(from..from + NR).map(<&[f32; NR]>::try_from),
+                            ) {
+                                *dst = *sv;
+                            }
+                        } else {
+                            for r in srun {
+                                let from = off + r.src;
+                                row[r.j..r.j + r.len].copy_from_slice(&xpad[from..from + r.len]);
+                            }
+                        }
+                    }
+                }
+            }
+            for (g, grp) in cv.groups.iter().enumerate() {
+                let lo = grp.ci0.max(cb0);
+                let hi = grp.ci1.min(cb1);
+                if lo >= hi {
+                    continue;
+                }
+                let a = &grp.a[(lo - grp.ci0) * taps * MR..(hi - grp.ci0) * taps * MR];
+                for (si, st) in block.iter().enumerate() {
+                    let tile = &mut ctile[(si * ng + g) * tile_len..][..tile_len];
+                    let mut acc = [[0.0f32; NR]; MR];
+                    for (row, t) in acc.iter_mut().zip(tile.chunks_exact(NR)) {
+                        if let Ok(t) = <&[f32; NR]>::try_from(t) {
+                            *row = *t;
+                        }
+                    }
+                    match mode {
+                        Mode::Packed => {
+                            let b = &bpack[si * kc * NR + (lo - cb0) * taps * NR
+                                ..si * kc * NR + (hi - cb0) * taps * NR];
+                            microkernel_packed::<FMA, MR>(a, b, &mut acc);
+                        }
+                        Mode::Direct => {
+                            microkernel_direct::<FMA, MR>(
+                                a,
+                                xpad,
+                                &koff[lo * taps..hi * taps],
+                                st.q0,
+                                &mut acc,
+                            );
+                        }
+                    }
+                    for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
+                        if let Ok(t) = <&mut [f32; NR]>::try_from(t) {
+                            *t = *row;
+                        }
+                    }
+                }
+            }
+            cb0 = cb1;
+        }
+        for (si, st) in block.iter().enumerate() {
+            for (rr, chan) in cv.row_chan.iter().enumerate() {
+                let Some(o) = *chan else { continue };
+                let bias = cv.bias[o];
+                let (g, r) = (rr / MR, rr % MR);
+                let tile = &ctile[(si * ng + g) * tile_len + r * NR..][..NR];
+                let mut row = part.row_mut(o);
+                let Some(row) = row.as_slice_mut() else {
+                    continue;
+                };
+                for run in &runs[st.run0..st.run1] {
+                    for (d, &v) in row[run.out..run.out + run.len]
+                        .iter_mut()
+                        .zip(&tile[run.j..run.j + run.len])
+                    {
+                        *d = v + bias;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Copies `x` `[c, X, Y, Z]` into `dst` `[c, X+2p, Y+2p, Z+2p]` with a zero border.
+pub fn pad_into(x: &[f32], c: usize, dims: [usize; 3], p: usize, dst: &mut Vec<f32>) {
+    let pd = dims.map(|d| d + 2 * p);
+    let vp = pd[0] * pd[1] * pd[2];
+    let n = dims[0] * dims[1] * dims[2];
+    if dst.len() < c * vp + SLACK {
+        dst.resize(c * vp + SLACK, 0.0);
+    }
+    dst[c * vp..].fill(0.0);
+    dst[..c * vp]
+        .par_chunks_mut(vp)
+        .zip(x.par_chunks(n))
+        .for_each(|(d, s)| {
+            for xp in 0..pd[0] {
+                for yp in 0..pd[1] {
+                    let row = &mut d[(xp * pd[1] + yp) * pd[2]..][..pd[2]];
+                    let inside = xp >= p && xp < p + dims[0] && yp >= p && yp < p + dims[1];
+                    if inside {
+                        row[..p].fill(0.0);
+                        row[p + dims[2]..].fill(0.0);
+                        let from = ((xp - p) * dims[1] + (yp - p)) * dims[2];
+                        row[p..p + dims[2]].copy_from_slice(&s[from..from + dims[2]]);
+                    } else {
+                        row.fill(0.0);
+                    }
+                }
+            }
+        });
+}
