@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod convert;
+pub mod estimate;
 pub mod grpc;
 pub mod http;
 pub mod metrics;

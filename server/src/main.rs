@@ -1,1 +1,235 @@
-fn main() {}
+//! `e3pose`: the fetal head pose feedback server and its tools.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand, ValueEnum};
+use e3pose_kernels::BackendKind;
+use e3pose_server::config::Config;
+use e3pose_server::estimate::{CSV_HEADER, csv_row, estimate_file, expand_inputs};
+use e3pose_server::model::Model;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "e3pose",
+    version,
+    about = "Real-time fetal head pose feedback for MRI (E(3)-Pose)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum BackendChoice {
+    /// A hardware GPU when there is one, else the CPU.
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+impl BackendChoice {
+    fn kind(self) -> BackendKind {
+        match self {
+            // No GPU backend in this build yet: auto means the CPU.
+            BackendChoice::Auto | BackendChoice::Cpu => BackendKind::Cpu,
+            BackendChoice::Gpu => BackendKind::Gpu,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum Format {
+    Json,
+    Csv,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the feedback server (gRPC + HTTP).
+    Serve {
+        /// TOML configuration (every key documented in deploy/e3pose.toml).
+        #[arg(long, env = "E3POSE_CONFIG")]
+        config: Option<PathBuf>,
+        /// Model bundle directory (overrides model.dir).
+        #[arg(long, env = "E3POSE_MODEL")]
+        model: Option<PathBuf>,
+        #[arg(long, env = "E3POSE_BACKEND", value_enum, default_value = "auto")]
+        backend: BackendChoice,
+        /// gRPC listen address (overrides listen.grpc).
+        #[arg(long, env = "E3POSE_GRPC_LISTEN")]
+        grpc_listen: Option<std::net::SocketAddr>,
+        /// HTTP listen address (overrides listen.http).
+        #[arg(long, env = "E3POSE_HTTP_LISTEN")]
+        http_listen: Option<std::net::SocketAddr>,
+        /// Recording directory (overrides recording.dir).
+        #[arg(long, env = "E3POSE_RECORD_DIR")]
+        record_dir: Option<PathBuf>,
+        /// Worker threads (overrides workers.threads).
+        #[arg(long, env = "E3POSE_WORKERS")]
+        workers: Option<usize>,
+    },
+    /// Estimate head poses in NIfTI volumes (files or directories).
+    Estimate {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendChoice,
+        #[arg(long, value_enum, default_value = "json")]
+        format: Format,
+        /// Write here instead of standard output.
+        #[arg(long)]
+        output: Option<PathBuf>,
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+    },
+}
+
+fn init_logging(format: &str, filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(filter));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if format == "json" {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Serve {
+            config,
+            model,
+            backend,
+            grpc_listen,
+            http_listen,
+            record_dir,
+            workers,
+        } => {
+            let mut cfg = match &config {
+                Some(p) => Config::load(p)?,
+                None => Config::default(),
+            };
+            if let Some(m) = model {
+                cfg.model.dir = m;
+            }
+            if let Some(a) = grpc_listen {
+                cfg.listen.grpc = a;
+            }
+            if let Some(a) = http_listen {
+                cfg.listen.http = a;
+            }
+            if let Some(d) = record_dir {
+                cfg.recording.dir = d;
+            }
+            if let Some(w) = workers {
+                cfg.workers.threads = w;
+            }
+            cfg.validate()?;
+            init_logging(&cfg.logging.format, &cfg.logging.filter);
+            let model = Model::load(&cfg.model.dir, backend.kind())?;
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .context("starting the async runtime")?;
+            rt.block_on(serve(cfg, model))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Estimate {
+            model,
+            backend,
+            format,
+            output,
+            inputs,
+        } => {
+            init_logging("text", "warn");
+            let model = Model::load(&model, backend.kind())?;
+            let mut engine = (model.factory)().context("building the backend")?;
+            let limits = e3pose_server::safety::SafetyLimits::default();
+            let files = expand_inputs(&inputs).context("listing inputs")?;
+            let records: Vec<_> = files
+                .iter()
+                .map(|f| estimate_file(engine.as_mut(), &model, &limits, f))
+                .collect();
+            let text = match format {
+                Format::Json => serde_json::to_string_pretty(&records)? + "\n",
+                Format::Csv => {
+                    let mut s = String::from(CSV_HEADER);
+                    s.push('\n');
+                    for r in &records {
+                        s.push_str(&csv_row(r));
+                        s.push('\n');
+                    }
+                    s
+                }
+            };
+            match output {
+                Some(p) => {
+                    std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?
+                }
+                None => {
+                    use std::io::Write;
+                    std::io::stdout().write_all(text.as_bytes())?;
+                }
+            }
+            let failed = records.iter().filter(|r| r.status == "ERROR").count();
+            for r in records.iter().filter(|r| r.status == "ERROR") {
+                eprintln!("{}: {}", r.file, r.reason);
+            }
+            Ok(if failed == 0 {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
+        }
+    }
+}
+
+async fn serve(cfg: Config, model: Model) -> anyhow::Result<()> {
+    let running = e3pose_server::serve::start(&cfg, model).await?;
+    tracing::info!(grpc = %running.grpc_addr, http = %running.http_addr, "e3pose serving");
+    let stop = running.stopper();
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        tracing::info!("shutdown requested; finishing in-flight work");
+        let _ = stop.send(true);
+    });
+    running.wait().await
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}

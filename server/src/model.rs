@@ -25,3 +25,108 @@ impl std::fmt::Debug for Model {
             .finish_non_exhaustive()
     }
 }
+
+use std::path::Path;
+
+use e3pose_core::Connectivity;
+use e3pose_kernels::{BackendKind, Bundle, Engine};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ModelError {
+    #[error("model bundle {dir}: {source}")]
+    Bundle {
+        dir: String,
+        #[source]
+        source: Box<e3pose_kernels::BundleError>,
+    },
+    #[error("model bundle {dir}: preprocessing {what} is not supported by this server")]
+    Unsupported { dir: String, what: String },
+    #[error("model bundle {dir}: backend cannot run it: {source}")]
+    Backend {
+        dir: String,
+        #[source]
+        source: Box<KernelError>,
+    },
+}
+
+impl Model {
+    /// Loads and validates a bundle, and checks that `kind` can run it by
+    /// building one backend now (a bundle is refused whole, never half-loaded).
+    pub fn load(dir: &Path, kind: BackendKind) -> Result<Model, ModelError> {
+        let d = dir.display().to_string();
+        let bundle = Bundle::load(dir).map_err(|source| ModelError::Bundle {
+            dir: d.clone(),
+            source: Box::new(source),
+        })?;
+        let m = bundle.manifest();
+        let p = &m.preprocessing;
+        let unsupported = |what: String| ModelError::Unsupported {
+            dir: d.clone(),
+            what,
+        };
+        if p.intensity_rescale.method != "minmax"
+            || p.intensity_rescale.out_min != 0.0
+            || p.intensity_rescale.out_max != 1.0
+        {
+            return Err(unsupported(format!(
+                "intensity rescale {:?}",
+                p.intensity_rescale
+            )));
+        }
+        if !(p.rescale_before_resample && p.rescale_after_resample && p.e3cnn_rescale_after_crop) {
+            return Err(unsupported(
+                "without min-max rescaling at every step".into(),
+            ));
+        }
+        if (p.brain_class, p.eye_class) != (1, 2) || !p.brain_largest_component {
+            return Err(unsupported(format!(
+                "classes brain={} eyes={} largest_component={}",
+                p.brain_class, p.eye_class, p.brain_largest_component
+            )));
+        }
+        let connectivity = Connectivity::from_count(p.component_connectivity).ok_or_else(|| {
+            unsupported(format!(
+                "component connectivity {}",
+                p.component_connectivity
+            ))
+        })?;
+        let [a, b, c] = p.e3cnn_input;
+        if a != b || b != c {
+            return Err(unsupported(format!(
+                "non-cubic E3CNN input {:?}",
+                p.e3cnn_input
+            )));
+        }
+        let sane = |x: f64, hi: f64| x.is_finite() && x > 0.0 && x <= hi;
+        if !sane(p.crop_fraction, 1.0) || !sane(p.unet_spacing_mm, 100.0) {
+            return Err(unsupported(format!(
+                "crop fraction {} / U-Net spacing {} mm",
+                p.crop_fraction, p.unet_spacing_mm
+            )));
+        }
+        let preprocess = PreprocessConfig {
+            unet_dims: p.unet_grid,
+            unet_spacing_mm: p.unet_spacing_mm,
+            brain_threshold: p.brain_threshold as f32,
+            eye_threshold: p.eye_threshold as f32,
+            connectivity,
+            crop_fraction: p.crop_fraction,
+            e3cnn_size: a,
+        };
+        let id = m.model_id.clone();
+        let bundle = Arc::new(bundle);
+        let factory: BackendFactory =
+            Arc::new(move || Ok(Box::new(Engine::new(kind, &bundle)?) as Box<dyn Backend>));
+        // Prove the backend can be built before anyone relies on this model.
+        factory().map_err(|source| ModelError::Backend {
+            dir: d.clone(),
+            source: Box::new(source),
+        })?;
+        Ok(Model {
+            id,
+            preprocess,
+            factory,
+        })
+    }
+}
