@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's whole test suite: Rust (nextest), then the Python side
-# (PyTorch + e3nn: exporter, equivariance, golden fixtures).
+# (PyTorch + e3nn: exporter, equivariance, golden fixtures) and the interop
+# tests against independent peers (grpcio, mcap).
 # The Python venv is .venv unless E3POSE_VENV names another.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -8,6 +9,8 @@ venv="${E3POSE_VENV:-.venv}"
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r train/requirements.txt
+"$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
+  -r train/requirements.txt -r tests/interop/requirements.txt
+# nextest also builds the e3pose binary that the interop tests start.
 cargo nextest run --workspace --no-fail-fast
-"$venv/bin/python" -m pytest train/tests -q
+"$venv/bin/python" -m pytest train/tests tests/interop -q

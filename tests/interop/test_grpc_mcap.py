@@ -1,0 +1,136 @@
+"""The server against independent peers: a grpcio client with stubs from
+grpcio-tools, and the Python mcap + mcap-protobuf-support readers."""
+import queue
+import signal
+import time
+
+import grpc
+import numpy as np
+from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
+
+K = 4
+THICKNESS, SPACING = 3.0, 3.5
+
+
+def navigator(pb2, session_id, k, dims=(24, 24, 16), spacing=6.0):
+    rng = np.random.default_rng(k)
+    i, j, kk = np.meshgrid(*[np.arange(d) for d in dims], indexing="ij")
+    c = [(d - 1) / 2 + 0.7 * k for d in dims]
+    r = np.sqrt(((i - c[0]) / 6) ** 2 + ((j - c[1]) / 7) ** 2 + ((kk - c[2]) / 5) ** 2)
+    vol = (100 + 400 * (r < 1) + rng.normal(0, 5, dims)).astype(np.float32)
+    a = np.eye(4)
+    a[:3, :3] *= spacing
+    a[:3, 3] = [-70.0, -70.0, -45.0]
+    return pb2.Navigator(
+        session_id=session_id, index=k, acquisition_time_s=3.0 * k, dims=list(dims),
+        voxel_type=pb2.VOXEL_TYPE_FLOAT32,
+        voxels=vol.astype("<f4").tobytes(order="F"),  # i fastest
+        affine=a.ravel().tolist(),
+    )
+
+
+def start(stub, pb2):
+    plan = pb2.StackPlan(
+        parallel=pb2.ParallelStack(orientation=pb2.SLICE_ORIENTATION_AXIAL, slices=K),
+        thickness_mm=THICKNESS, spacing_mm=SPACING,
+    )
+    return stub.StartSession(pb2.StartSessionRequest(client_name="grpcio", plan=plan))
+
+
+def vec(v):
+    return np.array([v.x, v.y, v.z])
+
+
+def test_stream_session_matches_T_times_P(server, stubs):
+    pb2, pb2_grpc = stubs
+    with grpc.insecure_channel(server.target) as ch:
+        stub = pb2_grpc.PoseFeedbackStub(ch)
+        started = start(stub, pb2)
+        sid = started.session_id
+        assert len(started.planned_slices) == K
+        # Scanner cadence: the next navigator goes once the last reply is back.
+        requests = queue.Queue()
+        stream = stub.Stream(iter(requests.get, None))
+        replies = []
+        for k in range(K):
+            requests.put(navigator(pb2, sid, k))
+            replies.append(next(stream))
+        requests.put(None)
+        assert list(stream) == []
+        assert [r.index for r in replies] == list(range(K))
+        for r in replies:
+            # The untrained model's axes may be flagged (LOW_CONFIDENCE/FALLBACK);
+            # whatever pose a reply carries, its plane must be T·P of that pose.
+            assert r.status != pb2.STATUS_ERROR and r.HasField("pose"), r.reason
+            R = np.array(r.pose.rotation).reshape(3, 3)
+            t = vec(r.pose.translation)
+            assert np.allclose(R.T @ R, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1) < 1e-6
+            # Axial slice k of the plan, in the head frame: normal e_z, offset along it.
+            offset = (r.index - (K - 1) / 2) * SPACING
+            origin_h = np.array([0, 0, offset])
+            assert np.allclose(vec(r.next_plane.origin), R @ origin_h + t, atol=1e-6)
+            assert np.allclose(vec(r.next_plane.read), R[:, 0], atol=1e-9)
+            assert np.allclose(vec(r.next_plane.phase), R[:, 1], atol=1e-9)
+            assert np.allclose(vec(r.next_plane.normal), R[:, 2], atol=1e-9)
+            assert np.allclose(vec(r.next_fov_centre), t)
+        # Bad input over the same channel: the right codes, with reasons.
+        bad = navigator(pb2, sid, 0)
+        bad.dims[:] = [24, 24, 15]
+        try:
+            stub.Estimate(bad)
+            raise AssertionError("wrong size must be refused")
+        except grpc.RpcError as e:
+            assert e.code() == grpc.StatusCode.INVALID_ARGUMENT and "bytes" in e.details()
+        try:
+            stub.Estimate(navigator(pb2, "nope", 0))
+            raise AssertionError("unknown session must be refused")
+        except grpc.RpcError as e:
+            assert e.code() == grpc.StatusCode.NOT_FOUND
+        # A burst faster than the workers: every navigator still gets exactly
+        # one reply; the waiting ones are superseded by the newest.
+        burst = list(stub.Stream(iter([navigator(pb2, sid, k) for k in range(K)])))
+        assert sorted(r.index for r in burst) == list(range(K))
+        superseded = [r for r in burst if "superseded" in r.reason]
+        assert all(r.status == pb2.STATUS_FALLBACK for r in superseded)
+        end = stub.EndSession(pb2.EndSessionRequest(session_id=sid))
+        assert end.navigators == 2 * K + 1 and end.prescriptions == 2 * K
+
+    # The whole recording decodes with the independent readers.
+    with open(end.recording, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        topics = {}
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            topics[channel.topic] = topics.get(channel.topic, 0) + 1
+            assert schema.encoding == "protobuf"
+            assert type(decoded).DESCRIPTOR.full_name == schema.name
+            if channel.topic == "/navigator":
+                assert len(decoded.voxels) == 24 * 24 * 16 * 4 or decoded.dims[2] == 15
+        assert topics == {"/session": 1, "/navigator": 2 * K + 1, "/prescription": 2 * K, "/error": 1, "/session_end": 1}
+
+
+def test_sigkill_mid_session_leaves_a_readable_recording(server, stubs):
+    pb2, pb2_grpc = stubs
+    with grpc.insecure_channel(server.target) as ch:
+        stub = pb2_grpc.PoseFeedbackStub(ch)
+        sid = start(stub, pb2).session_id
+        for k in range(3):
+            stub.Estimate(navigator(pb2, sid, k))
+    time.sleep(0.5)  # the writer thread flushes each exchange's chunk
+    server.proc.send_signal(signal.SIGKILL)
+    server.proc.wait(timeout=10)
+    path = server.record_dir / f"{sid}.mcap"
+    seen = {}
+    with open(path, "rb") as f:
+        # No footer or summary after a crash: read the records as a stream.
+        records = StreamReader(f, skip_magic=False, emit_chunks=False).records
+        try:
+            for record in records:
+                if isinstance(record, Message):
+                    seen[record.channel_id] = seen.get(record.channel_id, 0) + 1
+        except EndOfFile:
+            pass  # no footer: the process died before closing the file
+    assert sum(seen.values()) >= 1 + 2 * 3, f"messages recovered per channel: {seen}"
