@@ -14,7 +14,7 @@ use std::thread::JoinHandle;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use crossbeam_channel::{Sender, TrySendError, bounded};
-use e3pose_proto::{FILE_DESCRIPTOR_SET, v1};
+use e3pose_proto::{FILE_DESCRIPTOR_SET, foxglove, v1};
 use prost::Message;
 use thiserror::Error;
 
@@ -31,12 +31,15 @@ pub enum RecorderError {
 }
 
 /// Topics and their message types, in channel-id order.
-pub const TOPICS: [(&str, &str); 5] = [
+pub const TOPICS: [(&str, &str); 7] = [
     ("/session", "e3pose.v1.SessionStarted"),
     ("/navigator", "e3pose.v1.Navigator"),
     ("/prescription", "e3pose.v1.Prescription"),
     ("/error", "e3pose.v1.RecordedError"),
     ("/session_end", "e3pose.v1.SessionEnded"),
+    // Foxglove well-known schemas, for viewing a session in Foxglove Studio.
+    ("/head_pose", "foxglove.PoseInFrame"),
+    ("/navigator_centre_slice", "foxglove.RawImage"),
 ];
 
 #[derive(Debug, Clone, Copy)]
@@ -46,6 +49,8 @@ enum Topic {
     Prescription = 2,
     Error = 3,
     End = 4,
+    HeadPose = 5,
+    CentreSlice = 6,
 }
 
 #[derive(Debug)]
@@ -194,6 +199,13 @@ impl Recorder {
         self.send(Topic::Prescription, msg, true);
     }
 
+    /// The pose a prescription follows, and the navigator's centre slice, in
+    /// Foxglove's schemas (written before the prescription closes the chunk).
+    pub fn foxglove_views(&self, pose: &foxglove::PoseInFrame, slice: &foxglove::RawImage) {
+        self.send(Topic::HeadPose, pose, false);
+        self.send(Topic::CentreSlice, slice, false);
+    }
+
     pub fn error(&self, msg: &v1::RecordedError) {
         self.send(Topic::Error, msg, true);
     }
@@ -217,5 +229,57 @@ impl Recorder {
 impl Drop for Recorder {
     fn drop(&mut self) {
         self.shutdown();
+    }
+}
+
+/// A head pose as a Foxglove PoseInFrame in the "lps" frame (mm).
+pub fn foxglove_pose(pose: &e3pose_core::Pose, unix_ns: u64) -> foxglove::PoseInFrame {
+    let q = e3pose_core::nalgebra::UnitQuaternion::from_rotation_matrix(&pose.rotation);
+    let t = pose.translation;
+    foxglove::PoseInFrame {
+        timestamp: Some(timestamp(unix_ns)),
+        frame_id: "lps".into(),
+        pose: Some(foxglove::Pose {
+            position: Some(foxglove::Vector3 {
+                x: t.x,
+                y: t.y,
+                z: t.z,
+            }),
+            orientation: Some(foxglove::Quaternion {
+                x: q.i,
+                y: q.j,
+                z: q.k,
+                w: q.w,
+            }),
+        }),
+    }
+}
+
+/// The central k-slice of a volume as a 32-bit float Foxglove RawImage
+/// (columns i, rows j).
+pub fn foxglove_centre_slice(volume: &e3pose_core::Volume, unix_ns: u64) -> foxglove::RawImage {
+    let [ni, nj, nk] = volume.dims();
+    let k = nk / 2;
+    let mut data = Vec::with_capacity(4 * ni * nj);
+    for j in 0..nj {
+        for i in 0..ni {
+            data.extend_from_slice(&volume.data()[[i, j, k]].to_le_bytes());
+        }
+    }
+    foxglove::RawImage {
+        timestamp: Some(timestamp(unix_ns)),
+        frame_id: "navigator".into(),
+        width: ni as u32,
+        height: nj as u32,
+        encoding: "32FC1".into(),
+        step: 4 * ni as u32,
+        data,
+    }
+}
+
+fn timestamp(unix_ns: u64) -> prost_types::Timestamp {
+    prost_types::Timestamp {
+        seconds: (unix_ns / 1_000_000_000) as i64,
+        nanos: (unix_ns % 1_000_000_000) as i32,
     }
 }

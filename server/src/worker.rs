@@ -264,6 +264,19 @@ fn process(
     timings.total_ms = total * 1e3;
     m.observe_stage("total", total);
     reply.timings = Some(timings);
+    if let Some(pose) = reply
+        .pose
+        .as_ref()
+        .and_then(|p| crate::convert::pose_from_wire(p).ok())
+    {
+        session.record(|r| {
+            let now = unix_now_ns();
+            r.foxglove_views(
+                &crate::recorder::foxglove_pose(&pose, now),
+                &crate::recorder::foxglove_centre_slice(&volume, now),
+            );
+        });
+    }
     finish(m, session, navigator, &reply);
     Ok(reply)
 }

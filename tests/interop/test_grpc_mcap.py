@@ -4,7 +4,12 @@ import queue
 import signal
 import time
 
+import urllib.request
+
 import grpc
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from prometheus_client.parser import text_string_to_metric_families
 import numpy as np
 from mcap.reader import make_reader
 from mcap.exceptions import EndOfFile
@@ -103,13 +108,51 @@ def test_stream_session_matches_T_times_P(server, stubs):
     with open(end.recording, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         topics = {}
+        fox_poses = 0
         for schema, channel, message, decoded in reader.iter_decoded_messages():
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
             assert schema.encoding == "protobuf"
             assert type(decoded).DESCRIPTOR.full_name == schema.name
             if channel.topic == "/navigator":
                 assert len(decoded.voxels) == 24 * 24 * 16 * 4 or decoded.dims[2] == 15
-        assert topics == {"/session": 1, "/navigator": 2 * K + 1, "/prescription": 2 * K, "/error": 1, "/session_end": 1}
+            if channel.topic == "/head_pose":
+                # The official Foxglove classes read our bytes the same way.
+                official = PoseInFrame.FromString(message.data)
+                assert official.frame_id == "lps" and abs(official.pose.orientation.w) <= 1
+                fox_poses += 1
+            if channel.topic == "/navigator_centre_slice":
+                img = RawImage.FromString(message.data)
+                assert img.encoding == "32FC1" and len(img.data) == img.step * img.height
+        expected = {"/session": 1, "/navigator": 2 * K + 1, "/prescription": 2 * K, "/error": 1, "/session_end": 1}
+        assert {t: n for t, n in topics.items() if t in expected} == expected
+        # Every processed navigator (the K at cadence, at least one of the burst) has its views.
+        assert K + 1 <= fox_poses == topics["/navigator_centre_slice"] <= 2 * K
+
+
+def test_metrics_parse_as_prometheus_text(server, stubs):
+    pb2, pb2_grpc = stubs
+    with grpc.insecure_channel(server.target) as ch:
+        stub = pb2_grpc.PoseFeedbackStub(ch)
+        sid = start(stub, pb2).session_id
+        for k in range(2):
+            stub.Estimate(navigator(pb2, sid, k))
+        bad = navigator(pb2, sid, 2)
+        bad.voxel_type = 77
+        try:
+            stub.Estimate(bad)
+        except grpc.RpcError:
+            pass
+    text = urllib.request.urlopen(f"http://127.0.0.1:{server.http_port}/metrics", timeout=10).read().decode()
+    families = {f.name: f for f in text_string_to_metric_families(text)}
+    assert sum(s.value for s in families["e3pose_navigators"].samples if s.name.endswith("_total")) == 3
+    replies = sum(s.value for s in families["e3pose_replies"].samples if s.name.endswith("_total"))
+    assert replies == 2
+    rejected = {s.labels["code"]: s.value for s in families["e3pose_rejected"].samples if s.name.endswith("_total")}
+    assert rejected == {"InvalidArgument": 1}
+    stages = {s.labels["stage"] for s in families["e3pose_stage_seconds"].samples}
+    assert {"queue", "decode", "preprocess", "segment", "crop", "rotate", "total"} <= stages
+    ready = urllib.request.urlopen(f"http://127.0.0.1:{server.http_port}/readyz", timeout=10)
+    assert ready.status == 200
 
 
 def test_sigkill_mid_session_leaves_a_readable_recording(server, stubs):
