@@ -224,3 +224,16 @@ mod tests {
         ));
     }
 }
+
+#[cfg(test)]
+mod example_file {
+    use super::*;
+
+    /// deploy/e3pose.toml documents every key with its default; keep them in step.
+    #[test]
+    fn the_shipped_example_is_the_defaults() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/e3pose.toml");
+        let c = Config::load(Path::new(path)).expect("example parses");
+        assert_eq!(c, Config::default());
+    }
+}
