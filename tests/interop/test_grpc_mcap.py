@@ -177,3 +177,20 @@ def test_sigkill_mid_session_leaves_a_readable_recording(server, stubs):
         except EndOfFile:
             pass  # no footer: the process died before closing the file
     assert sum(seen.values()) >= 1 + 2 * 3, f"messages recovered per channel: {seen}"
+
+
+def test_standard_health_and_reflection_services(server):
+    ident = lambda b: b  # noqa: E731 — raw protobuf bytes, encoded by hand below
+    with grpc.insecure_channel(server.target) as ch:
+        check = ch.unary_unary("/grpc.health.v1.Health/Check", request_serializer=ident, response_deserializer=ident)
+        # HealthCheckRequest{service=""} is empty; HealthCheckResponse{status=SERVING(1)} is 08 01.
+        assert check(b"", timeout=10) == b"\x08\x01"
+        named = b"\x0a" + bytes([len(b"e3pose.v1.PoseFeedback")]) + b"e3pose.v1.PoseFeedback"
+        assert check(named, timeout=10) == b"\x08\x01"
+        reflect = ch.stream_stream(
+            "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+            request_serializer=ident, response_deserializer=ident,
+        )
+        # ServerReflectionRequest{list_services=""}: field 7, length 0.
+        replies = list(reflect(iter([b"\x3a\x00"]), timeout=10))
+        assert len(replies) == 1 and b"e3pose.v1.PoseFeedback" in replies[0]
