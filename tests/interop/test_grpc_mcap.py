@@ -194,3 +194,19 @@ def test_standard_health_and_reflection_services(server):
         # ServerReflectionRequest{list_services=""}: field 7, length 0.
         replies = list(reflect(iter([b"\x3a\x00"]), timeout=10))
         assert len(replies) == 1 and b"e3pose.v1.PoseFeedback" in replies[0]
+
+
+def test_sigterm_closes_open_recordings(server, stubs):
+    pb2, pb2_grpc = stubs
+    with grpc.insecure_channel(server.target) as ch:
+        stub = pb2_grpc.PoseFeedbackStub(ch)
+        sid = start(stub, pb2).session_id
+        stub.Estimate(navigator(pb2, sid, 0))
+    server.stop()  # SIGTERM, then wait for a clean exit
+    assert server.proc.returncode == 0, server.proc.stderr.read().decode()
+    with open(server.record_dir / f"{sid}.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count >= 4
+        ends = [d for _, c, _, d in reader.iter_decoded_messages(topics=["/session_end"])]
+        assert len(ends) == 1 and ends[0].why == "server shutdown" and ends[0].navigators == 1
