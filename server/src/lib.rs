@@ -1,6 +1,7 @@
 //! The e3pose daemon as a library: the pose pipeline, sessions and their
 //! safety rules, the worker pool, the gRPC and HTTP interfaces, and MCAP recording.
 
+pub mod bench;
 pub mod config;
 pub mod convert;
 pub mod estimate;

@@ -70,6 +70,22 @@ enum Command {
         #[arg(long, env = "E3POSE_WORKERS")]
         workers: Option<usize>,
     },
+    /// Time the whole pipeline per stage on one navigator (NIfTI).
+    Bench {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendChoice,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long, default_value_t = 20)]
+        reps: usize,
+        /// Override the bundle's brain threshold: set 0 to time an untrained
+        /// bundle, whose U-Net finds no brain, through every stage.
+        #[arg(long)]
+        brain_threshold: Option<f32>,
+        navigator: PathBuf,
+    },
     /// Estimate head poses in NIfTI volumes (files or directories).
     Estimate {
         #[arg(long, default_value = "models/default")]
@@ -149,6 +165,51 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 .context("starting the async runtime")?;
             rt.block_on(serve(cfg, model))?;
             Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            model,
+            backend,
+            warmup,
+            reps,
+            brain_threshold,
+            navigator,
+        } => {
+            init_logging("text", "warn");
+            let mut model = Model::load(&model, backend.kind())?;
+            if let Some(t) = brain_threshold {
+                model.preprocess.brain_threshold = t;
+            }
+            let volume = e3pose_core::nifti::read_volume(&navigator)
+                .with_context(|| format!("reading {}", navigator.display()))?;
+            let mut engine = (model.factory)().context("building the backend")?;
+            let report = e3pose_server::bench::run(engine.as_mut(), &model, &volume, warmup, reps);
+            let mut text = format!(
+                "model {}  backend {}  navigator {:?} voxels  {} reps ({} failed)\n{:<11} {:>9} {:>9} {:>9}\n",
+                report.model_id,
+                report.backend,
+                volume.dims(),
+                report.reps,
+                report.failures,
+                "stage",
+                "min ms",
+                "median",
+                "max"
+            );
+            for s in &report.stages {
+                text.push_str(&format!(
+                    "{:<11} {:>9.2} {:>9.2} {:>9.2}\n",
+                    s.stage, s.min_ms, s.median_ms, s.max_ms
+                ));
+            }
+            text.push_str(&serde_json::to_string(&report)?);
+            text.push('\n');
+            use std::io::Write;
+            std::io::stdout().write_all(text.as_bytes())?;
+            Ok(if report.failures == 0 {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
         }
         Command::Estimate {
             model,
