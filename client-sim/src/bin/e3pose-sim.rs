@@ -1,0 +1,361 @@
+//! `e3pose-sim`: the simulator's command line (preview, dataset, bench, ...).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use std::time::Instant;
+
+use e3pose_client_sim::{
+    ArtifactSpec, BiasField, MotionModel, NavigatorSpec, Phantom, PhantomOptions, RenderOptions,
+    SpinHistory, acquire, acquire_navigator,
+    dataset::{DatasetSpec, write_dataset},
+    phantom::{LesionKind, LesionSpec},
+    preview::{MontageOptions, montage},
+    rng::{derive_seed, rng_from_seed},
+};
+use e3pose_core::{Plane, Pose};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Point3;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "e3pose-sim",
+    version,
+    about = "Simulated fetal heads, navigators, motion and datasets for e3pose"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Write a PNG montage of a phantom (fine) and its navigator.
+    Preview {
+        #[arg(long, default_value_t = 30.0)]
+        ga: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "docs/phantom-preview.png")]
+        out: PathBuf,
+        /// Navigator voxel size (mm).
+        #[arg(long, default_value_t = 6.0)]
+        voxel: f64,
+        /// Navigator SNR (mean brain signal / noise σ).
+        #[arg(long, default_value_t = 15.0)]
+        snr: f64,
+        /// Add an asymmetric lesion of this diameter (mm).
+        #[arg(long)]
+        lesion_mm: Option<f64>,
+        /// Also write a false-colour tissue map of the head next to OUT.
+        #[arg(long)]
+        tissues: bool,
+    },
+    /// Export a training dataset: images/, labels/ (NIfTI), poses.csv, split CSVs.
+    Dataset {
+        #[arg(long)]
+        n: usize,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Fraction of whole-uterus 3 mm research volumes (the rest are 4–6 mm navigators).
+        #[arg(long, default_value_t = 0.3)]
+        research_fraction: f64,
+        #[arg(long, default_value_t = 0.1)]
+        val_fraction: f64,
+        #[arg(long, default_value_t = 0.1)]
+        test_fraction: f64,
+        #[arg(long, default_value_t = 18.0)]
+        ga_min: f64,
+        #[arg(long, default_value_t = 38.0)]
+        ga_max: f64,
+        /// Fraction of phantoms with fully random tissue intensities.
+        #[arg(long, default_value_t = 0.1)]
+        random_contrast_fraction: f64,
+        /// Fraction of phantoms with an asymmetric lesion.
+        #[arg(long, default_value_t = 0.0)]
+        lesion_fraction: f64,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Time phantom sampling, a 6 mm navigator and a 3 mm research volume (median of runs).
+    Bench {
+        #[arg(long, default_value_t = 9)]
+        runs: usize,
+        #[arg(long, default_value_t = 30.0)]
+        ga: f64,
+    },
+    /// Write one navigator (image, labels) and print its true pose.
+    Navigator {
+        #[arg(long, default_value_t = 30.0)]
+        ga: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 6.0)]
+        voxel: f64,
+        #[arg(long, default_value_t = 15.0)]
+        snr: f64,
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long)]
+        labels: Option<PathBuf>,
+    },
+    /// Simulate a head motion trajectory (one pose per TR) and write it as CSV.
+    Motion {
+        #[arg(long, default_value_t = 100)]
+        n: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// still, default or active
+        #[arg(long, default_value = "default")]
+        model: String,
+        #[arg(long, default_value_t = 3.0)]
+        tr: f64,
+        /// Start pose from this phantom's rest pose (GA 30, this seed).
+        #[arg(long, default_value_t = 1)]
+        phantom_seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn median_ms(mut v: Vec<f64>) -> (f64, f64, f64) {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    let med = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    };
+    (med * 1e3, v[0] * 1e3, v[n - 1] * 1e3)
+}
+
+fn navigator_artifacts(
+    grid: &e3pose_core::Grid,
+    pose: &Pose,
+    snr: f64,
+    seed: u64,
+) -> Result<ArtifactSpec> {
+    let mut rng = rng_from_seed(derive_seed(seed, 1, 0));
+    let prev = Plane::new(Pose::new(
+        pose.rotation,
+        pose.translation + pose.rotation * nalgebra::Vector3::new(0.0, 0.0, 8.0),
+    ));
+    Ok(ArtifactSpec {
+        snr: Some(snr),
+        bias: Some(BiasField::random_for_grid(&mut rng, grid, 0.3)?),
+        spin_history: Some(SpinHistory::new(prev, 3.0, 1.0, 4.0)?),
+        ..ArtifactSpec::none()
+    })
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Preview {
+            ga,
+            seed,
+            out,
+            voxel,
+            snr,
+            lesion_mm,
+            tissues,
+        } => {
+            let options = PhantomOptions {
+                lesion: lesion_mm.map(|d| LesionSpec {
+                    diameter_mm: d,
+                    kind: LesionKind::Cyst,
+                    side: None,
+                }),
+                ..PhantomOptions::default()
+            };
+            let phantom = Phantom::sample_with(ga, seed, &options)?;
+            let pose = phantom.rest_pose();
+            let spec = NavigatorSpec::new(Point3::from(pose.translation)).with_voxel_mm(voxel);
+            let grid = spec.grid()?;
+            let artifacts = navigator_artifacts(&grid, &pose, snr, seed)?;
+            let nav = acquire_navigator(&phantom, &pose, &spec, &artifacts, seed)?;
+            let img = montage(&phantom, &nav, &MontageOptions::default())?;
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            img.write_png(&out)?;
+            if tissues {
+                let t = e3pose_client_sim::preview::tissue_map(&phantom, &pose, 200.0, 0.5, 4.0)?;
+                let p = out.with_extension("tissues.png");
+                t.write_png(&p)?;
+                eprintln!("wrote {}", p.display());
+            }
+            eprintln!("wrote {} ({}x{})", out.display(), img.width, img.height);
+        }
+        Command::Dataset {
+            n,
+            out,
+            seed,
+            research_fraction,
+            val_fraction,
+            test_fraction,
+            ga_min,
+            ga_max,
+            random_contrast_fraction,
+            lesion_fraction,
+            threads,
+        } => {
+            if let Some(t) = threads {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build_global()
+                    .context("configuring threads")?;
+            }
+            let spec = DatasetSpec {
+                n,
+                seed,
+                research_fraction,
+                val_fraction,
+                test_fraction,
+                ga_range: (ga_min, ga_max),
+                random_contrast_fraction,
+                lesion_fraction,
+                ..DatasetSpec::default()
+            };
+            spec.validate()?;
+            let bar = ProgressBar::new(n as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:40}] {pos}/{len} volumes ({per_sec}, eta {eta})",
+                )
+                .context("progress template")?
+                .progress_chars("=> "),
+            );
+            let start = Instant::now();
+            let records = write_dataset(&spec, &out, &|| bar.inc(1))?;
+            bar.finish();
+            let research = records
+                .iter()
+                .filter(|r| r.kind == e3pose_client_sim::dataset::VolumeKind::Research)
+                .count();
+            eprintln!(
+                "wrote {} volumes ({} research, {} navigators) to {} in {:.1} s",
+                records.len(),
+                research,
+                records.len() - research,
+                out.display(),
+                start.elapsed().as_secs_f64()
+            );
+        }
+        Command::Bench { runs, ga } => {
+            let runs = runs.max(1);
+            let mut t_phantom = Vec::new();
+            let mut t_nav = Vec::new();
+            let mut t_research = Vec::new();
+            let mut dims = ([0; 3], [0; 3]);
+            for r in 0..runs {
+                let seed = 1000 + r as u64;
+                let t0 = Instant::now();
+                let phantom = Phantom::sample(ga, seed)?;
+                t_phantom.push(t0.elapsed().as_secs_f64());
+                let pose = phantom.rest_pose();
+                let spec = NavigatorSpec::new(Point3::from(pose.translation));
+                let grid = spec.grid()?;
+                let artifacts = navigator_artifacts(&grid, &pose, 15.0, seed)?;
+                let t0 = Instant::now();
+                let nav = acquire_navigator(&phantom, &pose, &spec, &artifacts, seed)?;
+                t_nav.push(t0.elapsed().as_secs_f64());
+                dims.0 = nav.volume.dims();
+                let research = NavigatorSpec::new(phantom.uterus_centre())
+                    .with_size_mm([324.0, 324.0, 240.0])
+                    .with_voxel_mm(3.0);
+                let t0 = Instant::now();
+                let vol = acquire(
+                    &phantom,
+                    &pose,
+                    &research.grid()?,
+                    &ArtifactSpec {
+                        snr: Some(40.0),
+                        ..ArtifactSpec::none()
+                    },
+                    &RenderOptions::default(),
+                    seed,
+                )?;
+                t_research.push(t0.elapsed().as_secs_f64());
+                dims.1 = vol.volume.dims();
+            }
+            let threads = rayon::current_num_threads();
+            let report = |name: &str, v: Vec<f64>| {
+                let (med, lo, hi) = median_ms(v);
+                eprintln!(
+                    "{name:<48} median {med:8.1} ms   (min {lo:.1}, max {hi:.1}, {runs} runs)"
+                );
+            };
+            eprintln!("e3pose-sim bench: GA {ga} weeks, {threads} threads, box PSF 3x3x3 adaptive");
+            report("phantom sample (biometry, CoM, body)", t_phantom);
+            report(
+                &format!("navigator 6 mm {:?} + noise/bias/spin-hist.", dims.0),
+                t_nav,
+            );
+            report(&format!("research 3 mm {:?} + noise", dims.1), t_research);
+        }
+        Command::Navigator {
+            ga,
+            seed,
+            voxel,
+            snr,
+            image,
+            labels,
+        } => {
+            let phantom = Phantom::sample(ga, seed)?;
+            let pose = phantom.rest_pose();
+            let spec = NavigatorSpec::new(Point3::from(pose.translation)).with_voxel_mm(voxel);
+            let grid = spec.grid()?;
+            let artifacts = navigator_artifacts(&grid, &pose, snr, seed)?;
+            let nav = acquire_navigator(&phantom, &pose, &spec, &artifacts, seed)?;
+            e3pose_core::nifti::write_volume(&image, &nav.volume)?;
+            if let Some(l) = labels {
+                e3pose_core::nifti::write_labels(&l, &nav.labels, nav.volume.affine())?;
+            }
+            let m = pose.to_matrix();
+            eprintln!("true head pose (head -> world LPS, mm):");
+            for r in 0..4 {
+                eprintln!(
+                    "  {:9.5} {:9.5} {:9.5} {:10.3}",
+                    m[(r, 0)],
+                    m[(r, 1)],
+                    m[(r, 2)],
+                    m[(r, 3)]
+                );
+            }
+        }
+        Command::Motion {
+            n,
+            seed,
+            model,
+            tr,
+            phantom_seed,
+            out,
+        } => {
+            let mut m = match model.as_str() {
+                "still" => MotionModel::still(),
+                "default" => MotionModel::default(),
+                "active" => MotionModel::active(),
+                other => anyhow::bail!("unknown motion model {other:?} (still, default, active)"),
+            };
+            m.tr_s = tr;
+            let start = Phantom::sample(30.0, phantom_seed)?.rest_pose();
+            let traj = m.simulate(&start, n, seed)?;
+            traj.write_csv(&out)?;
+            let steps = traj.step_angles_deg();
+            let big = steps.iter().filter(|a| **a > 10.0).count();
+            eprintln!(
+                "wrote {} TRs to {} ({} steps > 10°)",
+                traj.len(),
+                out.display(),
+                big
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,105 @@
+//! The simulated scanner side of e3pose: procedural fetal heads in a uterus,
+//! navigator acquisition with MRI artifacts, fetal head motion, training
+//! dataset export and preview montages.
+//!
+//! Everything follows the conventions of [`e3pose_core`]: LPS world in mm,
+//! the head frame (origin at the brain centre of mass, e_x left→right,
+//! e_y posterior→anterior, e_z inferior→superior of the fetus) and head poses
+//! x_w = R x_h + t.
+//!
+//! - [`phantom`]: an analytic (implicit-surface) fetus, placenta, uterus and
+//!   mother, evaluated at any world point through the head pose.
+//! - [`acquisition`]: field-of-view boxes and PSF-integrated rendering of a
+//!   phantom into a [`e3pose_core::Volume`] plus its label map.
+//! - [`artifacts`]: Rician noise, a smooth polynomial bias field and the
+//!   spin-history saturation band of a previously excited slice.
+//! - [`motion`]: a stochastic fetal head motion model sampled once per TR,
+//!   and trajectories saved to / loaded from CSV.
+//! - [`annotation`]: the E(3)-Pose annotation rule (head frame from brain and
+//!   eye labels).
+//! - [`dataset`]: reproducible training-set export (NIfTI + pose CSV).
+//! - [`preview`]: PNG montages of orthogonal slices with a label overlay.
+
+pub mod acquisition;
+pub mod annotation;
+pub mod artifacts;
+pub mod dataset;
+pub mod motion;
+pub mod phantom;
+pub mod preview;
+pub mod rng;
+mod sdf;
+
+pub use acquisition::{
+    Acquisition, NavigatorSpec, Psf, RenderOptions, acquire, acquire_navigator, render,
+};
+pub use annotation::{
+    AnnotationError, HeadAnnotation, annotate_labels, annotate_labels_with_hint,
+    head_frame_from_landmarks,
+};
+pub use artifacts::{ArtifactSpec, BiasField, SpinHistory};
+pub use motion::{MotionModel, MotionState, Trajectory, TrajectorySample};
+pub use phantom::{
+    Biometry, ContrastMode, LesionKind, LesionSpec, Phantom, PhantomOptions, Texture, Tissue,
+};
+
+use thiserror::Error;
+
+/// Errors of the simulator library. Every outside input (CLI values, CSV
+/// files, specs) is checked and reported through this type.
+#[derive(Debug, Error)]
+pub enum SimError {
+    #[error("invalid parameter {name}: {reason}")]
+    InvalidParameter { name: &'static str, reason: String },
+    #[error(transparent)]
+    Volume(#[from] e3pose_core::VolumeError),
+    #[error(transparent)]
+    Nifti(#[from] e3pose_core::nifti::NiftiError),
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {reason}")]
+    Csv {
+        path: String,
+        line: usize,
+        reason: String,
+    },
+    #[error("PNG encoding failed: {0}")]
+    Png(String),
+}
+
+impl SimError {
+    pub(crate) fn param(name: &'static str, reason: impl Into<String>) -> Self {
+        SimError::InvalidParameter {
+            name,
+            reason: reason.into(),
+        }
+    }
+
+    pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        SimError::Io {
+            path: path.display().to_string(),
+            source,
+        }
+    }
+}
+
+/// Checks that a parameter is finite and inside `[lo, hi]`.
+pub(crate) fn check_range(
+    name: &'static str,
+    value: f64,
+    lo: f64,
+    hi: f64,
+) -> Result<f64, SimError> {
+    if value.is_finite() && value >= lo && value <= hi {
+        Ok(value)
+    } else {
+        Err(SimError::param(
+            name,
+            format!("{value} is outside [{lo}, {hi}]"),
+        ))
+    }
+}
