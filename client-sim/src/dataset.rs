@@ -448,3 +448,58 @@ pub fn write_dataset(
     )?;
     Ok(records)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Unit;
+
+    #[test]
+    fn euler_convention_is_extrinsic_xyz() {
+        let (a, b, c) = (25.0f64, -40.0f64, 110.0f64);
+        let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), a.to_radians());
+        let ry = Rotation3::from_axis_angle(&Vector3::y_axis(), b.to_radians());
+        let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), c.to_radians());
+        let m = rotation_from_euler_xyz_deg([a, b, c]);
+        assert!((m.matrix() - (rz * ry * rx).matrix()).norm() < 1e-12);
+        let back = euler_xyz_deg(&m);
+        assert!(
+            (back[0] - a).abs() < 1e-9 && (back[1] - b).abs() < 1e-9 && (back[2] - c).abs() < 1e-9
+        );
+        let r = Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(1.0, -2.0, 0.5)), 2.5);
+        assert!(
+            (rotation_from_euler_xyz_deg(euler_xyz_deg(&r)).matrix() - r.matrix()).norm() < 1e-9
+        );
+    }
+
+    #[test]
+    fn splits_have_exact_sizes() {
+        let spec = DatasetSpec {
+            n: 50,
+            seed: 3,
+            ..DatasetSpec::default()
+        };
+        let s = splits(&spec);
+        assert_eq!(s.iter().filter(|x| **x == Split::Test).count(), 5);
+        assert_eq!(s.iter().filter(|x| **x == Split::Val).count(), 5);
+        assert_eq!(s.iter().filter(|x| **x == Split::Train).count(), 40);
+        assert_eq!(s, splits(&spec));
+        assert!(
+            DatasetSpec {
+                n: 0,
+                ..DatasetSpec::default()
+            }
+            .validate()
+            .is_err()
+        );
+        assert!(
+            DatasetSpec {
+                val_fraction: 0.6,
+                test_fraction: 0.6,
+                ..DatasetSpec::default()
+            }
+            .validate()
+            .is_err()
+        );
+    }
+}

@@ -87,6 +87,9 @@ enum Command {
         runs: usize,
         #[arg(long, default_value_t = 30.0)]
         ga: f64,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Write one navigator (image, labels) and print its true pose.
     Navigator {
@@ -247,7 +250,13 @@ fn main() -> Result<()> {
                 start.elapsed().as_secs_f64()
             );
         }
-        Command::Bench { runs, ga } => {
+        Command::Bench { runs, ga, threads } => {
+            if let Some(t) = threads {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build_global()
+                    .context("configuring threads")?;
+            }
             let runs = runs.max(1);
             let mut t_phantom = Vec::new();
             let mut t_nav = Vec::new();
@@ -291,7 +300,11 @@ fn main() -> Result<()> {
                     "{name:<48} median {med:8.1} ms   (min {lo:.1}, max {hi:.1}, {runs} runs)"
                 );
             };
-            eprintln!("e3pose-sim bench: GA {ga} weeks, {threads} threads, box PSF 3x3x3 adaptive");
+            let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+            let load = load.split_whitespace().next().unwrap_or("?");
+            eprintln!(
+                "e3pose-sim bench: GA {ga} weeks, {threads} threads, default PSF (box 3x3x3 near the head, 2x2x2 elsewhere, adaptive); load average {load}"
+            );
             report("phantom sample (biometry, CoM, body)", t_phantom);
             report(
                 &format!("navigator 6 mm {:?} + noise/bias/spin-hist.", dims.0),

@@ -97,6 +97,10 @@ pub(crate) struct Fetus {
     cbl_hemi_dx: f64,
     cbl_hemi_r: V3,
     cbl_bound: (V3, f64),
+    /// Radius about `cbl_bound.0` containing the posterior fossa and cisterna magna.
+    fossa_r: f64,
+    /// Sphere containing the face, eyelids and nose.
+    face_bound: (V3, f64),
     stem_bound: (V3, f64),
     cisterna_c: V3,
     cisterna_r: V3,
@@ -232,7 +236,7 @@ impl Fetus {
         let v3_h = v3(0.7, 0.13 * cer.y, 0.12 * cer.z);
 
         // Lateral ventricles (right side; mirrored): absolute calibre, the atrium ~7 mm wide.
-        let vm = uniform(rng, 0.85, 1.3);
+        let vm = uniform(rng, 0.8, 1.15);
         let lv_pts = [
             v3(0.14 * cer.x, 0.5 * cer.y, 0.1 * cer.z),
             v3(0.2 * cer.x, 0.05 * cer.y, 0.25 * cer.z),
@@ -326,6 +330,8 @@ impl Fetus {
             cbl_r,
             cbl_hemi_dx,
             cbl_hemi_r,
+            fossa_r: 0.0,
+            face_bound: (V3::zeros(), 0.0),
             cbl_bound: (
                 cbl_c + v3(0.5 * cbl_hemi_dx, 0.0, 0.0),
                 0.5 * cbl_hemi_dx + cbl_hemi_r.max().max(cbl_r.max()) + 0.1 * cbl_hemi_r.y + 2.0,
@@ -431,6 +437,17 @@ impl Fetus {
         let cav = self.cav;
         self.skull_base_c = v3(0.0, 0.12 * cav.y, -cav.z * (self.base[0] + 0.1));
         self.skull_base_r = v3(0.6 * cav.x, 0.6 * cav.y, 0.14 * cav.z);
+        let fc = self.face_c;
+        let mut fr: f64 = self.face_r.max();
+        fr = fr.max((self.jaw_c - fc).norm() + self.jaw_r.max());
+        fr = fr.max((self.nose_c - fc).norm() + self.nose_r.max());
+        for e in &self.eyes {
+            fr = fr.max((e - fc).norm() + r + self.lid + 0.1 * r);
+        }
+        self.face_bound = (fc, fr + 3.0);
+        self.fossa_r = (self.cbl_bound.1 + 1.2 * self.t_csf)
+            .max((self.cisterna_c - self.cbl_bound.0).norm() + self.cisterna_r.max())
+            + 1.0;
         let cranium = cav.max() * 1.15 + self.t_skull + self.t_scalp + 4.0;
         let face = (self.face_c.norm() + self.face_r.max())
             .max(self.jaw_c.norm() + self.jaw_r.max())
@@ -443,6 +460,10 @@ impl Fetus {
     /// Soft tissue of the face: mid-face, eyelids over the globes, jaw and nose.
     #[inline]
     fn face(&self, c: &V3) -> f64 {
+        let b = (c - self.face_bound.0).norm() - self.face_bound.1;
+        if b > 10.0 {
+            return b;
+        }
         let mut d = smin(
             ellipsoid_at(c, &self.face_c, &self.face_r),
             ellipsoid_at(c, &self.jaw_c, &self.jaw_r),
@@ -730,12 +751,24 @@ impl Fetus {
         }
         let q = self.warp(&c);
         let qm = v3(q.x.abs(), q.y, q.z);
-        let parts = self.cavity(&q, &qm, &c);
-        let cav = parts.cavity;
+        // A lower bound of the cavity distance: its parts' bounding shapes
+        // less the smooth blends. Far outside (no blend, skull or scalp can
+        // reach the point) it replaces the full evaluation.
+        let lb = ellipsoid(&q, &self.cav)
+            .min((qm - self.cbl_bound.0).norm() - self.fossa_r)
+            .min((q - self.stem_bound.0).norm() - self.stem_bound.1 - 1.5)
+            - 3.5;
+        let cav = if lb > self.t_skull + self.t_scalp + 16.0 {
+            lb
+        } else {
+            let parts = self.cavity(&q, &qm, &c);
+            if parts.cavity < 0.0 {
+                *margin = margin.min(-parts.cavity);
+                return Some(self.intracranial(&q, &parts, margin));
+            }
+            parts.cavity
+        };
         *margin = margin.min(cav.abs());
-        if cav < 0.0 {
-            return Some(self.intracranial(&q, &parts, margin));
-        }
         *margin = margin.min((cav - self.t_skull).abs());
         if cav < self.t_skull {
             return Some(Tissue::FetalBone);
@@ -828,8 +861,11 @@ impl Fetus {
         );
         for l in &b.limbs {
             let ld = capsule(&c, &l.a, &l.b, l.ra, l.rb);
-            if ld < -0.6 * l.ra.min(l.rb) {
-                *margin = margin.min((ld + 0.6 * l.ra.min(l.rb)).abs());
+            let bone = ld + 0.6 * l.ra.min(l.rb);
+            if ld < 0.0 {
+                *margin = margin.min(bone.abs());
+            }
+            if bone < 0.0 {
                 return Some(Tissue::FetalBone);
             }
             d = smin(d, ld, 4.0);
