@@ -262,4 +262,12 @@ fn phantoms_are_reproducible_from_the_seed() {
     assert_eq!(a.rest_pose(), b.rest_pose());
     assert_eq!(a.eye_centres(), b.eye_centres());
     assert_ne!(a.rest_pose(), c.rest_pose());
+    // bit-identical whatever the thread count (the CoM sum is ordered)
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    let d = one.install(|| Phantom::sample(25.0, 42).expect("phantom"));
+    assert_eq!(a.rest_pose(), d.rest_pose());
+    assert_eq!(a.eye_centres(), d.eye_centres());
 }

@@ -105,6 +105,9 @@ enum Command {
         image: PathBuf,
         #[arg(long)]
         labels: Option<PathBuf>,
+        /// Add an asymmetric lesion of this diameter (mm).
+        #[arg(long)]
+        lesion_mm: Option<f64>,
     },
     /// Simulate a head motion trajectory (one pose per TR) and write it as CSV.
     Motion {
@@ -319,8 +322,17 @@ fn main() -> Result<()> {
             snr,
             image,
             labels,
+            lesion_mm,
         } => {
-            let phantom = Phantom::sample(ga, seed)?;
+            let options = PhantomOptions {
+                lesion: lesion_mm.map(|d| LesionSpec {
+                    diameter_mm: d,
+                    kind: LesionKind::Cyst,
+                    side: None,
+                }),
+                ..PhantomOptions::default()
+            };
+            let phantom = Phantom::sample_with(ga, seed, &options)?;
             let pose = phantom.rest_pose();
             let spec = NavigatorSpec::new(Point3::from(pose.translation)).with_voxel_mm(voxel);
             let grid = spec.grid()?;

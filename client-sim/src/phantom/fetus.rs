@@ -715,7 +715,9 @@ impl Fetus {
         use rayon::prelude::*;
         let ext = self.cav * 1.2 + v3(2.0, 2.0, 2.0);
         let n: [i64; 3] = std::array::from_fn(|a| (ext[a] / h).ceil() as i64);
-        let (sum, count) = (-n[0]..=n[0])
+        // Per-slab partial sums collected in order, then added sequentially:
+        // the result does not depend on how rayon splits the work.
+        let partial: Vec<(V3, usize)> = (-n[0]..=n[0])
             .into_par_iter()
             .map(|i| {
                 let mut s = V3::zeros();
@@ -732,7 +734,10 @@ impl Fetus {
                 }
                 (s, k)
             })
-            .reduce(|| (V3::zeros(), 0), |a, b| (a.0 + b.0, a.1 + b.1));
+            .collect();
+        let (sum, count) = partial
+            .iter()
+            .fold((V3::zeros(), 0usize), |a, b| (a.0 + b.0, a.1 + b.1));
         if count == 0 {
             V3::zeros()
         } else {
