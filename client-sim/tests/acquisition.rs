@@ -271,3 +271,95 @@ fn phantoms_are_reproducible_from_the_seed() {
     assert_eq!(a.rest_pose(), d.rest_pose());
     assert_eq!(a.eye_centres(), d.eye_centres());
 }
+
+#[test]
+fn gaussian_psf_and_invalid_psfs() {
+    let phantom = Phantom::sample(27.0, 9).expect("phantom");
+    let pose = phantom.rest_pose();
+    let grid = NavigatorSpec::new(Point3::from(pose.translation))
+        .with_size_mm([96.0, 96.0, 60.0])
+        .grid()
+        .expect("grid");
+    let boxed = render(
+        &phantom,
+        &pose,
+        &grid,
+        &RenderOptions::uniform(Psf::Box { samples: 3 }),
+        None,
+    )
+    .expect("render");
+    let gauss = render(
+        &phantom,
+        &pose,
+        &grid,
+        &RenderOptions::uniform(Psf::Gaussian {
+            fwhm_voxels: 1.0,
+            samples: 4,
+        }),
+        None,
+    )
+    .expect("render");
+    let mean = |v: &e3pose_core::Volume| {
+        v.data().iter().map(|&x| x as f64).sum::<f64>() / v.data().len() as f64
+    };
+    // Both integrate the same object: equal means within a few percent, the Gaussian is smoother.
+    assert!((mean(&boxed.volume) - mean(&gauss.volume)).abs() < 0.03 * mean(&boxed.volume));
+    let tv = |v: &e3pose_core::Volume| {
+        let d = v.data();
+        let (nx, ny, nz) = d.dim();
+        let mut s = 0.0f64;
+        for i in 1..nx {
+            for j in 0..ny {
+                for k in 0..nz {
+                    s += (d[[i, j, k]] - d[[i - 1, j, k]]).abs() as f64;
+                }
+            }
+        }
+        s
+    };
+    assert!(tv(&gauss.volume) < tv(&boxed.volume));
+    for bad in [
+        Psf::Box { samples: 0 },
+        Psf::Box { samples: 9 },
+        Psf::Gaussian {
+            fwhm_voxels: f64::NAN,
+            samples: 4,
+        },
+        Psf::Gaussian {
+            fwhm_voxels: 1.0,
+            samples: 1,
+        },
+    ] {
+        assert!(
+            render(&phantom, &pose, &grid, &RenderOptions::uniform(bad), None).is_err(),
+            "{bad:?}"
+        );
+    }
+}
+
+#[test]
+fn random_poses_cover_rotations_and_stay_in_the_uterus() {
+    let phantom = Phantom::sample(33.0, 17).expect("phantom");
+    let (axes, semi) = phantom.uterus_frame();
+    let centre = phantom.uterus_centre();
+    let mut rng = e3pose_client_sim::rng::rng_from_seed(8);
+    let mut mean = nalgebra::Matrix3::zeros();
+    let n = 400;
+    for _ in 0..n {
+        let p = phantom.random_pose(&mut rng);
+        mean += p.rotation.matrix() / n as f64;
+        let local = axes.transpose() * (p.translation - centre.coords);
+        let u = Vector3::new(local.x / semi.x, local.y / semi.y, local.z / semi.z);
+        assert!(u.norm() < 1.0, "head origin outside the cavity: {u}");
+        let inv = p.inverse();
+        assert_eq!(
+            phantom
+                .classify(&Point3::from(p.translation), &inv)
+                .tissue
+                .label(),
+            LABEL_BRAIN
+        );
+    }
+    // E[R] = 0 under the Haar measure
+    assert!(mean.norm() < 0.3, "mean rotation {mean}");
+}
