@@ -24,6 +24,7 @@ pub mod acquisition;
 pub mod annotation;
 pub mod artifacts;
 pub mod dataset;
+mod font;
 pub mod motion;
 pub mod phantom;
 pub mod preview;

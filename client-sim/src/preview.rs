@@ -366,6 +366,25 @@ pub fn montage(
     let hw = window(&head.iter().collect::<Vec<_>>());
     let fw = window(&fine.iter().collect::<Vec<_>>());
     let cw = window(&coarse.iter().collect::<Vec<_>>());
+    let ga = phantom.biometry.ga_weeks;
+    let captions = [
+        format!(
+            "PHANTOM {hp} MM, FETAL HEAD FRAME: SAGITTAL (4 MM OFF MIDLINE), CORONAL, AXIAL, AXIAL AT THE EYES. GA {ga:.1} WEEKS"
+        ),
+        "SAME, LABELS: BRAIN (RED), EYES (GREEN)".to_string(),
+        format!(
+            "PHANTOM {f} MM ON THE NAVIGATOR PLANES THROUGH THE HEAD (IJ, IK, JK), WHOLE FIELD OF VIEW"
+        ),
+        format!(
+            "NAVIGATOR {:.0} MM (NOISE SNR {:.0}, BIAS, SPIN HISTORY), LABELS",
+            sp[0],
+            if nav.noise_sigma > 0.0 {
+                nav.reference_signal / nav.noise_sigma
+            } else {
+                f64::INFINITY
+            }
+        ),
+    ];
     let rows: Vec<Vec<RgbImage>> = vec![
         head.iter().map(|s| to_rgb(s, hw, false)).collect(),
         head.iter().map(|s| to_rgb(s, hw, true)).collect(),
@@ -373,15 +392,23 @@ pub fn montage(
         coarse.iter().map(|s| to_rgb(s, cw, true)).collect(),
     ];
     let gap = 6;
+    let caption_h = 7 * 2 + 8;
     let width = rows
         .iter()
         .map(|r| r.iter().map(|t| t.width + gap).sum::<usize>())
         .max()
         .unwrap_or(0)
+        .max(
+            captions
+                .iter()
+                .map(|c| crate::font::text_width(c, 2) + gap)
+                .max()
+                .unwrap_or(0),
+        )
         + gap;
     let height = rows
         .iter()
-        .map(|r| r.iter().map(|t| t.height).max().unwrap_or(0) + gap)
+        .map(|r| r.iter().map(|t| t.height).max().unwrap_or(0) + gap + caption_h)
         .sum::<usize>()
         + gap;
     let mut out = RgbImage::new(width, height);
@@ -389,7 +416,11 @@ pub fn montage(
         px.copy_from_slice(&[24, 24, 32]);
     }
     let mut y = gap;
-    for r in &rows {
+    for (r, caption) in rows.iter().zip(&captions) {
+        crate::font::draw_text(caption, gap, y + 4, 2, |x, yy| {
+            out.put(x, yy, [230, 230, 210])
+        });
+        y += caption_h;
         let mut x = gap;
         let rh = r.iter().map(|t| t.height).max().unwrap_or(0);
         for t in r {
