@@ -2,10 +2,13 @@
 //!
 //! A voxel's value is the integral of the phantom against the point-spread
 //! function centred on the voxel, estimated by a fixed lattice of sub-samples
-//! (box or Gaussian weights). Voxels whose centre is farther from every tissue
-//! interface than the PSF reaches are homogeneous and are evaluated once,
-//! which makes low-resolution navigators cheap. The spin-history band is
-//! integrated within the PSF too (see [`SpinHistory::factor`]).
+//! (box or Gaussian weights): 3×3×3 near the fetal head, 2×2×2 elsewhere by
+//! default. Voxels whose centre is farther from every tissue interface than
+//! the PSF reaches are homogeneous and are evaluated once, and sub-samples
+//! within an evaluated point's interface distance reuse its tissue, which
+//! makes low-resolution navigators cheap. Texture (smooth, 8–20 mm) is
+//! evaluated once per voxel. The spin-history band is integrated within the
+//! PSF too (see [`SpinHistory::factor`]).
 
 use e3pose_core::{Grid, Pose, Volume};
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
@@ -124,7 +127,10 @@ pub struct RenderOptions {
     pub far_psf: Option<Psf>,
     /// Distance beyond the fetal head's bounding sphere where `far_psf` starts.
     pub head_margin_mm: f64,
-    /// Evaluate homogeneous voxels once (exact up to texture; much faster).
+    /// Use the phantom's interface distances: a voxel whose centre is farther
+    /// from every interface than the PSF reaches is evaluated once, and a
+    /// sub-sample closer to an evaluated point than that point's margin takes
+    /// its tissue without being classified. `false`: brute force.
     pub adaptive: bool,
 }
 
@@ -160,6 +166,11 @@ struct Lattice {
     full_var: f64,
     /// Below this centre margin (mm) the voxel is integrated sample by sample.
     threshold: f64,
+    /// Distances (mm) of each sub-sample from the centre, and between sub-samples (row-major).
+    from_centre: Vec<f64>,
+    pairwise: Vec<f64>,
+    /// The smallest distance between two sub-samples.
+    min_pair: f64,
 }
 
 impl Lattice {
@@ -189,11 +200,23 @@ impl Lattice {
                 .norm()
             })
             .fold(0.0, f64::max);
+        let world: Vec<Vector3<f64>> = offsets
+            .iter()
+            .map(|o| lin * Vector3::new(o[0], o[1], o[2]))
+            .collect();
+        let n = world.len();
+        let pairwise: Vec<f64> = (0..n * n)
+            .map(|ab| (world[ab / n] - world[ab % n]).norm())
+            .collect();
+        let min_pair = (0..n * n)
+            .filter(|ab| ab / n != ab % n)
+            .map(|ab| pairwise[ab])
+            .fold(f64::INFINITY, f64::min);
         Ok(Lattice {
-            offsets: offsets
-                .iter()
-                .map(|o| lin * Vector3::new(o[0], o[1], o[2]))
-                .collect(),
+            from_centre: world.iter().map(|w| w.norm()).collect(),
+            pairwise,
+            min_pair,
+            offsets: world,
             weights,
             sub_var: normal_var(cell_var),
             full_var: normal_var(whole_var),
@@ -202,8 +225,6 @@ impl Lattice {
     }
 }
 
-/// Sub-sample offsets in voxel units, their weights, and the variance (voxel²)
-/// of one sub-sample cell per axis.
 /// Offsets (voxel units), weights, and the per-axis variances (voxel²) of one cell and of the whole PSF.
 type LatticeParts = (Vec<[f64; 3]>, Vec<f64>, f64, f64);
 
@@ -301,6 +322,7 @@ pub fn render(
         .enumerate()
         .map(|(i, (drow, lrow))| {
             let mut count = 0usize;
+            let mut known: Vec<Option<crate::phantom::Tissue>> = Vec::new();
             for j in 0..d[1] {
                 for k in 0..d[2] {
                     let centre = affine.transform_point(&Point3::new(i as f64, j as f64, k as f64));
@@ -324,17 +346,40 @@ pub fn render(
                         continue;
                     }
                     count += 1;
+                    // Sub-samples closer to an evaluated point than its margin
+                    // share its tissue: only the others are classified.
+                    let n = lat.offsets.len();
+                    known.clear();
+                    known.extend(
+                        lat.from_centre
+                            .iter()
+                            .map(|&r| (options.adaptive && r < c.margin_mm).then_some(c.tissue)),
+                    );
                     let mut acc = 0.0;
                     let mut votes = [0.0f64; 3];
-                    for (off, w) in lat.offsets.iter().zip(&lat.weights) {
-                        let p = centre + off;
-                        let t = phantom.classify(&p, &inv).tissue;
+                    for a in 0..n {
+                        let p = centre + lat.offsets[a];
+                        let t = match known[a] {
+                            Some(t) => t,
+                            None => {
+                                let e = phantom.classify(&p, &inv);
+                                if options.adaptive && e.margin_mm > lat.min_pair {
+                                    let row = &lat.pairwise[a * n..(a + 1) * n];
+                                    for (k, d) in known.iter_mut().zip(row).skip(a + 1) {
+                                        if k.is_none() && *d < e.margin_mm {
+                                            *k = Some(e.tissue);
+                                        }
+                                    }
+                                }
+                                e.tissue
+                            }
+                        };
                         let mut s = phantom.signal_cached(t, &centre, &inv, &mut tex);
                         if let Some(sh) = spin {
                             s *= sh.factor(&p, lat.sub_var);
                         }
-                        acc += w * s;
-                        votes[t.label() as usize] += w;
+                        acc += lat.weights[a] * s;
+                        votes[t.label() as usize] += lat.weights[a];
                     }
                     drow[idx] = acc as f32;
                     let best = (0..3).fold(0, |b, l| if votes[l] > votes[b] { l } else { b });

@@ -105,9 +105,22 @@ impl BiasField {
 
     pub fn at(&self, p: &Point3<f64>) -> f64 {
         let u = (p - self.centre) / self.half_extent_mm;
+        // powers 0..=order of each coordinate, then the monomials in order
+        let mut pw = [[1.0f64; 7]; 3];
+        for (a, row) in pw.iter_mut().enumerate() {
+            for k in 1..=self.order.min(6) {
+                row[k] = row[k - 1] * u[a];
+            }
+        }
         let mut s = 0.0;
-        for (m, c) in Self::monomials(self.order).iter().zip(&self.coefficients) {
-            s += c * u.x.powi(m[0] as i32) * u.y.powi(m[1] as i32) * u.z.powi(m[2] as i32);
+        let mut i = 0;
+        for deg in 0..=self.order.min(6) {
+            for a in (0..=deg).rev() {
+                for b in (0..=deg - a).rev() {
+                    s += self.coefficients[i] * pw[0][a] * pw[1][b] * pw[2][deg - a - b];
+                    i += 1;
+                }
+            }
         }
         s.exp()
     }
@@ -237,6 +250,18 @@ mod tests {
         assert_eq!(m.len(), 20);
         assert_eq!(m[0], [0, 0, 0]);
         assert!(m.iter().all(|e| e.iter().sum::<u32>() <= 3));
+        // `at` evaluates exactly these monomials, in this order
+        let mut rng = rng_from_seed(4);
+        let b =
+            BiasField::random(&mut rng, 3, 0.5, Point3::new(1.0, 2.0, 3.0), 50.0).expect("valid");
+        let p = Point3::new(20.0, -11.0, 37.0);
+        let u = (p - b.centre) / b.half_extent_mm;
+        let direct: f64 = m
+            .iter()
+            .zip(&b.coefficients)
+            .map(|(e, c)| c * u.x.powi(e[0] as i32) * u.y.powi(e[1] as i32) * u.z.powi(e[2] as i32))
+            .sum();
+        assert!((b.at(&p) - direct.exp()).abs() < 1e-12);
     }
 
     #[test]
