@@ -27,7 +27,8 @@
 //!     world LPS mm; `t_vox_i, t_vox_j, t_vox_k`: the same point in
 //!     (fractional) voxel indices of the stored array;
 //!   - `ga_weeks`, `voxel_mm`, `kind` (`research`/`navigator`), `snr`,
-//!     `split` (`train`/`val`/`test`), `seed` (the phantom's seed);
+//!     `split` (`train`/`val`/`test`), `seed` (the phantom's seed),
+//!     `contrast` (`t2star` or `random`), `lesion_mm` (0: no lesion);
 //! - `dataset.json`: the generation parameters and these conventions.
 
 use std::io::Write;
@@ -45,7 +46,7 @@ use crate::phantom::{
 };
 use crate::rng::{SimRng, derive_seed, mix64, normal, random_tilt, rng_from_seed, uniform};
 
-pub const CSV_HEADER: &str = "frame_id,rot_x,rot_y,rot_z,t_lps_x,t_lps_y,t_lps_z,t_vox_i,t_vox_j,t_vox_k,ga_weeks,voxel_mm,kind,snr,split,seed";
+pub const CSV_HEADER: &str = "frame_id,rot_x,rot_y,rot_z,t_lps_x,t_lps_y,t_lps_z,t_vox_i,t_vox_j,t_vox_k,ga_weeks,voxel_mm,kind,snr,split,seed,contrast,lesion_mm";
 
 /// What to generate.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -206,6 +207,8 @@ pub struct SampleRecord {
     pub pose: Pose,
     pub euler_deg: [f64; 3],
     pub t_voxel: Point3<f64>,
+    pub contrast: ContrastMode,
+    pub lesion_mm: f64,
 }
 
 impl SampleRecord {
@@ -213,7 +216,7 @@ impl SampleRecord {
         let t = &self.pose.translation;
         let v = &self.t_voxel;
         format!(
-            "{},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{},{:.3},{},{}",
+            "{},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{},{:.3},{},{},{},{:.2}",
             self.frame_id,
             self.euler_deg[0],
             self.euler_deg[1],
@@ -229,7 +232,12 @@ impl SampleRecord {
             self.kind.name(),
             self.snr,
             self.split.name(),
-            self.phantom_seed
+            self.phantom_seed,
+            match self.contrast {
+                ContrastMode::T2Star => "t2star",
+                ContrastMode::Randomized => "random",
+            },
+            self.lesion_mm
         )
     }
 }
@@ -371,6 +379,8 @@ pub fn generate_sample(
         pose,
         euler_deg: euler_xyz_deg(&m),
         t_voxel: grid.world_to_voxel(Point3::from(pose.translation)),
+        contrast: options.contrast,
+        lesion_mm: options.lesion.map_or(0.0, |l| l.diameter_mm),
     };
     Ok((acq, record))
 }

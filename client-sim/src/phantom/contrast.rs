@@ -232,7 +232,7 @@ impl Contrast {
     #[inline]
     pub fn signal(&self, t: Tissue, tex: f64, tex_fine: f64) -> f64 {
         if t == Tissue::MaternalBowel {
-            let w = (0.5 + 0.9 * tex_fine).clamp(0.0, 1.0);
+            let w = (0.5 + 0.75 * tex_fine).clamp(0.0, 1.0);
             return self.bowel.0 + (self.bowel.1 - self.bowel.0) * w;
         }
         let i = t as usize;

@@ -115,6 +115,8 @@ pub struct Phantom {
     mother: mother::Mother,
     rest_pose: Pose,
     tex_seed: u32,
+    /// Random orientation of the texture lattice (no axis-aligned pattern).
+    tex_rot: Rotation3<f64>,
 }
 
 impl Phantom {
@@ -141,6 +143,7 @@ impl Phantom {
             contrast.set(Tissue::Lesion, fetus::lesion_intensity(l.kind));
         }
         let tex_seed = rand::RngExt::random(&mut rng);
+        let tex_rot = crate::rng::uniform_rotation(&mut rng);
         let mut p = Phantom {
             biometry,
             options: *options,
@@ -150,6 +153,7 @@ impl Phantom {
             mother,
             rest_pose: Pose::identity(),
             tex_seed,
+            tex_rot,
         };
         p.rest_pose = p.random_pose(&mut rng);
         Ok(p)
@@ -250,9 +254,9 @@ impl Phantom {
         let scale = self.contrast.texture_scale_mm;
         let h = head_from_world.apply_point(world).coords;
         Texture {
-            fetal: fbm2(&h, scale, self.tex_seed),
-            maternal: fbm2(&world.coords, scale, self.tex_seed ^ 0x3C3C),
-            bowel: fbm2(&world.coords, 16.0, self.tex_seed ^ 0x0B0E),
+            fetal: self.tex(&h, scale, self.tex_seed),
+            maternal: self.tex(&world.coords, scale, self.tex_seed ^ 0x3C3C),
+            bowel: self.tex(&world.coords, 16.0, self.tex_seed ^ 0x0B0E),
         }
     }
 
@@ -272,12 +276,12 @@ impl Phantom {
             Tissue::MaternalBowel => {
                 let v = *cache
                     .bowel
-                    .get_or_insert_with(|| fbm2(&centre.coords, 16.0, self.tex_seed ^ 0x0B0E));
+                    .get_or_insert_with(|| self.tex(&centre.coords, 16.0, self.tex_seed ^ 0x0B0E));
                 self.contrast.signal(tissue, 0.0, v)
             }
             t if t.is_fetal() => {
                 let v = *cache.fetal.get_or_insert_with(|| {
-                    fbm2(
+                    self.tex(
                         &head_from_world.apply_point(centre).coords,
                         scale,
                         self.tex_seed,
@@ -288,7 +292,7 @@ impl Phantom {
             t => {
                 let v = *cache
                     .maternal
-                    .get_or_insert_with(|| fbm2(&centre.coords, scale, self.tex_seed ^ 0x3C3C));
+                    .get_or_insert_with(|| self.tex(&centre.coords, scale, self.tex_seed ^ 0x3C3C));
                 self.contrast.signal(t, v, 0.0)
             }
         }
@@ -303,6 +307,11 @@ impl Phantom {
             t if t.is_fetal() => self.contrast.signal(t, tex.fetal, 0.0),
             t => self.contrast.signal(t, tex.maternal, 0.0),
         }
+    }
+
+    #[inline]
+    fn tex(&self, p: &Vector3<f64>, scale: f64, seed: u32) -> f64 {
+        fbm2(&(self.tex_rot * p), scale, seed)
     }
 
     /// Eye centres in the head frame, [left, right].
