@@ -19,6 +19,31 @@
 //!   eye labels).
 //! - [`dataset`]: reproducible training-set export (NIfTI + pose CSV).
 //! - [`preview`]: PNG montages of orthogonal slices with a label overlay.
+//!
+//! A simulated session, navigator by navigator:
+//!
+//! ```
+//! use e3pose_client_sim::{ArtifactSpec, MotionModel, NavigatorSpec, Phantom, SpinHistory, acquire_navigator};
+//! use e3pose_core::{Plane, Pose};
+//! use nalgebra::{Point3, Vector3};
+//!
+//! let phantom = Phantom::sample(30.0, 7)?; // GA 30 weeks, seed 7
+//! let motion = MotionModel::default().simulate(&phantom.rest_pose(), 3, 1)?; // 3 TRs
+//! for (k, tr) in motion.samples.iter().enumerate() {
+//!     // previous slice: 3 mm thick, 1 s before, through the head centre
+//!     let prev = Plane::new(Pose::new(tr.pose.rotation, tr.pose.translation));
+//!     let artifacts = ArtifactSpec {
+//!         snr: Some(15.0),
+//!         spin_history: Some(SpinHistory::new(prev, 3.0, 1.0, 4.0)?),
+//!         ..ArtifactSpec::none()
+//!     };
+//!     let spec = NavigatorSpec::new(Point3::from(tr.pose.translation + Vector3::new(5.0, 0.0, 0.0)));
+//!     let nav = acquire_navigator(&phantom, &tr.pose, &spec, &artifacts, k as u64)?;
+//!     assert_eq!(nav.volume.dims(), [54, 54, 20]); // 324×324×120 mm at 6 mm
+//!     assert_eq!(nav.pose, tr.pose); // the ground truth travels with the image
+//! }
+//! # Ok::<(), e3pose_client_sim::SimError>(())
+//! ```
 
 pub mod acquisition;
 pub mod annotation;
