@@ -18,9 +18,10 @@ pub(crate) fn v3(x: f64, y: f64, z: f64) -> V3 {
 /// Approximate distance to an axis-aligned ellipsoid of semi-axes `r` centred at the origin.
 #[inline]
 pub(crate) fn ellipsoid(p: &V3, r: &V3) -> f64 {
-    let q0 = v3(p.x / r.x, p.y / r.y, p.z / r.z);
+    let inv = v3(1.0 / r.x, 1.0 / r.y, 1.0 / r.z);
+    let q0 = v3(p.x * inv.x, p.y * inv.y, p.z * inv.z);
     let k0 = q0.norm();
-    let k1 = v3(q0.x / r.x, q0.y / r.y, q0.z / r.z).norm();
+    let k1 = v3(q0.x * inv.x, q0.y * inv.y, q0.z * inv.z).norm();
     if k1 < 1e-12 {
         -r.x.min(r.y).min(r.z)
     } else {
@@ -75,8 +76,9 @@ pub(crate) fn smin(a: f64, b: f64, k: f64) -> f64 {
     if k <= 0.0 {
         return a.min(b);
     }
-    let h = (k - (a - b).abs()).max(0.0) / k;
-    a.min(b) - h * h * k * 0.25
+    // h²/(4k) with h = max(k − |a − b|, 0); 0.25/k folds to a constant for literal k
+    let h = (k - (a - b).abs()).max(0.0);
+    a.min(b) - h * h * (0.25 / k)
 }
 
 /// Smooth maximum (intersection) with blend radius `k` mm.
