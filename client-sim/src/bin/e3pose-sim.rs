@@ -128,6 +128,18 @@ enum Command {
     },
 }
 
+/// CPU time (user + system, all threads) of this process in seconds, from
+/// /proc (Linux; 100 Hz ticks assumed, the kernel's USER_HZ), if readable.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // fields after the parenthesised command name; utime and stime are the 14th and 15th
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = f.get(11)?.parse().ok()?;
+    let stime: f64 = f.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
+}
+
 fn median_ms(mut v: Vec<f64>) -> (f64, f64, f64) {
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
@@ -264,24 +276,28 @@ fn main() -> Result<()> {
             let mut t_phantom = Vec::new();
             let mut t_nav = Vec::new();
             let mut t_research = Vec::new();
+            let mut cpu = [0.0f64; 3];
             let mut dims = ([0; 3], [0; 3]);
+            let cpu_now = || cpu_seconds().unwrap_or(f64::NAN);
             for r in 0..runs {
                 let seed = 1000 + r as u64;
-                let t0 = Instant::now();
+                let (t0, c0) = (Instant::now(), cpu_now());
                 let phantom = Phantom::sample(ga, seed)?;
                 t_phantom.push(t0.elapsed().as_secs_f64());
+                cpu[0] += cpu_now() - c0;
                 let pose = phantom.rest_pose();
                 let spec = NavigatorSpec::new(Point3::from(pose.translation));
                 let grid = spec.grid()?;
                 let artifacts = navigator_artifacts(&grid, &pose, 15.0, seed)?;
-                let t0 = Instant::now();
+                let (t0, c0) = (Instant::now(), cpu_now());
                 let nav = acquire_navigator(&phantom, &pose, &spec, &artifacts, seed)?;
                 t_nav.push(t0.elapsed().as_secs_f64());
+                cpu[1] += cpu_now() - c0;
                 dims.0 = nav.volume.dims();
                 let research = NavigatorSpec::new(phantom.uterus_centre())
                     .with_size_mm([324.0, 324.0, 240.0])
                     .with_voxel_mm(3.0);
-                let t0 = Instant::now();
+                let (t0, c0) = (Instant::now(), cpu_now());
                 let vol = acquire(
                     &phantom,
                     &pose,
@@ -294,13 +310,15 @@ fn main() -> Result<()> {
                     seed,
                 )?;
                 t_research.push(t0.elapsed().as_secs_f64());
+                cpu[2] += cpu_now() - c0;
                 dims.1 = vol.volume.dims();
             }
             let threads = rayon::current_num_threads();
-            let report = |name: &str, v: Vec<f64>| {
+            let report = |name: &str, v: Vec<f64>, cpu_s: f64| {
                 let (med, lo, hi) = median_ms(v);
                 eprintln!(
-                    "{name:<48} median {med:8.1} ms   (min {lo:.1}, max {hi:.1}, {runs} runs)"
+                    "{name:<48} median {med:8.1} ms   (min {lo:.1}, max {hi:.1}, {runs} runs; CPU {:.1} ms each)",
+                    cpu_s * 1e3 / runs as f64
                 );
             };
             let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
@@ -308,12 +326,17 @@ fn main() -> Result<()> {
             eprintln!(
                 "e3pose-sim bench: GA {ga} weeks, {threads} threads, default PSF (box 3x3x3 near the head, 2x2x2 elsewhere, adaptive); load average {load}"
             );
-            report("phantom sample (biometry, CoM, body)", t_phantom);
+            report("phantom sample (biometry, CoM, body)", t_phantom, cpu[0]);
             report(
                 &format!("navigator 6 mm {:?} + noise/bias/spin-hist.", dims.0),
                 t_nav,
+                cpu[1],
             );
-            report(&format!("research 3 mm {:?} + noise", dims.1), t_research);
+            report(
+                &format!("research 3 mm {:?} + noise", dims.1),
+                t_research,
+                cpu[2],
+            );
         }
         Command::Navigator {
             ga,
