@@ -13,4 +13,6 @@ fi
   -r train/requirements.txt -r tests/interop/requirements.txt
 # nextest also builds the e3pose binary that the interop tests start.
 cargo nextest run --workspace --no-fail-fast
-"$venv/bin/python" -m pytest train/tests tests/interop -q
+# Separate runs: each suite has its own conftest module.
+"$venv/bin/python" -m pytest train/tests -q
+"$venv/bin/python" -m pytest tests/interop -q

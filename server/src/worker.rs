@@ -94,7 +94,9 @@ impl WorkerPool {
         let threads = settings.threads.max(1);
         let mut backends = Vec::with_capacity(threads);
         for _ in 0..threads {
-            backends.push((model.factory)()?);
+            let mut b = (model.factory)()?;
+            warm_up(b.as_mut())?;
+            backends.push(b);
         }
         let backend_description = backends[0].describe();
         let shared = Arc::new(Shared {
@@ -171,6 +173,18 @@ impl Drop for WorkerPool {
     fn drop(&mut self) {
         self.shutdown();
     }
+}
+
+/// Runs both networks once on blank inputs, so the first navigator of an
+/// exam does not pay for first-touch costs and a backend that cannot run
+/// fails at start-up. `/readyz` turns ready only after this.
+fn warm_up(backend: &mut dyn Backend) -> Result<(), e3pose_kernels::KernelError> {
+    let [x, y, z] = backend.unet_input_dims();
+    backend.segment(&ndarray::Array3::zeros((x, y, z)))?;
+    let n = backend.e3cnn_input_size();
+    // A blank crop may give degenerate (zero) axes; only the run matters here.
+    backend.rotation_axes(&ndarray::Array3::zeros((n, n, n)))?;
+    Ok(())
 }
 
 fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {

@@ -21,11 +21,13 @@ use ndarray::Array3;
 use support::{Oracle, config, navigator};
 use tokio::sync::oneshot;
 
-/// The oracle, but each segmentation waits until the gate opens.
+/// The oracle, but each segmentation after the start-up warm-up waits until
+/// the gate opens.
 struct Gated {
     inner: Oracle,
     gate: Arc<(Mutex<bool>, std::sync::Condvar)>,
     started: Arc<Mutex<u32>>,
+    warmed_up: bool,
 }
 
 impl Backend for Gated {
@@ -42,6 +44,10 @@ impl Backend for Gated {
         self.inner.e3cnn_input_size()
     }
     fn segment(&mut self, input: &Array3<f32>) -> Result<Segmentation, KernelError> {
+        if !self.warmed_up {
+            self.warmed_up = true;
+            return self.inner.segment(input);
+        }
         *self.started.lock().expect("lock") += 1;
         let (open, cv) = &*self.gate;
         let mut g = open.lock().expect("lock");
@@ -103,6 +109,7 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
                 inner: Oracle::new(),
                 gate: g.clone(),
                 started: s2.clone(),
+                warmed_up: false,
             }) as Box<dyn Backend>)
         }),
     };
