@@ -60,8 +60,31 @@ struct Group {
     /// Range of input channels, in `in_order` positions, with a non-zero weight.
     ci0: usize,
     ci1: usize,
+    /// Tile height (4 or 12) and first row of the group in the C tile.
+    mr: usize,
+    row0: usize,
+    /// Output channel of each real row (at most `mr`).
+    chans: Vec<usize>,
     /// Packed weights: `[(ci1 - ci0) * taps][mr]`.
     a: Vec<f32>,
+}
+
+/// Splits `n` rows of one class into tiles of 12 and 4 rows, the cheapest
+/// way (a 4-row tile costs about 20% more per row: it loads B once per 4 rows).
+fn tile_heights(mut n: usize) -> Vec<usize> {
+    let mut out = Vec::new();
+    while n >= 12 {
+        out.push(12);
+        n -= 12;
+    }
+    if n > 0 {
+        if (n.div_ceil(4) * 4) as f64 * 1.2 < 12.0 {
+            out.extend(std::iter::repeat_n(4, n.div_ceil(4)));
+        } else {
+            out.push(12);
+        }
+    }
+    out
 }
 
 /// A convolution with its weights packed for the microkernel.
@@ -71,12 +94,10 @@ pub struct PackedConv {
     c_out: usize,
     k: usize,
     taps: usize,
-    /// Rows of the register tile (4 or 12).
-    mr: usize,
     in_order: Vec<usize>,
-    /// Output channel of each packed row (`groups.len() * mr` rows); `None` for padding rows.
-    row_chan: Vec<Option<usize>>,
     groups: Vec<Group>,
+    /// Rows of the C tile of one strip (Σ group heights).
+    tile_rows: usize,
     bias: Vec<f32>,
     chunk_ch: usize,
     isa: Isa,
@@ -161,41 +182,53 @@ impl PackedConv {
             Some((ki, ko)) => (order_by(ki), order_by(ko)),
             None => ((0..c_in).collect(), (0..c_out).collect()),
         };
-        // Fewest padding rows, counting the 4-row tile as 20% slower per row
-        // (it loads B once per 4 rows instead of 12). LLVM keeps 12x32 and
-        // 4x32 tiles in registers; other shapes (8x32) it spills.
-        let mr = if (c_out.div_ceil(4) * 4) as f64 * 1.2 < (c_out.div_ceil(12) * 12) as f64 {
-            4
-        } else {
-            12
+        // Groups never straddle two classes (their input ranges differ);
+        // within a class, tiles of 12 rows plus 4-row tiles for the rest.
+        let out_keys: Vec<u8> = match classes {
+            Some((_, ko)) => out_order.iter().map(|&o| ko[o]).collect(),
+            None => vec![0; c_out],
         };
-        let n_groups = c_out.div_ceil(mr);
-        let mut row_chan = vec![None; n_groups * mr];
-        let mut groups = Vec::with_capacity(n_groups);
+        let mut groups = Vec::new();
         let mut macs_issued = 0;
-        for g in 0..n_groups {
-            let rows: Vec<usize> = out_order[g * mr..((g + 1) * mr).min(c_out)].to_vec();
-            for (r, &o) in rows.iter().enumerate() {
-                row_chan[g * mr + r] = Some(o);
+        let mut tile_rows = 0;
+        let mut start = 0;
+        while start < c_out {
+            let mut end = start;
+            while end < c_out && out_keys[end] == out_keys[start] {
+                end += 1;
             }
-            let nonzero = |pos: usize| {
-                let i = in_order[pos];
-                rows.iter().any(|&o| (0..taps).any(|t| w(o, i, t) != 0.0))
-            };
-            let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
-            let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
-            let ci1 = ci1.max(ci0);
-            let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
-            for pos in ci0..ci1 {
-                let i = in_order[pos];
-                for t in 0..taps {
-                    for (r, &o) in rows.iter().enumerate() {
-                        a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
+            let mut at = start;
+            for mr in tile_heights(end - start) {
+                let rows: Vec<usize> = out_order[at..(at + mr).min(end)].to_vec();
+                at += rows.len();
+                let nonzero = |pos: usize| {
+                    let i = in_order[pos];
+                    rows.iter().any(|&o| (0..taps).any(|t| w(o, i, t) != 0.0))
+                };
+                let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
+                let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
+                let ci1 = ci1.max(ci0);
+                let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
+                for pos in ci0..ci1 {
+                    let i = in_order[pos];
+                    for t in 0..taps {
+                        for (r, &o) in rows.iter().enumerate() {
+                            a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
+                        }
                     }
                 }
+                macs_issued += (ci1 - ci0) * taps * rows.len();
+                groups.push(Group {
+                    ci0,
+                    ci1,
+                    mr,
+                    row0: tile_rows,
+                    chans: rows,
+                    a,
+                });
+                tile_rows += mr;
             }
-            macs_issued += (ci1 - ci0) * taps * rows.len();
-            groups.push(Group { ci0, ci1, a });
+            start = end;
         }
         let bias = bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec);
         Self {
@@ -203,10 +236,9 @@ impl PackedConv {
             c_out,
             k,
             taps,
-            mr,
             in_order,
-            row_chan,
             groups,
+            tile_rows,
             bias,
             chunk_ch: (512 / taps).max(1),
             isa: Isa::detect(),
@@ -331,14 +363,6 @@ impl PackedConv {
         koff: &[usize],
         ts: &mut ThreadScratch,
     ) {
-        macro_rules! body {
-            ($fma:literal) => {
-                match self.mr {
-                    4 => run_part_body::<$fma, 4>(self, mode, part, xpad, koff, ts),
-                    _ => run_part_body::<$fma, 12>(self, mode, part, xpad, koff, ts),
-                }
-            };
-        }
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the avx512 function is only entered after runtime
@@ -353,7 +377,7 @@ impl PackedConv {
                 if std::is_x86_feature_detected!("avx2")
                     && std::is_x86_feature_detected!("fma") =>
             unsafe { run_part_avx2(self, mode, part, xpad, koff, ts) },
-            _ => body!(false),
+            _ => run_part_body::<false>(self, mode, part, xpad, koff, ts),
         }
     }
 }
@@ -438,10 +462,7 @@ fn run_part_avx512(
     koff: &[usize],
     ts: &mut ThreadScratch,
 ) {
-    match c.mr {
-        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
-        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
-    }
+    run_part_body::<true>(c, mode, part, xpad, koff, ts);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -454,10 +475,7 @@ fn run_part_avx2(
     koff: &[usize],
     ts: &mut ThreadScratch,
 ) {
-    match c.mr {
-        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
-        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
-    }
+    run_part_body::<true>(c, mode, part, xpad, koff, ts);
 }
 
 #[inline(always)]
@@ -513,8 +531,59 @@ fn microkernel_direct<const FMA: bool, const MR: usize>(
     *acc = c;
 }
 
+/// One group's pass over a block of strips for input channels `lo..hi`.
 #[inline(always)]
-fn run_part_body<const FMA: bool, const MR: usize>(
+#[allow(clippy::too_many_arguments)]
+fn group_pass<const FMA: bool, const MR: usize>(
+    grp: &Group,
+    lo: usize,
+    hi: usize,
+    cb0: usize,
+    taps: usize,
+    block: &[Strip],
+    mode: Mode,
+    bpack: &[f32],
+    kc: usize,
+    xpad: &[f32],
+    koff: &[usize],
+    ctile: &mut [f32],
+    strip_len: usize,
+) {
+    let a = &grp.a[(lo - grp.ci0) * taps * MR..(hi - grp.ci0) * taps * MR];
+    for (si, st) in block.iter().enumerate() {
+        let tile = &mut ctile[si * strip_len + grp.row0 * NR..][..MR * NR];
+        let mut acc = [[0.0f32; NR]; MR];
+        for (row, t) in acc.iter_mut().zip(tile.chunks_exact(NR)) {
+            if let Ok(t) = <&[f32; NR]>::try_from(t) {
+                *row = *t;
+            }
+        }
+        match mode {
+            Mode::Packed => {
+                let base = si * kc * NR;
+                let b = &bpack[base + (lo - cb0) * taps * NR..base + (hi - cb0) * taps * NR];
+                microkernel_packed::<FMA, MR>(a, b, &mut acc);
+            }
+            Mode::Direct => {
+                microkernel_direct::<FMA, MR>(
+                    a,
+                    xpad,
+                    &koff[lo * taps..hi * taps],
+                    st.q0,
+                    &mut acc,
+                );
+            }
+        }
+        for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
+            if let Ok(t) = <&mut [f32; NR]>::try_from(t) {
+                *t = *row;
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn run_part_body<const FMA: bool>(
     cv: &PackedConv,
     mode: Mode,
     mut part: ArrayViewMut2<'_, f32>,
@@ -524,13 +593,12 @@ fn run_part_body<const FMA: bool, const MR: usize>(
 ) {
     let taps = cv.taps;
     let kc = cv.chunk_ch * taps;
-    let ng = cv.groups.len();
-    let tile_len = MR * NR;
+    let strip_len = cv.tile_rows * NR;
     if mode == Mode::Packed && ts.bpack.len() < BLOCK * kc * NR {
         ts.bpack.resize(BLOCK * kc * NR, 0.0);
     }
-    if ts.ctile.len() < BLOCK * ng * tile_len {
-        ts.ctile.resize(BLOCK * ng * tile_len, 0.0);
+    if ts.ctile.len() < BLOCK * strip_len {
+        ts.ctile.resize(BLOCK * strip_len, 0.0);
     }
     let ThreadScratch {
         bpack,
@@ -540,7 +608,7 @@ fn run_part_body<const FMA: bool, const MR: usize>(
     } = ts;
     for block in strips.chunks(BLOCK) {
         let nb = block.len();
-        ctile[..nb * ng * tile_len].fill(0.0);
+        ctile[..nb * strip_len].fill(0.0);
         let mut cb0 = 0;
         while cb0 < cv.c_in {
             let cb1 = (cb0 + cv.chunk_ch).min(cv.c_in);
@@ -573,62 +641,42 @@ fn run_part_body<const FMA: bool, const MR: usize>(
                     }
                 }
             }
-            for (g, grp) in cv.groups.iter().enumerate() {
+            for grp in &cv.groups {
                 let lo = grp.ci0.max(cb0);
                 let hi = grp.ci1.min(cb1);
                 if lo >= hi {
                     continue;
                 }
-                let a = &grp.a[(lo - grp.ci0) * taps * MR..(hi - grp.ci0) * taps * MR];
-                for (si, st) in block.iter().enumerate() {
-                    let tile = &mut ctile[(si * ng + g) * tile_len..][..tile_len];
-                    let mut acc = [[0.0f32; NR]; MR];
-                    for (row, t) in acc.iter_mut().zip(tile.chunks_exact(NR)) {
-                        if let Ok(t) = <&[f32; NR]>::try_from(t) {
-                            *row = *t;
-                        }
-                    }
-                    match mode {
-                        Mode::Packed => {
-                            let b = &bpack[si * kc * NR + (lo - cb0) * taps * NR
-                                ..si * kc * NR + (hi - cb0) * taps * NR];
-                            microkernel_packed::<FMA, MR>(a, b, &mut acc);
-                        }
-                        Mode::Direct => {
-                            microkernel_direct::<FMA, MR>(
-                                a,
-                                xpad,
-                                &koff[lo * taps..hi * taps],
-                                st.q0,
-                                &mut acc,
-                            );
-                        }
-                    }
-                    for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
-                        if let Ok(t) = <&mut [f32; NR]>::try_from(t) {
-                            *t = *row;
-                        }
-                    }
+                if grp.mr == 4 {
+                    group_pass::<FMA, 4>(
+                        grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
+                        strip_len,
+                    );
+                } else {
+                    group_pass::<FMA, 12>(
+                        grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
+                        strip_len,
+                    );
                 }
             }
             cb0 = cb1;
         }
         for (si, st) in block.iter().enumerate() {
-            for (rr, chan) in cv.row_chan.iter().enumerate() {
-                let Some(o) = *chan else { continue };
-                let bias = cv.bias[o];
-                let (g, r) = (rr / MR, rr % MR);
-                let tile = &ctile[(si * ng + g) * tile_len + r * NR..][..NR];
-                let mut row = part.row_mut(o);
-                let Some(row) = row.as_slice_mut() else {
-                    continue;
-                };
-                for run in &runs[st.run0..st.run1] {
-                    for (d, &v) in row[run.out..run.out + run.len]
-                        .iter_mut()
-                        .zip(&tile[run.j..run.j + run.len])
-                    {
-                        *d = v + bias;
+            for grp in &cv.groups {
+                for (r, &o) in grp.chans.iter().enumerate() {
+                    let bias = cv.bias[o];
+                    let tile = &ctile[si * strip_len + (grp.row0 + r) * NR..][..NR];
+                    let mut row = part.row_mut(o);
+                    let Some(row) = row.as_slice_mut() else {
+                        continue;
+                    };
+                    for run in &runs[st.run0..st.run1] {
+                        for (d, &v) in row[run.out..run.out + run.len]
+                            .iter_mut()
+                            .zip(&tile[run.j..run.j + run.len])
+                        {
+                            *d = v + bias;
+                        }
                     }
                 }
             }

@@ -12,14 +12,50 @@ fn plane_len(dims: [usize; 3]) -> usize {
     dims[0] * dims[1] * dims[2]
 }
 
+/// `e^x` for f32, branch-free so loops over it vectorise: `x = n·ln2 + r`,
+/// `e^r` by a degree-6 polynomial on |r| ≤ ln2/2, `2^n` built in the exponent
+/// bits. Relative error below 2e-7 on [−87, 88]; inputs are clamped there.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5·2^23: adding it rounds to an integer
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + MAGIC) - MAGIC;
+    // ln2 split in two for an exact-enough reduction.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// Runs `f` over `(out, in)` pairs, on both cores when the tensor is large.
+fn map_into(x: &[f32], y: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
+    const CHUNK: usize = 1 << 14;
+    let run = |(yo, xi): (&mut [f32], &[f32])| {
+        for (o, &v) in yo.iter_mut().zip(xi) {
+            *o = f(v);
+        }
+    };
+    if x.len() >= PAR_MIN {
+        y.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK))
+            .for_each(run);
+    } else {
+        run((y, x));
+    }
+}
+
 /// `y = x` if `x > 0` else `alpha·(exp(x) − 1)`.
 pub fn elu(x: &[f32], alpha: f32, y: &mut [f32]) {
-    let f = |(o, &v): (&mut f32, &f32)| *o = if v > 0.0 { v } else { alpha * v.exp_m1() };
-    if x.len() >= PAR_MIN {
-        y.par_iter_mut().zip(x.par_iter()).for_each(f);
-    } else {
-        y.iter_mut().zip(x).for_each(f);
-    }
+    map_into(x, y, |v| {
+        if v > 0.0 {
+            v
+        } else {
+            alpha * (fast_exp(v) - 1.0)
+        }
+    });
 }
 
 /// `y[c,·] = x[c,·]·scale[c] + shift[c]`.
@@ -157,17 +193,20 @@ pub fn e3norm(x: &[f32], n: usize, copies: &[NormCopy], eps: f32, y: &mut [f32])
     parts.into_par_iter().for_each(|(nc, out)| {
         let c = nc.copy;
         let xs = &x[c.offset * n..(c.offset + c.dim) * n];
+        // f32 partial sums over short blocks (they vectorise), f64 across blocks.
+        const B: usize = 256;
         let mean = if c.scalar {
-            xs.iter().map(|&v| f64::from(v)).sum::<f64>() / n as f64
+            xs.chunks(B)
+                .map(|b| f64::from(b.iter().sum::<f32>()))
+                .sum::<f64>()
+                / n as f64
         } else {
             0.0
         };
+        let m32 = mean as f32;
         let sq: f64 = xs
-            .iter()
-            .map(|&v| {
-                let d = f64::from(v) - mean;
-                d * d
-            })
+            .chunks(B)
+            .map(|b| f64::from(b.iter().map(|&v| (v - m32) * (v - m32)).sum::<f32>()))
             .sum();
         let var = sq / (n * c.dim) as f64;
         let scale = (f64::from(nc.weight) / (var + f64::from(eps)).sqrt()) as f32;

@@ -497,3 +497,18 @@ fn output_heads_pool_as_specified() {
         }
     }
 }
+
+#[test]
+fn fast_exp_is_accurate() {
+    let mut worst = 0.0f64;
+    let mut x = -87.0f32;
+    while x < 88.0 {
+        let got = f64::from(ops::fast_exp(x));
+        let want = f64::from(x).exp();
+        worst = worst.max(((got - want) / want).abs());
+        x += 0.0137;
+    }
+    assert!(worst < 5e-7, "fast_exp relative error {worst:.2e}");
+    assert!(ops::fast_exp(-1000.0) >= 0.0 && ops::fast_exp(-1000.0) < 1e-37);
+    assert!(ops::fast_exp(1000.0).is_finite());
+}
