@@ -13,6 +13,7 @@
 use std::time::Instant;
 
 use e3pose_kernels::conv::{ConvScratch, Mode, PackedConv};
+use e3pose_kernels::winograd::{ConvOp, ConvOpScratch};
 use e3pose_kernels::{Bundle, E3Cnn, UNet};
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
@@ -147,6 +148,14 @@ fn main() {
                 dense_e3 / 1e9,
                 100.0 * macs_e3 / dense_e3
             );
+            let algos: Vec<String> = unet
+                .iter()
+                .flat_map(UNet::conv_algorithms)
+                .chain(e3.conv_algorithms())
+                .filter(|(_, a)| *a == "winograd")
+                .map(|(n, _)| n)
+                .collect();
+            println!("  winograd: {}", algos.join(" "));
             let ud = bundle.unet_input_dims();
             let s = e3.input_size();
             Net {
@@ -280,10 +289,20 @@ fn conv_modes(rounds: usize) {
                 )
             })
             .collect();
+        let wino = ConvOp::new(&w, None, None, co, ci, k, None, dims, Some(true));
+        let mut wsc = ConvOpScratch::default();
+        let mut ws = Series::new(format!("conv {ci}->{co} k{k} {d}^3 Winograd F(2,{k})"), fl);
         for _ in 0..rounds {
             for ((_, c), s) in convs.iter().zip(series.iter_mut()) {
                 s.times.push(time(|| c.forward(&x, dims, &mut y, &mut sc)));
             }
+            if wino.is_winograd() {
+                ws.times
+                    .push(time(|| wino.forward(&x, dims, &mut y, &mut wsc)));
+            }
+        }
+        if wino.is_winograd() {
+            series.push(ws);
         }
         for s in &series {
             s.report();

@@ -266,6 +266,24 @@ impl PackedConv {
         self.macs_issued
     }
 
+    /// The input channel visited at each K position.
+    pub fn in_order(&self) -> &[usize] {
+        &self.in_order
+    }
+
+    /// The row groups: `(ci0, ci1, tile height, first tile row, output channels)`.
+    pub fn group_plan(&self) -> crate::winograd::GroupPlan {
+        self.groups
+            .iter()
+            .map(|g| (g.ci0, g.ci1, g.mr, g.row0, g.chans.clone()))
+            .collect()
+    }
+
+    /// Kernel side.
+    pub fn kernel_size(&self) -> usize {
+        self.k
+    }
+
     /// Forces an instruction set (tests compare them).
     pub fn with_isa(mut self, isa: Isa) -> Self {
         self.isa = isa;
@@ -491,7 +509,7 @@ fn fma_row<const FMA: bool>(c: &mut [f32; NR], av: f32, bk: &[f32; NR]) {
 
 /// Register tile over packed B: `acc[r][j] += Σ_k a[k][r] · b[k][j]`.
 #[inline(always)]
-fn microkernel_packed<const FMA: bool, const MR: usize>(
+pub(crate) fn microkernel_packed<const FMA: bool, const MR: usize>(
     a: &[f32],
     b: &[f32],
     acc: &mut [[f32; NR]; MR],

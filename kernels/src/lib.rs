@@ -14,6 +14,7 @@ pub mod irreps;
 pub mod manifest;
 pub mod net;
 pub mod ops;
+pub mod winograd;
 
 pub use backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 pub use bundle::{Bundle, BundleError, Tensor};

@@ -3,11 +3,11 @@
 //! buffers when their lifetimes do not overlap).
 
 use crate::bundle::Bundle;
-use crate::conv::{ConvScratch, PackedConv};
 use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
 use crate::irreps::Irreps;
 use crate::manifest::{GateSegment, HeadPool, ScalarAct};
 use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
+use crate::winograd::{ConvOp, ConvOpScratch};
 
 /// Called after every op with the value it defined.
 pub type Observer<'a> = &'a mut dyn FnMut(&ValueInfo, &[f32]);
@@ -124,7 +124,7 @@ fn with_io<K, R>(
 
 #[derive(Debug, Clone)]
 enum UnetOpC {
-    Conv(PackedConv),
+    Conv(Box<ConvOp>),
     Elu(f32),
     Affine(Vec<f32>, Vec<f32>),
     MaxPool,
@@ -139,7 +139,7 @@ pub struct UNet {
     graph: Graph<UnetNode>,
     ops: Vec<UnetOpC>,
     slots: Slots,
-    scratch: ConvScratch,
+    scratch: ConvOpScratch,
     probs: usize,
     macs: f64,
 }
@@ -150,6 +150,26 @@ fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
 }
 
 impl UNet {
+    /// The algorithm of every convolution: (output value, "winograd" | "direct").
+    pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
+        self.graph
+            .nodes
+            .iter()
+            .zip(&self.ops)
+            .filter_map(|(n, op)| match op {
+                UnetOpC::Conv(c) => Some((
+                    self.graph.values[n.output].name.clone(),
+                    if c.is_winograd() {
+                        "winograd"
+                    } else {
+                        "direct"
+                    },
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
     pub fn new(bundle: &Bundle) -> Self {
         let graph = bundle.unet.clone();
         let mut macs = 0.0;
@@ -164,7 +184,7 @@ impl UNet {
                     c_in,
                     c_out,
                 } => {
-                    let conv = PackedConv::new(
+                    let conv = ConvOp::new(
                         tensor(bundle, weight),
                         None,
                         bias.as_deref().map(|b| tensor(bundle, b)),
@@ -172,10 +192,11 @@ impl UNet {
                         *c_in,
                         *k,
                         None,
+                        graph.values[n.inputs[0]].dims,
+                        None,
                     );
-                    macs += conv.macs_per_voxel() as f64
-                        * graph.values[n.output].dims.iter().product::<usize>() as f64;
-                    UnetOpC::Conv(conv)
+                    macs += conv.macs();
+                    UnetOpC::Conv(Box::new(conv))
                 }
                 UnetNode::Elu { alpha } => UnetOpC::Elu(*alpha),
                 UnetNode::Affine { scale, shift } => UnetOpC::Affine(
@@ -193,7 +214,7 @@ impl UNet {
             graph,
             ops,
             slots,
-            scratch: ConvScratch::default(),
+            scratch: ConvOpScratch::default(),
             probs: bundle.unet_probs,
             macs,
         }
@@ -258,7 +279,7 @@ impl UNet {
 
 #[derive(Debug, Clone)]
 enum E3OpC {
-    Conv(PackedConv),
+    Conv(Box<ConvOp>),
     Norm(Vec<NormCopy>, f32),
     Gate(Vec<GateChan>, [f32; 3]),
     Pool(Vec<IrrepCopy>),
@@ -271,7 +292,7 @@ pub struct E3Cnn {
     graph: Graph<E3Node>,
     ops: Vec<E3OpC>,
     slots: Slots,
-    scratch: ConvScratch,
+    scratch: ConvOpScratch,
     macs: f64,
     macs_dense: f64,
 }
@@ -316,6 +337,26 @@ fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
 }
 
 impl E3Cnn {
+    /// The algorithm of every convolution: (output value, "winograd" | "direct").
+    pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
+        self.graph
+            .nodes
+            .iter()
+            .zip(&self.ops)
+            .filter_map(|(n, op)| match op {
+                E3OpC::Conv(c) => Some((
+                    self.graph.values[n.output].name.clone(),
+                    if c.is_winograd() {
+                        "winograd"
+                    } else {
+                        "direct"
+                    },
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
     pub fn new(bundle: &Bundle) -> Self {
         let graph = bundle.e3cnn.clone();
         let (mut macs, mut macs_dense) = (0.0, 0.0);
@@ -331,7 +372,7 @@ impl E3Cnn {
                     irreps_out,
                 } => {
                     let (ki, ko) = (class_keys(irreps_in), class_keys(irreps_out));
-                    let conv = PackedConv::new(
+                    let conv = ConvOp::new(
                         tensor(bundle, kernel),
                         Some(tensor(bundle, self_connection)),
                         None,
@@ -339,11 +380,12 @@ impl E3Cnn {
                         irreps_in.dim(),
                         *k,
                         Some((&ki, &ko)),
+                        graph.values[n.inputs[0]].dims,
+                        None,
                     );
-                    let nvox = graph.values[n.output].dims.iter().product::<usize>() as f64;
-                    macs += conv.macs_per_voxel() as f64 * nvox;
-                    macs_dense += (irreps_in.dim() * irreps_out.dim() * k * k * k) as f64 * nvox;
-                    E3OpC::Conv(conv)
+                    macs += conv.macs();
+                    macs_dense += conv.dense_macs();
+                    E3OpC::Conv(Box::new(conv))
                 }
                 E3Node::Norm {
                     irreps,
@@ -384,7 +426,7 @@ impl E3Cnn {
             graph,
             ops,
             slots,
-            scratch: ConvScratch::default(),
+            scratch: ConvOpScratch::default(),
             macs,
             macs_dense,
         }

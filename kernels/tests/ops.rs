@@ -5,6 +5,7 @@
 use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
 use e3pose_kernels::manifest::HeadPool;
 use e3pose_kernels::ops::{self, GateChan, IrrepCopy, NormCopy};
+use e3pose_kernels::winograd::{WinogradConv, WinogradScratch};
 
 struct Rng(u64);
 impl Rng {
@@ -171,6 +172,28 @@ fn check_conv(
             e < 1e-5,
             "conv {ci}->{co} k{k} {d:?} {isa:?} {mode:?}: rel err {e:.2e}"
         );
+        if mode == Mode::Direct && d.iter().all(|v| v % 2 == 0) && (k == 3 || k == 5) {
+            let wino = WinogradConv::new(
+                &w,
+                Some(&centre_z),
+                bias.then_some(&b[..]),
+                co,
+                ci,
+                k,
+                conv.in_order().to_vec(),
+                &conv.group_plan(),
+            )
+            .with_isa(isa);
+            let mut wout = vec![f32::NAN; co * n];
+            let mut ws = WinogradScratch::default();
+            wino.forward(&x, d, &mut wout, &mut ws);
+            let e = max_rel(&wout, &want);
+            eprintln!("winograd {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}");
+            assert!(
+                e < 2e-5,
+                "winograd {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
+            );
+        }
         // A second call reuses the scratch and gives the same answer.
         let mut again = vec![0.0; co * n];
         conv.forward(&x, d, &mut again, &mut sc);
@@ -183,12 +206,15 @@ fn conv_k5_matches_naive_with_zero_blocks() {
     check_conv(7, 13, 5, [6, 5, 7], false, true, 1);
     check_conv(3, 30, 5, [4, 4, 4], false, true, 2);
     check_conv(24, 48, 3, [3, 4, 5], false, true, 13);
+    check_conv(20, 40, 5, [6, 4, 40], false, true, 14);
+    check_conv(9, 7, 5, [2, 8, 4], false, true, 15);
 }
 
 #[test]
 fn conv_k3_matches_naive_with_bias() {
     check_conv(5, 9, 3, [8, 3, 35], true, false, 3);
     check_conv(1, 16, 3, [5, 6, 4], true, false, 4);
+    check_conv(6, 16, 3, [4, 6, 36], true, false, 16);
 }
 
 #[test]

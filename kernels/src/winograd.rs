@@ -1,0 +1,744 @@
+//! Winograd F(2×2×2, r×r×r) convolution (r = 3 or 5): each 2×2×2 output
+//! tile is computed from an α³ input tile (α = r + 1) with α³ per-point
+//! channel products instead of 8·r³ taps (27 vs 125 multiply-adds per output
+//! voxel and channel pair for r = 5). The transforms come from Toom-Cook
+//! interpolation at the points 0, 1, −1, ½, −2, ∞ (0, ±1, ∞ for r = 3; this
+//! set was 4× more accurate than 0, ±1, ±2 or 0, ±1, ±½ in tests), built in
+//! f64 at load time. The per-point products are small GEMMs run by the same
+//! register tiles as the direct convolution, over the same class-aligned row
+//! groups, so blocks zeroed by the selection rules stay skipped.
+
+// Index loops over small fixed matrices read closer to the maths here.
+#![allow(clippy::needless_range_loop)]
+
+use ndarray::{ArrayViewMut2, Axis};
+use rayon::prelude::*;
+
+use crate::conv::{Isa, NR};
+
+/// Output tile side.
+const M: usize = 2;
+/// Largest α supported (r = 5).
+const AMAX: usize = 6;
+/// Tiles per lane vector of the transforms.
+const L: usize = 16;
+/// Strips (of `NR` tiles) per chunk.
+const CHUNK_STRIPS: usize = 4;
+
+/// Inverts a small square matrix (Gauss-Jordan, partial pivoting).
+fn invert(a: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let n = a.len();
+    let mut m: Vec<Vec<f64>> = a
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let mut row = r.clone();
+            row.extend((0..n).map(|j| if i == j { 1.0 } else { 0.0 }));
+            row
+        })
+        .collect();
+    for c in 0..n {
+        let p = (c..n)
+            .max_by(|&x, &y| m[x][c].abs().total_cmp(&m[y][c].abs()))
+            .unwrap_or(c);
+        m.swap(c, p);
+        let d = m[c][c];
+        for v in &mut m[c] {
+            *v /= d;
+        }
+        for r in 0..n {
+            if r != c {
+                let f = m[r][c];
+                if f != 0.0 {
+                    let pivot = m[c].clone();
+                    for (v, pv) in m[r].iter_mut().zip(&pivot) {
+                        *v -= f * pv;
+                    }
+                }
+            }
+        }
+    }
+    m.into_iter().map(|r| r[n..].to_vec()).collect()
+}
+
+/// The 1D transforms of F(2, r): `y = Aᵀ[(G g) ⊙ (Bᵀ d)]` computes the
+/// correlation `y_i = Σ_k g_k d_{i+k}` of a length-α input segment.
+#[derive(Debug, Clone)]
+pub struct Transforms {
+    pub alpha: usize,
+    pub bt: Vec<Vec<f64>>,
+    pub g: Vec<Vec<f64>>,
+    pub at: Vec<Vec<f64>>,
+}
+
+impl Transforms {
+    pub fn new(r: usize) -> Self {
+        let alpha = M + r - 1;
+        let finite: &[f64] = match alpha {
+            4 => &[0.0, 1.0, -1.0],
+            _ => &[0.0, 1.0, -1.0, 0.5, -2.0],
+        };
+        // Evaluation rows (last one is the point at infinity: the leading coefficient).
+        let eval = |cols: usize| -> Vec<Vec<f64>> {
+            let mut rows: Vec<Vec<f64>> = finite
+                .iter()
+                .map(|&x| (0..cols).map(|j| x.powi(j as i32)).collect())
+                .collect();
+            rows.push(
+                (0..cols)
+                    .map(|j| if j + 1 == cols { 1.0 } else { 0.0 })
+                    .collect(),
+            );
+            rows
+        };
+        let v = eval(alpha);
+        let c = invert(&v);
+        let bt = (0..alpha)
+            .map(|i| (0..alpha).map(|j| c[j][i]).collect())
+            .collect();
+        let g = eval(r);
+        let em = eval(M);
+        let at = (0..M)
+            .map(|i| (0..alpha).map(|j| em[j][i]).collect())
+            .collect();
+        Self { alpha, bt, g, at }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct WGroup {
+    ci0: usize,
+    ci1: usize,
+    mr: usize,
+    row0: usize,
+    chans: Vec<usize>,
+    /// `[α³][ci1 - ci0][mr]`: the transformed kernel of every point.
+    u: Vec<f32>,
+}
+
+/// A convolution prepared for the Winograd algorithm.
+#[derive(Debug, Clone)]
+pub struct WinogradConv {
+    c_in: usize,
+    c_out: usize,
+    r: usize,
+    alpha: usize,
+    in_order: Vec<usize>,
+    groups: Vec<WGroup>,
+    tile_rows: usize,
+    bt: [[f32; AMAX]; AMAX],
+    at: [[f32; AMAX]; M],
+    bias: Vec<f32>,
+    isa: Isa,
+}
+
+/// Per-thread scratch.
+#[derive(Debug, Default, Clone)]
+struct WScratch {
+    v: Vec<f32>,
+    m: Vec<f32>,
+    segs: Vec<Segment>,
+}
+
+/// Scratch memory for Winograd convolutions, owned by a network.
+#[derive(Debug, Default, Clone)]
+pub struct WinogradScratch {
+    xpad: Vec<f32>,
+    threads: Vec<WScratch>,
+}
+
+/// The row groups of a conv, as laid out by [`crate::conv`]: `(ci0, ci1, mr, row0, chans)`.
+pub type GroupPlan = Vec<(usize, usize, usize, usize, Vec<usize>)>;
+
+impl WinogradConv {
+    /// `weight` `[c_out, c_in, r, r, r]` with `centre` added to the centre tap;
+    /// `in_order` and `groups` as planned by the direct convolution.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        weight: &[f32],
+        centre: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        c_out: usize,
+        c_in: usize,
+        r: usize,
+        in_order: Vec<usize>,
+        plan: &GroupPlan,
+    ) -> Self {
+        let t = Transforms::new(r);
+        let alpha = t.alpha;
+        let a3 = alpha * alpha * alpha;
+        let taps = r * r * r;
+        let ctap = (r / 2) * r * r + (r / 2) * r + r / 2;
+        let mut groups = Vec::with_capacity(plan.len());
+        let mut tile_rows = 0;
+        let mut gk = vec![0.0f64; taps];
+        let mut tmp1 = vec![0.0f64; alpha * r * r];
+        let mut tmp2 = vec![0.0f64; alpha * alpha * r];
+        let mut uo = vec![0.0f64; a3];
+        for (ci0, ci1, mr, row0, chans) in plan {
+            let len = ci1 - ci0;
+            let mut u = vec![0.0f32; a3 * len * mr];
+            for (ri, &o) in chans.iter().enumerate() {
+                for pos in *ci0..*ci1 {
+                    let i = in_order[pos];
+                    for (tp, gv) in gk.iter_mut().enumerate() {
+                        let mut v = f64::from(weight[(o * c_in + i) * taps + tp]);
+                        if tp == ctap
+                            && let Some(c) = centre
+                        {
+                            v += f64::from(c[o * c_in + i]);
+                        }
+                        *gv = v;
+                    }
+                    // U = G g Gᵀ along each axis.
+                    for a in 0..alpha {
+                        for j in 0..r * r {
+                            tmp1[a * r * r + j] =
+                                (0..r).map(|x| t.g[a][x] * gk[x * r * r + j]).sum();
+                        }
+                    }
+                    for a in 0..alpha {
+                        for b in 0..alpha {
+                            for z in 0..r {
+                                tmp2[(a * alpha + b) * r + z] = (0..r)
+                                    .map(|y| t.g[b][y] * tmp1[a * r * r + y * r + z])
+                                    .sum();
+                            }
+                        }
+                    }
+                    for ab in 0..alpha * alpha {
+                        for c in 0..alpha {
+                            uo[ab * alpha + c] = (0..r).map(|z| t.g[c][z] * tmp2[ab * r + z]).sum();
+                        }
+                    }
+                    for (xi, &v) in uo.iter().enumerate() {
+                        u[(xi * len + (pos - ci0)) * mr + ri] = v as f32;
+                    }
+                }
+            }
+            groups.push(WGroup {
+                ci0: *ci0,
+                ci1: *ci1,
+                mr: *mr,
+                row0: *row0,
+                chans: chans.clone(),
+                u,
+            });
+            tile_rows = tile_rows.max(row0 + mr);
+        }
+        let mut bt = [[0.0f32; AMAX]; AMAX];
+        for (i, row) in t.bt.iter().enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                bt[i][j] = v as f32;
+            }
+        }
+        let mut at = [[0.0f32; AMAX]; M];
+        for (i, row) in t.at.iter().enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                at[i][j] = v as f32;
+            }
+        }
+        Self {
+            c_in,
+            c_out,
+            r,
+            alpha,
+            in_order,
+            groups,
+            tile_rows,
+            bt,
+            at,
+            bias: bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec),
+            isa: Isa::detect(),
+        }
+    }
+
+    pub fn with_isa(mut self, isa: Isa) -> Self {
+        self.isa = isa;
+        self
+    }
+
+    /// Whether `dims` can run (even sides).
+    pub fn supports(dims: [usize; 3]) -> bool {
+        dims.iter().all(|d| d.is_multiple_of(2) && *d > 0)
+    }
+
+    pub fn forward(
+        &self,
+        x: &[f32],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut WinogradScratch,
+    ) {
+        let n: usize = dims.iter().product();
+        assert_eq!(x.len(), self.c_in * n, "conv input size");
+        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        assert!(Self::supports(dims), "winograd needs even sizes");
+        let p = self.r / 2;
+        crate::conv::pad_into(x, self.c_in, dims, p, &mut scratch.xpad);
+        let td = dims.map(|d| d / M);
+        let n_threads = rayon::current_num_threads().clamp(1, td[0]);
+        if scratch.threads.len() < n_threads {
+            scratch.threads.resize_with(n_threads, WScratch::default);
+        }
+        let plane = dims[1] * dims[2];
+        let mut parts = Vec::with_capacity(n_threads);
+        let mut view =
+            ArrayViewMut2::from_shape((self.c_out, n), out).expect("output shape checked above");
+        let mut t0 = 0;
+        for t in 0..n_threads {
+            let t1 = td[0] * (t + 1) / n_threads;
+            let (head, tail) = view.split_at(Axis(1), (t1 - t0) * M * plane);
+            parts.push((t0, t1, head));
+            view = tail;
+            t0 = t1;
+        }
+        let xpad = &scratch.xpad[..];
+        parts
+            .into_par_iter()
+            .zip(scratch.threads.par_iter_mut())
+            .for_each(|((t0, t1, part), ws)| self.run_part(t0, t1, dims, xpad, part, ws));
+    }
+
+    #[allow(unsafe_code)]
+    fn run_part(
+        &self,
+        t0: usize,
+        t1: usize,
+        dims: [usize; 3],
+        xpad: &[f32],
+        part: ArrayViewMut2<'_, f32>,
+        ws: &mut WScratch,
+    ) {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: entered only after runtime detection of avx512f and fma.
+            Isa::Avx512
+                if std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run_avx512(self, t0, t1, dims, xpad, part, ws) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: entered only after runtime detection of avx2 and fma.
+            Isa::Avx2
+                if std::is_x86_feature_detected!("avx2")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run_avx2(self, t0, t1, dims, xpad, part, ws) },
+            _ => run_body::<false>(self, t0, t1, dims, xpad, part, ws),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn run_avx512(
+    c: &WinogradConv,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    part: ArrayViewMut2<'_, f32>,
+    ws: &mut WScratch,
+) {
+    run_body::<true>(c, t0, t1, dims, xpad, part, ws);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn run_avx2(
+    c: &WinogradConv,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    part: ArrayViewMut2<'_, f32>,
+    ws: &mut WScratch,
+) {
+    run_body::<true>(c, t0, t1, dims, xpad, part, ws);
+}
+
+#[inline(always)]
+fn mac<const FMA: bool>(acc: &mut [f32; L], w: f32, v: &[f32; L]) {
+    for j in 0..L {
+        acc[j] = if FMA {
+            w.mul_add(v[j], acc[j])
+        } else {
+            acc[j] + w * v[j]
+        };
+    }
+}
+
+/// `out[r][j] = Σ_k a[k][r] · b[k][j]` over a strip (fresh accumulators).
+#[inline(always)]
+fn gemm_strip<const FMA: bool, const MR: usize>(a: &[f32], b: &[f32], out: &mut [f32]) {
+    let mut c = [[0.0f32; NR]; MR];
+    crate::conv::microkernel_packed::<FMA, MR>(a, b, &mut c);
+    for (row, o) in c.iter().zip(out.chunks_exact_mut(NR)) {
+        if let Ok(o) = <&mut [f32; NR]>::try_from(o) {
+            *o = *row;
+        }
+    }
+}
+
+/// A run of up to `L` consecutive tiles along z inside one (tx, ty) tile row.
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    /// Index of the first tile within the chunk.
+    at: usize,
+    tx: usize,
+    ty: usize,
+    tz: usize,
+    len: usize,
+}
+
+#[inline(always)]
+fn run_body<const FMA: bool>(
+    cv: &WinogradConv,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    part: ArrayViewMut2<'_, f32>,
+    ws: &mut WScratch,
+) {
+    if cv.alpha == 4 {
+        run_alpha::<FMA, 4, 64>(cv, t0, t1, dims, xpad, part, ws);
+    } else {
+        run_alpha::<FMA, 6, 216>(cv, t0, t1, dims, xpad, part, ws);
+    }
+}
+
+/// Copies lane vector `v` (`nl` lanes) to tiles `at..at+nl` of the strip-blocked
+/// buffer `buf[strip][row][NR]` at `row`.
+#[inline(always)]
+fn store_lanes(buf: &mut [f32], rows: usize, row: usize, at: usize, nl: usize, v: &[f32; L]) {
+    let (s, l) = (at / NR, at % NR);
+    if l + nl <= NR {
+        let base = (s * rows + row) * NR + l;
+        buf[base..base + nl].copy_from_slice(&v[..nl]);
+    } else {
+        for (j, &x) in v.iter().enumerate().take(nl) {
+            let t = at + j;
+            buf[((t / NR) * rows + row) * NR + t % NR] = x;
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_lines)]
+fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
+    cv: &WinogradConv,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    mut part: ArrayViewMut2<'_, f32>,
+    ws: &mut WScratch,
+) {
+    let mut bt = [[0.0f32; A]; A];
+    for i in 0..A {
+        for j in 0..A {
+            bt[i][j] = cv.bt[i][j];
+        }
+    }
+    let mut at = [[0.0f32; A]; M];
+    for i in 0..M {
+        for j in 0..A {
+            at[i][j] = cv.at[i][j];
+        }
+    }
+    let p = cv.r / 2;
+    let pd = dims.map(|d| d + 2 * p);
+    let vp = pd[0] * pd[1] * pd[2];
+    let td = dims.map(|d| d / M);
+    let chunk = CHUNK_STRIPS * NR;
+    let cin = cv.c_in;
+    let rows = cv.tile_rows;
+    // V: [ξ][strip][k][NR]; M: [ξ][strip][row][NR] (strip-blocked per point).
+    let vstride = CHUNK_STRIPS * cin * NR;
+    let mstride = CHUNK_STRIPS * rows * NR;
+    if ws.v.len() < A3 * vstride {
+        ws.v.resize(A3 * vstride, 0.0);
+    }
+    if ws.m.len() < A3 * mstride {
+        ws.m.resize(A3 * mstride, 0.0);
+    }
+    let WScratch {
+        v: vbuf,
+        m: mbuf,
+        segs,
+    } = ws;
+    let total = (t1 - t0) * td[1] * td[2];
+    let yz_tiles = td[1] * td[2];
+    let mut d = [[0.0f32; L]; A3];
+    let mut tv = [[0.0f32; L]; A];
+    let mut start = 0;
+    while start < total {
+        let nt = chunk.min(total - start);
+        let ns = nt.div_ceil(NR);
+        segs.clear();
+        let mut i = 0;
+        while i < nt {
+            let g = start + i;
+            let (tx, ty, tz) = (t0 + g / yz_tiles, (g / td[2]) % td[1], g % td[2]);
+            let len = (td[2] - tz).min(nt - i).min(L);
+            segs.push(Segment {
+                at: i,
+                tx,
+                ty,
+                tz,
+                len,
+            });
+            i += len;
+        }
+        if !nt.is_multiple_of(NR) {
+            // Lanes past the last tile must read as zeros in the GEMM.
+            for xi in 0..A3 {
+                for k in 0..cin {
+                    let base = xi * vstride + ((ns - 1) * cin + k) * NR;
+                    vbuf[base + nt % NR..base + NR].fill(0.0);
+                }
+            }
+        }
+        // 1. Input transform.
+        for (k, &ch) in cv.in_order.iter().enumerate() {
+            let src = &xpad[ch * vp..(ch + 1) * vp + 2 * NR];
+            for sg in segs.iter() {
+                let bz = M * sg.tz;
+                for a in 0..A {
+                    for b in 0..A {
+                        let row = ((M * sg.tx + a) * pd[1] + (M * sg.ty + b)) * pd[2] + bz;
+                        // Even and odd samples of the row: lane j, offset e reads row[2j + e].
+                        let mut even = [0.0f32; L + 3];
+                        let mut odd = [0.0f32; L + 3];
+                        let seg = &src[row..row + 2 * (L + 3)];
+                        for j in 0..L + 3 {
+                            even[j] = seg[2 * j];
+                            odd[j] = seg[2 * j + 1];
+                        }
+                        for e in 0..A {
+                            let from = if e.is_multiple_of(2) { &even } else { &odd };
+                            if let Ok(v) = <&[f32; L]>::try_from(&from[e / 2..e / 2 + L]) {
+                                d[(a * A + b) * A + e] = *v;
+                            }
+                        }
+                    }
+                }
+                // (Bᵀ ⊗ Bᵀ ⊗ Bᵀ) along e, then b, then a.
+                for stride in [1, A, A * A] {
+                    for base in 0..A3 {
+                        if (base / stride) % A != 0 {
+                            continue;
+                        }
+                        for xi in 0..A {
+                            let mut acc = [0.0f32; L];
+                            for e in 0..A {
+                                mac::<FMA>(&mut acc, bt[xi][e], &d[base + e * stride]);
+                            }
+                            tv[xi] = acc;
+                        }
+                        for xi in 0..A {
+                            d[base + xi * stride] = tv[xi];
+                        }
+                    }
+                }
+                for (xi, dv) in d.iter().enumerate() {
+                    store_lanes(
+                        &mut vbuf[xi * vstride..(xi + 1) * vstride],
+                        cin,
+                        k,
+                        sg.at,
+                        sg.len,
+                        dv,
+                    );
+                }
+            }
+        }
+        // 2. One GEMM per point.
+        for xi in 0..A3 {
+            let vb = &vbuf[xi * vstride..(xi + 1) * vstride];
+            let mb = &mut mbuf[xi * mstride..(xi + 1) * mstride];
+            for grp in &cv.groups {
+                let len = grp.ci1 - grp.ci0;
+                let a = &grp.u[xi * len * grp.mr..(xi + 1) * len * grp.mr];
+                for s in 0..ns {
+                    let o =
+                        &mut mb[(s * rows + grp.row0) * NR..(s * rows + grp.row0 + grp.mr) * NR];
+                    if len == 0 {
+                        o.fill(0.0);
+                        continue;
+                    }
+                    let b = &vb[(s * cin + grp.ci0) * NR..(s * cin + grp.ci1) * NR];
+                    if grp.mr == 4 {
+                        gemm_strip::<FMA, 4>(a, b, o);
+                    } else {
+                        gemm_strip::<FMA, 12>(a, b, o);
+                    }
+                }
+            }
+        }
+        // 3. Output transform and scatter, one lane vector (a segment) at a time.
+        for grp in &cv.groups {
+            for (ri, &o) in grp.chans.iter().enumerate() {
+                let row = grp.row0 + ri;
+                let bias = cv.bias[o];
+                let mut orow = part.row_mut(o);
+                let Some(orow) = orow.as_slice_mut() else {
+                    continue;
+                };
+                for sg in segs.iter() {
+                    for (xi, dv) in d.iter_mut().enumerate() {
+                        let mb = &mbuf[xi * mstride..(xi + 1) * mstride];
+                        let (s, l) = (sg.at / NR, sg.at % NR);
+                        if l + L <= NR {
+                            let base = (s * rows + row) * NR + l;
+                            if let Ok(v) = <&[f32; L]>::try_from(&mb[base..base + L]) {
+                                *dv = *v;
+                            }
+                        } else {
+                            for j in 0..sg.len {
+                                let t = sg.at + j;
+                                dv[j] = mb[((t / NR) * rows + row) * NR + t % NR];
+                            }
+                        }
+                    }
+                    // Along c (z), b (y), a (x): α³ → α²·2 → α·4 → 8.
+                    let mut s1 = [[0.0f32; L]; 72];
+                    for ab in 0..A * A {
+                        for kk in 0..M {
+                            let mut acc = [0.0f32; L];
+                            for c in 0..A {
+                                mac::<FMA>(&mut acc, at[kk][c], &d[ab * A + c]);
+                            }
+                            s1[ab * M + kk] = acc;
+                        }
+                    }
+                    let mut s2 = [[0.0f32; L]; 24];
+                    for a in 0..A {
+                        for j in 0..M {
+                            for kk in 0..M {
+                                let mut acc = [0.0f32; L];
+                                for b in 0..A {
+                                    mac::<FMA>(&mut acc, at[j][b], &s1[(a * A + b) * M + kk]);
+                                }
+                                s2[(a * M + j) * M + kk] = acc;
+                            }
+                        }
+                    }
+                    let base_x = M * (sg.tx - t0);
+                    for i in 0..M {
+                        for j in 0..M {
+                            let mut y = [[0.0f32; L]; M];
+                            for (kk, yk) in y.iter_mut().enumerate() {
+                                for a in 0..A {
+                                    mac::<FMA>(yk, at[i][a], &s2[(a * M + j) * M + kk]);
+                                }
+                            }
+                            let pos =
+                                ((base_x + i) * dims[1] + M * sg.ty + j) * dims[2] + M * sg.tz;
+                            let out = &mut orow[pos..pos + M * sg.len];
+                            for (q, ov) in out.iter_mut().enumerate() {
+                                *ov = y[q % M][q / M] + bias;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        start += nt;
+    }
+}
+
+/// A convolution with its algorithm fixed at build time for the input size
+/// it will see: the direct/packed kernel (default) or Winograd (opt-in).
+#[derive(Debug, Clone)]
+pub struct ConvOp {
+    direct: crate::conv::PackedConv,
+    wino: Option<WinogradConv>,
+    dims: [usize; 3],
+}
+
+/// Scratch memory of every convolution algorithm.
+#[derive(Debug, Default, Clone)]
+pub struct ConvOpScratch {
+    pub direct: crate::conv::ConvScratch,
+    pub wino: WinogradScratch,
+}
+
+impl ConvOp {
+    /// `weight`/`centre`/`bias` as for [`crate::conv::PackedConv::new`]; `dims`
+    /// is the input size the op will see; `winograd: Some(true)` asks for Winograd
+    /// (used when `dims` allows it).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        weight: &[f32],
+        centre: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        c_out: usize,
+        c_in: usize,
+        k: usize,
+        classes: Option<(&[u8], &[u8])>,
+        dims: [usize; 3],
+        winograd: Option<bool>,
+    ) -> Self {
+        let force = winograd;
+        let direct = crate::conv::PackedConv::new(weight, centre, bias, c_out, c_in, k, classes);
+        // Off unless asked for: on this 2-core CPU the α³ = 216 per-point
+        // GEMMs of F(2, 5) stream their V and M buffers through L3 and lose
+        // to the direct kernel (see the crate docs); kept, tested, for
+        // machines with more cache per core and for the GPU backend.
+        let use_wino = force.unwrap_or(false) && WinogradConv::supports(dims) && (k == 3 || k == 5);
+        let wino = use_wino.then(|| {
+            WinogradConv::new(
+                weight,
+                centre,
+                bias,
+                c_out,
+                c_in,
+                k,
+                direct.in_order().to_vec(),
+                &direct.group_plan(),
+            )
+        });
+        Self { direct, wino, dims }
+    }
+
+    pub fn is_winograd(&self) -> bool {
+        self.wino.is_some()
+    }
+
+    /// Multiply-adds issued per forward on the planned size.
+    pub fn macs(&self) -> f64 {
+        let n = (self.dims[0] * self.dims[1] * self.dims[2]) as f64;
+        let per = self.direct.macs_per_voxel() as f64;
+        match &self.wino {
+            Some(w) => {
+                per / (w.r * w.r * w.r) as f64 * (w.alpha * w.alpha * w.alpha) as f64 / 8.0 * n
+            }
+            None => per * n,
+        }
+    }
+
+    /// Multiply-adds of the dense direct convolution on the planned size.
+    pub fn dense_macs(&self) -> f64 {
+        let k = self.direct.kernel_size();
+        (self.direct.c_in() * self.direct.c_out() * k * k * k) as f64
+            * (self.dims[0] * self.dims[1] * self.dims[2]) as f64
+    }
+
+    pub fn direct(&self) -> &crate::conv::PackedConv {
+        &self.direct
+    }
+
+    pub fn forward(
+        &self,
+        x: &[f32],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut ConvOpScratch,
+    ) {
+        match &self.wino {
+            Some(w) if dims == self.dims => w.forward(x, dims, out, &mut scratch.wino),
+            _ => self.direct.forward(x, dims, out, &mut scratch.direct),
+        }
+    }
+}
