@@ -317,6 +317,19 @@ impl PackedConv {
 
     /// `out[o, p] = bias[o] + Σ_i Σ_tap W[o, i, tap] · x[i, p + tap − k/2]`, zero padding.
     pub fn forward(&self, x: &[f32], dims: [usize; 3], out: &mut [f32], scratch: &mut ConvScratch) {
+        self.forward_elu(x, dims, out, scratch, None);
+    }
+
+    /// [`Self::forward`] followed by an ELU with `alpha` when given, applied
+    /// as the results leave the register tile (one pass over memory saved).
+    pub fn forward_elu(
+        &self,
+        x: &[f32],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+        elu: Option<f32>,
+    ) {
         let n: usize = dims.iter().product();
         assert_eq!(x.len(), self.c_in * n, "conv input size");
         assert_eq!(out.len(), self.c_out * n, "conv output size");
@@ -368,7 +381,7 @@ impl PackedConv {
             .zip(scratch.threads.par_iter_mut())
             .for_each(|((x0, x1, part), ts)| {
                 ts.plan(mode, x0, x1, dims, pd);
-                self.run_part(mode, part, xpad, koff, ts);
+                self.run_part(mode, part, xpad, koff, ts, elu);
             });
     }
 
@@ -380,6 +393,7 @@ impl PackedConv {
         xpad: &[f32],
         koff: &[usize],
         ts: &mut ThreadScratch,
+        elu: Option<f32>,
     ) {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
@@ -388,14 +402,14 @@ impl PackedConv {
             Isa::Avx512
                 if std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts) },
+            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts, elu) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for avx2 and fma.
             Isa::Avx2
                 if std::is_x86_feature_detected!("avx2")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts) },
-            _ => run_part_body::<false>(self, mode, part, xpad, koff, ts),
+            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts, elu) },
+            _ => run_part_body::<false>(self, mode, part, xpad, koff, ts, elu),
         }
     }
 }
@@ -479,8 +493,9 @@ fn run_part_avx512(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
+    elu: Option<f32>,
 ) {
-    run_part_body::<true>(c, mode, part, xpad, koff, ts);
+    run_part_body::<true>(c, mode, part, xpad, koff, ts, elu);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -492,8 +507,9 @@ fn run_part_avx2(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
+    elu: Option<f32>,
 ) {
-    run_part_body::<true>(c, mode, part, xpad, koff, ts);
+    run_part_body::<true>(c, mode, part, xpad, koff, ts, elu);
 }
 
 #[inline(always)]
@@ -608,6 +624,7 @@ fn run_part_body<const FMA: bool>(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
+    elu: Option<f32>,
 ) {
     let taps = cv.taps;
     let kc = cv.chunk_ch * taps;
@@ -689,11 +706,19 @@ fn run_part_body<const FMA: bool>(
                         continue;
                     };
                     for run in &runs[st.run0..st.run1] {
-                        for (d, &v) in row[run.out..run.out + run.len]
+                        let dst = row[run.out..run.out + run.len]
                             .iter_mut()
-                            .zip(&tile[run.j..run.j + run.len])
-                        {
-                            *d = v + bias;
+                            .zip(&tile[run.j..run.j + run.len]);
+                        match elu {
+                            None => dst.for_each(|(d, &v)| *d = v + bias),
+                            Some(a) => dst.for_each(|(d, &v)| {
+                                let v = v + bias;
+                                *d = if v > 0.0 {
+                                    v
+                                } else {
+                                    a * (crate::ops::fast_exp(v) - 1.0)
+                                };
+                            }),
                         }
                     }
                 }

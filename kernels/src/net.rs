@@ -20,14 +20,21 @@ struct Slots {
 }
 
 impl Slots {
-    fn plan<K>(g: &Graph<K>, keep: &[usize]) -> Self {
+    /// `fused[i]`: node `i` may write node `i + 1`'s output, so its inputs
+    /// must live through `i + 1`.
+    fn plan<K>(g: &Graph<K>, keep: &[usize], fused: &[bool]) -> Self {
         let nv = g.values.len();
         // Last op that touches each value (its definition if nothing reads it).
         let mut last_use = vec![0usize; nv];
         for (i, node) in g.nodes.iter().enumerate() {
             last_use[node.output] = i;
+            let until = if fused.get(i).copied().unwrap_or(false) {
+                i + 1
+            } else {
+                i
+            };
             for &v in &node.inputs {
-                last_use[v] = last_use[v].max(i);
+                last_use[v] = last_use[v].max(until);
             }
         }
         for &v in keep {
@@ -138,6 +145,9 @@ enum UnetOpC {
 pub struct UNet {
     graph: Graph<UnetNode>,
     ops: Vec<UnetOpC>,
+    /// `fuse[i]`: node `i` is a conv whose only reader is the ELU at `i + 1`;
+    /// without an observer both run as one pass.
+    fuse: Vec<bool>,
     slots: Slots,
     scratch: ConvOpScratch,
     probs: usize,
@@ -209,10 +219,28 @@ impl UNet {
                 UnetNode::Softmax => UnetOpC::Softmax,
             })
             .collect();
-        let slots = Slots::plan(&graph, &[bundle.unet_logits, bundle.unet_probs]);
+        let keep = [bundle.unet_logits, bundle.unet_probs];
+        let fuse = (0..graph.nodes.len())
+            .map(|i| {
+                let n = &graph.nodes[i];
+                matches!(n.kind, UnetNode::Conv { .. })
+                    && graph.nodes.get(i + 1).is_some_and(|m| {
+                        matches!(m.kind, UnetNode::Elu { .. }) && m.inputs == [n.output]
+                    })
+                    && !keep.contains(&n.output)
+                    && graph
+                        .nodes
+                        .iter()
+                        .filter(|m| m.inputs.contains(&n.output))
+                        .count()
+                        == 1
+            })
+            .collect::<Vec<bool>>();
+        let slots = Slots::plan(&graph, &keep, &fuse);
         Self {
             graph,
             ops,
+            fuse,
             slots,
             scratch: ConvOpScratch::default(),
             probs: bundle.unet_probs,
@@ -235,7 +263,27 @@ impl UNet {
         let g = &self.graph;
         let is = self.slots.of_value[g.input];
         self.slots.bufs[is][..input.len()].copy_from_slice(input);
-        for (node, op) in g.nodes.iter().zip(&self.ops) {
+        let mut skip = false;
+        for (i, (node, op)) in g.nodes.iter().zip(&self.ops).enumerate() {
+            if std::mem::take(&mut skip) {
+                continue;
+            }
+            let fused = observe.is_none() && self.fuse[i];
+            // A fused conv writes (conv → ELU) straight into the ELU's value.
+            let (node, elu) = match (fused, g.nodes.get(i + 1), self.ops.get(i + 1)) {
+                (true, Some(next), Some(UnetOpC::Elu(a))) => {
+                    skip = true;
+                    (
+                        &Node {
+                            inputs: node.inputs.clone(),
+                            output: next.output,
+                            kind: node.kind.clone(),
+                        },
+                        Some(*a),
+                    )
+                }
+                _ => (node, None),
+            };
             let ov = &g.values[node.output];
             let iv = &g.values[node.inputs[0]];
             let n_in: usize = iv.dims.iter().product();
@@ -244,7 +292,9 @@ impl UNet {
                 &mut self.slots,
                 node,
                 |ins, out| match op {
-                    UnetOpC::Conv(c) => c.forward(&ins[0][..iv.len()], iv.dims, out, scratch),
+                    UnetOpC::Conv(c) => {
+                        c.forward_elu(&ins[0][..iv.len()], iv.dims, out, scratch, elu)
+                    }
                     UnetOpC::Elu(a) => ops::elu(&ins[0][..iv.len()], *a, out),
                     UnetOpC::Affine(s, t) => {
                         ops::channel_affine(&ins[0][..iv.len()], n_in, s, t, out)
@@ -421,7 +471,7 @@ impl E3Cnn {
                 E3Node::Heads { pools, eps } => E3OpC::Heads(*pools, *eps),
             })
             .collect();
-        let slots = Slots::plan(&graph, &[bundle.e3cnn_output]);
+        let slots = Slots::plan(&graph, &[bundle.e3cnn_output], &[]);
         Self {
             graph,
             ops,

@@ -736,9 +736,32 @@ impl ConvOp {
         out: &mut [f32],
         scratch: &mut ConvOpScratch,
     ) {
+        self.forward_elu(x, dims, out, scratch, None);
+    }
+
+    /// The convolution followed by an ELU with `alpha` when given.
+    pub fn forward_elu(
+        &self,
+        x: &[f32],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut ConvOpScratch,
+        elu: Option<f32>,
+    ) {
         match &self.wino {
-            Some(w) if dims == self.dims => w.forward(x, dims, out, &mut scratch.wino),
-            _ => self.direct.forward(x, dims, out, &mut scratch.direct),
+            Some(w) if dims == self.dims => {
+                w.forward(x, dims, out, &mut scratch.wino);
+                if let Some(a) = elu {
+                    for v in out.iter_mut() {
+                        if *v <= 0.0 {
+                            *v = a * (crate::ops::fast_exp(*v) - 1.0);
+                        }
+                    }
+                }
+            }
+            _ => self
+                .direct
+                .forward_elu(x, dims, out, &mut scratch.direct, elu),
         }
     }
 }

@@ -111,6 +111,10 @@ fn unet_matches_golden() {
         net.forward(input, Some(&mut obs));
         let n = compare("unet.", &got, &golden);
         assert!(n >= 5, "only {n} U-Net values compared");
+        // Without an observer conv+ELU pairs run fused: same probabilities.
+        let fast = net.forward(input, None).to_vec();
+        let e = rel_err(&fast, &golden["unet.probs"].1);
+        assert!(e <= MAX_REL, "fused U-Net probs off by {e:.2e}");
     }
 }
 
