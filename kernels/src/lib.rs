@@ -4,6 +4,32 @@
 //! E(3)-equivariant CNN. Each backend implements [`Backend`]; the
 //! [`Engine`] enum picks one at run time, in the manner of candle's
 //! backend split. Every backend is checked against the CPU reference.
+//!
+//! ```no_run
+//! use e3pose_kernels::{Backend, Bundle, Engine};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let bundle = Bundle::load("models/default")?; // refuses a bad bundle whole
+//! let mut engine = Engine::cpu(&bundle)?;
+//! let grid = engine.unet_input_dims();
+//! let volume = ndarray::Array3::<f32>::zeros((grid[0], grid[1], grid[2]));
+//! let seg = engine.segment(&volume)?; // softmax [3, X, Y, Z]
+//! let s = engine.e3cnn_input_size();
+//! let crop = ndarray::Array3::<f32>::zeros((s, s, s));
+//! let axes = engine.rotation_axes(&crop)?; // e_x (1e), e_y, e_z (1o), input axis frame
+//! let _threshold = bundle.manifest().preprocessing.brain_threshold;
+//! # let _ = (seg, axes); Ok(()) }
+//! ```
+//!
+//! CPU compute: convolutions are a blocked GEMM over (C_out × C_in·k³)
+//! ([`conv`]): weights packed once per model into 12- or 4-row register
+//! tiles, input read straight from a zero-padded copy (large planes) or
+//! through small packed im2col strips (small planes), both cores splitting
+//! the output planes, AVX-512/AVX2 microkernels chosen at run time. In the
+//! E3CNN the channel pairs that the parity selection rules zero are never
+//! multiplied (72% of the dense work is issued). Norms, gates, pools, the
+//! heads and the U-Net ops are in [`ops`]; [`winograd`] holds an opt-in
+//! Winograd F(2, r) convolution (exact, slower than the direct kernel on a
+//! 2-core CPU). All buffers are planned once per network ([`net`]).
 
 pub mod backend;
 pub mod bundle;
