@@ -303,6 +303,16 @@ pub fn build_unet(
             }
             UnetOpKind::Concat => {
                 let ins = b.inputs(i, &op.inputs, None)?;
+                if ins.len() > crate::net::MAX_INPUTS {
+                    return Err(b.err(
+                        i,
+                        format!(
+                            "concat of {} values is not supported (at most {})",
+                            ins.len(),
+                            crate::net::MAX_INPUTS
+                        ),
+                    ));
+                }
                 let dims = b.values[ins[0]].dims;
                 if ins.iter().any(|&v| b.values[v].dims != dims) {
                     return Err(b.err(i, "concat inputs have different spatial sizes"));

@@ -9,6 +9,9 @@ use crate::manifest::{GateSegment, HeadPool, ScalarAct};
 use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
 use crate::winograd::{ConvOp, ConvOpScratch};
 
+/// Most inputs one op reads.
+pub const MAX_INPUTS: usize = 4;
+
 /// Called after every op with the value it defined.
 pub type Observer<'a> = &'a mut dyn FnMut(&ValueInfo, &[f32]);
 
@@ -118,13 +121,15 @@ fn with_io<K, R>(
 ) -> R {
     let os = slots.of_value[node.output];
     let mut out = std::mem::take(&mut slots.bufs[os]);
-    let ins: Vec<&[f32]> = node
-        .inputs
-        .iter()
-        .map(|&v| &slots.bufs[slots.of_value[v]][..])
-        .collect();
-    let r = f(&ins, &mut out[..out_len]);
-    drop(ins);
+    // Ops read at most MAX_INPUTS values (checked when the graph is built).
+    let mut ins: [&[f32]; MAX_INPUTS] = [&[]; MAX_INPUTS];
+    for (slot, &v) in ins.iter_mut().zip(&node.inputs) {
+        *slot = &slots.bufs[slots.of_value[v]][..];
+    }
+    let r = f(
+        &ins[..node.inputs.len().min(MAX_INPUTS)],
+        &mut out[..out_len],
+    );
     slots.bufs[os] = out;
     r
 }
