@@ -147,6 +147,22 @@ impl Bundle {
                 found: manifest.dtype.clone(),
             });
         }
+        // The pipeline grids restate the networks' input grids; they must agree.
+        let pre = &manifest.preprocessing;
+        if pre.unet_grid != manifest.unet.input_grid || pre.e3cnn_input != manifest.e3cnn.input_grid
+        {
+            return Err(BundleError::Graph {
+                net: "preprocessing",
+                op: 0,
+                reason: format!(
+                    "unet_grid {:?} / e3cnn_input {:?} differ from the networks' input grids {:?} / {:?}",
+                    pre.unet_grid,
+                    pre.e3cnn_input,
+                    manifest.unet.input_grid,
+                    manifest.e3cnn.input_grid
+                ),
+            });
+        }
         let wname = Path::new(&manifest.weights);
         let mut comps = wname.components();
         if !matches!(

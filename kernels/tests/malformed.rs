@@ -236,6 +236,21 @@ fn unknown_op_and_bad_irreps_and_broken_chain() {
 }
 
 #[test]
+fn preprocessing_grid_must_match_the_network() {
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        v["preprocessing"]["e3cnn_input"] = serde_json::json!([10, 10, 10])
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Graph {
+            net: "preprocessing",
+            ..
+        }
+    ));
+}
+
+#[test]
 fn kernel_breaking_the_selection_rules() {
     // Put a non-zero weight in a 0e -> 0o block of l0.conv2: no spherical
     // harmonic of parity (-1)^l joins them.
