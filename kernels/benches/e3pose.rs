@@ -12,7 +12,7 @@
 
 use std::time::Instant;
 
-use e3pose_kernels::conv::{ConvScratch, Mode, PackedConv};
+use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
 use e3pose_kernels::winograd::{ConvOp, ConvOpScratch};
 use e3pose_kernels::{Bundle, E3Cnn, UNet};
 
@@ -252,7 +252,9 @@ fn sgemm_probe(g: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
 
 /// Direct vs packed mode on the shapes that dominate the networks.
 fn conv_modes(rounds: usize) {
-    let shapes: [(usize, usize, usize, usize); 6] = [
+    let shapes: [(usize, usize, usize, usize); 8] = [
+        (120, 144, 5, 8),
+        (240, 288, 5, 4),
         (60, 72, 5, 64),
         (30, 36, 5, 32),
         (60, 72, 5, 16),
@@ -268,26 +270,24 @@ fn conv_modes(rounds: usize) {
         let mut y = vec![0.0f32; co * n];
         let mut sc = ConvScratch::default();
         let fl = 2.0 * (co * ci * k * k * k * n) as f64;
-        let convs: Vec<(Mode, PackedConv)> = [Mode::Direct, Mode::Packed]
-            .into_iter()
-            .map(|m| {
-                (
-                    m,
-                    PackedConv::new(&w, None, None, co, ci, k, None).with_mode(m),
-                )
-            })
-            .collect();
+        let convs: Vec<(String, PackedConv)> = [
+            ("Direct", Mode::Direct, Isa::detect()),
+            ("Packed", Mode::Packed, Isa::detect()),
+            ("Direct, AVX2 code", Mode::Direct, Isa::Avx2),
+        ]
+        .into_iter()
+        .map(|(name, m, isa)| {
+            (
+                name.to_string(),
+                PackedConv::new(&w, None, None, co, ci, k, None)
+                    .with_mode(m)
+                    .with_isa(isa),
+            )
+        })
+        .collect();
         let mut series: Vec<Series> = convs
             .iter()
-            .map(|(m, c)| {
-                Series::new(
-                    format!(
-                        "conv {ci}->{co} k{k} {d}^3 {m:?}{}",
-                        if c.mode_for(dims) == *m { " *" } else { "" }
-                    ),
-                    fl,
-                )
-            })
+            .map(|(m, _)| Series::new(format!("conv {ci}->{co} k{k} {d}^3 {m}"), fl))
             .collect();
         let wino = ConvOp::new(&w, None, None, co, ci, k, None, dims, Some(true));
         let mut wsc = ConvOpScratch::default();

@@ -297,7 +297,7 @@ impl PackedConv {
     }
 
     /// The mode a call on `dims` uses: direct unless the padded plane wastes
-    /// more than packing costs (about two row-equivalents per packed value).
+    /// more than packing costs.
     pub fn mode_for(&self, dims: [usize; 3]) -> Mode {
         if let Some(m) = self.mode {
             return m;
@@ -306,8 +306,9 @@ impl PackedConv {
         let zp = z + 2 * (self.k / 2);
         let plane = (y - 1) * zp + z;
         let direct = (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64;
-        let rows = self.macs_issued as f64 / (self.c_in * self.taps) as f64;
-        let packed = 1.0 + 2.0 / rows.max(1.0);
+        // Measured on the E3CNN and U-Net shapes: packing costs ~40% whatever
+        // the row count (the copy, and B leaving L1 between groups).
+        let packed = 1.4;
         if direct <= packed {
             Mode::Direct
         } else {
