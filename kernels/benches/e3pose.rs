@@ -106,15 +106,15 @@ fn main() {
         format!("probe: matrixmultiply sgemm {g}^3"),
         2.0 * (g * g * g) as f64,
     );
-    let (ci, co, d) = (256, 256, [16, 32, 32]);
-    let w = rand_vec(ci * co, 3);
+    let (ci, co, d, pk) = (60, 72, [16, 16, 16], 5);
+    let w = rand_vec(ci * co * pk * pk * pk, 3);
     let x = rand_vec(ci * d.iter().product::<usize>(), 4);
     let mut y = vec![0.0f32; co * d.iter().product::<usize>()];
-    let probe = PackedConv::new(&w, None, None, co, ci, 1, None);
+    let probe = PackedConv::new(&w, None, None, co, ci, pk, None);
     let mut sc = ConvScratch::default();
     let mut ours = Series::new(
-        "probe: our microkernel, 1x1 conv 256->256".to_string(),
-        2.0 * (ci * co * d.iter().product::<usize>()) as f64,
+        "probe: our kernel, dense conv 60->72 k5 16^3".to_string(),
+        2.0 * (ci * co * pk * pk * pk * d.iter().product::<usize>()) as f64,
     );
 
     struct Net {

@@ -305,7 +305,11 @@ impl PackedConv {
         let (y, z) = (dims[1], dims[2]);
         let zp = z + 2 * (self.k / 2);
         let plane = (y - 1) * zp + z;
-        let direct = (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64;
+        let direct = if z.is_multiple_of(NR) {
+            1.0
+        } else {
+            (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64
+        };
         // Measured on the E3CNN and U-Net shapes: packing costs ~40% whatever
         // the row count (the copy, and B leaving L1 between groups).
         let packed = 1.4;
@@ -423,6 +427,28 @@ impl ThreadScratch {
         let (y_n, z_n) = (dims[1], dims[2]);
         let (yp, zp) = (pd[1], pd[2]);
         match mode {
+            Mode::Direct if z_n.is_multiple_of(NR) => {
+                // Rows of whole strips: no strip reaches into the padding.
+                for x in x0..x1 {
+                    for y in 0..y_n {
+                        let row = (x * yp + y) * zp;
+                        for z0 in (0..z_n).step_by(NR) {
+                            let run0 = self.runs.len();
+                            self.runs.push(Run {
+                                j: 0,
+                                out: ((x - x0) * y_n + y) * z_n + z0,
+                                src: row + z0,
+                                len: NR,
+                            });
+                            self.strips.push(Strip {
+                                q0: row + z0,
+                                run0,
+                                run1: self.runs.len(),
+                            });
+                        }
+                    }
+                }
+            }
             Mode::Direct => {
                 for x in x0..x1 {
                     let qs = x * yp * zp;

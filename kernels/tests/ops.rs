@@ -208,6 +208,9 @@ fn conv_k5_matches_naive_with_zero_blocks() {
     check_conv(24, 48, 3, [3, 4, 5], false, true, 13);
     check_conv(20, 40, 5, [6, 4, 40], false, true, 14);
     check_conv(9, 7, 5, [2, 8, 4], false, true, 15);
+    // Rows of whole strips (Z a multiple of 32).
+    check_conv(10, 14, 5, [3, 4, 32], false, true, 17);
+    check_conv(4, 6, 3, [2, 3, 64], true, false, 18);
 }
 
 #[test]
