@@ -69,20 +69,26 @@ struct Group {
     a: Vec<f32>,
 }
 
-/// Splits `n` rows of one class into tiles of 12 and 4 rows, the cheapest
-/// way (a 4-row tile costs about 20% more per row: it loads B once per 4 rows).
-fn tile_heights(mut n: usize) -> Vec<usize> {
-    let mut out = Vec::new();
-    while n >= 12 {
-        out.push(12);
-        n -= 12;
+/// Splits `n` rows of one class into tiles of 12, 8 and 4 rows, the
+/// cheapest way counting padding rows: relative cost per row 1.0 (12-row
+/// tile), 1.05 (8), 1.2 (4: B is loaded once per 4 rows).
+fn tile_heights(n: usize) -> Vec<usize> {
+    const TILES: [(usize, f64); 3] = [(12, 1.0), (8, 1.05), (4, 1.2)];
+    // best[m]: cheapest cost to cover m rows, and the tile that starts it.
+    let mut best = vec![(0.0f64, 0usize); n + 1];
+    for m in 1..=n {
+        best[m] = TILES
+            .iter()
+            .map(|&(h, c)| (h as f64 * c + best[m.saturating_sub(h)].0, h))
+            .min_by(|x, y| x.0.total_cmp(&y.0))
+            .unwrap_or((0.0, 12));
     }
-    if n > 0 {
-        if (n.div_ceil(4) * 4) as f64 * 1.2 < 12.0 {
-            out.extend(std::iter::repeat_n(4, n.div_ceil(4)));
-        } else {
-            out.push(12);
-        }
+    let mut out = Vec::new();
+    let mut m = n;
+    while m > 0 {
+        let h = best[m].1;
+        out.push(h);
+        m = m.saturating_sub(h);
     }
     out
 }
@@ -592,6 +598,39 @@ fn microkernel_direct<const FMA: bool, const MR: usize>(
     *acc = c;
 }
 
+/// The 8-row tile, written as two 4-row halves: LLVM keeps that in
+/// registers (16 zmm accumulators), while a plain 8-row array it spills.
+/// `row(k)` gives row `k` of B.
+#[inline(always)]
+fn microkernel8<'b, const FMA: bool>(
+    a: &[f32],
+    row: impl Fn(usize) -> Option<&'b [f32]>,
+    acc: &mut [[f32; NR]],
+) {
+    let (lo, hi) = acc.split_at_mut(4);
+    let (Ok(lo), Ok(hi)) = (
+        <&mut [[f32; NR]; 4]>::try_from(lo),
+        <&mut [[f32; NR]; 4]>::try_from(hi),
+    ) else {
+        return;
+    };
+    let mut c0 = *lo;
+    let mut c1 = *hi;
+    for (k, ak) in a.chunks_exact(8).enumerate() {
+        let Some(Ok(bk)) = row(k).map(<&[f32; NR]>::try_from) else {
+            continue;
+        };
+        for r in 0..4 {
+            fma_row::<FMA>(&mut c0[r], ak[r], bk);
+        }
+        for r in 0..4 {
+            fma_row::<FMA>(&mut c1[r], ak[4 + r], bk);
+        }
+    }
+    *lo = c0;
+    *hi = c1;
+}
+
 /// One group's pass over a block of strips for input channels `lo..hi`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -623,16 +662,24 @@ fn group_pass<const FMA: bool, const MR: usize>(
             Mode::Packed => {
                 let base = si * kc * NR;
                 let b = &bpack[base + (lo - cb0) * taps * NR..base + (hi - cb0) * taps * NR];
-                microkernel_packed::<FMA, MR>(a, b, &mut acc);
+                if MR == 8 {
+                    microkernel8::<FMA>(a, |k| b.get(k * NR..(k + 1) * NR), &mut acc[..]);
+                } else {
+                    microkernel_packed::<FMA, MR>(a, b, &mut acc);
+                }
             }
             Mode::Direct => {
-                microkernel_direct::<FMA, MR>(
-                    a,
-                    xpad,
-                    &koff[lo * taps..hi * taps],
-                    st.q0,
-                    &mut acc,
-                );
+                let koff = &koff[lo * taps..hi * taps];
+                if MR == 8 {
+                    let q0 = st.q0;
+                    microkernel8::<FMA>(
+                        a,
+                        |k| koff.get(k).and_then(|&o| xpad.get(o + q0..o + q0 + NR)),
+                        &mut acc[..],
+                    );
+                } else {
+                    microkernel_direct::<FMA, MR>(a, xpad, koff, st.q0, &mut acc);
+                }
             }
         }
         for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
@@ -711,6 +758,11 @@ fn run_part_body<const FMA: bool>(
                 }
                 if grp.mr == 4 {
                     group_pass::<FMA, 4>(
+                        grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
+                        strip_len,
+                    );
+                } else if grp.mr == 8 {
+                    group_pass::<FMA, 8>(
                         grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
                         strip_len,
                     );

@@ -570,6 +570,8 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
                     let b = &vb[(s * cin + grp.ci0) * NR..(s * cin + grp.ci1) * NR];
                     if grp.mr == 4 {
                         gemm_strip::<FMA, 4>(a, b, o);
+                    } else if grp.mr == 8 {
+                        gemm_strip::<FMA, 8>(a, b, o);
                     } else {
                         gemm_strip::<FMA, 12>(a, b, o);
                     }
