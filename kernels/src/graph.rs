@@ -508,16 +508,18 @@ pub fn build_e3cnn(
         finite_f32(c.sigmoid, "act_constants.sigmoid", &b, 0)?,
     ];
     let input = b.define(0, &spec.input, 1, g)?;
+    let mut layouts: Vec<Option<Irreps>> = vec![Some(irreps_in.clone())];
     let mut nodes = Vec::with_capacity(spec.ops.len());
     let mut heads_out = None;
     for (i, op) in spec.ops.iter().enumerate() {
         let ins = b.inputs(i, &op.inputs, Some(1))?;
         let src = b.values[ins[0]].clone();
+        // The op's irreps must be the input's layout channel by channel
+        // (same irreps in the same order; block splits may differ).
+        let src_layout = layouts[ins[0]].clone();
         let check_dim = |ir: &Irreps, b: &Builder<'_>| {
-            if ir.dim() == src.channels {
-                Ok(())
-            } else {
-                Err(b.err(
+            if ir.dim() != src.channels {
+                return Err(b.err(
                     i,
                     format!(
                         "irreps {ir} have {} channels, the input {:?} has {}",
@@ -525,7 +527,17 @@ pub fn build_e3cnn(
                         src.name,
                         src.channels
                     ),
-                ))
+                ));
+            }
+            match &src_layout {
+                Some(l) if channel_irreps(l) != channel_irreps(ir) => Err(b.err(
+                    i,
+                    format!(
+                        "irreps {ir} do not match the layout {l} of the input {:?}",
+                        src.name
+                    ),
+                )),
+                _ => Ok(()),
             }
         };
         let (channels, dims, kind) = match &op.kind {
@@ -681,6 +693,16 @@ pub fn build_e3cnn(
             }
         };
         let output = b.define(i, &op.output, channels, dims)?;
+        let layout = match &op.kind {
+            E3OpKind::E3conv { irreps_out, .. } | E3OpKind::Gate { irreps_out, .. } => {
+                Some(parse_irreps(irreps_out)?)
+            }
+            E3OpKind::E3norm { irreps, .. } | E3OpKind::E3pool { irreps, .. } => {
+                Some(parse_irreps(irreps)?)
+            }
+            E3OpKind::OutputHeads { .. } => None,
+        };
+        layouts.push(layout);
         nodes.push(Node {
             inputs: ins,
             output,

@@ -236,6 +236,31 @@ fn unknown_op_and_bad_irreps_and_broken_chain() {
 }
 
 #[test]
+fn irreps_layout_must_chain() {
+    // Same channel count, different order: the norm would scale the wrong copies.
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        let ops = v["e3cnn"]["ops"].as_array_mut().expect("ops");
+        let norm = ops
+            .iter_mut()
+            .find(|o| o["type"] == "e3norm")
+            .expect("norm");
+        let ir = Irreps::parse(norm["irreps"].as_str().expect("str")).expect("irreps");
+        let mut blocks: Vec<String> = ir
+            .blocks()
+            .iter()
+            .map(|b| format!("{}x{}", b.mul, b.ir))
+            .collect();
+        blocks.reverse();
+        norm["irreps"] = blocks.join("+").into();
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Graph { net: "e3cnn", .. }
+    ));
+}
+
+#[test]
 fn preprocessing_grid_must_match_the_network() {
     let d = copy();
     edit_manifest(d.path(), |v| {
