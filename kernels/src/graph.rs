@@ -10,6 +10,11 @@ use crate::manifest::{
     E3OpKind, E3cnnSpec, GateSegment, HeadPool, ScalarAct, UnetOpKind, UnetSpec,
 };
 
+/// Largest grid side a bundle may ask for.
+pub const MAX_SIDE: usize = 512;
+/// Most channels one value may have.
+pub const MAX_CHANNELS: usize = 1 << 14;
+
 /// A value of a network: channels on a spatial grid (batch 1).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ValueInfo {
@@ -132,6 +137,11 @@ impl Builder<'_> {
         channels: usize,
         dims: [usize; 3],
     ) -> Result<usize, BundleError> {
+        // A bundle is outside input: refuse sizes that would exhaust memory
+        // instead of trying to allocate them.
+        if dims.iter().any(|&d| d > MAX_SIDE) || channels > MAX_CHANNELS {
+            return Err(self.err(op, format!("value {name:?} of {channels} x {dims:?} exceeds the supported size ({MAX_CHANNELS} channels, side {MAX_SIDE})")));
+        }
         if self.by_name.contains_key(name) {
             return Err(self.err(op, format!("value {name:?} is defined twice")));
         }

@@ -263,11 +263,19 @@ impl UNet {
     }
 
     /// Runs the network on `input` (`[X, Y, Z]`, C-order); returns the
-    /// softmax probabilities `[classes, X, Y, Z]`.
+    /// softmax probabilities `[classes, X, Y, Z]`. Panics if `input` is not
+    /// `X·Y·Z` long ([`crate::CpuBackend`] checks shapes and returns errors).
     pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> &[f32] {
         let g = &self.graph;
         let is = self.slots.of_value[g.input];
-        self.slots.bufs[is][..input.len()].copy_from_slice(input);
+        let want = g.values[g.input].len();
+        assert_eq!(
+            input.len(),
+            want,
+            "network input has {} values, expected {want} (the backend checks shapes first)",
+            input.len()
+        );
+        self.slots.bufs[is][..want].copy_from_slice(input);
         let mut skip = false;
         for (i, (node, op)) in g.nodes.iter().zip(&self.ops).enumerate() {
             if std::mem::take(&mut skip) {
@@ -497,11 +505,19 @@ impl E3Cnn {
     }
 
     /// Runs the network on a cube `[S, S, S]`; returns the rows
-    /// `e_x, e_y, e_z`, component `k` along input axis `k`.
+    /// `e_x, e_y, e_z`, component `k` along input axis `k`. Panics if
+    /// `input` is not `S³` long ([`crate::CpuBackend`] checks first).
     pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> [[f32; 3]; 3] {
         let g = &self.graph;
         let is = self.slots.of_value[g.input];
-        self.slots.bufs[is][..input.len()].copy_from_slice(input);
+        let want = g.values[g.input].len();
+        assert_eq!(
+            input.len(),
+            want,
+            "network input has {} values, expected {want} (the backend checks shapes first)",
+            input.len()
+        );
+        self.slots.bufs[is][..want].copy_from_slice(input);
         let mut result = [[0.0f32; 3]; 3];
         for (node, op) in g.nodes.iter().zip(&self.ops) {
             let ov = &g.values[node.output];

@@ -236,6 +236,19 @@ fn unknown_op_and_bad_irreps_and_broken_chain() {
 }
 
 #[test]
+fn absurd_grid_is_refused_not_allocated() {
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        v["unet"]["input_grid"] = serde_json::json!([4096, 4096, 4096]);
+        v["preprocessing"]["unet_grid"] = serde_json::json!([4096, 4096, 4096]);
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Graph { net: "unet", .. }
+    ));
+}
+
+#[test]
 fn irreps_layout_must_chain() {
     // Same channel count, different order: the norm would scale the wrong copies.
     let d = copy();
