@@ -13,7 +13,7 @@
 use std::time::Instant;
 
 use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
-use e3pose_kernels::winograd::{ConvOp, ConvOpScratch};
+use e3pose_kernels::winograd::{Algorithm, ConvOp, ConvOpScratch};
 use e3pose_kernels::{Bundle, E3Cnn, UNet};
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
@@ -289,7 +289,32 @@ fn conv_modes(rounds: usize) {
             .iter()
             .map(|(m, _)| Series::new(format!("conv {ci}->{co} k{k} {d}^3 {m}"), fl))
             .collect();
-        let wino = ConvOp::new(&w, None, None, co, ci, k, None, dims, Some(true));
+        let wino = ConvOp::new(
+            &w,
+            None,
+            None,
+            co,
+            ci,
+            k,
+            None,
+            dims,
+            Some(Algorithm::Winograd3d),
+        );
+        let wino2 = ConvOp::new(
+            &w,
+            None,
+            None,
+            co,
+            ci,
+            k,
+            None,
+            dims,
+            Some(Algorithm::Winograd2d),
+        );
+        let mut ws2 = Series::new(
+            format!("conv {ci}->{co} k{k} {d}^3 Winograd-2D F(2x2,{k}x{k})"),
+            fl,
+        );
         let mut wsc = ConvOpScratch::default();
         let mut ws = Series::new(format!("conv {ci}->{co} k{k} {d}^3 Winograd F(2,{k})"), fl);
         for _ in 0..rounds {
@@ -300,9 +325,16 @@ fn conv_modes(rounds: usize) {
                 ws.times
                     .push(time(|| wino.forward(&x, dims, &mut y, &mut wsc)));
             }
+            if wino2.is_winograd() {
+                ws2.times
+                    .push(time(|| wino2.forward(&x, dims, &mut y, &mut wsc)));
+            }
         }
         if wino.is_winograd() {
             series.push(ws);
+        }
+        if wino2.is_winograd() {
+            series.push(ws2);
         }
         for s in &series {
             s.report();

@@ -598,6 +598,28 @@ fn microkernel_direct<const FMA: bool, const MR: usize>(
     *acc = c;
 }
 
+/// [`microkernel_direct`] for the Winograd-2D pass (`koff` offsets into `src`).
+#[inline(always)]
+pub(crate) fn microkernel_direct_pub<const FMA: bool, const MR: usize>(
+    a: &[f32],
+    src: &[f32],
+    koff: &[usize],
+    q0: usize,
+    acc: &mut [[f32; NR]; MR],
+) {
+    microkernel_direct::<FMA, MR>(a, src, koff, q0, acc);
+}
+
+/// [`microkernel8`] for the Winograd-2D pass.
+#[inline(always)]
+pub(crate) fn microkernel8_pub<'b, const FMA: bool>(
+    a: &[f32],
+    row: impl Fn(usize) -> Option<&'b [f32]>,
+    acc: &mut [[f32; NR]],
+) {
+    microkernel8::<FMA>(a, row, acc);
+}
+
 /// The 8-row tile, written as two 4-row halves: LLVM keeps that in
 /// registers (16 zmm accumulators), while a plain 8-row array it spills.
 /// `row(k)` gives row `k` of B.

@@ -650,12 +650,24 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
     }
 }
 
+/// Which algorithm a [`ConvOp`] runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Algorithm {
+    /// [`crate::conv::PackedConv`]: every tap.
+    Direct,
+    /// [`Winograd2d`]: F(2×2, r×r) in (x, y), direct along z (default where it fits).
+    Winograd2d,
+    /// [`WinogradConv`]: F(2×2×2, r³) (opt-in; memory-bound here).
+    Winograd3d,
+}
+
 /// A convolution with its algorithm fixed at build time for the input size
-/// it will see: the direct/packed kernel (default) or Winograd (opt-in).
+/// it will see.
 #[derive(Debug, Clone)]
 pub struct ConvOp {
     direct: crate::conv::PackedConv,
     wino: Option<WinogradConv>,
+    wino2: Option<Winograd2d>,
     dims: [usize; 3],
 }
 
@@ -664,12 +676,25 @@ pub struct ConvOp {
 pub struct ConvOpScratch {
     pub direct: crate::conv::ConvScratch,
     pub wino: WinogradScratch,
+    pub wino2: Winograd2dScratch,
 }
 
 impl ConvOp {
+    /// The default algorithm for a k-tap conv on `dims`: Winograd-2D for the
+    /// 5-tap E3CNN kernels on planes whose z rows fill whole strips (measured
+    /// 1.5–2× faster than direct there), else direct. The 3-tap U-Net convs
+    /// stay direct: with 8–64 channels the transforms eat the gain.
+    pub fn default_algorithm(k: usize, dims: [usize; 3]) -> Algorithm {
+        if k == 5 && Winograd2d::supports(dims) {
+            Algorithm::Winograd2d
+        } else {
+            Algorithm::Direct
+        }
+    }
+
     /// `weight`/`centre`/`bias` as for [`crate::conv::PackedConv::new`]; `dims`
-    /// is the input size the op will see; `winograd: Some(true)` asks for Winograd
-    /// (used when `dims` allows it).
+    /// is the input size the op will see; `algorithm` overrides the default
+    /// (falling back to direct where the size does not allow it).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         weight: &[f32],
@@ -680,43 +705,68 @@ impl ConvOp {
         k: usize,
         classes: Option<(&[u8], &[u8])>,
         dims: [usize; 3],
-        winograd: Option<bool>,
+        algorithm: Option<Algorithm>,
     ) -> Self {
-        let force = winograd;
         let direct = crate::conv::PackedConv::new(weight, centre, bias, c_out, c_in, k, classes);
-        // Off unless asked for: on this 2-core CPU the α³ = 216 per-point
-        // GEMMs of F(2, 5) stream their V and M buffers through L3 and lose
-        // to the direct kernel (see the crate docs); kept, tested, for
-        // machines with more cache per core and for the GPU backend.
-        let use_wino = force.unwrap_or(false) && WinogradConv::supports(dims) && (k == 3 || k == 5);
-        let wino = use_wino.then(|| {
-            WinogradConv::new(
-                weight,
-                centre,
-                bias,
-                c_out,
-                c_in,
-                k,
-                direct.in_order().to_vec(),
-                &direct.group_plan(),
-            )
-        });
-        Self { direct, wino, dims }
+        let algo = algorithm.unwrap_or_else(|| Self::default_algorithm(k, dims));
+        let winograd_k = k == 3 || k == 5;
+        let wino = (algo == Algorithm::Winograd3d && winograd_k && WinogradConv::supports(dims))
+            .then(|| {
+                WinogradConv::new(
+                    weight,
+                    centre,
+                    bias,
+                    c_out,
+                    c_in,
+                    k,
+                    direct.in_order().to_vec(),
+                    &direct.group_plan(),
+                )
+            });
+        let wino2 = (algo == Algorithm::Winograd2d && winograd_k && Winograd2d::supports(dims))
+            .then(|| {
+                Winograd2d::new(
+                    weight,
+                    centre,
+                    bias,
+                    c_out,
+                    c_in,
+                    k,
+                    direct.in_order().to_vec(),
+                    &direct.group_plan(),
+                )
+            });
+        Self {
+            direct,
+            wino,
+            wino2,
+            dims,
+        }
+    }
+
+    pub fn algorithm(&self) -> Algorithm {
+        match (&self.wino, &self.wino2) {
+            (Some(_), _) => Algorithm::Winograd3d,
+            (_, Some(_)) => Algorithm::Winograd2d,
+            _ => Algorithm::Direct,
+        }
     }
 
     pub fn is_winograd(&self) -> bool {
-        self.wino.is_some()
+        self.algorithm() != Algorithm::Direct
     }
 
-    /// Multiply-adds issued per forward on the planned size.
+    /// Multiply-adds issued per forward on the planned size (per-point
+    /// products only for Winograd).
     pub fn macs(&self) -> f64 {
         let n = (self.dims[0] * self.dims[1] * self.dims[2]) as f64;
         let per = self.direct.macs_per_voxel() as f64;
-        match &self.wino {
-            Some(w) => {
-                per / (w.r * w.r * w.r) as f64 * (w.alpha * w.alpha * w.alpha) as f64 / 8.0 * n
-            }
-            None => per * n,
+        let k = self.direct.kernel_size() as f64;
+        let a = k + 1.0;
+        match self.algorithm() {
+            Algorithm::Winograd3d => per / k.powi(3) * a.powi(3) / 8.0 * n,
+            Algorithm::Winograd2d => per / k.powi(3) * a.powi(2) * k / 4.0 * n,
+            Algorithm::Direct => per * n,
         }
     }
 
@@ -750,20 +800,440 @@ impl ConvOp {
         scratch: &mut ConvOpScratch,
         elu: Option<f32>,
     ) {
-        match &self.wino {
-            Some(w) if dims == self.dims => {
+        let done = match (&self.wino, &self.wino2) {
+            (Some(w), _) if dims == self.dims => {
                 w.forward(x, dims, out, &mut scratch.wino);
-                if let Some(a) = elu {
-                    for v in out.iter_mut() {
-                        if *v <= 0.0 {
-                            *v = a * (crate::ops::fast_exp(*v) - 1.0);
+                true
+            }
+            (_, Some(w)) if dims == self.dims => {
+                w.forward(x, dims, out, &mut scratch.wino2);
+                true
+            }
+            _ => false,
+        };
+        if !done {
+            self.direct
+                .forward_elu(x, dims, out, &mut scratch.direct, elu);
+        } else if let Some(a) = elu {
+            for v in out.iter_mut() {
+                if *v <= 0.0 {
+                    *v = a * (crate::ops::fast_exp(*v) - 1.0);
+                }
+            }
+        }
+    }
+}
+
+/// Winograd F(2×2, r×r) in the (x, y) plane, direct along z: each 2×2
+/// column of outputs comes from α² = (r+1)² transformed input rows, and each
+/// transformed point is a 1D convolution along z (r taps) run by the direct
+/// register tile. For r = 5: 36·5/4 = 45 multiply-adds per output voxel and
+/// channel pair instead of 125, with the working set of one tile row (α²
+/// rows of Z + r − 1 per channel) in L2. Needs even X, Y and Z a multiple of
+/// the strip width.
+#[derive(Debug, Clone)]
+pub struct Winograd2d {
+    c_in: usize,
+    c_out: usize,
+    r: usize,
+    alpha: usize,
+    in_order: Vec<usize>,
+    groups: Vec<WGroup>,
+    tile_rows: usize,
+    bt: Vec<Vec<f32>>,
+    at: Vec<Vec<f32>>,
+    bias: Vec<f32>,
+    isa: Isa,
+}
+
+#[derive(Debug, Default, Clone)]
+struct W2Scratch {
+    v: Vec<f32>,
+    m: Vec<f32>,
+    t: Vec<f32>,
+    s: Vec<f32>,
+    koff: Vec<usize>,
+}
+
+/// Scratch memory for [`Winograd2d`], owned by a network.
+#[derive(Debug, Default, Clone)]
+pub struct Winograd2dScratch {
+    xpad: Vec<f32>,
+    threads: Vec<W2Scratch>,
+}
+
+/// `dst += w · src` over equal-length slices.
+#[inline(always)]
+fn axpy(dst: &mut [f32], w: f32, src: &[f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d += w * s;
+    }
+}
+
+impl Winograd2d {
+    /// As [`WinogradConv::new`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        weight: &[f32],
+        centre: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        c_out: usize,
+        c_in: usize,
+        r: usize,
+        in_order: Vec<usize>,
+        plan: &GroupPlan,
+    ) -> Self {
+        let t = Transforms::new(r);
+        let alpha = t.alpha;
+        let a2 = alpha * alpha;
+        let taps = r * r * r;
+        let ctap = (r / 2) * r * r + (r / 2) * r + r / 2;
+        let mut groups = Vec::with_capacity(plan.len());
+        let mut tile_rows = 0;
+        for (ci0, ci1, mr, row0, chans) in plan {
+            let klen = (ci1 - ci0) * r;
+            let mut u = vec![0.0f32; a2 * klen * mr];
+            for (ri, &o) in chans.iter().enumerate() {
+                for pos in *ci0..*ci1 {
+                    let i = in_order[pos];
+                    for e in 0..r {
+                        // The (x, y) kernel of z tap e, transformed: G g Gᵀ.
+                        let g = |a: usize, b: usize| {
+                            let tp = (a * r + b) * r + e;
+                            let mut v = f64::from(weight[(o * c_in + i) * taps + tp]);
+                            if tp == ctap
+                                && let Some(c) = centre
+                            {
+                                v += f64::from(c[o * c_in + i]);
+                            }
+                            v
+                        };
+                        for xa in 0..alpha {
+                            for xb in 0..alpha {
+                                let mut s = 0.0f64;
+                                for a in 0..r {
+                                    for b in 0..r {
+                                        s += t.g[xa][a] * t.g[xb][b] * g(a, b);
+                                    }
+                                }
+                                let k = (pos - ci0) * r + e;
+                                u[((xa * alpha + xb) * klen + k) * mr + ri] = s as f32;
+                            }
                         }
                     }
                 }
             }
-            _ => self
-                .direct
-                .forward_elu(x, dims, out, &mut scratch.direct, elu),
+            groups.push(WGroup {
+                ci0: *ci0,
+                ci1: *ci1,
+                mr: *mr,
+                row0: *row0,
+                chans: chans.clone(),
+                u,
+            });
+            tile_rows = tile_rows.max(row0 + mr);
+        }
+        let f = |m: &Vec<Vec<f64>>| {
+            m.iter()
+                .map(|r| r.iter().map(|&v| v as f32).collect())
+                .collect()
+        };
+        Self {
+            c_in,
+            c_out,
+            r,
+            alpha,
+            in_order,
+            groups,
+            tile_rows,
+            bt: f(&t.bt),
+            at: f(&t.at),
+            bias: bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec),
+            isa: Isa::detect(),
+        }
+    }
+
+    pub fn with_isa(mut self, isa: Isa) -> Self {
+        self.isa = isa;
+        self
+    }
+
+    /// Even X and Y, Z a multiple of the strip width.
+    pub fn supports(dims: [usize; 3]) -> bool {
+        dims[0] > 0
+            && dims[1] > 0
+            && dims[0].is_multiple_of(2)
+            && dims[1].is_multiple_of(2)
+            && dims[2] > 0
+            && dims[2].is_multiple_of(NR)
+    }
+
+    pub fn forward(
+        &self,
+        x: &[f32],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut Winograd2dScratch,
+    ) {
+        let n: usize = dims.iter().product();
+        assert_eq!(x.len(), self.c_in * n, "conv input size");
+        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        assert!(
+            Self::supports(dims),
+            "winograd-2d needs even X, Y and Z a multiple of {NR}"
+        );
+        let p = self.r / 2;
+        crate::conv::pad_into(x, self.c_in, dims, p, &mut scratch.xpad);
+        let tx = dims[0] / M;
+        let n_threads = rayon::current_num_threads().clamp(1, tx);
+        if scratch.threads.len() < n_threads {
+            scratch.threads.resize_with(n_threads, W2Scratch::default);
+        }
+        let plane = dims[1] * dims[2];
+        let mut parts = Vec::with_capacity(n_threads);
+        let mut view =
+            ArrayViewMut2::from_shape((self.c_out, n), out).expect("output shape checked above");
+        let mut t0 = 0;
+        for t in 0..n_threads {
+            let t1 = tx * (t + 1) / n_threads;
+            let (head, tail) = view.split_at(Axis(1), (t1 - t0) * M * plane);
+            parts.push((t0, t1, head));
+            view = tail;
+            t0 = t1;
+        }
+        let xpad = &scratch.xpad[..];
+        parts
+            .into_par_iter()
+            .zip(scratch.threads.par_iter_mut())
+            .for_each(|((t0, t1, part), ws)| self.run_part(t0, t1, dims, xpad, part, ws));
+    }
+
+    #[allow(unsafe_code)]
+    fn run_part(
+        &self,
+        t0: usize,
+        t1: usize,
+        dims: [usize; 3],
+        xpad: &[f32],
+        part: ArrayViewMut2<'_, f32>,
+        ws: &mut W2Scratch,
+    ) {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: entered only after runtime detection of avx512f and fma.
+            Isa::Avx512
+                if std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run2d_avx512(self, t0, t1, dims, xpad, part, ws) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: entered only after runtime detection of avx2 and fma.
+            Isa::Avx2
+                if std::is_x86_feature_detected!("avx2")
+                    && std::is_x86_feature_detected!("fma") =>
+            unsafe { run2d_avx2(self, t0, t1, dims, xpad, part, ws) },
+            _ => run2d_body::<false>(self, t0, t1, dims, xpad, part, ws),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn run2d_avx512(
+    c: &Winograd2d,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    part: ArrayViewMut2<'_, f32>,
+    ws: &mut W2Scratch,
+) {
+    run2d_body::<true>(c, t0, t1, dims, xpad, part, ws);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn run2d_avx2(
+    c: &Winograd2d,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    part: ArrayViewMut2<'_, f32>,
+    ws: &mut W2Scratch,
+) {
+    run2d_body::<true>(c, t0, t1, dims, xpad, part, ws);
+}
+
+#[inline(always)]
+fn run2d_body<const FMA: bool>(
+    cv: &Winograd2d,
+    t0: usize,
+    t1: usize,
+    dims: [usize; 3],
+    xpad: &[f32],
+    mut part: ArrayViewMut2<'_, f32>,
+    ws: &mut W2Scratch,
+) {
+    let (alpha, r) = (cv.alpha, cv.r);
+    let a2 = alpha * alpha;
+    let p = r / 2;
+    let pd = dims.map(|d| d + 2 * p);
+    let vp = pd[0] * pd[1] * pd[2];
+    let (zn, zp) = (dims[2], pd[2]);
+    let cin = cv.c_in;
+    let rows = cv.tile_rows;
+    // V: [ξ][k][zp] (+ slack); M: [ξ][row][z]; T: [a][ξb][zp]; S: [ξa][j][z].
+    let vlen = a2 * cin * zp + 2 * NR;
+    if ws.v.len() < vlen {
+        ws.v.resize(vlen, 0.0);
+    }
+    if ws.m.len() < a2 * rows * zn {
+        ws.m.resize(a2 * rows * zn, 0.0);
+    }
+    if ws.t.len() < alpha * alpha * zp {
+        ws.t.resize(alpha * alpha * zp, 0.0);
+    }
+    if ws.s.len() < alpha * M * zn {
+        ws.s.resize(alpha * M * zn, 0.0);
+    }
+    ws.koff.clear();
+    for pos in 0..cin {
+        for e in 0..r {
+            ws.koff.push(pos * zp + e);
+        }
+    }
+    let W2Scratch {
+        v: vbuf,
+        m: mbuf,
+        t: tbuf,
+        s: sbuf,
+        koff,
+    } = ws;
+    let ty_n = dims[1] / M;
+    for txi in t0..t1 {
+        for tyi in 0..ty_n {
+            // 1. Input transform of the α×α input rows of every channel.
+            for (k, &ch) in cv.in_order.iter().enumerate() {
+                let src = &xpad[ch * vp..(ch + 1) * vp];
+                let row = |a: usize, b: usize| {
+                    let o = ((M * txi + a) * pd[1] + (M * tyi + b)) * zp;
+                    &src[o..o + zp]
+                };
+                tbuf[..alpha * alpha * zp].fill(0.0);
+                for a in 0..alpha {
+                    for xb in 0..alpha {
+                        let dst = &mut tbuf[(a * alpha + xb) * zp..(a * alpha + xb + 1) * zp];
+                        for b in 0..alpha {
+                            let w = cv.bt[xb][b];
+                            if w != 0.0 {
+                                axpy(dst, w, row(a, b));
+                            }
+                        }
+                    }
+                }
+                for xa in 0..alpha {
+                    for xb in 0..alpha {
+                        let xi = xa * alpha + xb;
+                        let dst = &mut vbuf[(xi * cin + k) * zp..(xi * cin + k + 1) * zp];
+                        dst.fill(0.0);
+                        for a in 0..alpha {
+                            let w = cv.bt[xa][a];
+                            if w != 0.0 {
+                                axpy(
+                                    dst,
+                                    w,
+                                    &tbuf[(a * alpha + xb) * zp..(a * alpha + xb + 1) * zp],
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+            // 2. Per point: a 1D convolution along z by the register tiles.
+            for xi in 0..a2 {
+                let src = &vbuf[xi * cin * zp..];
+                for grp in &cv.groups {
+                    let len = grp.ci1 - grp.ci0;
+                    let klen = len * r;
+                    let a = &grp.u[xi * klen * grp.mr..(xi + 1) * klen * grp.mr];
+                    let ko = &koff[grp.ci0 * r..grp.ci1 * r];
+                    for z0 in (0..zn).step_by(NR) {
+                        let mut tile = [[0.0f32; NR]; 12];
+                        if len > 0 {
+                            match grp.mr {
+                                4 => {
+                                    let mut acc = [[0.0f32; NR]; 4];
+                                    crate::conv::microkernel_direct_pub::<FMA, 4>(
+                                        a, src, ko, z0, &mut acc,
+                                    );
+                                    tile[..4].copy_from_slice(&acc);
+                                }
+                                8 => {
+                                    let mut acc = [[0.0f32; NR]; 8];
+                                    crate::conv::microkernel8_pub::<FMA>(
+                                        a,
+                                        |k| ko.get(k).and_then(|&o| src.get(o + z0..o + z0 + NR)),
+                                        &mut acc[..],
+                                    );
+                                    tile[..8].copy_from_slice(&acc);
+                                }
+                                _ => {
+                                    let mut acc = [[0.0f32; NR]; 12];
+                                    crate::conv::microkernel_direct_pub::<FMA, 12>(
+                                        a, src, ko, z0, &mut acc,
+                                    );
+                                    tile = acc;
+                                }
+                            }
+                        }
+                        for (rr, t) in tile.iter().enumerate().take(grp.mr) {
+                            let o = (xi * rows + grp.row0 + rr) * zn + z0;
+                            mbuf[o..o + NR].copy_from_slice(t);
+                        }
+                    }
+                }
+            }
+            // 3. Output transform: α×α points → 2×2 rows of outputs.
+            for grp in &cv.groups {
+                for (ri, &o) in grp.chans.iter().enumerate() {
+                    let rowi = grp.row0 + ri;
+                    let bias = cv.bias[o];
+                    sbuf[..alpha * M * zn].fill(0.0);
+                    for xa in 0..alpha {
+                        for j in 0..M {
+                            let dst = &mut sbuf[(xa * M + j) * zn..(xa * M + j + 1) * zn];
+                            for xb in 0..alpha {
+                                let w = cv.at[j][xb];
+                                if w != 0.0 {
+                                    let xi = xa * alpha + xb;
+                                    axpy(
+                                        dst,
+                                        w,
+                                        &mbuf[(xi * rows + rowi) * zn..(xi * rows + rowi + 1) * zn],
+                                    );
+                                }
+                            }
+                        }
+                    }
+                    let mut orow = part.row_mut(o);
+                    let Some(orow) = orow.as_slice_mut() else {
+                        continue;
+                    };
+                    for i in 0..M {
+                        for j in 0..M {
+                            let pos = ((M * (txi - t0) + i) * dims[1] + M * tyi + j) * zn;
+                            let dst = &mut orow[pos..pos + zn];
+                            dst.fill(bias);
+                            for xa in 0..alpha {
+                                let w = cv.at[i][xa];
+                                if w != 0.0 {
+                                    axpy(dst, w, &sbuf[(xa * M + j) * zn..(xa * M + j + 1) * zn]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
         }
     }
 }

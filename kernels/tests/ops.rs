@@ -5,7 +5,7 @@
 use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
 use e3pose_kernels::manifest::HeadPool;
 use e3pose_kernels::ops::{self, GateChan, IrrepCopy, NormCopy};
-use e3pose_kernels::winograd::{WinogradConv, WinogradScratch};
+use e3pose_kernels::winograd::{Winograd2d, Winograd2dScratch, WinogradConv, WinogradScratch};
 
 struct Rng(u64);
 impl Rng {
@@ -194,6 +194,28 @@ fn check_conv(
                 "winograd {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
             );
         }
+        if mode == Mode::Direct && Winograd2d::supports(d) && (k == 3 || k == 5) {
+            let w2 = Winograd2d::new(
+                &w,
+                Some(&centre_z),
+                bias.then_some(&b[..]),
+                co,
+                ci,
+                k,
+                conv.in_order().to_vec(),
+                &conv.group_plan(),
+            )
+            .with_isa(isa);
+            let mut wout = vec![f32::NAN; co * n];
+            let mut ws = Winograd2dScratch::default();
+            w2.forward(&x, d, &mut wout, &mut ws);
+            let e = max_rel(&wout, &want);
+            eprintln!("winograd-2d {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}");
+            assert!(
+                e < 2e-5,
+                "winograd-2d {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
+            );
+        }
         // A second call reuses the scratch and gives the same answer.
         let mut again = vec![0.0; co * n];
         conv.forward(&x, d, &mut again, &mut sc);
@@ -210,7 +232,9 @@ fn conv_k5_matches_naive_with_zero_blocks() {
     check_conv(9, 7, 5, [2, 8, 4], false, true, 15);
     // Rows of whole strips (Z a multiple of 32).
     check_conv(10, 14, 5, [3, 4, 32], false, true, 17);
+    check_conv(13, 30, 5, [4, 2, 64], false, true, 19);
     check_conv(4, 6, 3, [2, 3, 64], true, false, 18);
+    check_conv(5, 20, 3, [2, 4, 32], true, false, 20);
 }
 
 #[test]
