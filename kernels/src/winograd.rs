@@ -680,12 +680,13 @@ pub struct ConvOpScratch {
 }
 
 impl ConvOp {
-    /// The default algorithm for a k-tap conv on `dims`: Winograd-2D for the
-    /// 5-tap E3CNN kernels on planes whose z rows fill whole strips (measured
-    /// 1.5–2× faster than direct there), else direct. The 3-tap U-Net convs
-    /// stay direct: with 8–64 channels the transforms eat the gain.
-    pub fn default_algorithm(k: usize, dims: [usize; 3]) -> Algorithm {
-        if k == 5 && Winograd2d::supports(dims) {
+    /// The default algorithm for a k-tap conv with `c_in` inputs on `dims`:
+    /// Winograd-2D for the 5-tap E3CNN kernels on planes of at least 16×16
+    /// with 8+ input channels (measured 1.2–1.9× faster than direct there),
+    /// else direct/packed. The 3-tap U-Net convs stay direct: with 8–64
+    /// channels the transforms eat the gain; so do 8³ and 4³ planes.
+    pub fn default_algorithm(k: usize, c_in: usize, dims: [usize; 3]) -> Algorithm {
+        if k == 5 && c_in >= 8 && dims[1] >= 16 && dims[2] >= 16 && Winograd2d::supports(dims) {
             Algorithm::Winograd2d
         } else {
             Algorithm::Direct
@@ -708,7 +709,7 @@ impl ConvOp {
         algorithm: Option<Algorithm>,
     ) -> Self {
         let direct = crate::conv::PackedConv::new(weight, centre, bias, c_out, c_in, k, classes);
-        let algo = algorithm.unwrap_or_else(|| Self::default_algorithm(k, dims));
+        let algo = algorithm.unwrap_or_else(|| Self::default_algorithm(k, c_in, dims));
         let winograd_k = k == 3 || k == 5;
         let wino = (algo == Algorithm::Winograd3d && winograd_k && WinogradConv::supports(dims))
             .then(|| {
@@ -829,8 +830,7 @@ impl ConvOp {
 /// transformed point is a 1D convolution along z (r taps) run by the direct
 /// register tile. For r = 5: 36·5/4 = 45 multiply-adds per output voxel and
 /// channel pair instead of 125, with the working set of one tile row (α²
-/// rows of Z + r − 1 per channel) in L2. Needs even X, Y and Z a multiple of
-/// the strip width.
+/// rows of Z + r − 1 per channel, batched to ~1 MiB) in L2. Needs even X, Y.
 #[derive(Debug, Clone)]
 pub struct Winograd2d {
     c_in: usize,
@@ -853,6 +853,7 @@ struct W2Scratch {
     t: Vec<f32>,
     s: Vec<f32>,
     koff: Vec<usize>,
+    strips: Vec<usize>,
 }
 
 /// Scratch memory for [`Winograd2d`], owned by a network.
@@ -958,14 +959,13 @@ impl Winograd2d {
         self
     }
 
-    /// Even X and Y, Z a multiple of the strip width.
+    /// Even X and Y (any Z).
     pub fn supports(dims: [usize; 3]) -> bool {
         dims[0] > 0
             && dims[1] > 0
+            && dims[2] > 0
             && dims[0].is_multiple_of(2)
             && dims[1].is_multiple_of(2)
-            && dims[2] > 0
-            && dims[2].is_multiple_of(NR)
     }
 
     pub fn forward(
@@ -1065,6 +1065,7 @@ fn run2d_avx2(
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_lines)]
 fn run2d_body<const FMA: bool>(
     cv: &Winograd2d,
     t0: usize,
@@ -1082,13 +1083,21 @@ fn run2d_body<const FMA: bool>(
     let (zn, zp) = (dims[2], pd[2]);
     let cin = cv.c_in;
     let rows = cv.tile_rows;
-    // V: [ξ][k][zp] (+ slack); M: [ξ][row][z]; T: [a][ξb][zp]; S: [ξa][j][z].
-    let vlen = a2 * cin * zp + 2 * NR;
-    if ws.v.len() < vlen {
-        ws.v.resize(vlen, 0.0);
+    let ny = dims[1] / M;
+    // Batches of nb tile rows of one x tile plane at a time, laid end to end
+    // zp apart in V ([ξ][k][q]) and M ([ξ][row][q]); nb keeps V near 1 MiB
+    // (L2). Strips of NR columns follow the rows when Z is a multiple of NR
+    // (no waste), else run over the whole batch, padding included.
+    let nb_max = ((1usize << 20) / (a2 * cin * zp * 4)).max(1);
+    let nb = ny.div_ceil(ny.div_ceil(nb_max));
+    let row_strips = zn.is_multiple_of(NR);
+    let len = (nb * zp).div_ceil(NR) * NR;
+    let vstride = len + 2 * NR;
+    if ws.v.len() < a2 * cin * vstride {
+        ws.v.resize(a2 * cin * vstride, 0.0);
     }
-    if ws.m.len() < a2 * rows * zn {
-        ws.m.resize(a2 * rows * zn, 0.0);
+    if ws.m.len() < a2 * rows * len {
+        ws.m.resize(a2 * rows * len, 0.0);
     }
     if ws.t.len() < alpha * alpha * zp {
         ws.t.resize(alpha * alpha * zp, 0.0);
@@ -1099,7 +1108,7 @@ fn run2d_body<const FMA: bool>(
     ws.koff.clear();
     for pos in 0..cin {
         for e in 0..r {
-            ws.koff.push(pos * zp + e);
+            ws.koff.push(pos * vstride + e);
         }
     }
     let W2Scratch {
@@ -1108,15 +1117,27 @@ fn run2d_body<const FMA: bool>(
         t: tbuf,
         s: sbuf,
         koff,
+        strips,
     } = ws;
-    let ty_n = dims[1] / M;
-    for txi in t0..t1 {
-        for tyi in 0..ty_n {
-            // 1. Input transform of the α×α input rows of every channel.
-            for (k, &ch) in cv.in_order.iter().enumerate() {
-                let src = &xpad[ch * vp..(ch + 1) * vp];
+    for (txi, ty0) in (t0..t1).flat_map(|t| (0..ny).step_by(nb).map(move |y| (t, y))) {
+        let nbb = nb.min(ny - ty0);
+        let span = nbb * zp;
+        strips.clear();
+        if row_strips {
+            strips.extend((0..nbb).flat_map(|ty| (0..zn).step_by(NR).map(move |z0| ty * zp + z0)));
+        } else {
+            strips.extend((0..span.div_ceil(NR) * NR).step_by(NR));
+        }
+        // 1. Input transform of the α×α input rows of every channel and tile row.
+        for (k, &ch) in cv.in_order.iter().enumerate() {
+            let src = &xpad[ch * vp..(ch + 1) * vp];
+            for xi in 0..a2 {
+                let base = (xi * cin + k) * vstride;
+                vbuf[base + span..base + vstride].fill(0.0);
+            }
+            for tyi in 0..nbb {
                 let row = |a: usize, b: usize| {
-                    let o = ((M * txi + a) * pd[1] + (M * tyi + b)) * zp;
+                    let o = ((M * txi + a) * pd[1] + (M * (ty0 + tyi) + b)) * zp;
                     &src[o..o + zp]
                 };
                 tbuf[..alpha * alpha * zp].fill(0.0);
@@ -1134,7 +1155,8 @@ fn run2d_body<const FMA: bool>(
                 for xa in 0..alpha {
                     for xb in 0..alpha {
                         let xi = xa * alpha + xb;
-                        let dst = &mut vbuf[(xi * cin + k) * zp..(xi * cin + k + 1) * zp];
+                        let o = (xi * cin + k) * vstride + tyi * zp;
+                        let dst = &mut vbuf[o..o + zp];
                         dst.fill(0.0);
                         for a in 0..alpha {
                             let w = cv.bt[xa][a];
@@ -1149,55 +1171,61 @@ fn run2d_body<const FMA: bool>(
                     }
                 }
             }
-            // 2. Per point: a 1D convolution along z by the register tiles.
-            for xi in 0..a2 {
-                let src = &vbuf[xi * cin * zp..];
-                for grp in &cv.groups {
-                    let len = grp.ci1 - grp.ci0;
-                    let klen = len * r;
-                    let a = &grp.u[xi * klen * grp.mr..(xi + 1) * klen * grp.mr];
-                    let ko = &koff[grp.ci0 * r..grp.ci1 * r];
-                    for z0 in (0..zn).step_by(NR) {
-                        let mut tile = [[0.0f32; NR]; 12];
-                        if len > 0 {
-                            match grp.mr {
-                                4 => {
-                                    let mut acc = [[0.0f32; NR]; 4];
-                                    crate::conv::microkernel_direct_pub::<FMA, 4>(
-                                        a, src, ko, z0, &mut acc,
-                                    );
-                                    tile[..4].copy_from_slice(&acc);
-                                }
-                                8 => {
-                                    let mut acc = [[0.0f32; NR]; 8];
-                                    crate::conv::microkernel8_pub::<FMA>(
-                                        a,
-                                        |k| ko.get(k).and_then(|&o| src.get(o + z0..o + z0 + NR)),
-                                        &mut acc[..],
-                                    );
-                                    tile[..8].copy_from_slice(&acc);
-                                }
-                                _ => {
-                                    let mut acc = [[0.0f32; NR]; 12];
-                                    crate::conv::microkernel_direct_pub::<FMA, 12>(
-                                        a, src, ko, z0, &mut acc,
-                                    );
-                                    tile = acc;
-                                }
+        }
+        // 2. Per point: a 1D convolution along q by the register tiles.
+        for xi in 0..a2 {
+            let src = &vbuf[xi * cin * vstride..(xi + 1) * cin * vstride];
+            for grp in &cv.groups {
+                let klen = (grp.ci1 - grp.ci0) * r;
+                let a = &grp.u[xi * klen * grp.mr..(xi + 1) * klen * grp.mr];
+                let ko = &koff[grp.ci0 * r..grp.ci1 * r];
+                for &q0 in strips.iter() {
+                    let mut tile = [[0.0f32; NR]; 12];
+                    if klen > 0 {
+                        match grp.mr {
+                            4 => {
+                                let mut acc = [[0.0f32; NR]; 4];
+                                crate::conv::microkernel_direct_pub::<FMA, 4>(
+                                    a, src, ko, q0, &mut acc,
+                                );
+                                tile[..4].copy_from_slice(&acc);
+                            }
+                            8 => {
+                                let mut acc = [[0.0f32; NR]; 8];
+                                crate::conv::microkernel8_pub::<FMA>(
+                                    a,
+                                    |k| ko.get(k).and_then(|&o| src.get(o + q0..o + q0 + NR)),
+                                    &mut acc[..],
+                                );
+                                tile[..8].copy_from_slice(&acc);
+                            }
+                            _ => {
+                                let mut acc = [[0.0f32; NR]; 12];
+                                crate::conv::microkernel_direct_pub::<FMA, 12>(
+                                    a, src, ko, q0, &mut acc,
+                                );
+                                tile = acc;
                             }
                         }
-                        for (rr, t) in tile.iter().enumerate().take(grp.mr) {
-                            let o = (xi * rows + grp.row0 + rr) * zn + z0;
-                            mbuf[o..o + NR].copy_from_slice(t);
-                        }
+                    }
+                    for (rr, t) in tile.iter().enumerate().take(grp.mr) {
+                        let o = (xi * rows + grp.row0 + rr) * len + q0;
+                        mbuf[o..o + NR].copy_from_slice(t);
                     }
                 }
             }
-            // 3. Output transform: α×α points → 2×2 rows of outputs.
-            for grp in &cv.groups {
-                for (ri, &o) in grp.chans.iter().enumerate() {
-                    let rowi = grp.row0 + ri;
-                    let bias = cv.bias[o];
+        }
+        // 3. Output transform: α×α points → 2×2 rows of outputs per tile row.
+        for grp in &cv.groups {
+            for (ri, &o) in grp.chans.iter().enumerate() {
+                let rowi = grp.row0 + ri;
+                let bias = cv.bias[o];
+                let mut orow = part.row_mut(o);
+                let Some(orow) = orow.as_slice_mut() else {
+                    continue;
+                };
+                for tyi in 0..nbb {
+                    let mq = tyi * zp;
                     sbuf[..alpha * M * zn].fill(0.0);
                     for xa in 0..alpha {
                         for j in 0..M {
@@ -1206,22 +1234,15 @@ fn run2d_body<const FMA: bool>(
                                 let w = cv.at[j][xb];
                                 if w != 0.0 {
                                     let xi = xa * alpha + xb;
-                                    axpy(
-                                        dst,
-                                        w,
-                                        &mbuf[(xi * rows + rowi) * zn..(xi * rows + rowi + 1) * zn],
-                                    );
+                                    let m0 = (xi * rows + rowi) * len + mq;
+                                    axpy(dst, w, &mbuf[m0..m0 + zn]);
                                 }
                             }
                         }
                     }
-                    let mut orow = part.row_mut(o);
-                    let Some(orow) = orow.as_slice_mut() else {
-                        continue;
-                    };
                     for i in 0..M {
                         for j in 0..M {
-                            let pos = ((M * (txi - t0) + i) * dims[1] + M * tyi + j) * zn;
+                            let pos = ((M * (txi - t0) + i) * dims[1] + M * (ty0 + tyi) + j) * zn;
                             let dst = &mut orow[pos..pos + zn];
                             dst.fill(bias);
                             for xa in 0..alpha {

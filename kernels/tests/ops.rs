@@ -233,6 +233,8 @@ fn conv_k5_matches_naive_with_zero_blocks() {
     // Rows of whole strips (Z a multiple of 32).
     check_conv(10, 14, 5, [3, 4, 32], false, true, 17);
     check_conv(13, 30, 5, [4, 2, 64], false, true, 19);
+    // Winograd-2D batches of tile rows: 2 + 1 (91 channels x 40 padded z).
+    check_conv(91, 6, 5, [2, 6, 36], false, true, 21);
     check_conv(4, 6, 3, [2, 3, 64], true, false, 18);
     check_conv(5, 20, 3, [2, 4, 32], true, false, 20);
 }
