@@ -21,15 +21,18 @@
 //! ```
 //!
 //! CPU compute: convolutions are a blocked GEMM over (C_out × C_in·k³)
-//! ([`conv`]): weights packed once per model into 12- or 4-row register
+//! ([`conv`]): weights packed once per model into 12-, 8- or 4-row register
 //! tiles, input read straight from a zero-padded copy (large planes) or
 //! through small packed im2col strips (small planes), both cores splitting
 //! the output planes, AVX-512/AVX2 microkernels chosen at run time. In the
 //! E3CNN the channel pairs that the parity selection rules zero are never
-//! multiplied (72% of the dense work is issued). Norms, gates, pools, the
-//! heads and the U-Net ops are in [`ops`]; [`winograd`] holds an opt-in
-//! Winograd F(2, r) convolution (exact, slower than the direct kernel on a
-//! 2-core CPU). All buffers are planned once per network ([`net`]).
+//! multiplied (72% of the dense work is issued), and the 5-tap convs on
+//! planes of 16² and up run as Winograd F(2×2, 5×5) in (x, y) with the same
+//! register tiles along z ([`winograd::Winograd2d`], 45 instead of 125
+//! multiply-adds per voxel and channel pair). A full 3D Winograd is there
+//! too, opt-in (memory-bound on 2 cores). Norms, gates, pools, the heads and
+//! the U-Net ops are in [`ops`]; conv+ELU pairs of the U-Net are fused. All
+//! buffers are planned once per network ([`net`]).
 
 pub mod backend;
 pub mod bundle;

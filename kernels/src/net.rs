@@ -7,7 +7,7 @@ use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
 use crate::irreps::Irreps;
 use crate::manifest::{GateSegment, HeadPool, ScalarAct};
 use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
-use crate::winograd::{ConvOp, ConvOpScratch};
+use crate::winograd::{Algorithm, ConvOp, ConvOpScratch};
 
 /// Most inputs one op reads.
 pub const MAX_INPUTS: usize = 4;
@@ -186,6 +186,11 @@ impl UNet {
     }
 
     pub fn new(bundle: &Bundle) -> Self {
+        Self::with_algorithm(bundle, None)
+    }
+
+    /// As [`Self::new`], with every convolution's algorithm forced (tests).
+    pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
         let graph = bundle.unet.clone();
         let mut macs = 0.0;
         let ops = graph
@@ -208,7 +213,7 @@ impl UNet {
                         *k,
                         None,
                         graph.values[n.inputs[0]].dims,
-                        None,
+                        algorithm,
                     );
                     macs += conv.macs();
                     UnetOpC::Conv(Box::new(conv))
@@ -421,6 +426,11 @@ impl E3Cnn {
     }
 
     pub fn new(bundle: &Bundle) -> Self {
+        Self::with_algorithm(bundle, None)
+    }
+
+    /// As [`Self::new`], with every convolution's algorithm forced (tests).
+    pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
         let graph = bundle.e3cnn.clone();
         let (mut macs, mut macs_dense) = (0.0, 0.0);
         let ops = graph
@@ -444,7 +454,7 @@ impl E3Cnn {
                         *k,
                         Some((&ki, &ko)),
                         graph.values[n.inputs[0]].dims,
-                        None,
+                        algorithm,
                     );
                     macs += conv.macs();
                     macs_dense += conv.dense_macs();

@@ -1,4 +1,6 @@
-//! Winograd F(2×2×2, r×r×r) convolution (r = 3 or 5): each 2×2×2 output
+//! Winograd convolutions. [`Winograd2d`] (the default for the E3CNN's 5-tap
+//! convs on large planes) is described at its definition; [`WinogradConv`]
+//! is the full 3D F(2×2×2, r×r×r) (r = 3 or 5, opt-in): each 2×2×2 output
 //! tile is computed from an α³ input tile (α = r + 1) with α³ per-point
 //! channel products instead of 8·r³ taps (27 vs 125 multiply-adds per output
 //! voxel and channel pair for r = 5). The transforms come from Toom-Cook

@@ -140,3 +140,29 @@ fn e3cnn_matches_golden() {
         );
     }
 }
+
+/// The same fixture with every 5-tap conv forced through each Winograd
+/// variant (the default picks them only on planes of 16² and up).
+#[test]
+fn e3cnn_matches_golden_with_winograd() {
+    use e3pose_kernels::winograd::Algorithm;
+    for dir in fixtures() {
+        let bundle = Bundle::load(&dir).expect("golden bundle loads");
+        let golden = load_golden(&dir);
+        for algo in [Algorithm::Winograd2d, Algorithm::Winograd3d] {
+            let mut net = E3Cnn::with_algorithm(&bundle, Some(algo));
+            assert!(
+                net.conv_algorithms().iter().any(|(_, a)| *a == "winograd"),
+                "{algo:?} not used"
+            );
+            let mut got = HashMap::new();
+            let mut obs = |v: &e3pose_kernels::graph::ValueInfo, d: &[f32]| {
+                got.insert(v.name.clone(), d.to_vec());
+            };
+            net.forward(&golden["e3cnn.input"].1, Some(&mut obs));
+            eprintln!("-- {algo:?}");
+            let n = compare("e3cnn.", &got, &golden);
+            assert!(n >= 8);
+        }
+    }
+}
