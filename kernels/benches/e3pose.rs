@@ -12,7 +12,8 @@
 
 use std::time::Instant;
 
-use e3pose_kernels::conv::{ConvScratch, Mode, PackedConv};
+use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
+use e3pose_kernels::winograd::{Algorithm, ConvOp, ConvOpScratch};
 use e3pose_kernels::{Bundle, E3Cnn, UNet};
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
@@ -105,15 +106,15 @@ fn main() {
         format!("probe: matrixmultiply sgemm {g}^3"),
         2.0 * (g * g * g) as f64,
     );
-    let (ci, co, d) = (256, 256, [16, 32, 32]);
-    let w = rand_vec(ci * co, 3);
+    let (ci, co, d, pk) = (60, 72, [16, 16, 16], 5);
+    let w = rand_vec(ci * co * pk * pk * pk, 3);
     let x = rand_vec(ci * d.iter().product::<usize>(), 4);
     let mut y = vec![0.0f32; co * d.iter().product::<usize>()];
-    let probe = PackedConv::new(&w, None, None, co, ci, 1, None);
+    let probe = PackedConv::new(&w, None, None, co, ci, pk, None);
     let mut sc = ConvScratch::default();
     let mut ours = Series::new(
-        "probe: our microkernel, 1x1 conv 256->256".to_string(),
-        2.0 * (ci * co * d.iter().product::<usize>()) as f64,
+        "probe: our kernel, dense conv 60->72 k5 16^3".to_string(),
+        2.0 * (ci * co * pk * pk * pk * d.iter().product::<usize>()) as f64,
     );
 
     struct Net {
@@ -147,6 +148,14 @@ fn main() {
                 dense_e3 / 1e9,
                 100.0 * macs_e3 / dense_e3
             );
+            let algos: Vec<String> = unet
+                .iter()
+                .flat_map(UNet::conv_algorithms)
+                .chain(e3.conv_algorithms())
+                .filter(|(_, a)| *a == "winograd")
+                .map(|(n, _)| n)
+                .collect();
+            println!("  winograd: {}", algos.join(" "));
             let ud = bundle.unet_input_dims();
             let s = e3.input_size();
             Net {
@@ -243,7 +252,9 @@ fn sgemm_probe(g: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
 
 /// Direct vs packed mode on the shapes that dominate the networks.
 fn conv_modes(rounds: usize) {
-    let shapes: [(usize, usize, usize, usize); 6] = [
+    let shapes: [(usize, usize, usize, usize); 8] = [
+        (120, 144, 5, 8),
+        (240, 288, 5, 4),
         (60, 72, 5, 64),
         (30, 36, 5, 32),
         (60, 72, 5, 16),
@@ -259,31 +270,71 @@ fn conv_modes(rounds: usize) {
         let mut y = vec![0.0f32; co * n];
         let mut sc = ConvScratch::default();
         let fl = 2.0 * (co * ci * k * k * k * n) as f64;
-        let convs: Vec<(Mode, PackedConv)> = [Mode::Direct, Mode::Packed]
-            .into_iter()
-            .map(|m| {
-                (
-                    m,
-                    PackedConv::new(&w, None, None, co, ci, k, None).with_mode(m),
-                )
-            })
-            .collect();
+        let convs: Vec<(String, PackedConv)> = [
+            ("Direct", Mode::Direct, Isa::detect()),
+            ("Packed", Mode::Packed, Isa::detect()),
+            ("Direct, AVX2 code", Mode::Direct, Isa::Avx2),
+        ]
+        .into_iter()
+        .map(|(name, m, isa)| {
+            (
+                name.to_string(),
+                PackedConv::new(&w, None, None, co, ci, k, None)
+                    .with_mode(m)
+                    .with_isa(isa),
+            )
+        })
+        .collect();
         let mut series: Vec<Series> = convs
             .iter()
-            .map(|(m, c)| {
-                Series::new(
-                    format!(
-                        "conv {ci}->{co} k{k} {d}^3 {m:?}{}",
-                        if c.mode_for(dims) == *m { " *" } else { "" }
-                    ),
-                    fl,
-                )
-            })
+            .map(|(m, _)| Series::new(format!("conv {ci}->{co} k{k} {d}^3 {m}"), fl))
             .collect();
+        let wino = ConvOp::new(
+            &w,
+            None,
+            None,
+            co,
+            ci,
+            k,
+            None,
+            dims,
+            Some(Algorithm::Winograd3d),
+        );
+        let wino2 = ConvOp::new(
+            &w,
+            None,
+            None,
+            co,
+            ci,
+            k,
+            None,
+            dims,
+            Some(Algorithm::Winograd2d),
+        );
+        let mut ws2 = Series::new(
+            format!("conv {ci}->{co} k{k} {d}^3 Winograd-2D F(2x2,{k}x{k})"),
+            fl,
+        );
+        let mut wsc = ConvOpScratch::default();
+        let mut ws = Series::new(format!("conv {ci}->{co} k{k} {d}^3 Winograd F(2,{k})"), fl);
         for _ in 0..rounds {
             for ((_, c), s) in convs.iter().zip(series.iter_mut()) {
                 s.times.push(time(|| c.forward(&x, dims, &mut y, &mut sc)));
             }
+            if wino.is_winograd() {
+                ws.times
+                    .push(time(|| wino.forward(&x, dims, &mut y, &mut wsc)));
+            }
+            if wino2.is_winograd() {
+                ws2.times
+                    .push(time(|| wino2.forward(&x, dims, &mut y, &mut wsc)));
+            }
+        }
+        if wino.is_winograd() {
+            series.push(ws);
+        }
+        if wino2.is_winograd() {
+            series.push(ws2);
         }
         for s in &series {
             s.report();

@@ -60,8 +60,37 @@ struct Group {
     /// Range of input channels, in `in_order` positions, with a non-zero weight.
     ci0: usize,
     ci1: usize,
+    /// Tile height (4 or 12) and first row of the group in the C tile.
+    mr: usize,
+    row0: usize,
+    /// Output channel of each real row (at most `mr`).
+    chans: Vec<usize>,
     /// Packed weights: `[(ci1 - ci0) * taps][mr]`.
     a: Vec<f32>,
+}
+
+/// Splits `n` rows of one class into tiles of 12, 8 and 4 rows, the
+/// cheapest way counting padding rows: relative cost per row 1.0 (12-row
+/// tile), 1.05 (8), 1.2 (4: B is loaded once per 4 rows).
+fn tile_heights(n: usize) -> Vec<usize> {
+    const TILES: [(usize, f64); 3] = [(12, 1.0), (8, 1.05), (4, 1.2)];
+    // best[m]: cheapest cost to cover m rows, and the tile that starts it.
+    let mut best = vec![(0.0f64, 0usize); n + 1];
+    for m in 1..=n {
+        best[m] = TILES
+            .iter()
+            .map(|&(h, c)| (h as f64 * c + best[m.saturating_sub(h)].0, h))
+            .min_by(|x, y| x.0.total_cmp(&y.0))
+            .unwrap_or((0.0, 12));
+    }
+    let mut out = Vec::new();
+    let mut m = n;
+    while m > 0 {
+        let h = best[m].1;
+        out.push(h);
+        m = m.saturating_sub(h);
+    }
+    out
 }
 
 /// A convolution with its weights packed for the microkernel.
@@ -71,12 +100,10 @@ pub struct PackedConv {
     c_out: usize,
     k: usize,
     taps: usize,
-    /// Rows of the register tile (4 or 12).
-    mr: usize,
     in_order: Vec<usize>,
-    /// Output channel of each packed row (`groups.len() * mr` rows); `None` for padding rows.
-    row_chan: Vec<Option<usize>>,
     groups: Vec<Group>,
+    /// Rows of the C tile of one strip (Σ group heights).
+    tile_rows: usize,
     bias: Vec<f32>,
     chunk_ch: usize,
     isa: Isa,
@@ -161,41 +188,53 @@ impl PackedConv {
             Some((ki, ko)) => (order_by(ki), order_by(ko)),
             None => ((0..c_in).collect(), (0..c_out).collect()),
         };
-        // Fewest padding rows, counting the 4-row tile as 20% slower per row
-        // (it loads B once per 4 rows instead of 12). LLVM keeps 12x32 and
-        // 4x32 tiles in registers; other shapes (8x32) it spills.
-        let mr = if (c_out.div_ceil(4) * 4) as f64 * 1.2 < (c_out.div_ceil(12) * 12) as f64 {
-            4
-        } else {
-            12
+        // Groups never straddle two classes (their input ranges differ);
+        // within a class, tiles of 12 rows plus 4-row tiles for the rest.
+        let out_keys: Vec<u8> = match classes {
+            Some((_, ko)) => out_order.iter().map(|&o| ko[o]).collect(),
+            None => vec![0; c_out],
         };
-        let n_groups = c_out.div_ceil(mr);
-        let mut row_chan = vec![None; n_groups * mr];
-        let mut groups = Vec::with_capacity(n_groups);
+        let mut groups = Vec::new();
         let mut macs_issued = 0;
-        for g in 0..n_groups {
-            let rows: Vec<usize> = out_order[g * mr..((g + 1) * mr).min(c_out)].to_vec();
-            for (r, &o) in rows.iter().enumerate() {
-                row_chan[g * mr + r] = Some(o);
+        let mut tile_rows = 0;
+        let mut start = 0;
+        while start < c_out {
+            let mut end = start;
+            while end < c_out && out_keys[end] == out_keys[start] {
+                end += 1;
             }
-            let nonzero = |pos: usize| {
-                let i = in_order[pos];
-                rows.iter().any(|&o| (0..taps).any(|t| w(o, i, t) != 0.0))
-            };
-            let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
-            let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
-            let ci1 = ci1.max(ci0);
-            let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
-            for pos in ci0..ci1 {
-                let i = in_order[pos];
-                for t in 0..taps {
-                    for (r, &o) in rows.iter().enumerate() {
-                        a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
+            let mut at = start;
+            for mr in tile_heights(end - start) {
+                let rows: Vec<usize> = out_order[at..(at + mr).min(end)].to_vec();
+                at += rows.len();
+                let nonzero = |pos: usize| {
+                    let i = in_order[pos];
+                    rows.iter().any(|&o| (0..taps).any(|t| w(o, i, t) != 0.0))
+                };
+                let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
+                let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
+                let ci1 = ci1.max(ci0);
+                let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
+                for pos in ci0..ci1 {
+                    let i = in_order[pos];
+                    for t in 0..taps {
+                        for (r, &o) in rows.iter().enumerate() {
+                            a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
+                        }
                     }
                 }
+                macs_issued += (ci1 - ci0) * taps * rows.len();
+                groups.push(Group {
+                    ci0,
+                    ci1,
+                    mr,
+                    row0: tile_rows,
+                    chans: rows,
+                    a,
+                });
+                tile_rows += mr;
             }
-            macs_issued += (ci1 - ci0) * taps * rows.len();
-            groups.push(Group { ci0, ci1, a });
+            start = end;
         }
         let bias = bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec);
         Self {
@@ -203,10 +242,9 @@ impl PackedConv {
             c_out,
             k,
             taps,
-            mr,
             in_order,
-            row_chan,
             groups,
+            tile_rows,
             bias,
             chunk_ch: (512 / taps).max(1),
             isa: Isa::detect(),
@@ -234,6 +272,24 @@ impl PackedConv {
         self.macs_issued
     }
 
+    /// The input channel visited at each K position.
+    pub fn in_order(&self) -> &[usize] {
+        &self.in_order
+    }
+
+    /// The row groups: `(ci0, ci1, tile height, first tile row, output channels)`.
+    pub fn group_plan(&self) -> crate::winograd::GroupPlan {
+        self.groups
+            .iter()
+            .map(|g| (g.ci0, g.ci1, g.mr, g.row0, g.chans.clone()))
+            .collect()
+    }
+
+    /// Kernel side.
+    pub fn kernel_size(&self) -> usize {
+        self.k
+    }
+
     /// Forces an instruction set (tests compare them).
     pub fn with_isa(mut self, isa: Isa) -> Self {
         self.isa = isa;
@@ -247,7 +303,7 @@ impl PackedConv {
     }
 
     /// The mode a call on `dims` uses: direct unless the padded plane wastes
-    /// more than packing costs (about two row-equivalents per packed value).
+    /// more than packing costs.
     pub fn mode_for(&self, dims: [usize; 3]) -> Mode {
         if let Some(m) = self.mode {
             return m;
@@ -255,9 +311,14 @@ impl PackedConv {
         let (y, z) = (dims[1], dims[2]);
         let zp = z + 2 * (self.k / 2);
         let plane = (y - 1) * zp + z;
-        let direct = (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64;
-        let rows = self.macs_issued as f64 / (self.c_in * self.taps) as f64;
-        let packed = 1.0 + 2.0 / rows.max(1.0);
+        let direct = if z.is_multiple_of(NR) {
+            1.0
+        } else {
+            (plane.div_ceil(NR) * NR) as f64 / (y * z) as f64
+        };
+        // Measured on the E3CNN and U-Net shapes: packing costs ~40% whatever
+        // the row count (the copy, and B leaving L1 between groups).
+        let packed = 1.4;
         if direct <= packed {
             Mode::Direct
         } else {
@@ -267,6 +328,19 @@ impl PackedConv {
 
     /// `out[o, p] = bias[o] + Σ_i Σ_tap W[o, i, tap] · x[i, p + tap − k/2]`, zero padding.
     pub fn forward(&self, x: &[f32], dims: [usize; 3], out: &mut [f32], scratch: &mut ConvScratch) {
+        self.forward_elu(x, dims, out, scratch, None);
+    }
+
+    /// [`Self::forward`] followed by an ELU with `alpha` when given, applied
+    /// as the results leave the register tile (one pass over memory saved).
+    pub fn forward_elu(
+        &self,
+        x: &[f32],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+        elu: Option<f32>,
+    ) {
         let n: usize = dims.iter().product();
         assert_eq!(x.len(), self.c_in * n, "conv input size");
         assert_eq!(out.len(), self.c_out * n, "conv output size");
@@ -318,7 +392,7 @@ impl PackedConv {
             .zip(scratch.threads.par_iter_mut())
             .for_each(|((x0, x1, part), ts)| {
                 ts.plan(mode, x0, x1, dims, pd);
-                self.run_part(mode, part, xpad, koff, ts);
+                self.run_part(mode, part, xpad, koff, ts, elu);
             });
     }
 
@@ -330,15 +404,8 @@ impl PackedConv {
         xpad: &[f32],
         koff: &[usize],
         ts: &mut ThreadScratch,
+        elu: Option<f32>,
     ) {
-        macro_rules! body {
-            ($fma:literal) => {
-                match self.mr {
-                    4 => run_part_body::<$fma, 4>(self, mode, part, xpad, koff, ts),
-                    _ => run_part_body::<$fma, 12>(self, mode, part, xpad, koff, ts),
-                }
-            };
-        }
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the avx512 function is only entered after runtime
@@ -346,14 +413,14 @@ impl PackedConv {
             Isa::Avx512
                 if std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts) },
+            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts, elu) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for avx2 and fma.
             Isa::Avx2
                 if std::is_x86_feature_detected!("avx2")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts) },
-            _ => body!(false),
+            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts, elu) },
+            _ => run_part_body::<false>(self, mode, part, xpad, koff, ts, elu),
         }
     }
 }
@@ -366,6 +433,28 @@ impl ThreadScratch {
         let (y_n, z_n) = (dims[1], dims[2]);
         let (yp, zp) = (pd[1], pd[2]);
         match mode {
+            Mode::Direct if z_n.is_multiple_of(NR) => {
+                // Rows of whole strips: no strip reaches into the padding.
+                for x in x0..x1 {
+                    for y in 0..y_n {
+                        let row = (x * yp + y) * zp;
+                        for z0 in (0..z_n).step_by(NR) {
+                            let run0 = self.runs.len();
+                            self.runs.push(Run {
+                                j: 0,
+                                out: ((x - x0) * y_n + y) * z_n + z0,
+                                src: row + z0,
+                                len: NR,
+                            });
+                            self.strips.push(Strip {
+                                q0: row + z0,
+                                run0,
+                                run1: self.runs.len(),
+                            });
+                        }
+                    }
+                }
+            }
             Mode::Direct => {
                 for x in x0..x1 {
                     let qs = x * yp * zp;
@@ -437,11 +526,9 @@ fn run_part_avx512(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
+    elu: Option<f32>,
 ) {
-    match c.mr {
-        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
-        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
-    }
+    run_part_body::<true>(c, mode, part, xpad, koff, ts, elu);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -453,11 +540,9 @@ fn run_part_avx2(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
+    elu: Option<f32>,
 ) {
-    match c.mr {
-        4 => run_part_body::<true, 4>(c, mode, part, xpad, koff, ts),
-        _ => run_part_body::<true, 12>(c, mode, part, xpad, koff, ts),
-    }
+    run_part_body::<true>(c, mode, part, xpad, koff, ts, elu);
 }
 
 #[inline(always)]
@@ -473,7 +558,7 @@ fn fma_row<const FMA: bool>(c: &mut [f32; NR], av: f32, bk: &[f32; NR]) {
 
 /// Register tile over packed B: `acc[r][j] += Σ_k a[k][r] · b[k][j]`.
 #[inline(always)]
-fn microkernel_packed<const FMA: bool, const MR: usize>(
+pub(crate) fn microkernel_packed<const FMA: bool, const MR: usize>(
     a: &[f32],
     b: &[f32],
     acc: &mut [[f32; NR]; MR],
@@ -513,24 +598,138 @@ fn microkernel_direct<const FMA: bool, const MR: usize>(
     *acc = c;
 }
 
+/// [`microkernel_direct`] for the Winograd-2D pass (`koff` offsets into `src`).
 #[inline(always)]
-fn run_part_body<const FMA: bool, const MR: usize>(
+pub(crate) fn microkernel_direct_pub<const FMA: bool, const MR: usize>(
+    a: &[f32],
+    src: &[f32],
+    koff: &[usize],
+    q0: usize,
+    acc: &mut [[f32; NR]; MR],
+) {
+    microkernel_direct::<FMA, MR>(a, src, koff, q0, acc);
+}
+
+/// [`microkernel8`] for the Winograd-2D pass.
+#[inline(always)]
+pub(crate) fn microkernel8_pub<'b, const FMA: bool>(
+    a: &[f32],
+    row: impl Fn(usize) -> Option<&'b [f32]>,
+    acc: &mut [[f32; NR]],
+) {
+    microkernel8::<FMA>(a, row, acc);
+}
+
+/// The 8-row tile, written as two 4-row halves: LLVM keeps that in
+/// registers (16 zmm accumulators), while a plain 8-row array it spills.
+/// `row(k)` gives row `k` of B.
+#[inline(always)]
+fn microkernel8<'b, const FMA: bool>(
+    a: &[f32],
+    row: impl Fn(usize) -> Option<&'b [f32]>,
+    acc: &mut [[f32; NR]],
+) {
+    let (lo, hi) = acc.split_at_mut(4);
+    let (Ok(lo), Ok(hi)) = (
+        <&mut [[f32; NR]; 4]>::try_from(lo),
+        <&mut [[f32; NR]; 4]>::try_from(hi),
+    ) else {
+        return;
+    };
+    let mut c0 = *lo;
+    let mut c1 = *hi;
+    for (k, ak) in a.chunks_exact(8).enumerate() {
+        let Some(Ok(bk)) = row(k).map(<&[f32; NR]>::try_from) else {
+            continue;
+        };
+        for r in 0..4 {
+            fma_row::<FMA>(&mut c0[r], ak[r], bk);
+        }
+        for r in 0..4 {
+            fma_row::<FMA>(&mut c1[r], ak[4 + r], bk);
+        }
+    }
+    *lo = c0;
+    *hi = c1;
+}
+
+/// One group's pass over a block of strips for input channels `lo..hi`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn group_pass<const FMA: bool, const MR: usize>(
+    grp: &Group,
+    lo: usize,
+    hi: usize,
+    cb0: usize,
+    taps: usize,
+    block: &[Strip],
+    mode: Mode,
+    bpack: &[f32],
+    kc: usize,
+    xpad: &[f32],
+    koff: &[usize],
+    ctile: &mut [f32],
+    strip_len: usize,
+) {
+    let a = &grp.a[(lo - grp.ci0) * taps * MR..(hi - grp.ci0) * taps * MR];
+    for (si, st) in block.iter().enumerate() {
+        let tile = &mut ctile[si * strip_len + grp.row0 * NR..][..MR * NR];
+        let mut acc = [[0.0f32; NR]; MR];
+        for (row, t) in acc.iter_mut().zip(tile.chunks_exact(NR)) {
+            if let Ok(t) = <&[f32; NR]>::try_from(t) {
+                *row = *t;
+            }
+        }
+        match mode {
+            Mode::Packed => {
+                let base = si * kc * NR;
+                let b = &bpack[base + (lo - cb0) * taps * NR..base + (hi - cb0) * taps * NR];
+                if MR == 8 {
+                    microkernel8::<FMA>(a, |k| b.get(k * NR..(k + 1) * NR), &mut acc[..]);
+                } else {
+                    microkernel_packed::<FMA, MR>(a, b, &mut acc);
+                }
+            }
+            Mode::Direct => {
+                let koff = &koff[lo * taps..hi * taps];
+                if MR == 8 {
+                    let q0 = st.q0;
+                    microkernel8::<FMA>(
+                        a,
+                        |k| koff.get(k).and_then(|&o| xpad.get(o + q0..o + q0 + NR)),
+                        &mut acc[..],
+                    );
+                } else {
+                    microkernel_direct::<FMA, MR>(a, xpad, koff, st.q0, &mut acc);
+                }
+            }
+        }
+        for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
+            if let Ok(t) = <&mut [f32; NR]>::try_from(t) {
+                *t = *row;
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn run_part_body<const FMA: bool>(
     cv: &PackedConv,
     mode: Mode,
     mut part: ArrayViewMut2<'_, f32>,
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
+    elu: Option<f32>,
 ) {
     let taps = cv.taps;
     let kc = cv.chunk_ch * taps;
-    let ng = cv.groups.len();
-    let tile_len = MR * NR;
+    let strip_len = cv.tile_rows * NR;
     if mode == Mode::Packed && ts.bpack.len() < BLOCK * kc * NR {
         ts.bpack.resize(BLOCK * kc * NR, 0.0);
     }
-    if ts.ctile.len() < BLOCK * ng * tile_len {
-        ts.ctile.resize(BLOCK * ng * tile_len, 0.0);
+    if ts.ctile.len() < BLOCK * strip_len {
+        ts.ctile.resize(BLOCK * strip_len, 0.0);
     }
     let ThreadScratch {
         bpack,
@@ -540,7 +739,7 @@ fn run_part_body<const FMA: bool, const MR: usize>(
     } = ts;
     for block in strips.chunks(BLOCK) {
         let nb = block.len();
-        ctile[..nb * ng * tile_len].fill(0.0);
+        ctile[..nb * strip_len].fill(0.0);
         let mut cb0 = 0;
         while cb0 < cv.c_in {
             let cb1 = (cb0 + cv.chunk_ch).min(cv.c_in);
@@ -573,62 +772,55 @@ fn run_part_body<const FMA: bool, const MR: usize>(
                     }
                 }
             }
-            for (g, grp) in cv.groups.iter().enumerate() {
+            for grp in &cv.groups {
                 let lo = grp.ci0.max(cb0);
                 let hi = grp.ci1.min(cb1);
                 if lo >= hi {
                     continue;
                 }
-                let a = &grp.a[(lo - grp.ci0) * taps * MR..(hi - grp.ci0) * taps * MR];
-                for (si, st) in block.iter().enumerate() {
-                    let tile = &mut ctile[(si * ng + g) * tile_len..][..tile_len];
-                    let mut acc = [[0.0f32; NR]; MR];
-                    for (row, t) in acc.iter_mut().zip(tile.chunks_exact(NR)) {
-                        if let Ok(t) = <&[f32; NR]>::try_from(t) {
-                            *row = *t;
-                        }
-                    }
-                    match mode {
-                        Mode::Packed => {
-                            let b = &bpack[si * kc * NR + (lo - cb0) * taps * NR
-                                ..si * kc * NR + (hi - cb0) * taps * NR];
-                            microkernel_packed::<FMA, MR>(a, b, &mut acc);
-                        }
-                        Mode::Direct => {
-                            microkernel_direct::<FMA, MR>(
-                                a,
-                                xpad,
-                                &koff[lo * taps..hi * taps],
-                                st.q0,
-                                &mut acc,
-                            );
-                        }
-                    }
-                    for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
-                        if let Ok(t) = <&mut [f32; NR]>::try_from(t) {
-                            *t = *row;
-                        }
-                    }
+                if grp.mr == 4 {
+                    group_pass::<FMA, 4>(
+                        grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
+                        strip_len,
+                    );
+                } else if grp.mr == 8 {
+                    group_pass::<FMA, 8>(
+                        grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
+                        strip_len,
+                    );
+                } else {
+                    group_pass::<FMA, 12>(
+                        grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile,
+                        strip_len,
+                    );
                 }
             }
             cb0 = cb1;
         }
         for (si, st) in block.iter().enumerate() {
-            for (rr, chan) in cv.row_chan.iter().enumerate() {
-                let Some(o) = *chan else { continue };
-                let bias = cv.bias[o];
-                let (g, r) = (rr / MR, rr % MR);
-                let tile = &ctile[(si * ng + g) * tile_len + r * NR..][..NR];
-                let mut row = part.row_mut(o);
-                let Some(row) = row.as_slice_mut() else {
-                    continue;
-                };
-                for run in &runs[st.run0..st.run1] {
-                    for (d, &v) in row[run.out..run.out + run.len]
-                        .iter_mut()
-                        .zip(&tile[run.j..run.j + run.len])
-                    {
-                        *d = v + bias;
+            for grp in &cv.groups {
+                for (r, &o) in grp.chans.iter().enumerate() {
+                    let bias = cv.bias[o];
+                    let tile = &ctile[si * strip_len + (grp.row0 + r) * NR..][..NR];
+                    let mut row = part.row_mut(o);
+                    let Some(row) = row.as_slice_mut() else {
+                        continue;
+                    };
+                    for run in &runs[st.run0..st.run1] {
+                        let dst = row[run.out..run.out + run.len]
+                            .iter_mut()
+                            .zip(&tile[run.j..run.j + run.len]);
+                        match elu {
+                            None => dst.for_each(|(d, &v)| *d = v + bias),
+                            Some(a) => dst.for_each(|(d, &v)| {
+                                let v = v + bias;
+                                *d = if v > 0.0 {
+                                    v
+                                } else {
+                                    a * (crate::ops::fast_exp(v) - 1.0)
+                                };
+                            }),
+                        }
                     }
                 }
             }

@@ -10,6 +10,11 @@ use crate::manifest::{
     E3OpKind, E3cnnSpec, GateSegment, HeadPool, ScalarAct, UnetOpKind, UnetSpec,
 };
 
+/// Largest grid side a bundle may ask for.
+pub const MAX_SIDE: usize = 512;
+/// Most channels one value may have.
+pub const MAX_CHANNELS: usize = 1 << 14;
+
 /// A value of a network: channels on a spatial grid (batch 1).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ValueInfo {
@@ -132,6 +137,11 @@ impl Builder<'_> {
         channels: usize,
         dims: [usize; 3],
     ) -> Result<usize, BundleError> {
+        // A bundle is outside input: refuse sizes that would exhaust memory
+        // instead of trying to allocate them.
+        if dims.iter().any(|&d| d > MAX_SIDE) || channels > MAX_CHANNELS {
+            return Err(self.err(op, format!("value {name:?} of {channels} x {dims:?} exceeds the supported size ({MAX_CHANNELS} channels, side {MAX_SIDE})")));
+        }
         if self.by_name.contains_key(name) {
             return Err(self.err(op, format!("value {name:?} is defined twice")));
         }
@@ -303,6 +313,16 @@ pub fn build_unet(
             }
             UnetOpKind::Concat => {
                 let ins = b.inputs(i, &op.inputs, None)?;
+                if ins.len() > crate::net::MAX_INPUTS {
+                    return Err(b.err(
+                        i,
+                        format!(
+                            "concat of {} values is not supported (at most {})",
+                            ins.len(),
+                            crate::net::MAX_INPUTS
+                        ),
+                    ));
+                }
                 let dims = b.values[ins[0]].dims;
                 if ins.iter().any(|&v| b.values[v].dims != dims) {
                     return Err(b.err(i, "concat inputs have different spatial sizes"));
@@ -498,16 +518,18 @@ pub fn build_e3cnn(
         finite_f32(c.sigmoid, "act_constants.sigmoid", &b, 0)?,
     ];
     let input = b.define(0, &spec.input, 1, g)?;
+    let mut layouts: Vec<Option<Irreps>> = vec![Some(irreps_in.clone())];
     let mut nodes = Vec::with_capacity(spec.ops.len());
     let mut heads_out = None;
     for (i, op) in spec.ops.iter().enumerate() {
         let ins = b.inputs(i, &op.inputs, Some(1))?;
         let src = b.values[ins[0]].clone();
+        // The op's irreps must be the input's layout channel by channel
+        // (same irreps in the same order; block splits may differ).
+        let src_layout = layouts[ins[0]].clone();
         let check_dim = |ir: &Irreps, b: &Builder<'_>| {
-            if ir.dim() == src.channels {
-                Ok(())
-            } else {
-                Err(b.err(
+            if ir.dim() != src.channels {
+                return Err(b.err(
                     i,
                     format!(
                         "irreps {ir} have {} channels, the input {:?} has {}",
@@ -515,7 +537,17 @@ pub fn build_e3cnn(
                         src.name,
                         src.channels
                     ),
-                ))
+                ));
+            }
+            match &src_layout {
+                Some(l) if channel_irreps(l) != channel_irreps(ir) => Err(b.err(
+                    i,
+                    format!(
+                        "irreps {ir} do not match the layout {l} of the input {:?}",
+                        src.name
+                    ),
+                )),
+                _ => Ok(()),
             }
         };
         let (channels, dims, kind) = match &op.kind {
@@ -671,6 +703,16 @@ pub fn build_e3cnn(
             }
         };
         let output = b.define(i, &op.output, channels, dims)?;
+        let layout = match &op.kind {
+            E3OpKind::E3conv { irreps_out, .. } | E3OpKind::Gate { irreps_out, .. } => {
+                Some(parse_irreps(irreps_out)?)
+            }
+            E3OpKind::E3norm { irreps, .. } | E3OpKind::E3pool { irreps, .. } => {
+                Some(parse_irreps(irreps)?)
+            }
+            E3OpKind::OutputHeads { .. } => None,
+        };
+        layouts.push(layout);
         nodes.push(Node {
             inputs: ins,
             output,

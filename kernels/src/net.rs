@@ -3,11 +3,14 @@
 //! buffers when their lifetimes do not overlap).
 
 use crate::bundle::Bundle;
-use crate::conv::{ConvScratch, PackedConv};
 use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
 use crate::irreps::Irreps;
 use crate::manifest::{GateSegment, HeadPool, ScalarAct};
 use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
+use crate::winograd::{Algorithm, ConvOp, ConvOpScratch};
+
+/// Most inputs one op reads.
+pub const MAX_INPUTS: usize = 4;
 
 /// Called after every op with the value it defined.
 pub type Observer<'a> = &'a mut dyn FnMut(&ValueInfo, &[f32]);
@@ -20,14 +23,21 @@ struct Slots {
 }
 
 impl Slots {
-    fn plan<K>(g: &Graph<K>, keep: &[usize]) -> Self {
+    /// `fused[i]`: node `i` may write node `i + 1`'s output, so its inputs
+    /// must live through `i + 1`.
+    fn plan<K>(g: &Graph<K>, keep: &[usize], fused: &[bool]) -> Self {
         let nv = g.values.len();
         // Last op that touches each value (its definition if nothing reads it).
         let mut last_use = vec![0usize; nv];
         for (i, node) in g.nodes.iter().enumerate() {
             last_use[node.output] = i;
+            let until = if fused.get(i).copied().unwrap_or(false) {
+                i + 1
+            } else {
+                i
+            };
             for &v in &node.inputs {
-                last_use[v] = last_use[v].max(i);
+                last_use[v] = last_use[v].max(until);
             }
         }
         for &v in keep {
@@ -111,20 +121,22 @@ fn with_io<K, R>(
 ) -> R {
     let os = slots.of_value[node.output];
     let mut out = std::mem::take(&mut slots.bufs[os]);
-    let ins: Vec<&[f32]> = node
-        .inputs
-        .iter()
-        .map(|&v| &slots.bufs[slots.of_value[v]][..])
-        .collect();
-    let r = f(&ins, &mut out[..out_len]);
-    drop(ins);
+    // Ops read at most MAX_INPUTS values (checked when the graph is built).
+    let mut ins: [&[f32]; MAX_INPUTS] = [&[]; MAX_INPUTS];
+    for (slot, &v) in ins.iter_mut().zip(&node.inputs) {
+        *slot = &slots.bufs[slots.of_value[v]][..];
+    }
+    let r = f(
+        &ins[..node.inputs.len().min(MAX_INPUTS)],
+        &mut out[..out_len],
+    );
     slots.bufs[os] = out;
     r
 }
 
 #[derive(Debug, Clone)]
 enum UnetOpC {
-    Conv(PackedConv),
+    Conv(Box<ConvOp>),
     Elu(f32),
     Affine(Vec<f32>, Vec<f32>),
     MaxPool,
@@ -138,8 +150,11 @@ enum UnetOpC {
 pub struct UNet {
     graph: Graph<UnetNode>,
     ops: Vec<UnetOpC>,
+    /// `fuse[i]`: node `i` is a conv whose only reader is the ELU at `i + 1`;
+    /// without an observer both run as one pass.
+    fuse: Vec<bool>,
     slots: Slots,
-    scratch: ConvScratch,
+    scratch: ConvOpScratch,
     probs: usize,
     macs: f64,
 }
@@ -150,7 +165,32 @@ fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
 }
 
 impl UNet {
+    /// The algorithm of every convolution: (output value, "winograd" | "direct").
+    pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
+        self.graph
+            .nodes
+            .iter()
+            .zip(&self.ops)
+            .filter_map(|(n, op)| match op {
+                UnetOpC::Conv(c) => Some((
+                    self.graph.values[n.output].name.clone(),
+                    if c.is_winograd() {
+                        "winograd"
+                    } else {
+                        "direct"
+                    },
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
     pub fn new(bundle: &Bundle) -> Self {
+        Self::with_algorithm(bundle, None)
+    }
+
+    /// As [`Self::new`], with every convolution's algorithm forced (tests).
+    pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
         let graph = bundle.unet.clone();
         let mut macs = 0.0;
         let ops = graph
@@ -164,7 +204,7 @@ impl UNet {
                     c_in,
                     c_out,
                 } => {
-                    let conv = PackedConv::new(
+                    let conv = ConvOp::new(
                         tensor(bundle, weight),
                         None,
                         bias.as_deref().map(|b| tensor(bundle, b)),
@@ -172,10 +212,11 @@ impl UNet {
                         *c_in,
                         *k,
                         None,
+                        graph.values[n.inputs[0]].dims,
+                        algorithm,
                     );
-                    macs += conv.macs_per_voxel() as f64
-                        * graph.values[n.output].dims.iter().product::<usize>() as f64;
-                    UnetOpC::Conv(conv)
+                    macs += conv.macs();
+                    UnetOpC::Conv(Box::new(conv))
                 }
                 UnetNode::Elu { alpha } => UnetOpC::Elu(*alpha),
                 UnetNode::Affine { scale, shift } => UnetOpC::Affine(
@@ -188,12 +229,30 @@ impl UNet {
                 UnetNode::Softmax => UnetOpC::Softmax,
             })
             .collect();
-        let slots = Slots::plan(&graph, &[bundle.unet_logits, bundle.unet_probs]);
+        let keep = [bundle.unet_logits, bundle.unet_probs];
+        let fuse = (0..graph.nodes.len())
+            .map(|i| {
+                let n = &graph.nodes[i];
+                matches!(n.kind, UnetNode::Conv { .. })
+                    && graph.nodes.get(i + 1).is_some_and(|m| {
+                        matches!(m.kind, UnetNode::Elu { .. }) && m.inputs == [n.output]
+                    })
+                    && !keep.contains(&n.output)
+                    && graph
+                        .nodes
+                        .iter()
+                        .filter(|m| m.inputs.contains(&n.output))
+                        .count()
+                        == 1
+            })
+            .collect::<Vec<bool>>();
+        let slots = Slots::plan(&graph, &keep, &fuse);
         Self {
             graph,
             ops,
+            fuse,
             slots,
-            scratch: ConvScratch::default(),
+            scratch: ConvOpScratch::default(),
             probs: bundle.unet_probs,
             macs,
         }
@@ -209,12 +268,40 @@ impl UNet {
     }
 
     /// Runs the network on `input` (`[X, Y, Z]`, C-order); returns the
-    /// softmax probabilities `[classes, X, Y, Z]`.
+    /// softmax probabilities `[classes, X, Y, Z]`. Panics if `input` is not
+    /// `X·Y·Z` long ([`crate::CpuBackend`] checks shapes and returns errors).
     pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> &[f32] {
         let g = &self.graph;
         let is = self.slots.of_value[g.input];
-        self.slots.bufs[is][..input.len()].copy_from_slice(input);
-        for (node, op) in g.nodes.iter().zip(&self.ops) {
+        let want = g.values[g.input].len();
+        assert_eq!(
+            input.len(),
+            want,
+            "network input has {} values, expected {want} (the backend checks shapes first)",
+            input.len()
+        );
+        self.slots.bufs[is][..want].copy_from_slice(input);
+        let mut skip = false;
+        for (i, (node, op)) in g.nodes.iter().zip(&self.ops).enumerate() {
+            if std::mem::take(&mut skip) {
+                continue;
+            }
+            let fused = observe.is_none() && self.fuse[i];
+            // A fused conv writes (conv → ELU) straight into the ELU's value.
+            let (node, elu) = match (fused, g.nodes.get(i + 1), self.ops.get(i + 1)) {
+                (true, Some(next), Some(UnetOpC::Elu(a))) => {
+                    skip = true;
+                    (
+                        &Node {
+                            inputs: node.inputs.clone(),
+                            output: next.output,
+                            kind: node.kind.clone(),
+                        },
+                        Some(*a),
+                    )
+                }
+                _ => (node, None),
+            };
             let ov = &g.values[node.output];
             let iv = &g.values[node.inputs[0]];
             let n_in: usize = iv.dims.iter().product();
@@ -223,7 +310,9 @@ impl UNet {
                 &mut self.slots,
                 node,
                 |ins, out| match op {
-                    UnetOpC::Conv(c) => c.forward(&ins[0][..iv.len()], iv.dims, out, scratch),
+                    UnetOpC::Conv(c) => {
+                        c.forward_elu(&ins[0][..iv.len()], iv.dims, out, scratch, elu)
+                    }
                     UnetOpC::Elu(a) => ops::elu(&ins[0][..iv.len()], *a, out),
                     UnetOpC::Affine(s, t) => {
                         ops::channel_affine(&ins[0][..iv.len()], n_in, s, t, out)
@@ -258,7 +347,7 @@ impl UNet {
 
 #[derive(Debug, Clone)]
 enum E3OpC {
-    Conv(PackedConv),
+    Conv(Box<ConvOp>),
     Norm(Vec<NormCopy>, f32),
     Gate(Vec<GateChan>, [f32; 3]),
     Pool(Vec<IrrepCopy>),
@@ -271,7 +360,7 @@ pub struct E3Cnn {
     graph: Graph<E3Node>,
     ops: Vec<E3OpC>,
     slots: Slots,
-    scratch: ConvScratch,
+    scratch: ConvOpScratch,
     macs: f64,
     macs_dense: f64,
 }
@@ -316,7 +405,32 @@ fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
 }
 
 impl E3Cnn {
+    /// The algorithm of every convolution: (output value, "winograd" | "direct").
+    pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
+        self.graph
+            .nodes
+            .iter()
+            .zip(&self.ops)
+            .filter_map(|(n, op)| match op {
+                E3OpC::Conv(c) => Some((
+                    self.graph.values[n.output].name.clone(),
+                    if c.is_winograd() {
+                        "winograd"
+                    } else {
+                        "direct"
+                    },
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
     pub fn new(bundle: &Bundle) -> Self {
+        Self::with_algorithm(bundle, None)
+    }
+
+    /// As [`Self::new`], with every convolution's algorithm forced (tests).
+    pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
         let graph = bundle.e3cnn.clone();
         let (mut macs, mut macs_dense) = (0.0, 0.0);
         let ops = graph
@@ -331,7 +445,7 @@ impl E3Cnn {
                     irreps_out,
                 } => {
                     let (ki, ko) = (class_keys(irreps_in), class_keys(irreps_out));
-                    let conv = PackedConv::new(
+                    let conv = ConvOp::new(
                         tensor(bundle, kernel),
                         Some(tensor(bundle, self_connection)),
                         None,
@@ -339,11 +453,12 @@ impl E3Cnn {
                         irreps_in.dim(),
                         *k,
                         Some((&ki, &ko)),
+                        graph.values[n.inputs[0]].dims,
+                        algorithm,
                     );
-                    let nvox = graph.values[n.output].dims.iter().product::<usize>() as f64;
-                    macs += conv.macs_per_voxel() as f64 * nvox;
-                    macs_dense += (irreps_in.dim() * irreps_out.dim() * k * k * k) as f64 * nvox;
-                    E3OpC::Conv(conv)
+                    macs += conv.macs();
+                    macs_dense += conv.dense_macs();
+                    E3OpC::Conv(Box::new(conv))
                 }
                 E3Node::Norm {
                     irreps,
@@ -379,12 +494,12 @@ impl E3Cnn {
                 E3Node::Heads { pools, eps } => E3OpC::Heads(*pools, *eps),
             })
             .collect();
-        let slots = Slots::plan(&graph, &[bundle.e3cnn_output]);
+        let slots = Slots::plan(&graph, &[bundle.e3cnn_output], &[]);
         Self {
             graph,
             ops,
             slots,
-            scratch: ConvScratch::default(),
+            scratch: ConvOpScratch::default(),
             macs,
             macs_dense,
         }
@@ -400,11 +515,19 @@ impl E3Cnn {
     }
 
     /// Runs the network on a cube `[S, S, S]`; returns the rows
-    /// `e_x, e_y, e_z`, component `k` along input axis `k`.
+    /// `e_x, e_y, e_z`, component `k` along input axis `k`. Panics if
+    /// `input` is not `S³` long ([`crate::CpuBackend`] checks first).
     pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> [[f32; 3]; 3] {
         let g = &self.graph;
         let is = self.slots.of_value[g.input];
-        self.slots.bufs[is][..input.len()].copy_from_slice(input);
+        let want = g.values[g.input].len();
+        assert_eq!(
+            input.len(),
+            want,
+            "network input has {} values, expected {want} (the backend checks shapes first)",
+            input.len()
+        );
+        self.slots.bufs[is][..want].copy_from_slice(input);
         let mut result = [[0.0f32; 3]; 3];
         for (node, op) in g.nodes.iter().zip(&self.ops) {
             let ov = &g.values[node.output];

@@ -236,6 +236,59 @@ fn unknown_op_and_bad_irreps_and_broken_chain() {
 }
 
 #[test]
+fn absurd_grid_is_refused_not_allocated() {
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        v["unet"]["input_grid"] = serde_json::json!([4096, 4096, 4096]);
+        v["preprocessing"]["unet_grid"] = serde_json::json!([4096, 4096, 4096]);
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Graph { net: "unet", .. }
+    ));
+}
+
+#[test]
+fn irreps_layout_must_chain() {
+    // Same channel count, different order: the norm would scale the wrong copies.
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        let ops = v["e3cnn"]["ops"].as_array_mut().expect("ops");
+        let norm = ops
+            .iter_mut()
+            .find(|o| o["type"] == "e3norm")
+            .expect("norm");
+        let ir = Irreps::parse(norm["irreps"].as_str().expect("str")).expect("irreps");
+        let mut blocks: Vec<String> = ir
+            .blocks()
+            .iter()
+            .map(|b| format!("{}x{}", b.mul, b.ir))
+            .collect();
+        blocks.reverse();
+        norm["irreps"] = blocks.join("+").into();
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Graph { net: "e3cnn", .. }
+    ));
+}
+
+#[test]
+fn preprocessing_grid_must_match_the_network() {
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        v["preprocessing"]["e3cnn_input"] = serde_json::json!([10, 10, 10])
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Graph {
+            net: "preprocessing",
+            ..
+        }
+    ));
+}
+
+#[test]
 fn kernel_breaking_the_selection_rules() {
     // Put a non-zero weight in a 0e -> 0o block of l0.conv2: no spherical
     // harmonic of parity (-1)^l joins them.

@@ -5,6 +5,7 @@
 use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
 use e3pose_kernels::manifest::HeadPool;
 use e3pose_kernels::ops::{self, GateChan, IrrepCopy, NormCopy};
+use e3pose_kernels::winograd::{Winograd2d, Winograd2dScratch, WinogradConv, WinogradScratch};
 
 struct Rng(u64);
 impl Rng {
@@ -171,6 +172,50 @@ fn check_conv(
             e < 1e-5,
             "conv {ci}->{co} k{k} {d:?} {isa:?} {mode:?}: rel err {e:.2e}"
         );
+        if mode == Mode::Direct && d.iter().all(|v| v % 2 == 0) && (k == 3 || k == 5) {
+            let wino = WinogradConv::new(
+                &w,
+                Some(&centre_z),
+                bias.then_some(&b[..]),
+                co,
+                ci,
+                k,
+                conv.in_order().to_vec(),
+                &conv.group_plan(),
+            )
+            .with_isa(isa);
+            let mut wout = vec![f32::NAN; co * n];
+            let mut ws = WinogradScratch::default();
+            wino.forward(&x, d, &mut wout, &mut ws);
+            let e = max_rel(&wout, &want);
+            eprintln!("winograd {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}");
+            assert!(
+                e < 2e-5,
+                "winograd {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
+            );
+        }
+        if mode == Mode::Direct && Winograd2d::supports(d) && (k == 3 || k == 5) {
+            let w2 = Winograd2d::new(
+                &w,
+                Some(&centre_z),
+                bias.then_some(&b[..]),
+                co,
+                ci,
+                k,
+                conv.in_order().to_vec(),
+                &conv.group_plan(),
+            )
+            .with_isa(isa);
+            let mut wout = vec![f32::NAN; co * n];
+            let mut ws = Winograd2dScratch::default();
+            w2.forward(&x, d, &mut wout, &mut ws);
+            let e = max_rel(&wout, &want);
+            eprintln!("winograd-2d {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}");
+            assert!(
+                e < 2e-5,
+                "winograd-2d {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
+            );
+        }
         // A second call reuses the scratch and gives the same answer.
         let mut again = vec![0.0; co * n];
         conv.forward(&x, d, &mut again, &mut sc);
@@ -183,12 +228,22 @@ fn conv_k5_matches_naive_with_zero_blocks() {
     check_conv(7, 13, 5, [6, 5, 7], false, true, 1);
     check_conv(3, 30, 5, [4, 4, 4], false, true, 2);
     check_conv(24, 48, 3, [3, 4, 5], false, true, 13);
+    check_conv(20, 40, 5, [6, 4, 40], false, true, 14);
+    check_conv(9, 7, 5, [2, 8, 4], false, true, 15);
+    // Rows of whole strips (Z a multiple of 32).
+    check_conv(10, 14, 5, [3, 4, 32], false, true, 17);
+    check_conv(13, 30, 5, [4, 2, 64], false, true, 19);
+    // Winograd-2D batches of tile rows: 2 + 1 (91 channels x 40 padded z).
+    check_conv(91, 6, 5, [2, 6, 36], false, true, 21);
+    check_conv(4, 6, 3, [2, 3, 64], true, false, 18);
+    check_conv(5, 20, 3, [2, 4, 32], true, false, 20);
 }
 
 #[test]
 fn conv_k3_matches_naive_with_bias() {
     check_conv(5, 9, 3, [8, 3, 35], true, false, 3);
     check_conv(1, 16, 3, [5, 6, 4], true, false, 4);
+    check_conv(6, 16, 3, [4, 6, 36], true, false, 16);
 }
 
 #[test]
@@ -496,4 +551,19 @@ fn output_heads_pool_as_specified() {
             assert!((out[r][k] - want).abs() < 1e-5);
         }
     }
+}
+
+#[test]
+fn fast_exp_is_accurate() {
+    let mut worst = 0.0f64;
+    let mut x = -87.0f32;
+    while x < 88.0 {
+        let got = f64::from(ops::fast_exp(x));
+        let want = f64::from(x).exp();
+        worst = worst.max(((got - want) / want).abs());
+        x += 0.0137;
+    }
+    assert!(worst < 5e-7, "fast_exp relative error {worst:.2e}");
+    assert!(ops::fast_exp(-1000.0) >= 0.0 && ops::fast_exp(-1000.0) < 1e-37);
+    assert!(ops::fast_exp(1000.0).is_finite());
 }
