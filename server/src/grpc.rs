@@ -151,7 +151,7 @@ impl PoseFeedback for Service {
         let recorder = match (&self.state.recording.dir, record) {
             (Some(dir), true) => {
                 let dir = dir.clone();
-                let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
+                let dropped = self.state.metrics.recording_dropped.clone();
                 let sid = id.clone();
                 let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, dropped))
                     .await

@@ -9,7 +9,7 @@ use std::fs::{File, OpenOptions};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::thread::JoinHandle;
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -66,6 +66,8 @@ enum Entry {
 
 /// Messages waiting for the writer; beyond this a message is dropped and counted.
 pub const QUEUE_CAPACITY: usize = 512;
+/// Bytes waiting for the writer; bounds memory when navigators are large.
+pub const QUEUE_BYTES: usize = 512 << 20;
 
 /// One session's recording. Dropping it closes the file cleanly.
 #[derive(Debug)]
@@ -73,7 +75,9 @@ pub struct Recorder {
     path: PathBuf,
     tx: Option<Sender<Entry>>,
     thread: Option<JoinHandle<()>>,
-    dropped: Arc<AtomicU64>,
+    /// Counts messages the writer could not keep up with (a metric).
+    dropped: prometheus::IntCounter,
+    queued_bytes: Arc<AtomicUsize>,
 }
 
 pub fn unix_now_ns() -> u64 {
@@ -88,7 +92,7 @@ impl Recorder {
     pub fn create(
         dir: &Path,
         session_id: &str,
-        dropped: Arc<AtomicU64>,
+        dropped: prometheus::IntCounter,
     ) -> Result<Recorder, RecorderError> {
         let path = dir.join(format!("{session_id}.mcap"));
         let create_err = |source| RecorderError::Create {
@@ -118,6 +122,8 @@ impl Recorder {
         writer.flush()?;
         let (tx, rx) = bounded::<Entry>(QUEUE_CAPACITY);
         let thread_path = path.clone();
+        let queued_bytes = Arc::new(AtomicUsize::new(0));
+        let writer_bytes = queued_bytes.clone();
         let thread = std::thread::Builder::new()
             .name(format!("mcap-{}", &session_id[..session_id.len().min(8)]))
             .spawn(move || {
@@ -145,6 +151,8 @@ impl Recorder {
                     Ok(())
                 };
                 for entry in rx.iter() {
+                    let Entry::Message { bytes, .. } = &entry;
+                    writer_bytes.fetch_sub(bytes.len(), Ordering::Relaxed);
                     if let Err(e) = write(&mut writer, entry) {
                         tracing::error!(path = %thread_path.display(), error = %e, "recording write failed; recording stops");
                         return;
@@ -160,6 +168,7 @@ impl Recorder {
             tx: Some(tx),
             thread: Some(thread),
             dropped,
+            queued_bytes,
         })
     }
 
@@ -169,6 +178,13 @@ impl Recorder {
 
     fn send(&self, topic: Topic, msg: &impl Message, flush: bool) {
         let Some(tx) = &self.tx else { return };
+        let len = msg.encoded_len();
+        if self.queued_bytes.fetch_add(len, Ordering::Relaxed) + len > QUEUE_BYTES {
+            self.queued_bytes.fetch_sub(len, Ordering::Relaxed);
+            self.dropped.inc();
+            tracing::warn!(path = %self.path.display(), "recording backlog over {} MiB; message dropped", QUEUE_BYTES >> 20);
+            return;
+        }
         let entry = Entry::Message {
             topic,
             bytes: msg.encode_to_vec(),
@@ -178,11 +194,13 @@ impl Recorder {
         match tx.try_send(entry) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+                self.queued_bytes.fetch_sub(len, Ordering::Relaxed);
+                self.dropped.inc();
                 tracing::warn!(path = %self.path.display(), "recording queue full; message dropped");
             }
             Err(TrySendError::Disconnected(_)) => {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+                self.queued_bytes.fetch_sub(len, Ordering::Relaxed);
+                self.dropped.inc();
             }
         }
     }
