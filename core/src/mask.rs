@@ -147,43 +147,57 @@ impl Mask {
 
     /// The largest connected component under the given connectivity.
     pub fn largest_component_with(&self, connectivity: Connectivity) -> Mask {
+        // Flat indices over a standard-layout copy: this runs on every
+        // navigator, so no per-neighbour ndarray bounds checks.
         let offsets = connectivity.offsets();
         let (nx, ny, nz) = self.bits.dim();
-        let mut label = Array3::<u32>::zeros((nx, ny, nz));
+        let bits = self.bits.as_standard_layout();
+        let bits = bits.as_slice().unwrap_or(&[]);
+        let flat = |i: usize, j: usize, k: usize| (i * ny + j) * nz + k;
+        let mut label = vec![0u32; bits.len()];
         let mut stack: Vec<[usize; 3]> = Vec::new();
         let mut best = (0u32, 0usize);
         let mut next = 0u32;
-        for ((i, j, k), &b) in self.bits.indexed_iter() {
-            if !b || label[[i, j, k]] != 0 {
-                continue;
-            }
-            next += 1;
-            let mut size = 0usize;
-            label[[i, j, k]] = next;
-            stack.push([i, j, k]);
-            while let Some(p) = stack.pop() {
-                size += 1;
-                for n in &offsets {
-                    let q = [p[0] as i64 + n[0], p[1] as i64 + n[1], p[2] as i64 + n[2]];
-                    if q[0] < 0 || q[1] < 0 || q[2] < 0 {
+        for i in 0..nx {
+            for j in 0..ny {
+                for k in 0..nz {
+                    let start = flat(i, j, k);
+                    if !bits[start] || label[start] != 0 {
                         continue;
                     }
-                    let q = [q[0] as usize, q[1] as usize, q[2] as usize];
-                    if q[0] >= nx || q[1] >= ny || q[2] >= nz {
-                        continue;
+                    next += 1;
+                    let mut size = 0usize;
+                    label[start] = next;
+                    stack.push([i, j, k]);
+                    while let Some([a, b, c]) = stack.pop() {
+                        size += 1;
+                        for n in &offsets {
+                            // A negative step wraps past the bound and is skipped.
+                            let qa = a.wrapping_add(n[0] as usize);
+                            let qb = b.wrapping_add(n[1] as usize);
+                            let qc = c.wrapping_add(n[2] as usize);
+                            if qa >= nx || qb >= ny || qc >= nz {
+                                continue;
+                            }
+                            let q = flat(qa, qb, qc);
+                            if bits[q] && label[q] == 0 {
+                                label[q] = next;
+                                stack.push([qa, qb, qc]);
+                            }
+                        }
                     }
-                    if self.bits[q] && label[q] == 0 {
-                        label[q] = next;
-                        stack.push(q);
+                    if size > best.1 {
+                        best = (next, size);
                     }
                 }
             }
-            if size > best.1 {
-                best = (next, size);
-            }
         }
         let keep = best.0;
-        Mask::new(label.mapv(|l| keep != 0 && l == keep))
+        let kept: Vec<bool> = label.iter().map(|&l| keep != 0 && l == keep).collect();
+        Mask::new(
+            Array3::from_shape_vec((nx, ny, nz), kept)
+                .unwrap_or_else(|_| Array3::from_elem((nx, ny, nz), false)),
+        )
     }
 
     /// True voxels with at least one 6-neighbour that is false or outside the grid.
@@ -262,6 +276,64 @@ mod tests {
                 .largest_component()
                 .is_empty()
         );
+    }
+
+    /// Size of the largest component by a plain BFS over coordinate sets.
+    fn naive_largest(points: &std::collections::BTreeSet<[i64; 3]>, conn: Connectivity) -> usize {
+        let mut seen = std::collections::BTreeSet::new();
+        let mut best = 0;
+        for &p in points {
+            if !seen.insert(p) {
+                continue;
+            }
+            let mut queue = vec![p];
+            let mut size = 0;
+            while let Some(q) = queue.pop() {
+                size += 1;
+                for o in conn.offsets() {
+                    let r = [q[0] + o[0], q[1] + o[1], q[2] + o[2]];
+                    if points.contains(&r) && seen.insert(r) {
+                        queue.push(r);
+                    }
+                }
+            }
+            best = best.max(size);
+        }
+        best
+    }
+
+    #[test]
+    fn largest_component_matches_a_naive_search() {
+        let mut state = 12345u64;
+        for trial in 0..40 {
+            let dims = [5 + trial % 4, 6, 4 + trial % 3];
+            let mut bits = Array3::from_elem((dims[0], dims[1], dims[2]), false);
+            let mut points = std::collections::BTreeSet::new();
+            for ((i, j, k), b) in bits.indexed_iter_mut() {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                if (state >> 33) % 100 < 45 {
+                    *b = true;
+                    points.insert([i as i64, j as i64, k as i64]);
+                }
+            }
+            let m = Mask::new(bits);
+            for conn in [Connectivity::Six, Connectivity::TwentySix] {
+                let kept = m.largest_component_with(conn);
+                assert_eq!(
+                    kept.count(),
+                    naive_largest(&points, conn),
+                    "trial {trial} {conn:?}"
+                );
+                assert!(
+                    kept.bits()
+                        .iter()
+                        .zip(m.bits().iter())
+                        .all(|(&k, &b)| !k || b)
+                );
+            }
+        }
     }
 
     #[test]
