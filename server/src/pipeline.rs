@@ -150,8 +150,9 @@ pub fn estimate_pose(
     // 4. Equivariant CNN. Its vectors live in the crop's tensor axes; the
     //    crop's direction cosines take them to world.
     let raw = backend.rotation_axes(crop.data())?;
+    let crop_direction = crop_grid.direction();
     let to_world = |v: [f32; 3]| -> Vector3<f64> {
-        crop_grid.direction() * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+        crop_direction * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
     };
     let axes = rotation_from_axes(to_world(raw.e_x), to_world(raw.e_y), to_world(raw.e_z))?;
     let t4 = Instant::now();

@@ -121,11 +121,8 @@ impl Session {
         reply.status = status as i32;
         reply.reason = reason;
         if let Some(pose) = pose {
-            reply.pose = Some(pose_to_wire(&pose));
-            reply.next_plane = Some(plane_to_wire(&prescribe(&pose, plane)));
-            let centre = Point3::from(pose.translation);
-            state.fov_centre = Some(centre);
-            reply.next_fov_centre = Some(point3(&centre));
+            follow(&mut reply, &pose, plane);
+            state.fov_centre = Some(Point3::from(pose.translation));
         }
         reply
     }
@@ -144,9 +141,7 @@ impl Session {
             (Some(pose), Some(plane)) => {
                 reply.status = v1::Status::Fallback as i32;
                 reply.reason = format!("{why}; reusing the last good pose");
-                reply.pose = Some(pose_to_wire(&pose));
-                reply.next_plane = Some(plane_to_wire(&prescribe(&pose, plane)));
-                reply.next_fov_centre = Some(point3(&Point3::from(pose.translation)));
+                follow(&mut reply, &pose, plane);
             }
             _ => reply.status = v1::Status::Error as i32,
         }
@@ -159,6 +154,14 @@ impl Session {
             self.errors.fetch_add(1, Ordering::Relaxed);
         }
     }
+}
+
+/// Fills a reply from the pose it follows: T, P̃ = T·P, and the FOV centre
+/// (the brain centre, T's translation).
+fn follow(reply: &mut v1::Prescription, pose: &Pose, plane: &e3pose_core::Plane) {
+    reply.pose = Some(pose_to_wire(pose));
+    reply.next_plane = Some(plane_to_wire(&prescribe(pose, plane)));
+    reply.next_fov_centre = Some(point3(&Point3::from(pose.translation)));
 }
 
 /// The open sessions.
