@@ -35,6 +35,8 @@ from e3nn.math import soft_one_hot_linspace
 from e3nn.nn import BatchNorm, Gate
 
 OUTPUT_IRREPS = "1x1e+2x1o"
+# The "no pseudovector" ablation: e_x regressed as a vector (training only; not exportable).
+ABLATION_VECTOR_IRREPS = "3x1o"
 HEAD_NAMES = ("e_x", "e_y", "e_z")
 UNIT_EPS = 1e-12
 NORM_EPS = 1e-5
@@ -304,8 +306,8 @@ class E3CNN(nn.Module):
             irr, config.irreps_out, lmax=config.lmax, kernel_size=config.kernel_size,
             num_radial_basis=config.num_radial_basis,
         )
-        if o3.Irreps(config.irreps_out) != o3.Irreps(OUTPUT_IRREPS):
-            raise ValueError(f"output irreps must be {OUTPUT_IRREPS}")
+        if o3.Irreps(config.irreps_out) not in (o3.Irreps(OUTPUT_IRREPS), o3.Irreps(ABLATION_VECTOR_IRREPS)):
+            raise ValueError(f"output irreps must be {OUTPUT_IRREPS} (or {ABLATION_VECTOR_IRREPS} for the ablation)")
 
     def convs(self):
         for b in self.blocks:

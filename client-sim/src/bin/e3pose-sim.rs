@@ -77,6 +77,12 @@ enum Command {
         /// Fraction of phantoms with an asymmetric lesion.
         #[arg(long, default_value_t = 0.0)]
         lesion_fraction: f64,
+        /// Smallest navigator voxel size (mm); navigators draw uniformly in [min, max].
+        #[arg(long, default_value_t = 4.0)]
+        navigator_voxel_min: f64,
+        /// Largest navigator voxel size (mm).
+        #[arg(long, default_value_t = 6.0)]
+        navigator_voxel_max: f64,
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
@@ -221,6 +227,8 @@ fn main() -> Result<()> {
             ga_max,
             random_contrast_fraction,
             lesion_fraction,
+            navigator_voxel_min,
+            navigator_voxel_max,
             threads,
         } => {
             if let Some(t) = threads {
@@ -238,6 +246,7 @@ fn main() -> Result<()> {
                 ga_range: (ga_min, ga_max),
                 random_contrast_fraction,
                 lesion_fraction,
+                navigator_voxel_mm: (navigator_voxel_min, navigator_voxel_max),
                 ..DatasetSpec::default()
             };
             spec.validate()?;

@@ -1,0 +1,317 @@
+"""Evaluate the whole pipeline on a held-out dataset split.
+
+    python -m e3pose_train.evaluate --data DATASET --split test \\
+        (--bundle DIR | --unet CKPT_DIR --e3cnn CKPT_DIR) [--ablation NAME=CKPT_DIR ...] \\
+        [--rust-json estimate.json] --out REPORT_DIR
+
+The pipeline here is the Rust pipeline's rules written in torch (the U-Net
+view, 0.9 brain threshold, largest 26-connected component, centre of mass,
+the 0.6 crop, the E3CNN, the SVD rule with the sign of e_x chosen for a
+right-handed frame in world coordinates). It writes ``metrics.md`` (mean ± sd
+and median of rotation error, translation error, AAD and brain Dice, overall,
+per GA bin and per voxel size), ``per_volume.csv``, and PNG plots. With
+``--rust-json`` (the output of ``e3pose estimate --format json`` on the same
+files) it also reports how far the Rust poses are from these.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import ndimage
+from tqdm import tqdm
+
+from .data import (BRAIN, Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
+                   sample_trilinear)
+from .e3cnn import rotation_from_vectors
+from .loop import load_model_state
+from .train_e3cnn import build_model, rotation_cross
+from .train_unet import GridAug, dice_scores, unet_view
+from .unet import UNet, UNetConfig
+
+GA_BINS = [(20, 26), (26, 32), (32, 38.01)]
+
+
+def handedness(root: Path, frame_id: str) -> float:
+    import nibabel as nib
+    a = nib.load(str(root / "images" / f"{frame_id}.nii.gz")).affine[:3, :3]
+    return float(np.sign(np.linalg.det(a)))
+
+
+def right_handed(rows: torch.Tensor, hand: float, rule: str = "svd") -> torch.Tensor:
+    """Head axes (columns) in index space from raw rows, with e_x's sign chosen
+    so the frame is right-handed in *world* (det = hand in index space)."""
+    if rule == "cross":
+        r = rotation_cross(rows[None])[0]
+    else:
+        r = rotation_from_vectors(rows[None].double())[0]
+    if hand < 0:
+        r = r.clone()
+        r[:, 0] = -r[:, 0]
+    return r
+
+
+def largest_component(mask: np.ndarray) -> np.ndarray:
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        return mask
+    sizes = ndimage.sum(mask, lab, range(1, n + 1))
+    return lab == (1 + int(np.argmax(sizes)))
+
+
+class Pipeline:
+    def __init__(self, unet: UNet, e3cnn, prep: dict):
+        self.unet, self.e3cnn = unet.eval(), e3cnn.eval()
+        self.grid = int(prep["unet_grid"][0])
+        self.spacing = float(prep["unet_spacing_mm"])
+        self.threshold = float(prep["brain_threshold"])
+        self.fraction = float(prep["crop_fraction"])
+        self.n = int(prep["e3cnn_input"][0])
+
+    @torch.no_grad()
+    def segment(self, sample: Sample):
+        image, labels = unet_view(sample, self.grid, self.spacing, GridAug.none(), torch.Generator())
+        probs = self.unet.predict(image[None, None])[0]
+        brain = largest_component((probs[1] > self.threshold).numpy())
+        return brain, labels, probs
+
+    @torch.no_grad()
+    def crop_for(self, sample: Sample, brain: np.ndarray):
+        """The E3CNN input for a U-Net brain mask, and the CoM (source index)."""
+        idx = np.argwhere(brain)
+        s = sample.spacing_mm
+        centre_src = (torch.tensor(sample.image.shape, dtype=torch.float64) - 1) / 2
+        com_u = torch.from_numpy(idx.mean(0))
+        com = centre_src + (com_u - (self.grid - 1) / 2) * (self.spacing / s)
+        extent_mm = float((idx.max(0) - idx.min(0) + 1).mean()) * self.spacing
+        crop_mm = extent_mm / self.fraction / self.n
+        vol = gaussian_smooth(sample.image01, antialias_sigma(crop_mm, s))
+        crop = minmax(sample_trilinear(vol, centred_points(self.n, com, crop_mm / s))).float()
+        return crop, com
+
+    @torch.no_grad()
+    def rows(self, crop: torch.Tensor, model=None) -> torch.Tensor:
+        return (model or self.e3cnn)(crop[None, None])[0].double()
+
+
+def geodesic_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    c = (float(torch.trace(a.T @ b)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def surface_points(labels: torch.Tensor) -> torch.Tensor:
+    brain = (labels == BRAIN).numpy()
+    surf = brain & ~ndimage.binary_erosion(brain)
+    return torch.from_numpy(np.argwhere(surf)).double()
+
+
+def aad_mm(points_idx, s, r_true, t_true, r_est, t_est) -> float:
+    p = points_idx * s
+    head = (p - t_true * s) @ r_true  # rows: head-frame coordinates
+    mapped = head @ r_est.T + t_est * s
+    return float((mapped - p).norm(dim=1).mean())
+
+
+def summary(v) -> dict:
+    v = np.asarray(v, dtype=float)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+            "median": float(np.median(v))}
+
+
+def fmt(s: dict, unit: str = "") -> str:
+    if s.get("n", 0) == 0:
+        return "–"
+    return f"{s['mean']:.1f} ± {s['sd']:.1f} (median {s['median']:.1f}){unit}"
+
+
+def load_models(args):
+    if args.bundle:
+        from .bundle import load_bundle, load_torch_models
+        manifest, _ = load_bundle(args.bundle)
+        unet, e3 = load_torch_models(args.bundle)
+        return unet, e3, manifest["preprocessing"]
+    ck = load_model_state(args.unet)
+    ucfg = UNetConfig(**ck["meta"]["config"])
+    unet = UNet(ucfg)
+    unet.load_state_dict(ck["model"])
+    e3 = load_e3cnn(args.e3cnn)
+    prep = {"unet_grid": ucfg.input_grid, "unet_spacing_mm": ck["meta"]["spacing_mm"], "brain_threshold": 0.9,
+            "crop_fraction": 0.6, "e3cnn_input": e3.e3_input}
+    return unet, e3, prep
+
+
+def load_e3cnn(path):
+    ck = load_model_state(path)
+    meta = ck["meta"]
+    model, cfg = build_model(meta["model"], meta["args"]["config"])
+    model.load_state_dict(ck["model"])
+    model.e3_input = cfg.input_grid
+    model.e3_axes = meta["args"].get("axes", "xyz")
+    return model.eval()
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--bundle", type=Path)
+    ap.add_argument("--unet", type=Path)
+    ap.add_argument("--e3cnn", type=Path)
+    ap.add_argument("--ablation", action="append", default=[], help="NAME=E3CNN_CKPT_DIR (same U-Net and crops)")
+    ap.add_argument("--rust-json", type=Path, help="e3pose estimate --format json output on the same files")
+    ap.add_argument("--limit", type=int)
+    ap.add_argument("--threads", type=int)
+    ap.add_argument("--out", required=True, type=Path)
+    args = ap.parse_args(argv)
+    if not args.bundle and not (args.unet and args.e3cnn):
+        raise SystemExit("give --bundle, or --unet and --e3cnn")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    unet, e3, prep = load_models(args)
+    pipe = Pipeline(unet, e3, prep)
+    ablations = {}
+    for a in args.ablation:
+        name, _, path = a.partition("=")
+        ablations[name] = load_e3cnn(Path(path))
+
+    with tqdm(desc=f"loading {args.split}", unit="vol") as bar:
+        samples = load_split(args.data, args.split, args.limit, bar.update)
+    rows = []
+    for s in tqdm(samples, desc="evaluating", unit="vol"):
+        hand = handedness(args.data, s.frame_id)
+        brain, labels, _ = pipe.segment(s)
+        row = {"frame_id": s.frame_id, "ga_weeks": s.ga_weeks, "voxel_mm": s.voxel_mm, "kind": s.kind}
+        pred = np.zeros(labels.shape, dtype=np.int64)
+        pred[brain] = 1
+        row["dice_brain"] = dice_scores(torch.from_numpy(pred), labels, (1,))[0]
+        if not brain.any():
+            row["status"] = "no_brain"
+            rows.append(row)
+            continue
+        crop, com = pipe.crop_for(s, brain)
+        row["status"] = "ok"
+        row["trans_err_mm"] = float(((com - s.brain_com) * s.spacing_mm).norm())
+        surf = surface_points(s.labels)
+        truth = s.axes
+        models = {"default": e3, **ablations}
+        for name, m in models.items():
+            raw = pipe.rows(crop, m)
+            rules = ["svd", "cross"] if name == "default" else [
+                "cross" if getattr(m, "e3_axes", "xyz") == "yz" else "svd"]
+            for rule in rules:
+                r = right_handed(raw, hand, rule)
+                key = name if rule in ("svd",) or name != "default" else f"{name}_{rule}"
+                row[f"rot_err_deg[{key}]"] = geodesic_deg(r, truth)
+                if key == "default":
+                    row["aad_mm"] = aad_mm(surf, s.spacing_mm, truth, s.brain_com, r, com)
+                    row["rotation_index"] = r.flatten().tolist()
+                    row["com_index"] = com.tolist()
+        rows.append(row)
+
+    report(rows, args, ablations)
+
+
+def report(rows, args, ablations):
+    ok = [r for r in rows if r["status"] == "ok"]
+    keys = sorted({k for r in ok for k in r if k.startswith("rot_err_deg[")})
+    lines = [f"# Evaluation: {args.data.name} / {args.split}", "",
+             f"{len(rows)} volumes, {len(ok)} with a brain found "
+             f"({len(rows) - len(ok)} without: counted as failures, not in the error statistics).", "",
+             "| model / rule | rotation error ° (mean ± sd, median) | > 30° |", "|---|---|---|"]
+    for k in keys:
+        v = [r[k] for r in ok]
+        lines.append(f"| {k[12:-1]} | {fmt(summary(v))} | {100 * np.mean(np.asarray(v) > 30):.0f}% |")
+    lines += ["", "| metric | value |", "|---|---|",
+              f"| translation error mm | {fmt(summary([r['trans_err_mm'] for r in ok]))} |",
+              f"| AAD mm | {fmt(summary([r['aad_mm'] for r in ok]))} |",
+              f"| brain Dice | {fmt(summary([r['dice_brain'] for r in rows]))} |".replace("± 0.0", "± 0.0"), ""]
+    lines += ["## Per GA bin (default model, SVD rule)", "", "| GA weeks | n | rotation ° | translation mm | AAD mm |",
+              "|---|---|---|---|---|"]
+    for lo, hi in GA_BINS:
+        b = [r for r in ok if lo <= r["ga_weeks"] < hi]
+        lines.append(f"| {lo}–{min(hi, 38):.0f} | {len(b)} | {fmt(summary([r['rot_err_deg[default]'] for r in b]))} | "
+                     f"{fmt(summary([r['trans_err_mm'] for r in b]))} | {fmt(summary([r['aad_mm'] for r in b]))} |")
+    lines += ["", "## Per voxel size", "", "| voxel mm | n | rotation ° | translation mm |", "|---|---|---|---|"]
+    for vs in sorted({round(r["voxel_mm"]) for r in ok}):
+        b = [r for r in ok if round(r["voxel_mm"]) == vs]
+        lines.append(f"| {vs} | {len(b)} | {fmt(summary([r['rot_err_deg[default]'] for r in b]))} | "
+                     f"{fmt(summary([r['trans_err_mm'] for r in b]))} |")
+    if args.rust_json:
+        lines += ["", "## Rust `e3pose estimate` against this evaluation", ""] + compare_rust(rows, args)
+    (args.out / "metrics.md").write_text("\n".join(lines) + "\n")
+    with open(args.out / "per_volume.csv", "w", newline="") as f:
+        cols = sorted({k for r in rows for k in r if k not in ("rotation_index", "com_index")})
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    (args.out / "per_volume.json").write_text(json.dumps(rows, indent=1))
+    plots(ok, keys, args.out)
+    print("\n".join(lines))
+
+
+def compare_rust(rows, args) -> list[str]:
+    """Angle between each Rust pose and this evaluation's (both in voxel-index terms)."""
+    data = json.loads(args.rust_json.read_text())
+    results = data if isinstance(data, list) else data.get("results", [])
+    by_id = {}
+    for r in results:
+        name = Path(r.get("input") or r.get("file") or "").name.split(".")[0]
+        by_id[name] = r
+    deltas, tdeltas, missing = [], [], 0
+    for row in rows:
+        r = by_id.get(row["frame_id"])
+        if row["status"] != "ok" or r is None or "pose_voxel" not in r:
+            missing += 1
+            continue
+        pv = np.asarray(r["pose_voxel"], dtype=float)
+        m = pv[:3, :3]
+        m = m / np.linalg.norm(m, axis=0, keepdims=True)
+        py = np.asarray(row["rotation_index"]).reshape(3, 3)
+        deltas.append(geodesic_deg(torch.from_numpy(m), torch.from_numpy(py)))
+        tdeltas.append(float(np.linalg.norm(pv[:3, 3] - np.asarray(row["com_index"]))))
+    d, t = summary(deltas), summary(tdeltas)
+    out = [f"{d.get('n', 0)} volumes compared ({missing} not comparable).", ""]
+    if d.get("n"):
+        out += [f"- rotation difference: max {max(deltas):.3f}°, mean {d['mean']:.3f}°",
+                f"- centre difference (voxels): max {max(tdeltas):.3f}, mean {t['mean']:.3f}"]
+    return out
+
+
+def plots(ok, keys, out: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    for k in keys:
+        v = np.sort([r[k] for r in ok])
+        ax[0].plot(v, np.linspace(0, 1, len(v)), label=k[12:-1])
+    ax[0].set_xlabel("rotation error (°)")
+    ax[0].set_ylabel("fraction of volumes ≤ error")
+    ax[0].set_title("Cumulative rotation error")
+    ax[0].axvline(10, color="grey", ls=":", lw=1)
+    ax[0].legend(fontsize=8)
+    ga = [r["ga_weeks"] for r in ok]
+    ax[1].scatter(ga, [r["rot_err_deg[default]"] for r in ok], s=8)
+    ax[1].set_xlabel("gestational age (weeks)")
+    ax[1].set_ylabel("rotation error (°), default model")
+    ax[1].set_title("Rotation error against GA")
+    ax[2].scatter(ga, [r["trans_err_mm"] for r in ok], s=8, color="tab:orange")
+    ax[2].set_xlabel("gestational age (weeks)")
+    ax[2].set_ylabel("translation error (mm)")
+    ax[2].set_title("Translation error against GA")
+    fig.tight_layout()
+    fig.savefig(out / "errors.png", dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

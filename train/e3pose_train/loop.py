@@ -1,0 +1,75 @@
+"""What both training scripts share: resumable checkpoints, the learning-rate
+schedule and the metrics log."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import torch
+
+
+def lr_schedule(base: float, step: int, total: int) -> float:
+    """Constant, then a cosine down to 10% over the last 40% of the planned steps."""
+    f = step / max(total, 1)
+    if f < 0.6:
+        return base
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(f - 0.6, 0.4) / 0.4)))
+
+
+class Run:
+    """A checkpoint directory: ``checkpoint.pt`` (model, optimizer, step, wall
+    time trained), ``run.json`` (arguments and config), ``metrics.jsonl``."""
+
+    def __init__(self, out: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, meta: dict, resume: bool):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.model, self.opt, self.meta = model, opt, meta
+        self.path = self.out / "checkpoint.pt"
+        self.step, self.elapsed = 0, 0.0
+        if resume and self.path.exists():
+            ck = torch.load(self.path, weights_only=False)
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            self.step, self.elapsed = ck["step"], ck.get("elapsed_s", 0.0)
+            print(f"resumed {self.path} at step {self.step} ({self.elapsed / 60:.1f} min trained)", flush=True)
+        (self.out / "run.json").write_text(json.dumps(meta, indent=2, default=str))
+        self.log = open(self.out / "metrics.jsonl", "a")
+        self._t = time.monotonic()
+
+    def tick(self) -> None:
+        """One optimiser step done: count it and its wall time."""
+        now = time.monotonic()
+        self.step += 1
+        self.elapsed += now - self._t
+        self._t = now
+
+    def record(self, rec: dict) -> None:
+        rec = {"step": self.step, "elapsed_s": round(self.elapsed, 2), **rec}
+        self.log.write(json.dumps(rec) + "\n")
+        self.log.flush()
+
+    def save(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        torch.save({"model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "step": self.step,
+                    "elapsed_s": self.elapsed, "meta": self.meta}, tmp)
+        os.replace(tmp, self.path)
+
+    def snapshot(self) -> None:
+        """A copy of the current checkpoint kept as ``checkpoint-step<N>.pt``
+        (for comparisons at equal training budget)."""
+        self.save()
+        dst = self.out / f"checkpoint-step{self.step}.pt"
+        with open(self.path, "rb") as src, open(dst, "wb") as out:
+            out.write(src.read())
+
+
+def load_model_state(path: Path) -> dict:
+    """The model weights of a checkpoint (``checkpoint.pt`` or its directory)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    return torch.load(path, weights_only=False)

@@ -1,0 +1,198 @@
+"""Train the segmentation U-Net (background / brain / eyes).
+
+    python -m e3pose_train.train_unet --data DATASET --out CKPT_DIR [--steps N] [--resume]
+
+The U-Net sees what the Rust pipeline gives it: the volume min-max rescaled,
+resampled (antialiased) onto a cubic grid of ``--grid`` voxels at
+``--spacing-mm`` about the field-of-view centre, rescaled again. Training
+draws that grid under a uniformly random rotation, a translation of ±30 mm,
+a scaling of the spacing, axis flips, low resolution, and intensity
+augmentations (bias, gamma, noise), and trains on a random ``--patch`` cube of
+it (the network is fully convolutional; a smaller patch is cheaper per step).
+Loss: class-weighted cross-entropy (background 1, brain 8, eyes 2) + 0.5·Dice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from .augment import IntensityAug, apply_intensity
+from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax, random_rotation,
+                   sample_nearest, sample_trilinear, uniform)
+from .loop import Run, lr_schedule
+from .unet import UNet, UNetConfig
+
+CLASS_WEIGHTS = (1.0, 8.0, 2.0)
+DICE_WEIGHT = 0.5
+
+
+@dataclass
+class GridAug:
+    rotate: bool = True
+    translate_mm: float = 30.0
+    scale: tuple[float, float] = (0.8, 1.2)
+    p_flip: float = 0.5
+    p_low_res: float = 0.75
+    low_res_mm: tuple[float, float] = (3.0, 8.0)
+    intensity: IntensityAug | None = None
+
+    @staticmethod
+    def none() -> "GridAug":
+        return GridAug(rotate=False, translate_mm=0.0, scale=(1.0, 1.0), p_flip=0.0, p_low_res=0.0)
+
+
+def unet_view(sample: Sample, grid: int, spacing_mm: float, aug: GridAug, gen: torch.Generator,
+              centre_idx: torch.Tensor | None = None):
+    """(image [g, g, g] in [0, 1], labels [g, g, g] int64): the U-Net input the
+    pipeline would build, under ``aug``. ``centre_idx`` defaults to the FOV centre."""
+    s = sample.spacing_mm
+    if centre_idx is None:
+        centre_idx = (torch.tensor(sample.image.shape, dtype=torch.float64) - 1) / 2
+    step_mm = spacing_mm * uniform(gen, *aug.scale)
+    resolution = s
+    if aug.p_low_res > 0 and uniform(gen, 0, 1) < aug.p_low_res:
+        resolution = max(s, uniform(gen, *aug.low_res_mm))
+    vol = gaussian_smooth(sample.image01, antialias_sigma(max(resolution, step_mm), s))
+    shift = (torch.rand(3, generator=gen, dtype=torch.float64) * 2 - 1) * (aug.translate_mm / s)
+    q = random_rotation(gen) if aug.rotate else None
+    points = centred_points(grid, centre_idx + shift, step_mm / s, q)
+    image = minmax(sample_trilinear(vol, points))
+    labels = sample_nearest(sample.labels, points).long()
+    for axis in range(3):
+        if aug.p_flip > 0 and uniform(gen, 0, 1) < aug.p_flip:
+            image, labels = image.flip(axis), labels.flip(axis)
+    if aug.intensity is not None:
+        image = minmax(apply_intensity(image, aug.intensity, gen))
+    return image.float().contiguous(), labels.contiguous()
+
+
+def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    w = torch.tensor(CLASS_WEIGHTS, dtype=logits.dtype)
+    ce = F.cross_entropy(logits, labels, weight=w)
+    probs = torch.softmax(logits, dim=1)
+    onehot = F.one_hot(labels, logits.shape[1]).permute(0, 4, 1, 2, 3).to(probs.dtype)
+    dims = (0, 2, 3, 4)
+    inter = (probs * onehot).sum(dims)
+    dice = (2 * inter + 1.0) / (probs.sum(dims) + onehot.sum(dims) + 1.0)
+    return ce + DICE_WEIGHT * (1.0 - dice[1:].mean())
+
+
+def dice_scores(pred: torch.Tensor, labels: torch.Tensor, classes=(1, 2)) -> list[float]:
+    out = []
+    for c in classes:
+        a, b = pred == c, labels == c
+        denom = a.sum() + b.sum()
+        out.append(float(2 * (a & b).sum() / denom) if denom > 0 else 1.0)
+    return out
+
+
+def evaluate_views(model: UNet, views, thresholds=(0.9, 0.8)) -> dict:
+    """Brain and eye Dice of the thresholded posteriors (the pipeline's rule)."""
+    model.eval()
+    brain, eyes = [], []
+    with torch.no_grad():
+        for image, labels in views:
+            p = model.predict(image[None, None])[0]
+            pred = torch.zeros_like(labels)
+            pred[p[2] > thresholds[1]] = 2
+            pred[p[1] > thresholds[0]] = 1
+            d = dice_scores(pred, labels)
+            brain.append(d[0])
+            eyes.append(d[1])
+    model.train()
+    b, e = torch.tensor(brain), torch.tensor(eyes)
+    return {"dice_brain_mean": float(b.mean()), "dice_brain_min": float(b.min()), "dice_eyes_mean": float(e.mean())}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--config", default="light", choices=["light", "paper", "tiny"])
+    ap.add_argument("--grid", type=int, default=64, help="U-Net input grid at inference (voxels per side)")
+    ap.add_argument("--spacing-mm", type=float, default=6.0, help="U-Net grid spacing (mm)")
+    ap.add_argument("--patch", type=int, default=48, help="training patch side (voxels)")
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--val-every", type=int, default=100)
+    ap.add_argument("--val-n", type=int, default=24)
+    ap.add_argument("--ckpt-every", type=int, default=50)
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--snapshot-every", type=int, default=500, help="keep a copy of the checkpoint every N steps")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--max-minutes", type=float, default=None)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+
+    cfg = {"light": UNetConfig.light, "paper": UNetConfig.paper, "tiny": UNetConfig.tiny}[args.config](args.grid)
+    if args.patch % 2 ** (cfg.levels - 1):
+        raise SystemExit(f"--patch {args.patch} must be divisible by {2 ** (cfg.levels - 1)}")
+    model = UNet(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    meta = {"args": vars(args), "config": cfg.to_dict(), "spacing_mm": args.spacing_mm}
+    run = Run(args.out, model, opt, meta, args.resume)
+
+    with tqdm(desc="loading train", unit="vol") as bar:
+        train = load_split(args.data, "train", args.limit, bar.update)
+    with tqdm(desc="loading val", unit="vol") as bar:
+        val_samples = load_split(args.data, "val", args.val_n, bar.update)
+    vgen = torch.Generator().manual_seed(54321)
+    val = [unet_view(s, args.grid, args.spacing_mm, GridAug.none(), vgen) for s in val_samples]
+    aug = GridAug(intensity=IntensityAug.unet())
+
+    model.train()
+    start = time.monotonic()
+    bar = tqdm(total=args.steps, initial=run.step, desc="train unet", unit="step")
+    running = None
+    while run.step < args.steps:
+        gen = torch.Generator().manual_seed(args.seed * 1_000_003 + run.step)
+        xs, ys = [], []
+        for _ in range(args.batch):
+            s = train[int(torch.randint(len(train), (), generator=gen))]
+            # a patch about the brain half of the time, else anywhere in the view
+            centre = s.brain_com if uniform(gen, 0, 1) < 0.5 else None
+            x, y = unet_view(s, args.patch, args.spacing_mm, aug, gen, centre)
+            xs.append(x)
+            ys.append(y)
+        lr = lr_schedule(args.lr, run.step, args.steps)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        loss = segmentation_loss(model(torch.stack(xs)[:, None]), torch.stack(ys))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        run.tick()
+        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+        bar.update(1)
+        bar.set_postfix(loss=f"{running:.3f}", lr=f"{lr:.1e}")
+        rec = {"loss": loss.item(), "lr": lr}
+        if run.step % args.val_every == 0 or run.step == args.steps:
+            rec["val"] = v = evaluate_views(model, val)
+            bar.write(f"step {run.step}: val Dice brain {v['dice_brain_mean']:.3f} (min {v['dice_brain_min']:.3f}), "
+                      f"eyes {v['dice_eyes_mean']:.3f} ({run.elapsed / 60:.1f} min)")
+        run.record(rec)
+        if args.snapshot_every and run.step % args.snapshot_every == 0:
+            run.snapshot()
+        elif run.step % args.ckpt_every == 0:
+            run.save()
+        if args.max_minutes is not None and (time.monotonic() - start) / 60 > args.max_minutes:
+            bar.write(f"stopping after {args.max_minutes} min at step {run.step}")
+            break
+    bar.close()
+    run.save()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,255 @@
+"""The training pipeline: dataset reading, the crop geometry and its targets,
+resampling against the Rust rules, the losses, and a few real training steps
+of tiny models exported to a bundle the Rust engine loads."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+from e3pose_train import data as D
+from e3pose_train.augment import IntensityAug, apply_intensity, band_factor, bias_field
+from e3pose_train.train_e3cnn import (CropAug, build_model, rotation_cross, rotation_crop, rotation_loss,
+                                      rotation_svd)
+from e3pose_train.train_unet import GridAug, segmentation_loss, unet_view
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def random_rotation_np(seed: int) -> np.ndarray:
+    return D.random_rotation(torch.Generator().manual_seed(seed)).numpy()
+
+
+def write_head_dataset(root: Path, n: int = 6, shape=(28, 30, 26), spacing=6.0, seed: int = 0) -> None:
+    """Ellipsoid "heads" (brain + two eyes in front of it) under random poses, in
+    the dataset layout; the pose CSV is derived from the geometry we drew."""
+    rng = np.random.default_rng(seed)
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    header = ["frame_id", "rot_x", "rot_y", "rot_z", "ga_weeks", "voxel_mm", "kind", "split"]
+    rows = []
+    idx = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).astype(float)
+    for i in range(n):
+        m = random_rotation_np(100 + i)
+        centre = np.array(shape) / 2 + rng.uniform(-2, 2, 3)
+        head = (idx - centre) @ m  # head-frame coordinates (voxels)
+        brain = ((head / np.array([7.0, 9.0, 6.5])) ** 2).sum(-1) <= 1
+        labels = brain.astype(np.uint8)
+        for side in (-1, 1):
+            eye = head - np.array([side * 3.5, 9.5, -2.5])
+            labels[(eye**2).sum(-1) <= 2.2**2] = 2
+        image = np.where(labels == 1, 0.8, np.where(labels == 2, 1.0, 0.2)) + rng.normal(0, 0.02, shape)
+        affine = np.diag([spacing, spacing, spacing, 1.0])
+        fid = f"h{i:03d}"
+        nib.save(nib.Nifti1Image(image.astype(np.float32), affine), str(root / "images" / f"{fid}.nii.gz"))
+        nib.save(nib.Nifti1Image(labels, affine), str(root / "labels" / f"{fid}.nii.gz"))
+        ax, ay, az = euler_xyz_deg(m)
+        rows.append({"frame_id": fid, "rot_x": ax, "rot_y": ay, "rot_z": az, "ga_weeks": 30, "voxel_mm": spacing,
+                     "kind": "navigator", "split": "val" if i == n - 1 else "train"})
+    for name, sel in [("poses", rows), ("train", [r for r in rows if r["split"] == "train"]),
+                      ("val", [r for r in rows if r["split"] == "val"])]:
+        with open(root / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=header)
+            w.writeheader()
+            w.writerows(sel)
+
+
+def euler_xyz_deg(m: np.ndarray):
+    """Inverse of ``M = Rz·Ry·Rx`` (no gimbal lock in the tests' random rotations)."""
+    b = math.asin(-m[2, 0])
+    a = math.atan2(m[2, 1], m[2, 2])
+    c = math.atan2(m[1, 0], m[0, 0])
+    return math.degrees(a), math.degrees(b), math.degrees(c)
+
+
+@pytest.fixture(scope="module")
+def heads(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("heads")
+    write_head_dataset(root)
+    return root
+
+
+def test_euler_convention_round_trips():
+    for seed in range(5):
+        m = random_rotation_np(seed)
+        np.testing.assert_allclose(D.rotation_from_euler_xyz_deg(euler_xyz_deg(m)), m, atol=1e-9)
+
+
+def test_dataset_axes_match_the_drawn_anatomy(heads):
+    for s in D.load_split(heads, "all"):
+        lab = s.labels.numpy()
+        brain = np.array(ndimage.center_of_mass(lab == 1))
+        eyes = np.array(ndimage.center_of_mass(lab == 2))
+        forward = (eyes - brain) / np.linalg.norm(eyes - brain)
+        # the eyes sit in front (+e_y) and below (−e_z) of the brain centre
+        m = s.axes.numpy()
+        assert forward @ m[:, 1] > 0.9
+        assert forward @ m[:, 2] < -0.1
+        np.testing.assert_allclose(s.brain_com.numpy(), brain, atol=1e-9)
+
+
+def test_unreadable_or_inconsistent_datasets_are_refused(tmp_path, heads):
+    bad = tmp_path / "bad"
+    shutil.copytree(heads, bad)
+    with open(bad / "train.csv", "w") as f:
+        f.write("frame_id,rot_x\nh000,1\n")
+    with pytest.raises(D.DatasetError, match="needs columns"):
+        D.load_split(bad, "train")
+    with open(bad / "train.csv", "w") as f:
+        f.write("frame_id,rot_x,rot_y,rot_z\nmissing,0,0,0\n")
+    with pytest.raises(D.DatasetError, match="missing"):
+        D.load_split(bad, "train")
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.float32), np.diag([1.0, 2.0, 1.0, 1.0])),
+             str(bad / "images" / "h000.nii.gz"))
+    with open(bad / "train.csv", "w") as f:
+        f.write("frame_id,rot_x,rot_y,rot_z\nh000,0,0,0\n")
+    with pytest.raises(D.DatasetError, match="isotropic"):
+        D.load_split(bad, "train")
+
+
+def rust_smoothing(a: np.ndarray, sigma: float) -> np.ndarray:
+    """``gaussian_smooth_voxels`` written out naively (clamped edges, ceil(3σ) taps)."""
+    r = int(math.ceil(3 * sigma))
+    x = np.arange(-r, r + 1)
+    taps = np.exp(-(x * x) / (2 * sigma * sigma))
+    taps /= taps.sum()
+    out = a.astype(np.float64)
+    for axis in range(3):
+        n = out.shape[axis]
+        acc = np.zeros_like(out)
+        for k, w in enumerate(taps):
+            acc += w * np.take(out, np.clip(np.arange(n) + k - r, 0, n - 1), axis=axis)
+        out = acc
+    return out
+
+
+def test_smoothing_and_trilinear_follow_the_rust_rules():
+    g = torch.Generator().manual_seed(3)
+    v = torch.rand((9, 11, 7), generator=g)
+    for sigma in (0.04, 0.7, 1.6):
+        want = v.numpy() if sigma < 0.05 else rust_smoothing(v.numpy(), sigma)
+        np.testing.assert_allclose(D.gaussian_smooth(v, sigma).numpy(), want, atol=2e-6)
+    pts = torch.rand((50, 3), generator=g, dtype=torch.float64) * torch.tensor([10.0, 12.0, 8.0]) - 0.5
+    got = D.sample_trilinear(v, pts).numpy()
+    want = ndimage.map_coordinates(v.numpy().astype(np.float64), pts.numpy().T, order=1, mode="constant", cval=0.0)
+    inside = ((pts.numpy() >= 0) & (pts.numpy() <= np.array([8, 10, 6]))).all(1)
+    np.testing.assert_allclose(got[inside], want[inside], atol=1e-5)
+    assert (got[~inside] == 0).all() and (~inside).any()
+
+
+def test_crop_geometry_and_target_agree():
+    """A bright blob at a known offset from the brain centre must appear in the
+    rotated crop where Qᵀ maps that offset, the same Qᵀ that makes the target."""
+    shape = (40, 40, 40)
+    labels = torch.zeros(shape, dtype=torch.uint8)
+    labels[14:26, 14:26, 14:26] = 1
+    image = torch.zeros(shape)
+    image[27, 20, 20] = 1.0  # 7 voxels along +i from the brain centre (19.5)
+    s = D.Sample("blob", image, labels, 5.0, torch.eye(3, dtype=torch.float64), 30.0, "navigator", 5.0)
+    s.image01, s.brain_voxels = D.minmax(image), torch.nonzero(labels == 1)
+    s.brain_com = s.brain_voxels.double().mean(0)
+    s.brain_extent = torch.full((3,), 12.0, dtype=torch.float64)
+    for seed in range(4):
+        crop, target, q = rotation_crop(s, 32, CropAug.none(), torch.Generator().manual_seed(seed))
+        np.testing.assert_allclose((target @ target.T).numpy(), np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(target.numpy(), q.T.numpy(), atol=1e-12)
+        step = 12 * 5.0 / 0.6 / 32 / 5.0  # crop voxel in source voxels
+        expect = (q.T @ torch.tensor([7.5, 0.5, 0.5], dtype=torch.float64)) / step + 15.5
+        got = torch.tensor(np.unravel_index(int(crop.argmax()), crop.shape), dtype=torch.float64)
+        assert (got - expect).abs().max() <= 1.0, (seed, got, expect)
+
+
+def test_losses_vanish_at_the_truth_and_ignore_the_pseudovector_sign():
+    t = torch.from_numpy(np.stack([random_rotation_np(i) for i in range(3)]))
+    rows = t.transpose(-1, -2).float()
+    for kind in ("paper", "half", "geodesic"):
+        assert float(rotation_loss(rows, t, kind)) < 1e-3
+    flipped = rows.clone()
+    flipped[:, 0] *= -1
+    assert float(rotation_loss(flipped, t, "paper")) < 1e-3
+    assert float(rotation_loss(flipped, t, "half")) > 0.5
+    off = torch.roll(rows, 1, dims=1)
+    assert float(rotation_loss(off, t, "paper")) > 1.0
+    # both inference rules recover the rotation from exact rows
+    np.testing.assert_allclose(rotation_svd(rows).numpy(), t.numpy(), atol=1e-6)
+    np.testing.assert_allclose(rotation_cross(rows).numpy(), t.numpy(), atol=1e-6)
+
+
+def test_intensity_augmentations_stay_finite_and_bounded():
+    g = torch.Generator().manual_seed(0)
+    v = torch.rand((16, 16, 16), generator=g)
+    for _ in range(10):
+        out = D.minmax(apply_intensity(v, IntensityAug(), g))
+        assert torch.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
+    f = bias_field((8, 8, 8), 3, 0.5, g)
+    assert (f > 0).all()
+    pts = torch.zeros((1, 3), dtype=torch.float64)
+    assert abs(float(band_factor(pts, pts[0], torch.tensor([1.0, 0, 0]), 2.0, 0.6)) - 0.4) < 1e-9
+
+
+def test_unet_view_is_the_pipeline_grid(heads):
+    s = D.load_split(heads, "train", limit=1)[0]
+    image, labels = unet_view(s, 16, 12.0, GridAug.none(), torch.Generator())
+    assert image.shape == (16, 16, 16) and labels.shape == (16, 16, 16)
+    assert float(image.min()) == 0.0 and float(image.max()) == 1.0
+    assert (labels == 1).any() and (labels == 2).any()
+    logits = torch.zeros((1, 3, 16, 16, 16), requires_grad=True)
+    loss = segmentation_loss(logits, labels[None])
+    loss.backward()
+    assert torch.isfinite(loss) and logits.grad.abs().sum() > 0
+
+
+def e3pose_binary() -> Path:
+    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
+    exe = target / "debug" / "e3pose"
+    if not exe.exists():
+        subprocess.run(["cargo", "build", "-p", "e3pose-server", "--bin", "e3pose"], cwd=REPO, check=True)
+    return exe
+
+
+def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
+    from e3pose_train import train_e3cnn, train_unet
+    from e3pose_train.bundle import export_bundle, load_bundle
+    from e3pose_train.evaluate import load_e3cnn
+    from e3pose_train.loop import load_model_state
+    from e3pose_train.unet import UNet, UNetConfig
+
+    train_unet.main(["--data", str(heads), "--out", str(tmp_path / "unet"), "--config", "tiny", "--grid", "16",
+                     "--spacing-mm", "12", "--patch", "16", "--steps", "3", "--val-every", "3", "--val-n", "1",
+                     "--batch", "1"])
+    train_e3cnn.main(["--data", str(heads), "--out", str(tmp_path / "e3"), "--config", "tiny", "--steps", "3",
+                      "--val-every", "2", "--val-n", "1"])
+    # resuming continues from the checkpoint, not from zero
+    train_e3cnn.main(["--data", str(heads), "--out", str(tmp_path / "e3"), "--config", "tiny", "--steps", "4",
+                      "--val-every", "2", "--val-n", "1", "--resume"])
+    log = [json.loads(l) for l in (tmp_path / "e3" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3, 4]
+    assert "val" in log[1] and math.isfinite(log[1]["val"]["svd_mean"])
+
+    ck = load_model_state(tmp_path / "unet")
+    unet = UNet(UNetConfig(**ck["meta"]["config"]))
+    unet.load_state_dict(ck["model"])
+    e3 = load_e3cnn(tmp_path / "e3")
+    bundle = export_bundle(tmp_path / "bundle", unet, e3, "tiny-trained", data="test heads",
+                           preprocessing={"unet_spacing_mm": 12.0})
+    manifest, _ = load_bundle(bundle)
+    assert manifest["preprocessing"]["unet_spacing_mm"] == 12.0
+
+    out = subprocess.run([str(e3pose_binary()), "estimate", "--model", str(bundle), "--backend", "cpu",
+                          str(heads / "images" / "h000.nii.gz")], capture_output=True, text=True, timeout=300)
+    # the engine loaded the bundle and ran: a record comes back naming the model
+    # (a 4-step model may find no brain; that is a per-file ERROR, not a load failure)
+    records = json.loads(out.stdout)
+    assert records[0]["model_id"] == "tiny-trained", out.stderr
+    assert records[0]["status"] in ("OK", "LOW_CONFIDENCE") or "brain" in records[0]["reason"], records[0]
