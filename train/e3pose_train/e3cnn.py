@@ -159,10 +159,74 @@ class VoxelConv(nn.Module):
         return self.kernel_size**3
 
     def kernel(self) -> torch.Tensor:
-        """Dense kernel ``[C_out, C_in, k, k, k]`` (tap [a,b,c] <-> offset (a-s, b-s, c-s))."""
+        """Dense kernel ``[C_out, C_in, k, k, k]`` (tap [a,b,c] <-> offset (a-s, b-s, c-s)).
+
+        In training mode (float32) it is assembled from a basis probed once
+        (:meth:`fast_kernel`), several times cheaper than e3nn's ``tp.right``
+        forward and backward; otherwise e3nn builds it (exports, goldens)."""
+        if self.training and self.weight.dtype == torch.float32:
+            return self.fast_kernel()
+        return self.e3nn_kernel()
+
+    def e3nn_kernel(self) -> torch.Tensor:
         w = self.emb.to(self.weight.dtype) @ self.weight / self.num_lattice_points  # [x, y, z, weight_numel]
         k = self.tp.right(self.sh.to(self.weight.dtype), w)  # [x, y, z, C_in, C_out]
         return k.permute(4, 3, 0, 1, 2).contiguous()
+
+    # The kernel is linear in ``weight``: for instruction i (input block j_in,
+    # harmonic l, output block j_out) and copies (v in, u out), its
+    # [d_out, d_in, k, k, k] sub-block is Σ_r weight[r, off_i + v·mul_out + u]
+    # · B_i[r], with B_i independent of (u, v). B_i is read off e3nn itself
+    # (a one-hot weight per instruction), so no Clebsch-Gordan code is
+    # repeated here; ``tests/test_training.py`` checks the assembly against
+    # ``e3nn_kernel`` for random weights.
+    @torch.no_grad()
+    def _probe_basis(self):
+        k = self.kernel_size
+        sh = self.sh.to(torch.float32)
+        emb = self.emb.to(torch.float32).reshape(-1, self.emb.shape[-1])  # [k³, R]
+        in_slices, out_slices = self.irreps_in.slices(), self.irreps_out.slices()
+        plan, offset = [], 0
+        for ins in self.tp.instructions:
+            mul_in, mul_sh, mul_out = ins.path_shape
+            if mul_sh != 1 or ins.connection_mode != "uvw":
+                raise ValueError(f"unexpected instruction {ins}")
+            d_in = self.irreps_in[ins.i_in1].ir.dim
+            d_out = self.irreps_out[ins.i_out].ir.dim
+            onehot = torch.zeros(self.tp.weight_numel)
+            onehot[offset] = 1.0  # copy v = 0 in, u = 0 out
+            unit = self.tp.right(sh, onehot.expand(*sh.shape[:3], -1))  # [x, y, z, C_in, C_out]
+            i0, o0 = in_slices[ins.i_in1].start, out_slices[ins.i_out].start
+            blk = unit[..., i0:i0 + d_in, o0:o0 + d_out].reshape(k**3, d_in, d_out)
+            # B[r, m_out, m_in, δ] = emb_r(δ) / k³ · blk[δ, m_in, m_out]
+            basis = torch.einsum("dr,dnm->rmnd", emb, blk) / self.num_lattice_points
+            plan.append((offset, mul_in, mul_out, d_in, d_out, in_slices[ins.i_in1], out_slices[ins.i_out],
+                         basis.reshape(emb.shape[1], d_out * d_in * k**3).contiguous()))
+            offset += mul_in * mul_out
+        if offset != self.tp.weight_numel:
+            raise ValueError(f"instruction weights {offset} != weight_numel {self.tp.weight_numel}")
+        return plan
+
+    def fast_kernel(self) -> torch.Tensor:
+        if getattr(self, "_basis_plan", None) is None:
+            self._basis_plan = self._probe_basis()
+        k = self.kernel_size
+        blocks: dict[tuple[int, int], torch.Tensor] = {}
+        for off, mul_in, mul_out, d_in, d_out, si, so, basis in self._basis_plan:
+            w = self.weight[:, off:off + mul_in * mul_out]  # [R, v·u]
+            blk = (w.T @ basis).reshape(mul_in, mul_out, d_out, d_in, k, k, k)
+            blk = blk.permute(1, 2, 0, 3, 4, 5, 6).reshape(mul_out * d_out, mul_in * d_in, k, k, k)
+            key = (so.start, si.start)
+            blocks[key] = blocks[key] + blk if key in blocks else blk
+        # assembled by concatenation: in-place slice writes would make autograd
+        # copy the whole kernel gradient once per instruction
+        rows = []
+        for so in self.irreps_out.slices():
+            cols = [blocks.get((so.start, si.start)) for si in self.irreps_in.slices()]
+            cols = [c if c is not None else self.weight.new_zeros(so.stop - so.start, si.stop - si.start, k, k, k)
+                    for c, si in zip(cols, self.irreps_in.slices())]
+            rows.append(torch.cat(cols, dim=1))
+        return torch.cat(rows, dim=0)
 
     def self_connection_matrix(self) -> torch.Tensor:
         """Dense self-connection ``[C_out, C_in]``: ``y = S @ x`` per voxel."""

@@ -253,3 +253,26 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
     records = json.loads(out.stdout)
     assert records[0]["model_id"] == "tiny-trained", out.stderr
     assert records[0]["status"] in ("OK", "LOW_CONFIDENCE") or "brain" in records[0]["reason"], records[0]
+
+
+def test_fast_kernel_assembly_equals_e3nn_and_its_gradient():
+    from e3pose_train.e3cnn import E3CNN, E3CNNConfig
+    torch.manual_seed(0)
+    model = E3CNN(E3CNNConfig.tiny())
+    for conv in model.convs():
+        with torch.no_grad():
+            conv.weight.normal_()
+        fast, ref = conv.fast_kernel(), conv.e3nn_kernel()
+        assert fast.shape == ref.shape
+        scale = float(ref.abs().max())
+        assert float((fast - ref).abs().max()) <= 1e-5 * scale
+        probe = torch.randn_like(ref)
+        g_fast, = torch.autograd.grad((fast * probe).sum(), conv.weight)
+        g_ref, = torch.autograd.grad((ref * probe).sum(), conv.weight)
+        assert float((g_fast - g_ref).abs().max()) <= 1e-4 * float(g_ref.abs().max())
+    # training mode uses the fast path, eval mode e3nn's
+    conv = next(model.convs())
+    model.train()
+    assert torch.equal(conv.kernel(), conv.fast_kernel())
+    model.eval()
+    assert torch.equal(conv.kernel(), conv.e3nn_kernel())
