@@ -20,7 +20,7 @@ from scipy import ndimage
 
 from e3pose_train import data as D
 from e3pose_train.augment import IntensityAug, apply_intensity, band_factor, bias_field
-from e3pose_train.train_e3cnn import (CropAug, build_model, rotation_cross, rotation_crop, rotation_loss,
+from e3pose_train.train_e3cnn import (CropAug, rotation_cross, rotation_crop, rotation_loss,
                                       rotation_svd)
 from e3pose_train.train_unet import GridAug, segmentation_loss, unet_view
 
@@ -220,10 +220,7 @@ def e3pose_binary() -> Path:
 
 def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
     from e3pose_train import train_e3cnn, train_unet
-    from e3pose_train.bundle import export_bundle, load_bundle
-    from e3pose_train.evaluate import load_e3cnn
-    from e3pose_train.loop import load_model_state
-    from e3pose_train.unet import UNet, UNetConfig
+    from e3pose_train.bundle import load_bundle
 
     train_unet.main(["--data", str(heads), "--out", str(tmp_path / "unet"), "--config", "tiny", "--grid", "16",
                      "--spacing-mm", "12", "--patch", "16", "--steps", "3", "--val-every", "3", "--val-n", "1",
@@ -237,14 +234,14 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
     assert [r["step"] for r in log] == [1, 2, 3, 4]
     assert "val" in log[1] and math.isfinite(log[1]["val"]["svd_mean"])
 
-    ck = load_model_state(tmp_path / "unet")
-    unet = UNet(UNetConfig(**ck["meta"]["config"]))
-    unet.load_state_dict(ck["model"])
-    e3 = load_e3cnn(tmp_path / "e3")
-    bundle = export_bundle(tmp_path / "bundle", unet, e3, "tiny-trained", data="test heads",
-                           preprocessing={"unet_spacing_mm": 12.0})
+    from e3pose_train import export_trained
+    bundle = tmp_path / "bundle"
+    export_trained.main(["--unet", str(tmp_path / "unet"), "--e3cnn", str(tmp_path / "e3"), "--out", str(bundle),
+                         "--model-id", "tiny-trained", "--data-note", "test heads"])
     manifest, _ = load_bundle(bundle)
     assert manifest["preprocessing"]["unet_spacing_mm"] == 12.0
+    assert manifest["preprocessing"]["unet_grid"] == [16, 16, 16]
+    assert manifest["provenance"]["training"]["e3cnn"]["steps"] == 4
 
     out = subprocess.run([str(e3pose_binary()), "estimate", "--model", str(bundle), "--backend", "cpu",
                           str(heads / "images" / "h000.nii.gz")], capture_output=True, text=True, timeout=300)
