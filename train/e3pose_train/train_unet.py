@@ -49,12 +49,15 @@ class GridAug:
 
 
 def unet_view(sample: Sample, grid: int, spacing_mm: float, aug: GridAug, gen: torch.Generator,
-              centre_idx: torch.Tensor | None = None):
+              patch: int | None = None, patch_on_brain: bool = False):
     """(image [g, g, g] in [0, 1], labels [g, g, g] int64): the U-Net input the
-    pipeline would build, under ``aug``. ``centre_idx`` defaults to the FOV centre."""
+    pipeline would build (a ``grid``³ view about the FOV centre), under ``aug``.
+
+    With ``patch``, a ``patch``³ sub-block of that view is returned, cut
+    *after* the view's min-max rescale so its intensities are scaled exactly
+    as at inference (containing the brain centre when ``patch_on_brain``)."""
     s = sample.spacing_mm
-    if centre_idx is None:
-        centre_idx = (torch.tensor(sample.image.shape, dtype=torch.float64) - 1) / 2
+    centre_idx = (torch.tensor(sample.image.shape, dtype=torch.float64) - 1) / 2
     step_mm = spacing_mm * uniform(gen, *aug.scale)
     resolution = s
     if aug.p_low_res > 0 and uniform(gen, 0, 1) < aug.p_low_res:
@@ -65,6 +68,17 @@ def unet_view(sample: Sample, grid: int, spacing_mm: float, aug: GridAug, gen: t
     points = centred_points(grid, centre_idx + shift, step_mm / s, q)
     image = minmax(sample_trilinear(vol, points))
     labels = sample_nearest(sample.labels, points).long()
+    if patch is not None and patch < grid:
+        hi = grid - patch
+        start = [int(torch.randint(hi + 1, (), generator=gen)) for _ in range(3)]
+        brain = torch.nonzero(labels == 1)
+        if patch_on_brain and brain.shape[0] > 0:
+            c = brain.double().mean(0)
+            start = [min(max(int(c[a]) - patch // 2 + int(torch.randint(-patch // 4, patch // 4 + 1, (),
+                                                                           generator=gen)), 0), hi)
+                     for a in range(3)]
+        sl = tuple(slice(a, a + patch) for a in start)
+        image, labels = image[sl], labels[sl]
     for axis in range(3):
         if aug.p_flip > 0 and uniform(gen, 0, 1) < aug.p_flip:
             image, labels = image.flip(axis), labels.flip(axis)
@@ -162,8 +176,7 @@ def main(argv=None):
         for _ in range(args.batch):
             s = train[int(torch.randint(len(train), (), generator=gen))]
             # a patch about the brain half of the time, else anywhere in the view
-            centre = s.brain_com if uniform(gen, 0, 1) < 0.5 else None
-            x, y = unet_view(s, args.patch, args.spacing_mm, aug, gen, centre)
+            x, y = unet_view(s, args.grid, args.spacing_mm, aug, gen, args.patch, uniform(gen, 0, 1) < 0.5)
             xs.append(x)
             ys.append(y)
         lr = lr_schedule(args.lr, run.step, args.steps)
