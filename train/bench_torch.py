@@ -100,6 +100,9 @@ def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIA
         if "e3_bundle" in variants:
             sec, w = _e3cnn_ops_and_weights(e3)
             manifest["e3cnn"], W = sec, {**W, **w}
+    if "e3cnn" in manifest:
+        # compact (version-2) kernels: assemble the dense ones once, as the Rust loader does
+        manifest, W = reference.with_dense_kernels(manifest, W)
     setup_s = time.perf_counter() - t0
 
     g = torch.Generator().manual_seed(seed + 1)

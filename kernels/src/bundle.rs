@@ -1,17 +1,21 @@
-//! Loading and validating a model bundle (`train/BUNDLE.md`, version 1).
+//! Loading and validating a model bundle (`train/BUNDLE.md`, versions 1 and 2).
 //!
 //! [`Bundle::load`] checks everything before anything runs: format and
 //! version, every op and irreps string, channel chaining, every named tensor
-//! (present, `F32`, the shape the spec implies, finite), and that equivariant
-//! kernels are zero wherever the selection rules say so. A bundle that fails
-//! any check is refused whole.
+//! (present, `F32` — or `F64` for the version-2 kernel basis —, the shape the
+//! spec implies, finite), every tensor-product instruction of a compact
+//! e3conv (indices, triangle and parity rules, path weight), and that
+//! equivariant kernels are zero wherever the selection rules say so.
+//! Compact kernels are assembled to dense f32 here, once. A bundle that
+//! fails any check is refused whole.
 
 use std::collections::HashMap;
 use std::path::{Component, Path, PathBuf};
 
 use thiserror::Error;
 
-use crate::graph::{self, E3Node, Graph, TensorReq, UnetNode};
+use crate::assemble::{CompactParts, assemble_kernel};
+use crate::graph::{self, E3Node, Graph, StoredDtype, TensorReq, UnetNode};
 use crate::irreps::{IrrepsParseError, conv_path_allowed};
 use crate::manifest::{self, E3OpKind, Manifest};
 
@@ -24,7 +28,7 @@ pub enum BundleError {
         #[source]
         source: std::io::Error,
     },
-    #[error("{path} is not a valid version-1 manifest: {source}")]
+    #[error("{path} is not a valid manifest: {source}")]
     Json {
         path: PathBuf,
         #[source]
@@ -33,7 +37,8 @@ pub enum BundleError {
     #[error("format is {found:?}, expected {:?}", manifest::FORMAT)]
     Format { found: String },
     #[error(
-        "bundle version {found} is not supported (this engine reads version {})",
+        "bundle version {found} is not supported (this engine reads versions {} to {})",
+        manifest::OLDEST_VERSION,
         manifest::VERSION
     )]
     Version { found: u32 },
@@ -45,8 +50,12 @@ pub enum BundleError {
     Safetensors { path: PathBuf, reason: String },
     #[error("tensor {name:?} is missing from the weights file")]
     MissingTensor { name: String },
-    #[error("tensor {name:?} has dtype {dtype}, expected F32")]
-    TensorDtype { name: String, dtype: String },
+    #[error("tensor {name:?} has dtype {dtype}, expected {expected}")]
+    TensorDtype {
+        name: String,
+        dtype: String,
+        expected: &'static str,
+    },
     #[error("tensor {name:?} has shape {found:?}, expected {expected:?}")]
     TensorShape {
         name: String,
@@ -57,6 +66,14 @@ pub enum BundleError {
     NonFinite { name: String, index: usize },
     #[error(transparent)]
     Irreps(#[from] IrrepsParseError),
+    #[error("e3conv {op:?}: {reason}")]
+    KernelEncoding { op: String, reason: String },
+    #[error("e3conv {op:?}, instruction {index}: {fault}")]
+    Instruction {
+        op: String,
+        index: usize,
+        fault: InstructionFault,
+    },
     #[error("{net} op {op}: {reason}")]
     Graph {
         net: &'static str,
@@ -76,11 +93,90 @@ pub enum BundleError {
     },
 }
 
+/// What is wrong with one tensor-product instruction of a compact e3conv.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum InstructionFault {
+    #[error(
+        "block index out of range (i_in {i_in} of {blocks_in} input blocks, i_out {i_out} of {blocks_out} output blocks)"
+    )]
+    BlockOutOfRange {
+        i_in: usize,
+        i_out: usize,
+        blocks_in: usize,
+        blocks_out: usize,
+    },
+    #[error("l_sh {l_sh} exceeds sh_lmax {sh_lmax}")]
+    ShDegree { l_sh: u32, sh_lmax: u32 },
+    #[error(
+        "{ir_in} x Y{l_sh} -> {ir_out} violates the triangle rule |l_in - l_out| <= l_sh <= l_in + l_out"
+    )]
+    Triangle {
+        ir_in: String,
+        l_sh: u32,
+        ir_out: String,
+    },
+    #[error("{ir_in} x Y{l_sh} -> {ir_out} violates parity (p_in * (-1)^l_sh must be p_out)")]
+    Parity {
+        ir_in: String,
+        l_sh: u32,
+        ir_out: String,
+    },
+    #[error("path_weight {0} is not finite")]
+    PathWeight(f64),
+    #[error("repeats an earlier instruction's (i_in, l_sh, i_out)")]
+    Duplicate,
+    #[error("its block pair is not listed in nonzero_blocks")]
+    NotInNonzeroBlocks,
+}
+
 /// A dense f32 tensor from the weights file, C-order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tensor {
     pub shape: Vec<usize>,
     pub data: Vec<f32>,
+}
+
+/// Assembles every compact e3conv kernel (all tensors validated) and adds it
+/// to `tensors` under the node's kernel name.
+fn assemble_compact_kernels(
+    e3cnn: &Graph<E3Node>,
+    basis: &HashMap<String, Vec<f64>>,
+    tensors: &mut HashMap<String, Tensor>,
+) -> Result<(), BundleError> {
+    for node in &e3cnn.nodes {
+        let E3Node::Conv {
+            kernel,
+            k,
+            irreps_in,
+            irreps_out,
+            compact: Some(c),
+            ..
+        } = &node.kind
+        else {
+            continue;
+        };
+        let parts = CompactParts {
+            irreps_in,
+            irreps_out,
+            k: *k,
+            instructions: &c.instructions,
+            radial_weights: &tensors[&c.radial_weights].data,
+            num_radial: c.num_radial,
+            radial_basis: &basis[manifest::RADIAL_BASIS],
+            angular: c.angular.iter().map(|n| basis[n].as_slice()).collect(),
+        };
+        let data = assemble_kernel(&parts);
+        // Finite inputs can still overflow f32.
+        if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+            return Err(BundleError::NonFinite {
+                name: kernel.clone(),
+                index,
+            });
+        }
+        let shape = vec![irreps_out.dim(), irreps_in.dim(), *k, *k, *k];
+        tensors.insert(kernel.clone(), Tensor { shape, data });
+    }
+    Ok(())
 }
 
 /// A loaded, fully validated model bundle.
@@ -126,7 +222,9 @@ impl Bundle {
             });
         }
         match head.get("version").and_then(serde_json::Value::as_u64) {
-            Some(v) if v == u64::from(manifest::VERSION) => {}
+            Some(v)
+                if (u64::from(manifest::OLDEST_VERSION)..=u64::from(manifest::VERSION))
+                    .contains(&v) => {}
             other => {
                 return Err(BundleError::Version {
                     found: other.and_then(|v| u32::try_from(v).ok()).unwrap_or(0),
@@ -186,30 +284,39 @@ impl Bundle {
         let mut reqs: Vec<TensorReq> = Vec::new();
         let (unet, unet_logits, unet_probs) =
             graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
-        let (e3cnn, e3cnn_output) = graph::build_e3cnn(&manifest.e3cnn, &mut reqs, &shapes)?;
+        let (e3cnn, e3cnn_output) =
+            graph::build_e3cnn(&manifest.e3cnn, manifest.version, &mut reqs, &shapes)?;
 
         let mut tensors = HashMap::with_capacity(reqs.len());
+        // The version-2 kernel basis: needed only to assemble kernels below.
+        let mut basis: HashMap<String, Vec<f64>> = HashMap::new();
+        let mut seen: HashMap<&str, &TensorReq> = HashMap::with_capacity(reqs.len());
         for req in &reqs {
-            if tensors.contains_key(&req.name) {
-                let t: &Tensor = &tensors[&req.name];
-                if t.shape != req.shape {
+            if let Some(prev) = seen.get(req.name.as_str()) {
+                if prev.shape != req.shape || prev.dtype != req.dtype {
                     return Err(BundleError::TensorShape {
                         name: req.name.clone(),
                         expected: req.shape.clone(),
-                        found: t.shape.clone(),
+                        found: prev.shape.clone(),
                     });
                 }
                 continue;
             }
+            seen.insert(&req.name, req);
             let view = st
                 .tensor(&req.name)
                 .map_err(|_| BundleError::MissingTensor {
                     name: req.name.clone(),
                 })?;
-            if view.dtype() != safetensors::Dtype::F32 {
+            let (want, expected) = match req.dtype {
+                StoredDtype::F32 => (safetensors::Dtype::F32, "F32"),
+                StoredDtype::F64 => (safetensors::Dtype::F64, "F64"),
+            };
+            if view.dtype() != want {
                 return Err(BundleError::TensorDtype {
                     name: req.name.clone(),
                     dtype: format!("{:?}", view.dtype()),
+                    expected,
                 });
             }
             if view.shape() != req.shape.as_slice() {
@@ -218,6 +325,21 @@ impl Bundle {
                     expected: req.shape.clone(),
                     found: view.shape().to_vec(),
                 });
+            }
+            if req.dtype == StoredDtype::F64 {
+                let data: Vec<f64> = view
+                    .data()
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                    .collect();
+                if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+                    return Err(BundleError::NonFinite {
+                        name: req.name.clone(),
+                        index,
+                    });
+                }
+                basis.insert(req.name.clone(), data);
+                continue;
             }
             let data: Vec<f32> = view
                 .data()
@@ -238,6 +360,7 @@ impl Bundle {
                 },
             );
         }
+        assemble_compact_kernels(&e3cnn, &basis, &mut tensors)?;
         let bundle = Self {
             dir,
             manifest,
@@ -265,6 +388,7 @@ impl Bundle {
                     k,
                     irreps_in,
                     irreps_out,
+                    ..
                 },
                 E3OpKind::E3conv { nonzero_blocks, .. },
             ) = (&node.kind, &op.kind)
@@ -326,9 +450,17 @@ impl Bundle {
         &self.dir
     }
 
-    /// A validated tensor by name.
+    /// A validated tensor by name. A compact (version-2) e3conv's dense
+    /// kernel, assembled at load, is there under `e3cnn.<output>.kernel`
+    /// (the name a version-1 bundle gives it); the f64 basis tensors are not
+    /// kept.
     pub fn tensor(&self, name: &str) -> Option<&Tensor> {
         self.tensors.get(name)
+    }
+
+    /// The format version the bundle was read as.
+    pub fn version(&self) -> u32 {
+        self.manifest.version
     }
 
     /// The U-Net input grid.

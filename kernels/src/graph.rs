@@ -4,10 +4,11 @@
 
 use std::collections::HashMap;
 
-use crate::bundle::BundleError;
+use crate::bundle::{BundleError, InstructionFault};
 use crate::irreps::{Irrep, Irreps};
 use crate::manifest::{
-    E3OpKind, E3cnnSpec, GateSegment, HeadPool, ScalarAct, UnetOpKind, UnetSpec,
+    self, E3OpKind, E3cnnSpec, GateSegment, HeadPool, ScalarAct, TpInstruction, UnetOpKind,
+    UnetSpec,
 };
 
 /// Largest grid side a bundle may ask for.
@@ -55,11 +56,31 @@ impl<K> Graph<K> {
     }
 }
 
-/// A tensor the graph needs, with the shape the spec implies.
+/// Element type of a stored tensor: `F32`, except the version-2 kernel basis (`F64`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StoredDtype {
+    F32,
+    F64,
+}
+
+/// A tensor the graph needs, with the shape and dtype the spec implies.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TensorReq {
     pub name: String,
     pub shape: Vec<usize>,
+    pub dtype: StoredDtype,
+}
+
+/// The compact (version-2) encoding of an e3conv kernel, validated: the
+/// loader assembles the dense kernel from it (`crate::assemble`).
+#[derive(Debug, Clone)]
+pub struct CompactKernel {
+    /// `[num_radial, weight_numel]` f32.
+    pub radial_weights: String,
+    pub num_radial: usize,
+    pub instructions: Vec<TpInstruction>,
+    /// Per instruction, the name of its angular basis tensor.
+    pub angular: Vec<String>,
 }
 
 #[derive(Debug, Clone)]
@@ -87,11 +108,14 @@ pub enum UnetNode {
 #[derive(Debug, Clone)]
 pub enum E3Node {
     Conv {
+        /// The dense kernel's tensor name: stored (dense encoding) or
+        /// assembled at load under `e3cnn.<output>.kernel` (compact).
         kernel: String,
         self_connection: String,
         k: usize,
         irreps_in: Irreps,
         irreps_out: Irreps,
+        compact: Option<CompactKernel>,
     },
     Norm {
         irreps: Irreps,
@@ -186,6 +210,15 @@ impl Builder<'_> {
         self.reqs.push(TensorReq {
             name: name.to_owned(),
             shape,
+            dtype: StoredDtype::F32,
+        });
+    }
+
+    fn require_f64(&mut self, name: &str, shape: Vec<usize>) {
+        self.reqs.push(TensorReq {
+            name: name.to_owned(),
+            shape,
+            dtype: StoredDtype::F64,
         });
     }
 
@@ -490,9 +523,95 @@ fn check_gate(
     Ok(())
 }
 
-/// Validates the E3CNN op list; pushes the tensors it needs onto `reqs`.
+/// Validates a compact e3conv's instruction list (`BUNDLE.md` §5.5) against
+/// its irreps; returns the number of radial weight columns it implies.
+fn check_instructions(
+    op: &str,
+    list: &[TpInstruction],
+    ir_in: &Irreps,
+    ir_out: &Irreps,
+    sh_lmax: u32,
+    nonzero_blocks: Option<&[[usize; 2]]>,
+) -> Result<usize, BundleError> {
+    let fail = |index: usize, fault: InstructionFault| BundleError::Instruction {
+        op: op.to_owned(),
+        index,
+        fault,
+    };
+    if list.is_empty() {
+        return Err(BundleError::KernelEncoding {
+            op: op.to_owned(),
+            reason: "the instruction list is empty".to_owned(),
+        });
+    }
+    let (nb_in, nb_out) = (ir_in.blocks().len(), ir_out.blocks().len());
+    let mut numel = 0usize;
+    for (n, ins) in list.iter().enumerate() {
+        if ins.i_in >= nb_in || ins.i_out >= nb_out {
+            return Err(fail(
+                n,
+                InstructionFault::BlockOutOfRange {
+                    i_in: ins.i_in,
+                    i_out: ins.i_out,
+                    blocks_in: nb_in,
+                    blocks_out: nb_out,
+                },
+            ));
+        }
+        if ins.l_sh > sh_lmax {
+            return Err(fail(
+                n,
+                InstructionFault::ShDegree {
+                    l_sh: ins.l_sh,
+                    sh_lmax,
+                },
+            ));
+        }
+        let (bi, bo) = (ir_in.blocks()[ins.i_in], ir_out.blocks()[ins.i_out]);
+        let (a, c) = (bi.ir, bo.ir);
+        if ins.l_sh < a.l.abs_diff(c.l) || ins.l_sh > a.l + c.l {
+            return Err(fail(
+                n,
+                InstructionFault::Triangle {
+                    ir_in: a.to_string(),
+                    l_sh: ins.l_sh,
+                    ir_out: c.to_string(),
+                },
+            ));
+        }
+        let p_sh: i8 = if ins.l_sh.is_multiple_of(2) { 1 } else { -1 };
+        if a.p * p_sh != c.p {
+            return Err(fail(
+                n,
+                InstructionFault::Parity {
+                    ir_in: a.to_string(),
+                    l_sh: ins.l_sh,
+                    ir_out: c.to_string(),
+                },
+            ));
+        }
+        if !ins.path_weight.is_finite() {
+            return Err(fail(n, InstructionFault::PathWeight(ins.path_weight)));
+        }
+        if list[..n]
+            .iter()
+            .any(|p| (p.i_in, p.l_sh, p.i_out) == (ins.i_in, ins.l_sh, ins.i_out))
+        {
+            return Err(fail(n, InstructionFault::Duplicate));
+        }
+        if nonzero_blocks.is_some_and(|nz| !nz.contains(&[ins.i_in, ins.i_out])) {
+            return Err(fail(n, InstructionFault::NotInNonzeroBlocks));
+        }
+        numel += bi.mul * bo.mul;
+    }
+    Ok(numel)
+}
+
+/// Validates the E3CNN op list of a bundle of format `version`; pushes the
+/// tensors it needs onto `reqs`.
 pub fn build_e3cnn(
     spec: &E3cnnSpec,
+    version: u32,
     reqs: &mut Vec<TensorReq>,
     shapes: &dyn Fn(&str) -> Option<Vec<usize>>,
 ) -> Result<(Graph<E3Node>, usize), BundleError> {
@@ -553,6 +672,9 @@ pub fn build_e3cnn(
         let (channels, dims, kind) = match &op.kind {
             E3OpKind::E3conv {
                 kernel,
+                kernel_encoding,
+                radial_weights,
+                instructions,
                 self_connection,
                 kernel_size,
                 padding,
@@ -577,17 +699,90 @@ pub fn build_e3cnn(
                     }
                 }
                 let (ci, co) = (ir_in.dim(), ir_out.dim());
-                b.require(kernel, vec![co, ci, k, k, k]);
+                let encoding_err = |reason: String| BundleError::KernelEncoding {
+                    op: op.output.clone(),
+                    reason,
+                };
+                let (kernel, compact) = match (kernel, radial_weights, instructions) {
+                    (Some(kernel), None, None) => {
+                        b.require(kernel, vec![co, ci, k, k, k]);
+                        (kernel.clone(), None)
+                    }
+                    (None, Some(rw), Some(list)) => {
+                        if version < 2 {
+                            return Err(encoding_err(format!(
+                                "the compact encoding needs format version 2, the bundle is version {version}"
+                            )));
+                        }
+                        if kernel_encoding.as_deref() != Some(manifest::KERNEL_ENCODING) {
+                            return Err(encoding_err(format!(
+                                "kernel_encoding {kernel_encoding:?} is not {:?}",
+                                manifest::KERNEL_ENCODING
+                            )));
+                        }
+                        if k != spec.kernel_size {
+                            return Err(encoding_err(format!(
+                                "kernel_size {k} differs from the basis' {}",
+                                spec.kernel_size
+                            )));
+                        }
+                        let num_radial = match spec.num_radial_basis {
+                            Some(r) if (1..=64).contains(&r) => r,
+                            other => {
+                                return Err(encoding_err(format!(
+                                    "e3cnn.num_radial_basis {other:?} must be given, 1..=64"
+                                )));
+                            }
+                        };
+                        let numel = check_instructions(
+                            &op.output,
+                            list,
+                            &ir_in,
+                            &ir_out,
+                            spec.sh_lmax,
+                            nonzero_blocks.as_deref(),
+                        )?;
+                        b.require(rw, vec![num_radial, numel]);
+                        b.require_f64(manifest::RADIAL_BASIS, vec![num_radial, k, k, k]);
+                        let mut angular = Vec::with_capacity(list.len());
+                        for ins in list {
+                            let (li, lo) = (
+                                ir_in.blocks()[ins.i_in].ir.l,
+                                ir_out.blocks()[ins.i_out].ir.l,
+                            );
+                            let name = manifest::angular_basis_name(li, ins.l_sh, lo);
+                            let (di, d_o) = (2 * li as usize + 1, 2 * lo as usize + 1);
+                            b.require_f64(&name, vec![d_o, di, k, k, k]);
+                            angular.push(name);
+                        }
+                        (
+                            format!("e3cnn.{}.kernel", op.output),
+                            Some(CompactKernel {
+                                radial_weights: rw.clone(),
+                                num_radial,
+                                instructions: list.clone(),
+                                angular,
+                            }),
+                        )
+                    }
+                    _ => {
+                        return Err(encoding_err(
+                            "needs exactly one of 'kernel' (dense) or 'radial_weights' with 'instructions' (compact)"
+                                .to_owned(),
+                        ));
+                    }
+                };
                 b.require(self_connection, vec![co, ci]);
                 (
                     co,
                     src.dims,
                     E3Node::Conv {
-                        kernel: kernel.clone(),
+                        kernel,
                         self_connection: self_connection.clone(),
                         k,
                         irreps_in: ir_in,
                         irreps_out: ir_out,
+                        compact,
                     },
                 )
             }
@@ -730,6 +925,21 @@ pub fn build_e3cnn(
             spec.ops.len(),
             "the e3cnn output is not produced by output_heads",
         ));
+    }
+    // An assembled kernel must not shadow a stored tensor some op reads.
+    for node in &nodes {
+        if let E3Node::Conv {
+            kernel,
+            compact: Some(_),
+            ..
+        } = &node.kind
+            && b.reqs.iter().any(|r| &r.name == kernel)
+        {
+            return Err(b.err(
+                spec.ops.len(),
+                format!("{kernel:?} is both a stored tensor and the name of an assembled kernel"),
+            ));
+        }
     }
     Ok((
         Graph {

@@ -34,6 +34,7 @@
 //! the U-Net ops are in [`ops`]; conv+ELU pairs of the U-Net are fused. All
 //! buffers are planned once per network ([`net`]).
 
+pub mod assemble;
 pub mod backend;
 pub mod bundle;
 pub mod conv;
@@ -46,6 +47,6 @@ pub mod ops;
 pub mod winograd;
 
 pub use backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
-pub use bundle::{Bundle, BundleError, Tensor};
+pub use bundle::{Bundle, BundleError, InstructionFault, Tensor};
 pub use cpu::{CpuBackend, Engine};
 pub use net::{E3Cnn, UNet};

@@ -1,10 +1,25 @@
-//! `manifest.json` of a model bundle, format version 1 (`train/BUNDLE.md`).
-//! Unknown extra keys are ignored; unknown op types are refused.
+//! `manifest.json` of a model bundle, format versions 1 and 2
+//! (`train/BUNDLE.md`). Unknown extra keys are ignored; unknown op types are
+//! refused.
 
 use serde::{Deserialize, Serialize};
 
 pub const FORMAT: &str = "e3pose-bundle";
-pub const VERSION: u32 = 1;
+/// The newest version this engine reads (and the exporter writes).
+pub const VERSION: u32 = 2;
+/// The oldest version this engine still reads.
+pub const OLDEST_VERSION: u32 = 1;
+/// The one compact e3conv kernel encoding of version 2 (`BUNDLE.md` §5.5).
+pub const KERNEL_ENCODING: &str = "e3nn_radial_tp";
+/// Prefix of the shared float64 kernel basis tensors (version 2).
+pub const BASIS_PREFIX: &str = "e3cnn.basis.";
+/// The radial basis tensor `[R, k, k, k]` (version 2).
+pub const RADIAL_BASIS: &str = "e3cnn.basis.radial";
+
+/// The angular basis tensor `[2 l_out + 1, 2 l_in + 1, k, k, k]` of one degree triple.
+pub fn angular_basis_name(l_in: u32, l_sh: u32, l_out: u32) -> String {
+    format!("{BASIS_PREFIX}angular.{l_in}.{l_sh}.{l_out}")
+}
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Manifest {
@@ -125,6 +140,9 @@ pub struct E3cnnSpec {
     pub hidden_irreps: Vec<String>,
     pub sh_lmax: u32,
     pub kernel_size: usize,
+    /// Radial basis size; required by compact e3conv ops (version 2).
+    #[serde(default)]
+    pub num_radial_basis: Option<usize>,
     pub act_constants: ActConstants,
     pub input: String,
     pub output: String,
@@ -144,8 +162,17 @@ pub struct E3Op {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum E3OpKind {
+    /// Exactly one of `kernel` (dense) and `radial_weights` + `instructions`
+    /// (compact, version 2) is given; [`crate::graph`] checks which.
     E3conv {
-        kernel: String,
+        #[serde(default)]
+        kernel: Option<String>,
+        #[serde(default)]
+        kernel_encoding: Option<String>,
+        #[serde(default)]
+        radial_weights: Option<String>,
+        #[serde(default)]
+        instructions: Option<Vec<TpInstruction>>,
         self_connection: String,
         kernel_size: usize,
         padding: usize,
@@ -178,6 +205,17 @@ pub enum E3OpKind {
         heads: Vec<Head>,
         eps: f64,
     },
+}
+
+/// One path of the e3nn tensor product behind a compact e3conv kernel:
+/// input block `i_in` times the spherical harmonics of degree `l_sh` into
+/// output block `i_out`, scaled by `path_weight` (`BUNDLE.md` §5.5).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TpInstruction {
+    pub i_in: usize,
+    pub l_sh: u32,
+    pub i_out: usize,
+    pub path_weight: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -443,6 +443,7 @@ impl E3Cnn {
                     k,
                     irreps_in,
                     irreps_out,
+                    ..
                 } => {
                     let (ki, ko) = (class_keys(irreps_in), class_keys(irreps_out));
                     let conv = ConvOp::new(

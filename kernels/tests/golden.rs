@@ -1,5 +1,7 @@
 //! The Rust networks against the Python/e3nn golden fixtures
-//! (`train/fixtures/golden/<name>/`: a bundle plus `golden.safetensors`).
+//! (`train/fixtures/golden/<name>/`: a bundle plus `golden.safetensors`;
+//! a sibling `<name>-v1/`, the same weights as a format-version-1 bundle, is
+//! held to the same golden values).
 //!
 //! Metric, per tensor: `max |a − b| / max |b|` (a = Rust, b = golden), must
 //! be ≤ 1e-4 for every stored value of both networks (every U-Net value the
@@ -20,7 +22,8 @@ fn golden_root() -> PathBuf {
     )
 }
 
-fn fixtures() -> Vec<PathBuf> {
+/// (bundle directory, golden values file) pairs.
+fn fixtures() -> Vec<(PathBuf, PathBuf)> {
     let root = golden_root();
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
         .unwrap_or_else(|e| panic!("golden fixtures missing at {}: {e}", root.display()))
@@ -34,11 +37,22 @@ fn fixtures() -> Vec<PathBuf> {
         "no golden fixture under {}",
         root.display()
     );
-    dirs
+    let mut out = Vec::new();
+    for dir in dirs {
+        let golden = dir.join("golden.safetensors");
+        let mut v1 = dir.clone().into_os_string();
+        v1.push("-v1");
+        let v1 = PathBuf::from(v1);
+        out.push((dir, golden.clone()));
+        if v1.join("manifest.json").is_file() {
+            out.push((v1, golden));
+        }
+    }
+    out
 }
 
-fn load_golden(dir: &std::path::Path) -> HashMap<String, (Vec<usize>, Vec<f32>)> {
-    let bytes = std::fs::read(dir.join("golden.safetensors")).expect("golden file");
+fn load_golden(path: &std::path::Path) -> HashMap<String, (Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(path).expect("golden file");
     let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden parses");
     st.tensors()
         .into_iter()
@@ -52,6 +66,18 @@ fn load_golden(dir: &std::path::Path) -> HashMap<String, (Vec<usize>, Vec<f32>)>
             (name, (v.shape().to_vec(), data))
         })
         .collect()
+}
+
+#[test]
+fn both_format_versions_are_covered() {
+    let versions: Vec<u32> = fixtures()
+        .iter()
+        .map(|(d, _)| Bundle::load(d).expect("golden bundle loads").version())
+        .collect();
+    assert!(
+        versions.contains(&1) && versions.contains(&2),
+        "{versions:?}"
+    );
 }
 
 /// `max |a − b| / max |b|`.
@@ -99,9 +125,10 @@ fn compare(
 
 #[test]
 fn unet_matches_golden() {
-    for dir in fixtures() {
+    for (dir, golden) in fixtures() {
+        eprintln!("== {}", dir.display());
         let bundle = Bundle::load(&dir).expect("golden bundle loads");
-        let golden = load_golden(&dir);
+        let golden = load_golden(&golden);
         let mut net = UNet::new(&bundle);
         let mut got = HashMap::new();
         let input = &golden["unet.input"].1;
@@ -120,9 +147,10 @@ fn unet_matches_golden() {
 
 #[test]
 fn e3cnn_matches_golden() {
-    for dir in fixtures() {
+    for (dir, golden) in fixtures() {
+        eprintln!("== {}", dir.display());
         let bundle = Bundle::load(&dir).expect("golden bundle loads");
-        let golden = load_golden(&dir);
+        let golden = load_golden(&golden);
         let mut net = E3Cnn::new(&bundle);
         let mut got = HashMap::new();
         let input = &golden["e3cnn.input"].1;
@@ -146,9 +174,10 @@ fn e3cnn_matches_golden() {
 #[test]
 fn e3cnn_matches_golden_with_winograd() {
     use e3pose_kernels::winograd::Algorithm;
-    for dir in fixtures() {
+    for (dir, golden) in fixtures() {
+        eprintln!("== {}", dir.display());
         let bundle = Bundle::load(&dir).expect("golden bundle loads");
-        let golden = load_golden(&dir);
+        let golden = load_golden(&golden);
         for algo in [Algorithm::Winograd2d, Algorithm::Winograd3d] {
             let mut net = E3Cnn::with_algorithm(&bundle, Some(algo));
             assert!(

@@ -4,25 +4,33 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use e3pose_kernels::irreps::Irreps;
-use e3pose_kernels::{Bundle, BundleError};
+use e3pose_kernels::{Bundle, BundleError, InstructionFault};
 use serde_json::Value;
 
-fn fixture() -> PathBuf {
-    std::env::var_os("E3POSE_GOLDEN_DIR")
-        .map_or_else(
-            || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../train/fixtures/golden"),
-            PathBuf::from,
-        )
-        .join("tiny")
+fn golden_dir() -> PathBuf {
+    std::env::var_os("E3POSE_GOLDEN_DIR").map_or_else(
+        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../train/fixtures/golden"),
+        PathBuf::from,
+    )
 }
 
-/// A private copy of the fixture bundle (manifest + weights only).
-fn copy() -> tempfile::TempDir {
+/// A private copy of a fixture bundle (manifest + weights only).
+fn copy_of(name: &str) -> tempfile::TempDir {
     let dir = tempfile::tempdir().expect("tempdir");
     for f in ["manifest.json", "weights.safetensors"] {
-        std::fs::copy(fixture().join(f), dir.path().join(f)).expect("copy");
+        std::fs::copy(golden_dir().join(name).join(f), dir.path().join(f)).expect("copy");
     }
     dir
+}
+
+/// The format-version-2 fixture (compact E3CNN kernels).
+fn copy() -> tempfile::TempDir {
+    copy_of("tiny")
+}
+
+/// The same weights as a format-version-1 bundle (dense E3CNN kernels).
+fn copy_v1() -> tempfile::TempDir {
+    copy_of("tiny-v1")
 }
 
 fn edit_manifest(dir: &Path, f: impl FnOnce(&mut Value)) {
@@ -80,16 +88,25 @@ fn load_err(dir: &Path) -> BundleError {
 fn the_fixture_loads() {
     let d = copy();
     let b = Bundle::load(d.path()).expect("good bundle loads");
-    assert_eq!(b.manifest().version, 1);
+    assert_eq!(b.version(), 2);
+    let d = copy_v1();
+    let b = Bundle::load(d.path()).expect("good version-1 bundle loads");
+    assert_eq!(b.version(), 1);
 }
 
 #[test]
 fn wrong_version_and_format() {
     let d = copy();
-    edit_manifest(d.path(), |v| v["version"] = 2.into());
+    edit_manifest(d.path(), |v| v["version"] = 3.into());
     assert!(matches!(
         load_err(d.path()),
-        BundleError::Version { found: 2 }
+        BundleError::Version { found: 3 }
+    ));
+    let d = copy();
+    edit_manifest(d.path(), |v| v["version"] = 0.into());
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::Version { found: 0 }
     ));
     let d = copy();
     edit_manifest(d.path(), |v| v["format"] = "something-else".into());
@@ -169,7 +186,7 @@ fn wrong_dtype() {
 
 #[test]
 fn non_finite_weight() {
-    let d = copy();
+    let d = copy_v1();
     edit_weights(d.path(), |w| {
         let t = w.get_mut("e3cnn.l1.conv2.kernel").expect("tensor");
         let mut v = f32s(&t.2);
@@ -290,9 +307,9 @@ fn preprocessing_grid_must_match_the_network() {
 
 #[test]
 fn kernel_breaking_the_selection_rules() {
-    // Put a non-zero weight in a 0e -> 0o block of l0.conv2: no spherical
-    // harmonic of parity (-1)^l joins them.
-    let d = copy();
+    // Put a non-zero weight in a 0e -> 0o block of l0.conv2 (a dense,
+    // version-1 kernel): no spherical harmonic of parity (-1)^l joins them.
+    let d = copy_v1();
     let m: Value =
         serde_json::from_slice(&std::fs::read(d.path().join("manifest.json")).expect("read"))
             .expect("json");
@@ -323,5 +340,258 @@ fn kernel_breaking_the_selection_rules() {
     assert!(matches!(
         load_err(d.path()),
         BundleError::SelectionRule { .. }
+    ));
+}
+
+// ---------------------------------------------------------------- version 2
+
+/// Applies `f` to the compact e3conv op that writes `output`.
+fn edit_conv(dir: &Path, output: &str, f: impl FnOnce(&mut Value)) {
+    edit_manifest(dir, |v| {
+        let op = v["e3cnn"]["ops"]
+            .as_array_mut()
+            .expect("ops")
+            .iter_mut()
+            .find(|o| o["output"] == output)
+            .expect("op");
+        f(op);
+    });
+}
+
+fn instruction_fault(dir: &Path) -> InstructionFault {
+    match load_err(dir) {
+        BundleError::Instruction { fault, .. } => fault,
+        other => panic!("expected an instruction error, got {other:?}"),
+    }
+}
+
+#[test]
+fn compact_bad_instruction_index() {
+    let d = copy();
+    edit_conv(d.path(), "l0.conv2", |op| {
+        op["instructions"][0]["i_in"] = 99.into()
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::BlockOutOfRange { i_in: 99, .. }
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l1.conv1", |op| {
+        op["instructions"][2]["i_out"] = 40.into()
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::BlockOutOfRange { i_out: 40, .. }
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l0.conv2", |op| {
+        op["instructions"][0]["i_in"] = (-1).into()
+    });
+    assert!(matches!(load_err(d.path()), BundleError::Json { .. }));
+}
+
+#[test]
+fn compact_wrong_parity() {
+    // l0.conv2: 0e (input block 0) x Y0 -> 0e is allowed; aim it at the 0o
+    // block instead (and list that pair, so only the parity rule can object).
+    let d = copy();
+    edit_conv(d.path(), "l0.conv2", |op| {
+        let out = Irreps::parse(op["irreps_out"].as_str().expect("str")).expect("irreps");
+        let j0o = out
+            .blocks()
+            .iter()
+            .position(|b| b.ir.l == 0 && b.ir.p == -1)
+            .expect("0o block");
+        let ins = op["instructions"]
+            .as_array_mut()
+            .expect("list")
+            .iter_mut()
+            .find(|i| i["i_in"] == 0 && i["l_sh"] == 0)
+            .expect("0e x Y0");
+        ins["i_out"] = j0o.into();
+        op["nonzero_blocks"]
+            .as_array_mut()
+            .expect("nz")
+            .push(serde_json::json!([0, j0o]));
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::Parity { l_sh: 0, .. }
+    ));
+}
+
+#[test]
+fn compact_triangle_degree_duplicate_and_nonzero_blocks() {
+    let d = copy();
+    edit_conv(d.path(), "l0.conv1", |op| {
+        // 0e x Y2 -> 0e: parity fine, triangle not
+        op["instructions"][0]["l_sh"] = 2.into();
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::Triangle { l_sh: 2, .. }
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l0.conv1", |op| {
+        op["instructions"][0]["l_sh"] = 6.into()
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::ShDegree {
+            l_sh: 6,
+            sh_lmax: 4
+        }
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l1.conv2", |op| {
+        let first = op["instructions"][0].clone();
+        op["instructions"].as_array_mut().expect("list").push(first);
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::Duplicate
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l1.conv2", |op| {
+        let pair = [
+            op["instructions"][0]["i_in"].clone(),
+            op["instructions"][0]["i_out"].clone(),
+        ];
+        op["nonzero_blocks"]
+            .as_array_mut()
+            .expect("nz")
+            .retain(|p| p[0] != pair[0] || p[1] != pair[1]);
+    });
+    assert!(matches!(
+        instruction_fault(d.path()),
+        InstructionFault::NotInNonzeroBlocks
+    ));
+    // JSON has no infinities: an overflowing path weight is refused as JSON
+    let d = copy();
+    let p = d.path().join("manifest.json");
+    let text = std::fs::read_to_string(&p).expect("read");
+    let m: Value = serde_json::from_str(&text).expect("json");
+    let pw = m["e3cnn"]["ops"][0]["instructions"][0]["path_weight"].to_string();
+    let needle = format!("\"path_weight\": {pw}");
+    assert!(text.contains(&needle), "{needle}");
+    std::fs::write(&p, text.replacen(&needle, "\"path_weight\": 1e999", 1)).expect("write");
+    assert!(matches!(load_err(d.path()), BundleError::Json { .. }));
+}
+
+#[test]
+fn compact_encoding_must_be_unambiguous() {
+    let d = copy();
+    edit_conv(d.path(), "l0.conv2", |op| {
+        op["kernel"] = "e3cnn.l0.conv2.kernel".into()
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::KernelEncoding { .. }
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l0.conv2", |op| {
+        op.as_object_mut().expect("obj").remove("instructions");
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::KernelEncoding { .. }
+    ));
+    let d = copy();
+    edit_conv(d.path(), "l0.conv2", |op| {
+        op["kernel_encoding"] = "dense_fp16".into()
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::KernelEncoding { .. }
+    ));
+    // version 1 has no compact encoding
+    let d = copy();
+    edit_manifest(d.path(), |v| v["version"] = 1.into());
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::KernelEncoding { .. }
+    ));
+    let d = copy();
+    edit_manifest(d.path(), |v| {
+        v["e3cnn"]
+            .as_object_mut()
+            .expect("obj")
+            .remove("num_radial_basis");
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::KernelEncoding { .. }
+    ));
+}
+
+#[test]
+fn compact_missing_or_misshapen_basis() {
+    let name = "e3cnn.basis.angular.1.1.1";
+    let d = copy();
+    edit_weights(d.path(), |w| {
+        w.remove(name);
+    });
+    assert!(matches!(load_err(d.path()), BundleError::MissingTensor { name: n } if n == name));
+    let d = copy();
+    edit_weights(d.path(), |w| {
+        w.remove("e3cnn.basis.radial");
+    });
+    assert!(
+        matches!(load_err(d.path()), BundleError::MissingTensor { name: n } if n == "e3cnn.basis.radial")
+    );
+    let d = copy();
+    edit_weights(d.path(), |w| {
+        let t = w.get_mut(name).expect("tensor");
+        t.1.swap(0, 2); // [3, 3, 5, 5, 5] -> [5, 3, 3, 5, 5]
+    });
+    assert!(matches!(load_err(d.path()), BundleError::TensorShape { name: n, .. } if n == name));
+    // the basis is F64; an F32 copy is refused, not reinterpreted
+    let d = copy();
+    edit_weights(d.path(), |w| {
+        let t = w.get_mut("e3cnn.basis.radial").expect("tensor");
+        let v: Vec<f32> =
+            t.2.chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
+                .collect();
+        t.0 = safetensors::Dtype::F32;
+        t.2 = bytes(&v);
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::TensorDtype {
+            expected: "F64",
+            ..
+        }
+    ));
+    let d = copy();
+    edit_weights(d.path(), |w| {
+        let t = w.get_mut(name).expect("tensor");
+        t.2[8..16].copy_from_slice(&f64::NAN.to_le_bytes());
+    });
+    assert!(
+        matches!(load_err(d.path()), BundleError::NonFinite { name: n, index: 1 } if n == name)
+    );
+}
+
+#[test]
+fn compact_radial_weights_shape_and_values() {
+    let d = copy();
+    edit_conv(d.path(), "l1.conv1", |op| {
+        op["instructions"].as_array_mut().expect("list").pop();
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::TensorShape { name, .. } if name == "e3cnn.l1.conv1.radial_weights"
+    ));
+    let d = copy();
+    edit_weights(d.path(), |w| {
+        let t = w.get_mut("e3cnn.l1.conv2.radial_weights").expect("tensor");
+        let mut v = f32s(&t.2);
+        v[3] = f32::INFINITY;
+        t.2 = bytes(&v);
+    });
+    assert!(matches!(
+        load_err(d.path()),
+        BundleError::NonFinite { index: 3, .. }
     ));
 }

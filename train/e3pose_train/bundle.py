@@ -1,15 +1,22 @@
-"""Export / load the e3pose model bundle (spec: train/BUNDLE.md, version 1).
+"""Export / load the e3pose model bundle (spec: train/BUNDLE.md, versions 1 and 2).
 
 A bundle is a directory with ``manifest.json`` and ``weights.safetensors``
-(f32, little-endian). E3CNN kernels are exported dense
-``[C_out, C_in, k, k, k]`` (computed in float64 from the e3nn parameters,
-then rounded once to f32) so the engine needs no Clebsch-Gordan code.
+(little-endian). Version 2 (written by default) stores each E3CNN conv
+compactly (BUNDLE.md section 5.5): the learned radial weights, the e3nn
+tensor-product instruction list with its path weights, and a few shared
+float64 basis tensors (radial embedding and CG-contracted spherical
+harmonics of the lattice offsets), from which a loader assembles the dense
+kernel. Version 1 (``format_version=1``) stores the dense kernels
+``[C_out, C_in, k, k, k]`` f32. Either way the engine needs no
+Clebsch-Gordan or spherical-harmonics code.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
+import math
 import os
 import subprocess
 from collections import OrderedDict
@@ -17,6 +24,7 @@ from pathlib import Path
 
 import torch
 from e3nn import o3
+from e3nn.math import soft_one_hot_linspace
 from safetensors import safe_open
 from safetensors.torch import save_file, load_file
 
@@ -25,20 +33,29 @@ from .e3cnn import E3CNN, E3CNNConfig, OUTPUT_IRREPS, HEAD_NAMES, UNIT_EPS, act_
 from .unet import UNet, UNetConfig, CLASSES, BN_EPS, UPSAMPLE_ALIGN_CORNERS, SKIP_CONCAT_ORDER
 
 FORMAT = "e3pose-bundle"
-VERSION = 1
+VERSION = 2                 # what the exporter writes by default
+READABLE_VERSIONS = (1, 2)  # what load_bundle accepts
 MANIFEST = "manifest.json"
 WEIGHTS = "weights.safetensors"
 TORCH_STATE = "torch_state.safetensors"
+BASIS_PREFIX = "e3cnn.basis."
+RADIAL_BASIS = BASIS_PREFIX + "radial"
+KERNEL_ENCODING = "e3nn_radial_tp"
 
 
 class BundleError(ValueError):
     """A bundle that must be refused."""
 
 
-def default_preprocessing(unet_cfg: UNetConfig, e3_cfg: E3CNNConfig) -> dict:
+def default_preprocessing(unet_cfg: UNetConfig, e3_cfg: E3CNNConfig, *, unet_grid=None,
+                          unet_spacing_mm: float = 3.0) -> dict:
+    """Pipeline parameters (BUNDLE.md section 3). ``unet_grid`` (default: the
+    U-Net config's input grid) is the grid the navigator is resampled to, at
+    ``unet_spacing_mm`` isotropic spacing, and the grid the U-Net runs on."""
+    grid = list(unet_cfg.input_grid if unet_grid is None else unet_grid)
     return {
-        "unet_grid": list(unet_cfg.input_grid),
-        "unet_spacing_mm": 3.0,
+        "unet_grid": grid,
+        "unet_spacing_mm": float(unet_spacing_mm),
         "intensity_rescale": {"method": "minmax", "out_min": 0.0, "out_max": 1.0},
         "rescale_before_resample": True,
         "rescale_after_resample": True,
@@ -191,22 +208,102 @@ def clone_e3cnn(e3: E3CNN, dtype=torch.float64) -> E3CNN:
     return c.to(dtype).eval()
 
 
-def _e3cnn_ops_and_weights(e3: E3CNN):
+@contextlib.contextmanager
+def _default_dtype(dtype):
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(old)
+
+
+def angular_basis_name(l_in: int, l_sh: int, l_out: int) -> str:
+    return f"{BASIS_PREFIX}angular.{l_in}.{l_sh}.{l_out}"
+
+
+def lattice_offsets(kernel_size: int) -> torch.Tensor:
+    """``[k, k, k, 3]`` float64 offsets, tap [a,b,c] <-> (a-s, b-s, c-s) (as VoxelConv)."""
+    s = kernel_size // 2
+    r1 = torch.arange(-s, s + 1, dtype=torch.float64)
+    return torch.stack(torch.meshgrid(r1, r1, r1, indexing="ij"), dim=-1)
+
+
+def radial_basis(kernel_size: int, num_radial_basis: int) -> torch.Tensor:
+    """``[R, k, k, k]`` float64: e3nn's radial embedding of |delta| divided by
+    the number of taps k^3 (VoxelConv's ``emb / num_lattice_points``)."""
+    with _default_dtype(torch.float64):  # e3nn's basis constants follow the default dtype
+        lat = lattice_offsets(kernel_size)
+        emb = soft_one_hot_linspace(lat.norm(dim=-1), start=0.0, end=kernel_size / 2, number=num_radial_basis,
+                                    basis="smooth_finite", cutoff=False)
+    return (emb / kernel_size**3).permute(3, 0, 1, 2).contiguous()
+
+
+def angular_basis(l_in: int, l_sh: int, l_out: int, kernel_size: int) -> torch.Tensor:
+    """``[2 l_out + 1, 2 l_in + 1, k, k, k]`` float64:
+    ``A[m_out, m_in, delta] = sum_j C[m_in, j, m_out] Y_{l_sh, j}(delta)`` with
+    e3nn's Wigner-3j ``C`` and its component-normalised real spherical
+    harmonics of the normalised offset (``Y(0) = (1, 0, ...)``). Depends only
+    on the degrees: parity enters through the selection rule alone."""
+    with _default_dtype(torch.float64):
+        lat = lattice_offsets(kernel_size)
+        sh = o3.spherical_harmonics(l_sh, lat, normalize=True, normalization="component")  # [k,k,k,2l_sh+1]
+        C = o3.wigner_3j(l_in, l_sh, l_out, dtype=torch.float64)  # [2l_in+1, 2l_sh+1, 2l_out+1]
+    return torch.einsum("ijo,abcj->oiabc", C, sh).contiguous()
+
+
+def compact_encoding(conv) -> tuple[torch.Tensor, list[dict]]:
+    """(radial weights ``[R, weight_numel]``, instruction list) of a VoxelConv:
+    the learned parameters as they are, and e3nn's tensor-product
+    instructions with their normalised path weights (BUNDLE.md 5.5)."""
+    tp = conv.tp
+    sh = o3.Irreps(tp.irreps_in2)
+    if [(m, ir.l, ir.p) for m, ir in sh] != [(1, l, (-1) ** l) for l in range(len(sh))]:
+        raise AssertionError(f"spherical-harmonics irreps {sh} are not 1x0e+1x1o+1x2e+...")
+    instructions = []
+    for ins in tp.instructions:
+        if ins.connection_mode != "uvw" or not ins.has_weight:
+            raise AssertionError(f"unsupported tensor-product instruction {ins}")
+        instructions.append({"i_in": ins.i_in1, "l_sh": sh[ins.i_in2].ir.l, "i_out": ins.i_out,
+                             "path_weight": float(ins.path_weight)})
+    return conv.weight.detach(), instructions
+
+
+def _e3cnn_ops_and_weights(e3: E3CNN, *, compact: bool = True):
+    """E3CNN section and tensors. ``compact``: version-2 e3conv encoding
+    (section 5.5) plus the shared basis tensors (float64); else dense kernels
+    (section 5.2, versions 1 and 2)."""
     cfg = e3.config
     # kernels from float64 parameters, rounded once to f32 at the end
     e3d = clone_e3cnn(e3, torch.float64)
     ops, W = [], OrderedDict()
+    triples: set[tuple[int, int, int]] = set()
 
     def conv_op(name: str, conv, inp: str):
         with torch.no_grad():
-            K = conv.kernel()
             S = conv.self_connection_matrix()
-        kn, sn = f"e3cnn.{name}.kernel", f"e3cnn.{name}.self_connection"
-        W[kn], W[sn] = _t(K), _t(S)
-        ops.append({"type": "e3conv", "inputs": [inp], "output": name, "kernel": kn, "self_connection": sn,
-                    "kernel_size": conv.kernel_size, "padding": conv.padding,
-                    "irreps_in": str(conv.irreps_in), "irreps_out": str(conv.irreps_out),
-                    "nonzero_blocks": conv.nonzero_blocks()})
+        sn = f"e3cnn.{name}.self_connection"
+        op = {"type": "e3conv", "inputs": [inp], "output": name}
+        instructions = None
+        if compact:
+            rw, instructions = compact_encoding(conv)
+            rn = f"e3cnn.{name}.radial_weights"
+            W[rn] = _t(rw)
+            op.update({"kernel_encoding": KERNEL_ENCODING, "radial_weights": rn})
+            for ins in instructions:
+                triples.add((conv.irreps_in[ins["i_in"]].ir.l, ins["l_sh"], conv.irreps_out[ins["i_out"]].ir.l))
+        else:
+            kn = f"e3cnn.{name}.kernel"
+            with torch.no_grad():
+                W[kn] = _t(conv.kernel())
+            op["kernel"] = kn
+        W[sn] = _t(S)
+        op.update({"self_connection": sn, "kernel_size": conv.kernel_size, "padding": conv.padding,
+                   "irreps_in": str(conv.irreps_in), "irreps_out": str(conv.irreps_out),
+                   "nonzero_blocks": conv.nonzero_blocks()})
+        if instructions is not None:
+            op["instructions"] = instructions
+        ops.append(op)
         return name
 
     prev = "input"
@@ -234,6 +331,12 @@ def _e3cnn_ops_and_weights(e3: E3CNN):
                     {"name": HEAD_NAMES[0], "irrep": "1e", "pool": "norm_max"},
                     {"name": HEAD_NAMES[1], "irrep": "1o", "pool": "mean_unit"},
                     {"name": HEAD_NAMES[2], "irrep": "1o", "pool": "mean_unit"}]})
+    if compact:
+        # float64, so that the assembled kernel is the float64 e3nn kernel up to
+        # summation order before its single rounding to f32
+        W[RADIAL_BASIS] = radial_basis(cfg.kernel_size, cfg.num_radial_basis)
+        for t in sorted(triples):
+            W[angular_basis_name(*t)] = angular_basis(*t, cfg.kernel_size)
     section = {
         "input_grid": list(cfg.input_grid),
         "irreps_in": str(o3.Irreps(cfg.irreps_in)),
@@ -262,22 +365,41 @@ def _e3cnn_ops_and_weights(e3: E3CNN):
 def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str = "unknown",
                   metrics: dict | None = None, training: dict | None = None,
                   preprocessing: dict | None = None, include_torch_state: bool = True,
-                  date: str | None = None, git: tuple[str, bool] | None = None) -> Path:
-    """Write a bundle directory; returns its path."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+                  date: str | None = None, git: tuple[str, bool] | None = None,
+                  unet_grid=None, unet_spacing_mm: float = 3.0, format_version: int = VERSION) -> Path:
+    """Write a bundle directory; returns its path.
+
+    ``unet_grid`` (default: ``unet.config.input_grid``) is the grid the U-Net
+    runs on (it is fully convolutional), written both as
+    ``preprocessing.unet_grid`` and ``unet.input_grid``; ``unet_spacing_mm``
+    the isotropic spacing of that grid. ``format_version`` 2 (default) writes
+    compact E3CNN kernels, 1 dense ones."""
+    if format_version not in READABLE_VERSIONS:
+        raise ValueError(f"format_version must be one of {READABLE_VERSIONS}, got {format_version!r}")
     unet = unet.eval()
     e3cnn = e3cnn.eval()
+    grid = [int(g) for g in (unet.config.input_grid if unet_grid is None else unet_grid)]
+    div = 2 ** (unet.config.levels - 1)
+    if len(grid) != 3 or any(g <= 0 or g % div for g in grid):
+        raise ValueError(f"unet_grid {grid} must be three positive sizes divisible by {div}")
+    if not (math.isfinite(unet_spacing_mm) and unet_spacing_mm > 0):
+        raise ValueError(f"unet_spacing_mm must be positive, got {unet_spacing_mm}")
     usec, uw = _unet_ops_and_weights(unet)
-    esec, ew = _e3cnn_ops_and_weights(e3cnn)
+    usec["input_grid"] = grid
+    esec, ew = _e3cnn_ops_and_weights(e3cnn, compact=format_version >= 2)
     weights = OrderedDict(list(uw.items()) + list(ew.items()))
     commit, dirty = git if git is not None else git_info()
-    prep = default_preprocessing(unet.config, e3cnn.config)
+    prep = default_preprocessing(unet.config, e3cnn.config, unet_grid=grid, unet_spacing_mm=unet_spacing_mm)
     if preprocessing:
         prep.update(preprocessing)
+    if list(prep["unet_grid"]) != grid or list(prep["e3cnn_input"]) != list(esec["input_grid"]):
+        raise ValueError(f"preprocessing grids {prep['unet_grid']} / {prep['e3cnn_input']} differ from the "
+                         f"networks' {grid} / {esec['input_grid']} (pass unet_grid= instead)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     manifest = {
         "format": FORMAT,
-        "version": VERSION,
+        "version": format_version,
         "model_id": model_id,
         "weights": WEIGHTS,
         "dtype": "f32",
@@ -295,7 +417,7 @@ def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str
         "unet": usec,
         "e3cnn": esec,
     }
-    save_file(dict(weights), str(out / WEIGHTS), metadata={"format": f"{FORMAT}/{VERSION}"})
+    save_file(dict(weights), str(out / WEIGHTS), metadata={"format": f"{FORMAT}/{format_version}"})
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     if include_torch_state:
         st = {f"unet/{k}": _t(v) if v.is_floating_point() else v.detach().contiguous().cpu()
@@ -310,17 +432,86 @@ def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str
 
 # ---------------------------------------------------------------- load
 
+def _e3conv_encoding(op: dict, version: int) -> str:
+    """'dense' or 'compact'; refuses an op with both, neither, or compact in version 1."""
+    has_k, has_r = "kernel" in op, "radial_weights" in op
+    if has_k == has_r:
+        raise BundleError(f"e3conv {op.get('output')!r}: needs exactly one of 'kernel' (dense) and "
+                          f"'radial_weights' (compact), has {'both' if has_k else 'neither'}")
+    if has_k:
+        return "dense"
+    if version < 2:
+        raise BundleError(f"e3conv {op.get('output')!r}: the compact encoding needs bundle version 2")
+    if op.get("kernel_encoding") != KERNEL_ENCODING:
+        raise BundleError(f"e3conv {op.get('output')!r}: kernel_encoding {op.get('kernel_encoding')!r} "
+                          f"is not {KERNEL_ENCODING!r}")
+    return "compact"
+
+
+def check_instructions(op: dict, sh_lmax: int) -> int:
+    """Validates a compact e3conv's instruction list (BUNDLE.md 5.5); returns weight_numel."""
+    name = op.get("output")
+    ir_in, ir_out = o3.Irreps(op["irreps_in"]), o3.Irreps(op["irreps_out"])
+    instructions = op.get("instructions")
+    if not isinstance(instructions, list) or not instructions:
+        raise BundleError(f"e3conv {name!r}: 'instructions' must be a non-empty list")
+    seen = set()
+    numel = 0
+    for n, ins in enumerate(instructions):
+        try:
+            i, l_sh, o, pw = ins["i_in"], ins["l_sh"], ins["i_out"], ins["path_weight"]
+        except (TypeError, KeyError) as err:
+            raise BundleError(f"e3conv {name!r} instruction {n}: missing {err}") from err
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (i, l_sh, o)):
+            raise BundleError(f"e3conv {name!r} instruction {n}: i_in, l_sh, i_out must be integers")
+        if not 0 <= i < len(ir_in) or not 0 <= o < len(ir_out):
+            raise BundleError(f"e3conv {name!r} instruction {n}: block index out of range "
+                              f"(i_in {i} of {len(ir_in)} irreps_in blocks, i_out {o} of {len(ir_out)} irreps_out blocks)")
+        if not 0 <= l_sh <= sh_lmax:
+            raise BundleError(f"e3conv {name!r} instruction {n}: l_sh {l_sh} outside 0..{sh_lmax}")
+        (mi, a), (mo, c) = ir_in[i], ir_out[o]
+        if not abs(a.l - c.l) <= l_sh <= a.l + c.l:
+            raise BundleError(f"e3conv {name!r} instruction {n}: {a} x Y{l_sh} -> {c} violates the triangle rule")
+        if a.p * (-1) ** l_sh != c.p:
+            raise BundleError(f"e3conv {name!r} instruction {n}: {a} x Y{l_sh} -> {c} violates parity")
+        if not isinstance(pw, (int, float)) or isinstance(pw, bool) or not math.isfinite(pw):
+            raise BundleError(f"e3conv {name!r} instruction {n}: path_weight {pw!r} is not a finite number")
+        if (i, l_sh, o) in seen:
+            raise BundleError(f"e3conv {name!r} instruction {n}: duplicate of ({i}, {l_sh}, {o})")
+        seen.add((i, l_sh, o))
+        nz = op.get("nonzero_blocks")
+        if nz is not None and [i, o] not in nz:
+            raise BundleError(f"e3conv {name!r} instruction {n}: block pair [{i}, {o}] not in nonzero_blocks")
+        numel += mi * mo
+    return numel
+
+
 def expected_shapes(manifest: dict) -> dict[str, tuple[int, ...]]:
-    """E3CNN tensor name -> shape implied by the ops' irreps (BUNDLE.md 5.2).
+    """E3CNN tensor name -> shape implied by the ops' irreps (BUNDLE.md 5.2, 5.5).
     (U-Net shapes are checked by chaining channel counts in ``_unet_check``.)"""
     shapes: dict[str, tuple[int, ...]] = {}
     e = manifest["e3cnn"]
+    version = manifest.get("version", 1)
     for op in e["ops"]:
         t = op["type"]
         if t == "e3conv":
-            ci, co, k = o3.Irreps(op["irreps_in"]).dim, o3.Irreps(op["irreps_out"]).dim, op["kernel_size"]
-            shapes[op["kernel"]] = (co, ci, k, k, k)
-            shapes[op["self_connection"]] = (co, ci)
+            ir_in, ir_out, k = o3.Irreps(op["irreps_in"]), o3.Irreps(op["irreps_out"]), op["kernel_size"]
+            if _e3conv_encoding(op, version) == "dense":
+                shapes[op["kernel"]] = (ir_out.dim, ir_in.dim, k, k, k)
+            else:
+                if k != e["kernel_size"]:
+                    raise BundleError(f"e3conv {op['output']!r}: kernel_size {k} differs from the basis' "
+                                      f"{e['kernel_size']}")
+                numel = check_instructions(op, e["sh_lmax"])
+                R = e.get("num_radial_basis")
+                if not isinstance(R, int) or isinstance(R, bool) or R <= 0:
+                    raise BundleError(f"e3cnn.num_radial_basis {R!r} must be a positive integer")
+                shapes[op["radial_weights"]] = (R, numel)
+                shapes[RADIAL_BASIS] = (R, k, k, k)
+                for ins in op["instructions"]:
+                    li, lo = ir_in[ins["i_in"]].ir.l, ir_out[ins["i_out"]].ir.l
+                    shapes[angular_basis_name(li, ins["l_sh"], lo)] = (2 * lo + 1, 2 * li + 1, k, k, k)
+            shapes[op["self_connection"]] = (ir_out.dim, ir_in.dim)
         elif t == "e3norm":
             irr = o3.Irreps(op["irreps"])
             shapes[op["weight"]] = (irr.num_irreps,)
@@ -405,15 +596,24 @@ def load_bundle(path) -> tuple[dict, dict[str, torch.Tensor]]:
         raise BundleError(f"{path / MANIFEST}: {err}") from err
     if manifest.get("format") != FORMAT:
         raise BundleError(f"not an e3pose bundle (format={manifest.get('format')!r})")
-    if manifest.get("version") != VERSION:
-        raise BundleError(f"bundle version {manifest.get('version')!r} unsupported (this reader: {VERSION})")
+    version = manifest.get("version")
+    if version not in READABLE_VERSIONS:
+        raise BundleError(f"bundle version {version!r} unsupported (this reader: {', '.join(map(str, READABLE_VERSIONS))})")
+    try:
+        expected_shapes(manifest)  # structure (e3conv encodings, instructions) before reading tensors
+    except (KeyError, TypeError, ValueError) as err:
+        if isinstance(err, BundleError):
+            raise
+        raise BundleError(f"malformed e3cnn section: {err!r}") from err
     wpath = path / manifest.get("weights", WEIGHTS)
     with safe_open(str(wpath), framework="pt") as f:
         W = {}
         for k in f.keys():
             t = f.get_tensor(k)
-            if t.dtype != torch.float32:
-                raise BundleError(f"{k}: dtype {t.dtype}, bundles hold f32 only")
+            # version 2: the shared kernel basis is float64, everything else f32
+            want = torch.float64 if version >= 2 and k.startswith(BASIS_PREFIX) else torch.float32
+            if t.dtype != want:
+                raise BundleError(f"{k}: dtype {t.dtype}, expected {want}")
             W[k] = t
     _unet_check(manifest, W)
     _e3cnn_check(manifest, W)

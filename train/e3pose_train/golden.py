@@ -1,9 +1,11 @@
 """Golden fixtures for the Rust kernels: ``python -m e3pose_train.golden [OUT_DIR]``.
 
 Writes ``<OUT_DIR>/tiny/`` (default OUT_DIR: ``train/fixtures/golden``): a
-complete random-weight bundle (tiny U-Net on 16^3, tiny E3CNN on 12^3) plus
-``golden.safetensors`` with the inputs and intermediate values, and a
-README.md listing them. Seeded and byte-reproducible (fixed date/commit
+complete random-weight bundle, format version 2 (tiny U-Net on 16^3, tiny
+E3CNN on 12^3), plus ``golden.safetensors`` with the inputs and intermediate
+values; ``<OUT_DIR>/tiny-v1/``: the same weights as a version-1 bundle
+(dense E3CNN kernels; manifest and weights only, so that loaders prove they
+still read version 1 and assemble the same kernels); and a README.md. Seeded and byte-reproducible (fixed date/commit
 fields; the test suite regenerates and compares).
 
 Values are computed by the e3nn/PyTorch models in float64 from the f32
@@ -22,7 +24,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from .bundle import export_bundle, clone_e3cnn
+from .bundle import export_bundle, clone_e3cnn, VERSION
 from .e3cnn import E3CNN, E3CNNConfig, rotation_from_vectors
 from .unet import UNet, UNetConfig, randomize_batchnorm
 
@@ -102,9 +104,11 @@ def generate(out_dir: Path = DEFAULT_OUT, name: str = "tiny") -> Path:
     else:
         raise RuntimeError("no seed with a comfortable argmax margin")
     d = Path(out_dir) / name
-    export_bundle(d, unet, e3, model_id=f"golden-{name}", data="random init (golden fixture)",
-                  date=FIXED_DATE, git=FIXTURE_GIT,
+    common = dict(data="random init (golden fixture)", date=FIXED_DATE, git=FIXTURE_GIT,
                   training={"seed": seed, "generator": "e3pose_train.golden"})
+    export_bundle(d, unet, e3, model_id=f"golden-{name}", format_version=VERSION, **common)
+    export_bundle(Path(out_dir) / f"{name}-v1", unet, e3, model_id=f"golden-{name}-v1", format_version=1,
+                  include_torch_state=False, **common)
     values = OrderedDict()
     for k in UNET_KEEP:
         values[f"unet.{k}"] = vu[k]
@@ -128,7 +132,7 @@ def _write_readme(out_dir: Path, name: str, values, seed: int, margin: float) ->
         "",
         f"## `{name}/`",
         "",
-        "A complete bundle (`manifest.json`, `weights.safetensors`, `torch_state.safetensors`) with",
+        f"A complete bundle, format version {VERSION} (`manifest.json`, `weights.safetensors`, `torch_state.safetensors`) with",
         "random weights: U-Net 2 levels, features 4/8, 16^3 input, BatchNorm with random",
         "running statistics; E3CNN 2 levels on 12^3, hidden `" + "`, `".join(E3CNNConfig.tiny().hidden) + "`",
         "(every irrep type 0e, 0o, 1e, 1o, 2e, 2o; pool between levels; gate, norm, output heads).",
@@ -147,6 +151,12 @@ def _write_readme(out_dir: Path, name: str, values, seed: int, margin: float) ->
         "`e3cnn.rotation` is the `svd_pseudovector_sign` rotation of `e3cnn.vectors` (BUNDLE.md 5.4),",
         "columns e_x, e_y, e_z. The U-Net keeps a subset of its values (all would be ~1 MB): the",
         "first conv/ELU, the block outputs, the upsampled tensor, the first decoder conv, logits, probs.",
+        "",
+        f"## `{name}-v1/`",
+        "",
+        f"The same weights as `{name}/`, exported as a format-version-1 bundle (dense E3CNN kernels;",
+        "`manifest.json` and `weights.safetensors` only). Its dense kernels equal the ones a loader",
+        f"assembles from `{name}/` (to f32 rounding), so `{name}/golden.safetensors` holds for it too.",
         "",
     ]
     (out_dir / "README.md").write_text("\n".join(lines))

@@ -4,10 +4,14 @@ Plain ``torch`` tensor ops only (``conv3d`` for the convolutions); no e3nn and
 no code from ``unet.py`` / ``e3cnn.py``. The tests run it on exported bundles
 against the e3nn models: that proves both the dense export and the spec's
 formulas. It is also the "same weights as Rust" PyTorch path in the bench.
+Compact (version-2) e3conv kernels are assembled here from the bundle's
+radial weights, instructions and basis tensors (BUNDLE.md 5.5), in float64,
+then rounded once to f32 like the Rust loader does.
 """
 
 from __future__ import annotations
 
+import copy
 import re
 from collections import OrderedDict
 
@@ -93,6 +97,58 @@ def run_unet(manifest: dict, W: dict, x: torch.Tensor) -> "OrderedDict[str, torc
 
 
 # ------------------------------------------------------------------ E3CNN ops
+
+def assemble_kernel(op: dict, W: dict) -> torch.Tensor:
+    """Dense ``[C_out, C_in, k, k, k]`` float64 kernel of a compact e3conv op
+    (BUNDLE.md 5.5): for each instruction (i_in, l_sh, i_out, path_weight)
+    with its ``mul_in x mul_out`` slice of the radial weights,
+
+        rho[u, w, t] = sum_r Wr[r, off + u*mul_out + w] * E[r, t]
+        K[out_off + w*d_out + m_out, in_off + u*d_in + m_in, t]
+            += path_weight * rho[u, w, t] * A_(l_in, l_sh, l_out)[m_out, m_in, t]
+    """
+    ir_in, ir_out = parse_irreps(op["irreps_in"]), parse_irreps(op["irreps_out"])
+    off_in = [sum(m * (2 * l + 1) for m, l, _ in ir_in[:j]) for j in range(len(ir_in))]
+    off_out = [sum(m * (2 * l + 1) for m, l, _ in ir_out[:j]) for j in range(len(ir_out))]
+    k = op["kernel_size"]
+    Wr = W[op["radial_weights"]].to(torch.float64)  # [R, weight_numel]
+    E = W["e3cnn.basis.radial"].to(torch.float64)   # [R, k, k, k]
+    K = torch.zeros(irreps_dim(op["irreps_out"]), irreps_dim(op["irreps_in"]), k, k, k, dtype=torch.float64)
+    woff = 0
+    for ins in op["instructions"]:
+        mi, li, _ = ir_in[ins["i_in"]]
+        mo, lo, _ = ir_out[ins["i_out"]]
+        di, do = 2 * li + 1, 2 * lo + 1
+        A = W[f"e3cnn.basis.angular.{li}.{ins['l_sh']}.{lo}"].to(torch.float64)  # [d_out, d_in, k, k, k]
+        w = Wr[:, woff : woff + mi * mo].reshape(-1, mi, mo)
+        woff += mi * mo
+        rho = torch.einsum("ruw,rabc->uwabc", w, E)
+        blk = ins["path_weight"] * torch.einsum("uwabc,oiabc->wouiabc", rho, A)
+        so, si = off_out[ins["i_out"]], off_in[ins["i_in"]]
+        K[so : so + mo * do, si : si + mi * di] += blk.reshape(mo * do, mi * di, k, k, k)
+    if woff != Wr.shape[1]:
+        raise ValueError(f"{op['output']}: instructions use {woff} radial weights, tensor has {Wr.shape[1]}")
+    return K
+
+
+def dense_kernel_name(op: dict) -> str:
+    return f"e3cnn.{op['output']}.kernel"
+
+
+def with_dense_kernels(manifest: dict, W: dict) -> tuple[dict, dict]:
+    """A copy of (manifest, W) where every compact e3conv names a dense f32
+    kernel (assembled in float64, rounded once), as in version 1."""
+    m = copy.deepcopy(manifest)
+    W2 = dict(W)
+    for op in m["e3cnn"]["ops"]:
+        if op["type"] == "e3conv" and "kernel" not in op:
+            name = dense_kernel_name(op)
+            if name in W2:
+                raise ValueError(f"{name} already exists")
+            W2[name] = assemble_kernel(op, W).to(torch.float32)
+            op["kernel"] = name
+    return m, W2
+
 
 def e3conv(x, K, S, padding):
     y = F.conv3d(x, K, padding=padding)
@@ -195,6 +251,8 @@ def heads(x, op):
 
 
 def run_e3cnn(manifest: dict, W: dict, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+    if any(op["type"] == "e3conv" and "kernel" not in op for op in manifest["e3cnn"]["ops"]):
+        manifest, W = with_dense_kernels(manifest, W)  # per call: for speed, convert once beforehand
     e = manifest["e3cnn"]
     dt = x.dtype
     w = lambda name: W[name].to(dt)  # noqa: E731

@@ -13,7 +13,8 @@ from e3pose_train import golden, reference as ref
 from e3pose_train.bundle import load_bundle, load_torch_models
 
 GOLDEN = Path(__file__).resolve().parents[1] / "fixtures" / "golden"
-TINY = GOLDEN / "tiny"
+TINY = GOLDEN / "tiny"        # format version 2, with the golden values
+TINY_V1 = GOLDEN / "tiny-v1"  # the same weights, format version 1
 
 
 @pytest.fixture(scope="module")
@@ -84,10 +85,30 @@ def test_argmax_margins_are_comfortable(fixture):
 
 def test_regeneration_is_reproducible(tmp_path):
     d = golden.generate(tmp_path)
-    assert json.loads((d / "manifest.json").read_text()) == json.loads((TINY / "manifest.json").read_text())
-    for f in ("weights.safetensors", "golden.safetensors"):
-        new, old = load_file(str(d / f)), load_file(str(TINY / f))
-        assert set(new) == set(old)
-        for k in old:
-            assert torch.allclose(new[k], old[k], rtol=1e-6, atol=1e-7), (f, k)
+    for new_dir, old_dir, files in ((d, TINY, ("weights.safetensors", "golden.safetensors")),
+                                    (tmp_path / "tiny-v1", TINY_V1, ("weights.safetensors",))):
+        assert json.loads((new_dir / "manifest.json").read_text()) == json.loads((old_dir / "manifest.json").read_text())
+        for f in files:
+            new, old = load_file(str(new_dir / f)), load_file(str(old_dir / f))
+            assert set(new) == set(old)
+            for k in old:
+                assert new[k].dtype == old[k].dtype, (f, k)
+                assert torch.allclose(new[k], old[k], rtol=1e-6, atol=1e-7), (f, k)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in GOLDEN.iterdir())
     assert (tmp_path / "README.md").read_text() == (GOLDEN / "README.md").read_text()
+
+
+def test_versions_of_the_fixture():
+    assert json.loads((TINY / "manifest.json").read_text())["version"] == 2
+    assert json.loads((TINY_V1 / "manifest.json").read_text())["version"] == 1
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-4), (torch.float64, 2e-6)])
+def test_v1_fixture_reproduces_golden(fixture, dtype, tol):
+    """The version-1 sibling (dense kernels) meets the same golden values."""
+    *_, G, meta = fixture
+    manifest, W = load_bundle(TINY_V1)
+    ve = ref.run_e3cnn(manifest, W, G["e3cnn.input"].to(dtype))
+    for k, want in G.items():
+        if k.startswith("e3cnn.") and k != "e3cnn.rotation":
+            assert rel_err(ve[k[len("e3cnn."):]].float(), want) < tol, k

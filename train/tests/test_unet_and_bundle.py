@@ -10,7 +10,7 @@ from safetensors.torch import load_file, save_file
 
 from conftest import rel_err
 from e3pose_train import reference as ref
-from e3pose_train.bundle import BundleError, load_bundle, load_torch_models, FORMAT, VERSION
+from e3pose_train.bundle import BundleError, expected_shapes, load_bundle, load_torch_models, FORMAT, VERSION
 from e3pose_train.unet import UNet, UNetConfig
 
 
@@ -102,11 +102,13 @@ def test_manifest_contents(tiny_bundle):
     names = set()
     for net in ("unet", "e3cnn"):
         for op in m[net]["ops"]:
-            for k in ("weight", "bias", "scale", "shift", "kernel", "self_connection"):
+            for k in ("weight", "bias", "scale", "shift", "kernel", "radial_weights", "self_connection"):
                 if isinstance(op.get(k), str):
                     names.add(op[k])
-    assert names == set(W), "every tensor is named by exactly the ops"
-    assert all(t.dtype == torch.float32 for t in W.values())
+    basis = {k for k in W if k.startswith("e3cnn.basis.")}
+    assert names == set(W) - basis, "every non-basis tensor is named by exactly the ops"
+    assert basis == set(expected_shapes(m)) - names, "the basis tensors are exactly those the instructions need"
+    assert all(t.dtype == (torch.float64 if k in basis else torch.float32) for k, t in W.items())
 
 
 def _copy(tmp_path, src, name="b"):
@@ -123,7 +125,8 @@ def _edit_manifest(d, fn):
 
 @pytest.mark.parametrize("mutation, message", [
     (lambda m: m.update(format="something-else"), "not an e3pose bundle"),
-    (lambda m: m.update(version=2), "version 2 unsupported"),
+    (lambda m: m.update(version=3), "version 3 unsupported"),
+    (lambda m: m.update(version=1), "compact encoding needs bundle version 2"),
     (lambda m: m["e3cnn"]["ops"].insert(3, {"type": "e3dropout", "inputs": ["l0.conv1"], "output": "x"}),
      "unknown e3cnn op type"),
     (lambda m: m["unet"]["ops"].__setitem__(0, {**m["unet"]["ops"][0], "kernel_size": 5}), "does not fit"),
@@ -140,8 +143,8 @@ def test_loader_refuses_bad_tensors(tmp_path, tiny_bundle):
     src = tiny_bundle[0]
     W = load_file(str(src / "weights.safetensors"))
     for name, edit, message in [
-        ("missing", lambda w: w.pop("e3cnn.l1.conv2.kernel"), "missing tensor"),
-        ("f64", lambda w: w.update({"unet.head.bias": w["unet.head.bias"].double()}), "f32 only"),
+        ("missing", lambda w: w.pop("e3cnn.l1.conv2.radial_weights"), "missing tensor"),
+        ("f64", lambda w: w.update({"unet.head.bias": w["unet.head.bias"].double()}), "expected torch.float32"),
         ("shape", lambda w: w.update({"e3cnn.l0.norm1.weight": w["e3cnn.l0.norm1.weight"][:-1].clone()}), "shape"),
     ]:
         d = _copy(tmp_path, src, name)
