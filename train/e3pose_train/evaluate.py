@@ -155,7 +155,10 @@ def load_e3cnn(path):
     model.load_state_dict(ck["model"])
     model.e3_input = cfg.input_grid
     model.e3_axes = meta["args"].get("axes", "xyz")
-    return model.eval()
+    model.eval()
+    if hasattr(model, "cache_kernels"):
+        model.cache_kernels()  # inference: build each e3nn kernel once, not per forward
+    return model
 
 
 def main(argv=None):
@@ -170,7 +173,16 @@ def main(argv=None):
     ap.add_argument("--limit", type=int)
     ap.add_argument("--threads", type=int)
     ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--compare-only", type=Path, help="per_volume.json of an earlier run: only compare --rust-json with it")
     args = ap.parse_args(argv)
+    if args.compare_only:
+        if not args.rust_json:
+            raise SystemExit("--compare-only needs --rust-json")
+        text = "\n".join(compare_rust(json.loads(args.compare_only.read_text()), args))
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "rust_vs_python.md").write_text("# Rust `e3pose estimate` against the Python evaluation\n\n" + text + "\n")
+        print(text)
+        return
     if not args.bundle and not (args.unet and args.e3cnn):
         raise SystemExit("give --bundle, or --unet and --e3cnn")
     if args.threads:
@@ -269,7 +281,7 @@ def compare_rust(rows, args) -> list[str]:
     deltas, tdeltas, missing = [], [], 0
     for row in rows:
         r = by_id.get(row["frame_id"])
-        if row["status"] != "ok" or r is None or "pose_voxel" not in r:
+        if row["status"] != "ok" or r is None or r.get("pose_voxel") is None:
             missing += 1
             continue
         pv = np.asarray(r["pose_voxel"], dtype=float)

@@ -53,6 +53,7 @@ def main(argv=None):
     unet.load_state_dict(uck["model"])
     eck = load_model_state(args.e3cnn)
     e3 = load_e3cnn(args.e3cnn)
+    e3.clear_kernel_cache()  # the exporter works from the parameters
     if eck["meta"]["model"] != "e3cnn":
         raise SystemExit(f"{args.e3cnn} is a {eck['meta']['model']!r} ablation; only the E3CNN exports to a bundle")
     training = {
