@@ -19,6 +19,7 @@
 //!   eye labels).
 //! - [`dataset`]: reproducible training-set export (NIfTI + pose CSV).
 //! - [`preview`]: PNG montages of orthogonal slices with a label overlay.
+//! - [`bridge_client`]: the scanner side of the ERTI and MRD bridge protocols.
 //!
 //! A simulated session, navigator by navigator:
 //!
@@ -48,6 +49,7 @@
 pub mod acquisition;
 pub mod annotation;
 pub mod artifacts;
+pub mod bridge_client;
 pub mod dataset;
 mod font;
 pub mod motion;

@@ -37,6 +37,8 @@ pub struct Config {
     pub recording: RecordingConfig,
     pub safety: SafetyLimits,
     pub logging: LoggingConfig,
+    pub erti: ErtiConfig,
+    pub mrd: MrdConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -87,6 +89,196 @@ pub struct LoggingConfig {
     pub format: String,
     /// tracing filter, e.g. "info" or "e3pose_server=debug".
     pub filter: String,
+}
+
+/// Where a bridge session's stack plan comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlanSource {
+    /// The `stack` table of the bridge's section.
+    Config,
+    /// The newest gRPC session (StartSession) that no bridge has attached to yet.
+    Session,
+}
+
+/// A parallel stack plan in the head frame (as the gRPC `ParallelStack`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StackConfig {
+    /// "sagittal", "coronal" or "axial" (of the fetal head).
+    pub orientation: String,
+    pub slices: u32,
+    pub thickness_mm: f64,
+    pub spacing_mm: f64,
+}
+
+/// Timeouts and connection limits shared by the bridge listeners.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BridgeTimeouts {
+    /// Once a message's first byte has arrived, the whole message must arrive
+    /// within this (slow senders are cut off).
+    pub message_timeout_s: f64,
+    /// Longest wait for the next message on an open connection.
+    pub idle_timeout_s: f64,
+}
+
+/// The MURFI/"ERTI" external-image listener and its "ping" transform listener.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ErtiConfig {
+    pub enabled: bool,
+    /// Images from the scanner (ICE "vsend").
+    pub images: SocketAddr,
+    /// "ping" requests from the pulse sequence.
+    pub transforms: SocketAddr,
+    /// Largest pixel block accepted, MiB.
+    pub max_pixel_mib: usize,
+    pub message_timeout_s: f64,
+    pub idle_timeout_s: f64,
+    /// Open connections per listener; more are refused.
+    pub max_connections: usize,
+    pub plan: PlanSource,
+    pub stack: StackConfig,
+}
+
+/// The MRD (ISMRMRD) streaming listener, as FIRE and Gadgetron clients speak it.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MrdConfig {
+    pub enabled: bool,
+    pub listen: SocketAddr,
+    /// Largest IMAGE message accepted (header, attributes and pixels), MiB.
+    pub max_message_mib: usize,
+    /// Largest text body accepted (CONFIG_TEXT, HEADER XML, TEXT, image attributes), KiB.
+    pub max_text_kib: usize,
+    pub message_timeout_s: f64,
+    pub idle_timeout_s: f64,
+    pub max_connections: usize,
+    pub plan: PlanSource,
+    pub stack: StackConfig,
+}
+
+impl Default for StackConfig {
+    fn default() -> Self {
+        Self {
+            orientation: "axial".into(),
+            slices: 20,
+            thickness_mm: 3.0,
+            spacing_mm: 3.5,
+        }
+    }
+}
+
+impl Default for BridgeTimeouts {
+    fn default() -> Self {
+        Self {
+            message_timeout_s: 10.0,
+            idle_timeout_s: 600.0,
+        }
+    }
+}
+
+impl Default for ErtiConfig {
+    fn default() -> Self {
+        let t = BridgeTimeouts::default();
+        Self {
+            enabled: false,
+            images: SocketAddr::from(([127, 0, 0, 1], 15000)),
+            transforms: SocketAddr::from(([127, 0, 0, 1], 15001)),
+            max_pixel_mib: 64,
+            message_timeout_s: t.message_timeout_s,
+            idle_timeout_s: t.idle_timeout_s,
+            max_connections: 16,
+            plan: PlanSource::Config,
+            stack: StackConfig::default(),
+        }
+    }
+}
+
+impl Default for MrdConfig {
+    fn default() -> Self {
+        let t = BridgeTimeouts::default();
+        Self {
+            enabled: false,
+            listen: SocketAddr::from(([127, 0, 0, 1], 9002)),
+            max_message_mib: 64,
+            max_text_kib: 1024,
+            message_timeout_s: t.message_timeout_s,
+            idle_timeout_s: t.idle_timeout_s,
+            max_connections: 16,
+            plan: PlanSource::Config,
+            stack: StackConfig::default(),
+        }
+    }
+}
+
+impl ErtiConfig {
+    pub fn timeouts(&self) -> BridgeTimeouts {
+        BridgeTimeouts {
+            message_timeout_s: self.message_timeout_s,
+            idle_timeout_s: self.idle_timeout_s,
+        }
+    }
+}
+
+impl MrdConfig {
+    pub fn timeouts(&self) -> BridgeTimeouts {
+        BridgeTimeouts {
+            message_timeout_s: self.message_timeout_s,
+            idle_timeout_s: self.idle_timeout_s,
+        }
+    }
+}
+
+impl StackConfig {
+    /// The plan as the gRPC API spells it (so a bridge session records the
+    /// same StartSessionRequest a gRPC client would have sent).
+    pub fn to_wire(&self) -> Result<e3pose_proto::v1::StackPlan, ConfigError> {
+        use e3pose_proto::v1;
+        let orientation = match self.orientation.to_ascii_lowercase().as_str() {
+            "sagittal" => v1::SliceOrientation::Sagittal,
+            "coronal" => v1::SliceOrientation::Coronal,
+            "axial" => v1::SliceOrientation::Axial,
+            other => {
+                return Err(ConfigError::Invalid(format!(
+                    "stack.orientation must be sagittal, coronal or axial, got {other:?}"
+                )));
+            }
+        };
+        Ok(v1::StackPlan {
+            kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
+                orientation: orientation as i32,
+                slices: self.slices,
+            })),
+            thickness_mm: self.thickness_mm,
+            spacing_mm: self.spacing_mm,
+        })
+    }
+}
+
+fn check_bridge(
+    section: &str,
+    timeouts: BridgeTimeouts,
+    max_connections: usize,
+    stack: &StackConfig,
+) -> Result<(), ConfigError> {
+    let ok = |t: f64| t.is_finite() && t > 0.0 && t <= 86_400.0;
+    if !ok(timeouts.message_timeout_s) || !ok(timeouts.idle_timeout_s) {
+        return Err(ConfigError::Invalid(format!(
+            "{section}.message_timeout_s and idle_timeout_s must be in (0, 86400] s"
+        )));
+    }
+    if max_connections == 0 || max_connections > 1024 {
+        return Err(ConfigError::Invalid(format!(
+            "{section}.max_connections must be 1..=1024"
+        )));
+    }
+    let wire = stack
+        .to_wire()
+        .map_err(|e| ConfigError::Invalid(format!("{section}.{e}")))?;
+    crate::convert::stack_plan_from_wire(&wire)
+        .map_err(|e| ConfigError::Invalid(format!("{section}.stack: {e}")))?;
+    Ok(())
 }
 
 impl Default for ListenConfig {
@@ -182,6 +374,33 @@ impl Config {
                 self.logging.format
             )));
         }
+        check_bridge(
+            "erti",
+            self.erti.timeouts(),
+            self.erti.max_connections,
+            &self.erti.stack,
+        )?;
+        check_bridge(
+            "mrd",
+            self.mrd.timeouts(),
+            self.mrd.max_connections,
+            &self.mrd.stack,
+        )?;
+        if self.erti.max_pixel_mib == 0 || self.erti.max_pixel_mib > 1024 {
+            return Err(ConfigError::Invalid(
+                "erti.max_pixel_mib must be 1..=1024".into(),
+            ));
+        }
+        if self.mrd.max_message_mib == 0 || self.mrd.max_message_mib > 1024 {
+            return Err(ConfigError::Invalid(
+                "mrd.max_message_mib must be 1..=1024".into(),
+            ));
+        }
+        if self.mrd.max_text_kib == 0 || self.mrd.max_text_kib > 65_536 {
+            return Err(ConfigError::Invalid(
+                "mrd.max_text_kib must be 1..=65536".into(),
+            ));
+        }
         let s = &self.safety;
         if s.min_brain_ml.partial_cmp(&s.max_brain_ml) != Some(std::cmp::Ordering::Less) {
             return Err(ConfigError::Invalid(
@@ -202,6 +421,45 @@ mod tests {
         c.validate().expect("defaults valid");
         assert!(c.listen.http.ip().is_loopback());
         assert!(c.listen.grpc.ip().is_loopback());
+        assert!(c.erti.images.ip().is_loopback());
+        assert!(c.erti.transforms.ip().is_loopback());
+        assert!(c.mrd.listen.ip().is_loopback());
+        assert_eq!(
+            [
+                c.erti.images.port(),
+                c.erti.transforms.port(),
+                c.mrd.listen.port()
+            ],
+            [15000, 15001, 9002]
+        );
+    }
+
+    #[test]
+    fn bridge_sections_are_checked() {
+        let c = Config::from_toml(
+            "[erti]\nenabled = true\nplan = \"session\"\n[mrd.stack]\norientation = \"sagittal\"\nslices = 5\n",
+            "t",
+        )
+        .expect("valid");
+        assert!(c.erti.enabled);
+        assert_eq!(c.erti.plan, PlanSource::Session);
+        assert_eq!(c.mrd.stack.slices, 5);
+        for bad in [
+            "[erti.stack]\norientation = \"oblique\"\n",
+            "[mrd.stack]\nslices = 0\n",
+            "[mrd]\nmessage_timeout_s = 0.0\n",
+            "[erti]\nmax_connections = 0\n",
+            "[erti]\nmax_pixel_mib = 0\n",
+        ] {
+            assert!(
+                matches!(Config::from_toml(bad, "t"), Err(ConfigError::Invalid(_))),
+                "{bad}"
+            );
+        }
+        assert!(matches!(
+            Config::from_toml("[erti]\nplan = \"grpc\"\n", "t"),
+            Err(ConfigError::Parse { .. })
+        ));
     }
 
     #[test]

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
+use e3pose_core::StackPlan;
 use e3pose_core::nalgebra::Point3;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_server::PoseFeedback;
@@ -31,6 +32,15 @@ pub struct RecordingSettings {
     pub by_default: bool,
 }
 
+/// Why a session could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    #[error("too many open sessions")]
+    TooMany,
+    #[error("{0}")]
+    Recorder(String),
+}
+
 /// Everything the handlers share.
 #[derive(Debug)]
 pub struct AppState {
@@ -48,6 +58,117 @@ impl AppState {
             Some(pool) => pool.submit(job),
             None => Err(SubmitError::ShuttingDown(Box::new(job))),
         }
+    }
+
+    /// Queues a navigator; the receiver yields exactly one result. Refusals
+    /// (overload, shutdown) are answered, counted and recorded here, so every
+    /// interface (gRPC, the bridges) follows one policy.
+    pub fn enqueue(
+        &self,
+        session: Arc<Session>,
+        navigator: v1::Navigator,
+    ) -> oneshot::Receiver<JobResult> {
+        self.metrics.navigators.inc();
+        session.navigators.fetch_add(1, Ordering::Relaxed);
+        let (tx, rx) = oneshot::channel();
+        let job = Job {
+            session,
+            navigator,
+            enqueued: Instant::now(),
+            reply: tx,
+        };
+        if let Err(refused) = self.submit(job) {
+            let (job, why) = match refused {
+                SubmitError::Overloaded(j) => (j, "server overloaded"),
+                SubmitError::ShuttingDown(j) => (j, "server shutting down"),
+            };
+            let reply = job.session.unprocessed(job.navigator.index, why);
+            finish(&self.metrics, &job.session, &job.navigator, &reply);
+            let _ = job.reply.send(Ok(reply));
+        }
+        rx
+    }
+
+    /// Opens a session: its recording (unless the request or the settings
+    /// say not to), the `/session` record, and its place among the open
+    /// sessions. `claimed` marks a session a bridge owns from the start.
+    pub async fn open_session(
+        &self,
+        req: v1::StartSessionRequest,
+        plan: StackPlan,
+        claimed: bool,
+    ) -> Result<Arc<Session>, OpenError> {
+        let fov_centre = req
+            .initial_fov
+            .as_ref()
+            .and_then(|f| f.centre.as_ref())
+            .map(|c| Point3::new(c.x, c.y, c.z));
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        let record = req
+            .options
+            .as_ref()
+            .and_then(|o| o.record)
+            .unwrap_or(self.recording.by_default);
+        let recorder = match (&self.recording.dir, record) {
+            (Some(dir), true) => {
+                let dir = dir.clone();
+                let dropped = self.metrics.recording_dropped.clone();
+                let sid = id.clone();
+                let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, dropped))
+                    .await
+                    .map_err(|e| OpenError::Recorder(format!("recorder task failed: {e}")))?
+                    .map_err(|e| OpenError::Recorder(e.to_string()))?;
+                Some(r)
+            }
+            _ => None,
+        };
+        let planned: Vec<v1::Plane> = plan.slices.iter().map(plane_to_wire).collect();
+        let session = Arc::new(Session::new(
+            id.clone(),
+            plan,
+            self.model_id.clone(),
+            recorder,
+            fov_centre,
+        ));
+        if claimed {
+            session.claim();
+        }
+        session.record(|r| {
+            r.session_started(&v1::SessionStarted {
+                session_id: id.clone(),
+                request: Some(req.clone()),
+                model_id: self.model_id.clone(),
+                server_version: env!("CARGO_PKG_VERSION").into(),
+                started_unix_s: unix_now_ns() as f64 * 1e-9,
+                planned_slices: planned.clone(),
+            })
+        });
+        if let Err(s) = self.sessions.insert(session.clone()) {
+            close_session(&s, "refused: too many sessions");
+            return Err(OpenError::TooMany);
+        }
+        self.metrics.sessions_open.set(self.sessions.len() as i64);
+        tracing::info!(session = %id, slices = planned.len(), client = %req.client_name, "session started");
+        Ok(session)
+    }
+
+    /// Removes a session and closes its recording (off the async threads:
+    /// closing waits for the writer).
+    pub async fn end_session(
+        &self,
+        id: &str,
+        why: &str,
+    ) -> Option<(Arc<Session>, Option<PathBuf>)> {
+        let session = self.sessions.remove(id)?;
+        self.metrics.sessions_open.set(self.sessions.len() as i64);
+        let s = session.clone();
+        let why = why.to_string();
+        let recording = tokio::task::spawn_blocking(move || close_session(&s, &why))
+            .await
+            .ok()
+            .flatten();
+        tracing::info!(session = %id, "session ended");
+        Some((session, recording))
     }
 
     /// Closes every open session's recording (server shutdown).
@@ -95,31 +216,12 @@ impl Service {
         })
     }
 
-    /// Queues a navigator; the receiver yields exactly one result.
     fn enqueue(
         &self,
         session: Arc<Session>,
         navigator: v1::Navigator,
     ) -> oneshot::Receiver<JobResult> {
-        self.state.metrics.navigators.inc();
-        session.navigators.fetch_add(1, Ordering::Relaxed);
-        let (tx, rx) = oneshot::channel();
-        let job = Job {
-            session,
-            navigator,
-            enqueued: Instant::now(),
-            reply: tx,
-        };
-        if let Err(refused) = self.state.submit(job) {
-            let (job, why) = match refused {
-                SubmitError::Overloaded(j) => (j, "server overloaded"),
-                SubmitError::ShuttingDown(j) => (j, "server shutting down"),
-            };
-            let reply = job.session.unprocessed(job.navigator.index, why);
-            finish(&self.state.metrics, &job.session, &job.navigator, &reply);
-            let _ = job.reply.send(Ok(reply));
-        }
-        rx
+        self.state.enqueue(session, navigator)
     }
 }
 
@@ -137,65 +239,24 @@ impl PoseFeedback for Service {
             .as_ref()
             .ok_or_else(|| invalid(InputError::Missing("plan")))?;
         let plan = stack_plan_from_wire(plan).map_err(invalid)?;
-        let fov_centre = req
-            .initial_fov
-            .as_ref()
-            .and_then(|f| f.centre.as_ref())
-            .map(|c| Point3::new(c.x, c.y, c.z));
-        let id = uuid::Uuid::new_v4().simple().to_string();
-        let record = req
-            .options
-            .as_ref()
-            .and_then(|o| o.record)
-            .unwrap_or(self.state.recording.by_default);
-        let recorder = match (&self.state.recording.dir, record) {
-            (Some(dir), true) => {
-                let dir = dir.clone();
-                let dropped = self.state.metrics.recording_dropped.clone();
-                let sid = id.clone();
-                let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, dropped))
-                    .await
-                    .map_err(|e| Status::internal(format!("recorder task failed: {e}")))?
-                    .map_err(|e| Status::internal(e.to_string()))?;
-                Some(r)
-            }
-            _ => None,
-        };
-        let recording = recorder
+        let session = self
+            .state
+            .open_session(req, plan, false)
+            .await
+            .map_err(|e| match e {
+                OpenError::TooMany => Status::resource_exhausted("too many open sessions"),
+                OpenError::Recorder(why) => Status::internal(why),
+            })?;
+        let recording = session
+            .recorder
+            .lock()
             .as_ref()
             .map(|r| r.path().display().to_string())
             .unwrap_or_default();
-        let planned: Vec<v1::Plane> = plan.slices.iter().map(plane_to_wire).collect();
-        let session = Arc::new(Session::new(
-            id.clone(),
-            plan,
-            self.state.model_id.clone(),
-            recorder,
-            fov_centre,
-        ));
-        session.record(|r| {
-            r.session_started(&v1::SessionStarted {
-                session_id: id.clone(),
-                request: Some(req.clone()),
-                model_id: self.state.model_id.clone(),
-                server_version: env!("CARGO_PKG_VERSION").into(),
-                started_unix_s: unix_now_ns() as f64 * 1e-9,
-                planned_slices: planned.clone(),
-            })
-        });
-        if let Err(s) = self.state.sessions.insert(session) {
-            close_session(&s, "refused: too many sessions");
-            return Err(Status::resource_exhausted("too many open sessions"));
-        }
-        self.state
-            .metrics
-            .sessions_open
-            .set(self.state.sessions.len() as i64);
-        tracing::info!(session = %id, slices = planned.len(), client = %req.client_name, "session started");
         Ok(Response::new(v1::StartSessionResponse {
-            session_id: id,
+            session_id: session.id.clone(),
             model_id: self.state.model_id.clone(),
-            planned_slices: planned,
+            planned_slices: session.plan.slices.iter().map(plane_to_wire).collect(),
             recording,
         }))
     }
@@ -205,20 +266,11 @@ impl PoseFeedback for Service {
         request: Request<v1::EndSessionRequest>,
     ) -> Result<Response<v1::EndSessionResponse>, Status> {
         let id = request.into_inner().session_id;
-        let session = self
+        let (session, recording) = self
             .state
-            .sessions
-            .remove(&id)
-            .ok_or_else(|| Status::not_found(format!("unknown session {id:?}")))?;
-        self.state
-            .metrics
-            .sessions_open
-            .set(self.state.sessions.len() as i64);
-        let s = session.clone();
-        let recording = tokio::task::spawn_blocking(move || close_session(&s, "ended by client"))
+            .end_session(&id, "ended by client")
             .await
-            .map_err(|e| Status::internal(format!("closing recording failed: {e}")))?;
-        tracing::info!(session = %id, "session ended");
+            .ok_or_else(|| Status::not_found(format!("unknown session {id:?}")))?;
         Ok(Response::new(v1::EndSessionResponse {
             navigators: session.navigators.load(Ordering::Relaxed),
             prescriptions: session.prescriptions.load(Ordering::Relaxed),

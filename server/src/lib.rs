@@ -1,7 +1,9 @@
 //! The e3pose daemon as a library: the pose pipeline, sessions and their
-//! safety rules, the worker pool, the gRPC and HTTP interfaces, and MCAP recording.
+//! safety rules, the worker pool, the gRPC and HTTP interfaces, the scanner
+//! bridges (ERTI, MRD), and MCAP recording.
 
 pub mod bench;
+pub mod bridge;
 pub mod config;
 pub mod convert;
 pub mod estimate;

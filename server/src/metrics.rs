@@ -16,6 +16,7 @@ pub struct Metrics {
     pub sessions_open: IntGauge,
     pub recording_dropped: IntCounter,
     pub backend_info: IntCounterVec,
+    pub bridge_errors: IntCounterVec,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -62,6 +63,14 @@ impl Metrics {
             &["backend", "model"],
         )
         .expect("static metric");
+        let bridge_errors = IntCounterVec::new(
+            Opts::new(
+                "bridge_errors_total",
+                "Scanner bridge messages refused (bad bytes, sizes, timeouts), by protocol and kind",
+            ),
+            &["protocol", "kind"],
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -71,6 +80,7 @@ impl Metrics {
             Box::new(sessions_open.clone()),
             Box::new(recording_dropped.clone()),
             Box::new(backend_info.clone()),
+            Box::new(bridge_errors.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -84,6 +94,7 @@ impl Metrics {
             sessions_open,
             recording_dropped,
             backend_info,
+            bridge_errors,
         }
     }
 

@@ -31,7 +31,7 @@ pub enum RecorderError {
 }
 
 /// Topics and their message types, in channel-id order.
-pub const TOPICS: [(&str, &str); 7] = [
+pub const TOPICS: [(&str, &str); 8] = [
     ("/session", "e3pose.v1.SessionStarted"),
     ("/navigator", "e3pose.v1.Navigator"),
     ("/prescription", "e3pose.v1.Prescription"),
@@ -40,6 +40,8 @@ pub const TOPICS: [(&str, &str); 7] = [
     // Foxglove well-known schemas, for viewing a session in Foxglove Studio.
     ("/head_pose", "foxglove.PoseInFrame"),
     ("/navigator_centre_slice", "foxglove.RawImage"),
+    // Scanner bridge exchanges (ERTI pings, MRD control messages).
+    ("/bridge", "e3pose.v1.BridgeExchange"),
 ];
 
 #[derive(Debug, Clone, Copy)]
@@ -51,6 +53,7 @@ enum Topic {
     End = 4,
     HeadPose = 5,
     CentreSlice = 6,
+    Bridge = 7,
 }
 
 #[derive(Debug)]
@@ -222,6 +225,10 @@ impl Recorder {
     pub fn foxglove_views(&self, pose: &foxglove::PoseInFrame, slice: &foxglove::RawImage) {
         self.send(Topic::HeadPose, pose, false);
         self.send(Topic::CentreSlice, slice, false);
+    }
+
+    pub fn bridge(&self, msg: &v1::BridgeExchange) {
+        self.send(Topic::Bridge, msg, true);
     }
 
     pub fn error(&self, msg: &v1::RecordedError) {

@@ -9,6 +9,8 @@ use e3pose_proto::v1::pose_feedback_server::PoseFeedbackServer;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
+use crate::bridge::erti_net::{self, Erti};
+use crate::bridge::mrd_net::{self, Mrd};
 use crate::config::Config;
 use crate::grpc::{AppState, RecordingSettings, Service};
 use crate::http::{HttpState, router};
@@ -21,6 +23,10 @@ use crate::worker::{WorkerPool, WorkerSettings};
 pub struct Running {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
+    /// ERTI image and transform ports, when `[erti]` is enabled.
+    pub erti_addrs: Option<(SocketAddr, SocketAddr)>,
+    /// MRD port, when `[mrd]` is enabled.
+    pub mrd_addr: Option<SocketAddr>,
     pub state: Arc<AppState>,
     stop: tokio::sync::watch::Sender<bool>,
     task: tokio::task::JoinHandle<anyhow::Result<()>>,
@@ -80,6 +86,25 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
     let http_listener = TcpListener::bind(config.listen.http).await?;
     let grpc_addr = grpc_listener.local_addr()?;
     let http_addr = http_listener.local_addr()?;
+    let (stop, stop_rx) = tokio::sync::watch::channel(false);
+    let mut bridges = tokio::task::JoinSet::new();
+    let mut erti_addrs = None;
+    if config.erti.enabled {
+        let images = TcpListener::bind(config.erti.images).await?;
+        let transforms = TcpListener::bind(config.erti.transforms).await?;
+        erti_addrs = Some((images.local_addr()?, transforms.local_addr()?));
+        let erti = Erti::new(state.clone(), config.erti.clone(), config.limits.max_voxels);
+        bridges.spawn(erti_net::run(erti, images, transforms, stop_rx.clone()));
+        tracing::info!(images = ?erti_addrs.map(|a| a.0), transforms = ?erti_addrs.map(|a| a.1), "ERTI bridge listening");
+    }
+    let mut mrd_addr = None;
+    if config.mrd.enabled {
+        let listener = TcpListener::bind(config.mrd.listen).await?;
+        mrd_addr = Some(listener.local_addr()?);
+        let mrd = Mrd::new(state.clone(), config.mrd.clone(), config.limits.max_voxels);
+        bridges.spawn(mrd_net::run(mrd, listener, stop_rx.clone()));
+        tracing::info!(addr = ?mrd_addr, "MRD bridge listening");
+    }
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
@@ -96,7 +121,6 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
     .max_encoding_message_size(max);
 
     let ready = Arc::new(AtomicBool::new(true));
-    let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let http = axum::serve(
         http_listener,
         router(HttpState {
@@ -119,6 +143,7 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
             let _ = http_stop.wait_for(|s| *s).await;
         });
         let (g, h) = tokio::join!(grpc, http);
+        while bridges.join_next().await.is_some() {}
         ready.store(false, Ordering::Release);
         // In-flight navigators finish, then every recording is closed.
         let st = task_state.clone();
@@ -137,6 +162,8 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
     Ok(Running {
         grpc_addr,
         http_addr,
+        erti_addrs,
+        mrd_addr,
         state,
         stop,
         task,

@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 
 use e3pose_core::geometry::prescribe;
 use e3pose_core::nalgebra::Point3;
@@ -32,7 +32,13 @@ pub struct Session {
     pub navigators: AtomicU32,
     pub prescriptions: AtomicU32,
     pub errors: AtomicU32,
+    /// Opening order among all sessions (newest = largest).
+    pub opened: u64,
+    /// Taken by a scanner bridge (ERTI series, MRD connection).
+    claimed: AtomicBool,
 }
+
+static OPENED: AtomicU64 = AtomicU64::new(0);
 
 /// Upper bound on concurrently open sessions (each holds a file and a thread).
 pub const MAX_SESSIONS: usize = 256;
@@ -57,7 +63,18 @@ impl Session {
             navigators: AtomicU32::new(0),
             prescriptions: AtomicU32::new(0),
             errors: AtomicU32::new(0),
+            opened: OPENED.fetch_add(1, Ordering::Relaxed),
+            claimed: AtomicBool::new(false),
         }
+    }
+
+    /// Marks the session as a bridge's; false if another already had it.
+    pub fn claim(&self) -> bool {
+        !self.claimed.swap(true, Ordering::AcqRel)
+    }
+
+    pub fn is_claimed(&self) -> bool {
+        self.claimed.load(Ordering::Acquire)
     }
 
     pub fn record(&self, f: impl FnOnce(&Recorder)) {
@@ -183,6 +200,15 @@ impl Sessions {
         }
         map.insert(session.id.clone(), session);
         Ok(())
+    }
+
+    /// Claims the newest open session no bridge has taken (a planning tool
+    /// opened it with StartSession; the scanner's images arrive over a bridge).
+    pub fn claim_newest(&self) -> Option<Arc<Session>> {
+        let map = self.map.lock();
+        let mut open: Vec<&Arc<Session>> = map.values().filter(|s| !s.is_claimed()).collect();
+        open.sort_by_key(|s| std::cmp::Reverse(s.opened));
+        open.into_iter().find(|s| s.claim()).cloned()
     }
 
     pub fn remove(&self, id: &str) -> Option<Arc<Session>> {
