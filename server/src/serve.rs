@@ -82,10 +82,7 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
         },
     });
 
-    let grpc_listener = TcpListener::bind(config.listen.grpc).await?;
-    let http_listener = TcpListener::bind(config.listen.http).await?;
-    let grpc_addr = grpc_listener.local_addr()?;
-    let http_addr = http_listener.local_addr()?;
+    // The bridges bind first: once the gRPC port accepts, every port does.
     let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let mut bridges = tokio::task::JoinSet::new();
     let mut erti_addrs = None;
@@ -105,6 +102,10 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
         bridges.spawn(mrd_net::run(mrd, listener, stop_rx.clone()));
         tracing::info!(addr = ?mrd_addr, "MRD bridge listening");
     }
+    let grpc_listener = TcpListener::bind(config.listen.grpc).await?;
+    let http_listener = TcpListener::bind(config.listen.http).await?;
+    let grpc_addr = grpc_listener.local_addr()?;
+    let http_addr = http_listener.local_addr()?;
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter

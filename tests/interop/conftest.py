@@ -66,13 +66,18 @@ def permissive_bundle(dst: Path) -> Path:
 
 
 class Server:
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, config_text: str = ""):
         self.grpc_port = _free_port()
         self.http_port = _free_port()
         self.record_dir = tmp / "recordings"
         model = permissive_bundle(tmp / "bundle")
+        config = []
+        if config_text:
+            path = tmp / "e3pose.toml"
+            path.write_text(config_text)
+            config = ["--config", str(path)]
         self.proc = subprocess.Popen(
-            [str(_binary()), "serve", "--model", str(model), "--backend", "cpu",
+            [str(_binary()), "serve", *config, "--model", str(model), "--backend", "cpu",
              "--grpc-listen", f"127.0.0.1:{self.grpc_port}",
              "--http-listen", f"127.0.0.1:{self.http_port}",
              "--record-dir", str(self.record_dir)],
@@ -107,5 +112,25 @@ class Server:
 @pytest.fixture
 def server(tmp_path):
     s = Server(tmp_path)
+    yield s
+    s.stop()
+
+
+BRIDGE_SLICES = 4
+
+
+@pytest.fixture
+def bridge_server(tmp_path):
+    """The server with the ERTI and MRD bridges on free loopback ports."""
+    ports = {name: _free_port() for name in ("images", "transforms", "mrd")}
+    stack = f'orientation = "axial"\nslices = {BRIDGE_SLICES}\nthickness_mm = 3.0\nspacing_mm = 3.5\n'
+    text = (
+        f'[erti]\nenabled = true\nimages = "127.0.0.1:{ports["images"]}"\n'
+        f'transforms = "127.0.0.1:{ports["transforms"]}"\n[erti.stack]\n{stack}'
+        f'[mrd]\nenabled = true\nlisten = "127.0.0.1:{ports["mrd"]}"\n[mrd.stack]\n{stack}'
+    )
+    s = Server(tmp_path, text)
+    s.ports = ports
+    # The server binds the bridge ports before the gRPC port it waited for.
     yield s
     s.stop()
