@@ -104,10 +104,23 @@ fn check_frame(got: &SliceFrame, k: u32) {
     );
 }
 
+/// Every recording's messages. A session a bridge ended just before the
+/// shutdown may still be closing its file on a blocking thread: wait
+/// (bounded) until each file is a complete MCAP.
 fn recordings(dir: &Path) -> Vec<Vec<(String, Vec<u8>)>> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).expect("record dir") {
-        let bytes = std::fs::read(e.expect("entry").path()).expect("read");
+        let path = e.expect("entry").path();
+        let start = std::time::Instant::now();
+        let bytes = loop {
+            let b = std::fs::read(&path).expect("read");
+            let complete =
+                mcap::MessageStream::new(&b).is_ok_and(|m| m.into_iter().all(|r| r.is_ok()));
+            if complete || start.elapsed() > WAIT {
+                break b;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
         out.push(
             mcap::MessageStream::new(&bytes)
                 .expect("mcap")

@@ -263,7 +263,11 @@ def test_erti_bad_magic_is_refused_and_the_listener_keeps_serving(bridge_server)
     msg, _, _ = erti_image(0, False, False)
     with socket.create_connection(("127.0.0.1", ports["images"]), timeout=30) as s:
         s.sendall(b"JUNK" + msg[4:])
-        assert s.recv(1) == b"", "the server hangs up on a wrong magic"
+        try:
+            hung_up = s.recv(1) == b""
+        except ConnectionResetError:  # it hung up with our bytes unread
+            hung_up = True
+        assert hung_up, "the server hangs up on a wrong magic"
     with socket.create_connection(("127.0.0.1", ports["transforms"]), timeout=30) as tsock:
         with socket.create_connection(("127.0.0.1", ports["images"]), timeout=30) as s:
             s.sendall(msg)
@@ -335,8 +339,9 @@ def test_mrd_client_from_the_ismrmrd_package_gets_prescriptions(bridge_server, s
     assert sorted(x["image_index"] for x in replies) == list(range(BRIDGE_SLICES))
     by_index = {x["image_index"]: x for x in replies}
     bridge_server.stop()
-    navs = recorded_navigators(bridge_server.record_dir, pb2)
-    assert len(navs) == BRIDGE_SLICES
+    # Recorded as answered (a superseded navigator is answered first): match by index.
+    navs = sorted(recorded_navigators(bridge_server.record_dir, pb2), key=lambda n: n.index)
+    assert [n.index for n in navs] == list(range(BRIDGE_SLICES))
     for nav, (affine, V) in zip(navs, sent):
         assert nav.voxel_type == pb2.VOXEL_TYPE_FLOAT32
         check_decoded(nav, affine, V, "<f4")
