@@ -1,0 +1,75 @@
+//! The shipped default model (`models/default`) loads in the engine and finds
+//! the brain of a committed simulated navigator.
+//!
+//! The navigator was written by
+//! `e3pose-sim navigator --ga 30 --seed 7 --voxel 6 --image docs/examples/navigator-ga30-6mm.nii.gz`,
+//! which printed the true head origin (brain centre of mass) below. The
+//! default model is a preview whose rotation is untrained (see its model
+//! card), so only the translation is held to a tolerance here; the rotation
+//! must at least be a proper rotation.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+const TRUE_CENTRE_LPS_MM: [f64; 3] = [-2.742, -17.097, -1.284];
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+#[test]
+fn default_model_estimates_the_example_navigator() {
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        .args(["estimate", "--backend", "cpu", "--model"])
+        .arg(root().join("models/default"))
+        .arg(root().join("docs/examples/navigator-ga30-6mm.nii.gz"))
+        .output()
+        .expect("run e3pose");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "estimate failed: {stderr}");
+    let records: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON records");
+    let rec = &records[0];
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("models/default/manifest.json")).expect("manifest"),
+    )
+    .expect("manifest JSON");
+    assert_eq!(rec["model_id"], manifest["model_id"]);
+    assert_ne!(rec["status"], "ERROR", "{rec}");
+    let centre: Vec<f64> = rec["brain_centre_lps_mm"]
+        .as_array()
+        .expect("centre")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    let err = centre
+        .iter()
+        .zip(TRUE_CENTRE_LPS_MM)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(
+        err < 6.0,
+        "brain centre {centre:?} is {err:.1} mm from the truth"
+    );
+    let pose = rec["pose_world"].as_array().expect("pose");
+    let r: Vec<Vec<f64>> = pose[..3]
+        .iter()
+        .map(|row| {
+            row.as_array().expect("row")[..3]
+                .iter()
+                .map(|v| v.as_f64().expect("f64"))
+                .collect()
+        })
+        .collect();
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|k| r[k][i] * r[k][j]).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            assert!((dot - want).abs() < 1e-6, "rotation not orthonormal: {r:?}");
+        }
+    }
+    let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+    assert!((det - 1.0).abs() < 1e-6, "det {det}");
+}
