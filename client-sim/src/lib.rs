@@ -19,6 +19,11 @@
 //!   eye labels).
 //! - [`dataset`]: reproducible training-set export (NIfTI + pose CSV).
 //! - [`preview`]: PNG montages of orthogonal slices with a label overlay.
+//! - [`scan`]: the closed-loop interleaved acquisition against a pose server
+//!   (over a [`link::PoseLink`]), scored against motion-blind prescriptions.
+//! - [`soak`]: many concurrent scanners at TR cadence, latency and reply books.
+//! - [`wire`], [`link`], [`stats`], [`chart`]: e3pose.v1 encoding, the gRPC
+//!   link, percentiles and the reply ledger, PNG charts.
 //!
 //! A simulated session, navigator by navigator:
 //!
@@ -48,13 +53,19 @@
 pub mod acquisition;
 pub mod annotation;
 pub mod artifacts;
+pub mod chart;
 pub mod dataset;
 mod font;
+pub mod link;
 pub mod motion;
 pub mod phantom;
 pub mod preview;
 pub mod rng;
+pub mod scan;
 mod sdf;
+pub mod soak;
+pub mod stats;
+pub mod wire;
 
 pub use acquisition::{
     Acquisition, NavigatorSpec, Psf, RenderOptions, acquire, acquire_navigator, render,

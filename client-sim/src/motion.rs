@@ -257,6 +257,35 @@ impl Trajectory {
         self.samples.iter().map(|s| &s.pose)
     }
 
+    /// The pose at time `t_s` between samples: rotation by slerp, translation
+    /// linearly (the model says nothing finer than a TR). Before the first
+    /// sample or after the last, the end pose holds. `None` when empty.
+    pub fn pose_at(&self, t_s: f64) -> Option<Pose> {
+        let first = self.samples.first()?;
+        let after = self.samples.partition_point(|s| s.time_s <= t_s);
+        if after == 0 || !t_s.is_finite() {
+            return Some(first.pose);
+        }
+        let a = &self.samples[after - 1];
+        let Some(b) = self.samples.get(after) else {
+            return Some(a.pose);
+        };
+        let span = b.time_s - a.time_s;
+        let w = if span > 0.0 {
+            ((t_s - a.time_s) / span).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let qa = UnitQuaternion::from_rotation_matrix(&a.pose.rotation);
+        let qb = UnitQuaternion::from_rotation_matrix(&b.pose.rotation);
+        // Slerp is undefined for antipodal pairs; fall back to the earlier pose.
+        let q = qa.try_slerp(&qb, w, 1e-9).unwrap_or(qa);
+        Some(Pose::new(
+            q.to_rotation_matrix(),
+            a.pose.translation * (1.0 - w) + b.pose.translation * w,
+        ))
+    }
+
     /// Rotation (degrees) between consecutive TRs.
     pub fn step_angles_deg(&self) -> Vec<f64> {
         self.samples
@@ -364,6 +393,33 @@ pub fn rotation_deg(axis: Vector3<f64>, deg: f64) -> Rotation3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pose_at_interpolates_between_trs() {
+        let start = Pose::new(Rotation3::identity(), Vector3::new(0.0, 0.0, 0.0));
+        let end = Pose::new(
+            rotation_deg(Vector3::z(), 40.0),
+            Vector3::new(10.0, 0.0, -4.0),
+        );
+        let t = Trajectory {
+            samples: [(0.0, start), (3.0, end)]
+                .into_iter()
+                .map(|(time_s, pose)| TrajectorySample {
+                    time_s,
+                    state: MotionState::Drift,
+                    pose,
+                })
+                .collect(),
+        };
+        let mid = t.pose_at(0.75).expect("pose");
+        let angle = e3pose_core::metrics::rotation_error(&mid.rotation, &start.rotation);
+        assert!((angle.to_degrees() - 10.0).abs() < 1e-9);
+        assert!((mid.translation - Vector3::new(2.5, 0.0, -1.0)).norm() < 1e-12);
+        assert_eq!(t.pose_at(-1.0), Some(start));
+        assert_eq!(t.pose_at(3.0), Some(end));
+        assert_eq!(t.pose_at(99.0), Some(end));
+        assert_eq!(Trajectory::default().pose_at(0.0), None);
+    }
 
     #[test]
     fn regimes_have_the_expected_step_sizes() {

@@ -45,7 +45,7 @@ impl RgbImage {
         }
     }
 
-    fn put(&mut self, x: usize, y: usize, c: [u8; 3]) {
+    pub(crate) fn put(&mut self, x: usize, y: usize, c: [u8; 3]) {
         if x < self.width && y < self.height {
             let i = (y * self.width + x) * 3;
             self.data[i..i + 3].copy_from_slice(&c);

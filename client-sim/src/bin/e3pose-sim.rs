@@ -109,6 +109,53 @@ enum Command {
         #[arg(long)]
         lesion_mm: Option<f64>,
     },
+    /// A closed-loop interleaved acquisition against a pose server: per slice
+    /// the pose error, the acquired slice's obliqueness and offset against the
+    /// true target, the latency and the status, with a motion-blind baseline.
+    Scan {
+        /// Server address (host:port or http://host:port).
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        server: String,
+        /// Wire protocol (only grpc today; erti and mrd are planned).
+        #[arg(long, default_value = "grpc")]
+        protocol: e3pose_client_sim::link::Protocol,
+        #[command(flatten)]
+        scan: ScanArgs,
+    },
+    /// Many concurrent simulated scanners at TR cadence: latency percentiles,
+    /// throughput, statuses, and exactly one reply per request.
+    Soak {
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        server: String,
+        #[arg(long, default_value = "grpc")]
+        protocol: e3pose_client_sim::link::Protocol,
+        /// Simulated scanners (sessions) in all.
+        #[arg(long, default_value_t = 4)]
+        sessions: usize,
+        /// Sessions running at once (default: all of them).
+        #[arg(long)]
+        concurrency: Option<usize>,
+        /// How long each session scans, e.g. 30s, 10m.
+        #[arg(long, default_value = "30s", value_parser = parse_seconds)]
+        duration: f64,
+        /// Navigator cadence, e.g. 3s.
+        #[arg(long, default_value = "3s", value_parser = parse_seconds)]
+        tr: f64,
+        /// Distinct simulated navigators cycled through.
+        #[arg(long, default_value_t = 6)]
+        pool: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Seconds to wait for one reply before counting it lost.
+        #[arg(long, default_value_t = 30.0)]
+        reply_timeout: f64,
+        /// Ask the server not to record the soak sessions.
+        #[arg(long)]
+        no_record: bool,
+        /// Writes soak.json and latency.png here.
+        #[arg(long, default_value = "out/soak")]
+        out: PathBuf,
+    },
     /// Simulate a head motion trajectory (one pose per TR) and write it as CSV.
     Motion {
         #[arg(long, default_value_t = 100)]
@@ -126,6 +173,207 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// The simulated stack of `scan` (shared with `e3pose demo`).
+#[derive(clap::Args, Debug)]
+struct ScanArgs {
+    /// Slices in the stack (one navigator each).
+    #[arg(long, default_value_t = 12)]
+    slices: usize,
+    /// Stacks to run (seeds SEED, SEED+1, ...), summarised together.
+    #[arg(long, default_value_t = 1)]
+    stacks: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long, default_value_t = 30.0)]
+    ga: f64,
+    /// sagittal, coronal or axial (head frame).
+    #[arg(long, default_value = "axial")]
+    orientation: e3pose_core::geometry::Orientation,
+    #[arg(long, default_value_t = 3.0)]
+    thickness: f64,
+    #[arg(long, default_value_t = 3.5)]
+    spacing: f64,
+    /// Head motion: still, default or active.
+    #[arg(long, default_value = "active")]
+    motion: String,
+    /// Navigator cadence, e.g. 3s.
+    #[arg(long, default_value = "3s", value_parser = parse_seconds)]
+    tr: f64,
+    /// Navigator → slice acquisition delay, e.g. 1s.
+    #[arg(long, default_value = "1s", value_parser = parse_seconds)]
+    slice_delay: f64,
+    /// Send each navigator as soon as the last reply is in, not at TR pace.
+    #[arg(long)]
+    fast: bool,
+    /// Ask the server not to record the session.
+    #[arg(long)]
+    no_record: bool,
+    /// Writes scan.json and trajectory.png here.
+    #[arg(long, default_value = "out/scan")]
+    out: PathBuf,
+}
+
+impl ScanArgs {
+    fn config(&self) -> Result<e3pose_client_sim::scan::ScanConfig> {
+        let mut motion = match self.motion.as_str() {
+            "still" => MotionModel::still(),
+            "default" => MotionModel::default(),
+            "active" => MotionModel::active(),
+            other => anyhow::bail!("unknown motion model {other:?} (still, default, active)"),
+        };
+        motion.tr_s = self.tr;
+        Ok(e3pose_client_sim::scan::ScanConfig {
+            ga_weeks: self.ga,
+            seed: self.seed,
+            slices: self.slices,
+            orientation: self.orientation,
+            thickness_mm: self.thickness,
+            spacing_mm: self.spacing,
+            motion,
+            slice_delay_s: self.slice_delay,
+            pace: if self.fast {
+                e3pose_client_sim::scan::Pace::Fast
+            } else {
+                e3pose_client_sim::scan::Pace::Scanner
+            },
+            record: if self.no_record { Some(false) } else { None },
+            ..Default::default()
+        })
+    }
+}
+
+/// "3s", "500ms", "10m", "1h" or plain seconds.
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    let s = s.trim();
+    let (num, scale) = if let Some(n) = s.strip_suffix("ms") {
+        (n, 1e-3)
+    } else if let Some(n) = s.strip_suffix('s') {
+        (n, 1.0)
+    } else if let Some(n) = s.strip_suffix('m') {
+        (n, 60.0)
+    } else if let Some(n) = s.strip_suffix('h') {
+        (n, 3600.0)
+    } else {
+        (s, 1.0)
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("{s:?} is not a duration (e.g. 3s, 500ms, 10m)"))?;
+    if v.is_finite() && v > 0.0 {
+        Ok(v * scale)
+    } else {
+        Err(format!("{s:?}: a duration must be positive"))
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn scan(server: &str, args: &ScanArgs) -> Result<()> {
+    let config = args.config()?;
+    let timeout = std::time::Duration::from_secs(60);
+    let server = server.to_string();
+    let study = runtime()?.block_on(async {
+        let mut stdout = std::io::stdout();
+        e3pose_client_sim::scan::run_study(
+            || e3pose_client_sim::link::GrpcLink::connect(&server, timeout),
+            &config,
+            args.stacks,
+            &mut stdout,
+            Some(&args.out),
+        )
+        .await
+    })?;
+    let extra: usize = study.stacks.iter().map(|s| s.extra_replies).sum();
+    anyhow::ensure!(
+        extra == 0,
+        "the server sent {extra} replies beyond one per navigator"
+    );
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn soak(
+    server: &str,
+    sessions: usize,
+    concurrency: Option<usize>,
+    duration: f64,
+    tr: f64,
+    pool: usize,
+    seed: u64,
+    reply_timeout: f64,
+    no_record: bool,
+    out: &std::path::Path,
+) -> Result<bool> {
+    use e3pose_client_sim::soak::{SoakConfig, navigator_pool, report_text, run_soak};
+    use std::sync::Arc;
+    let config = SoakConfig {
+        sessions,
+        concurrency: concurrency.unwrap_or(sessions),
+        duration: std::time::Duration::from_secs_f64(duration),
+        tr_s: tr,
+        record: if no_record { Some(false) } else { None },
+    };
+    config.validate()?;
+    anyhow::ensure!(pool >= 1, "--pool must be at least 1");
+    let bar = ProgressBar::new(pool as u64).with_style(
+        ProgressStyle::with_template("{msg} {bar:30} {pos}/{len}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("simulating navigators");
+    let navigators = navigator_pool(pool, seed, 6.0, |n| bar.set_position(n as u64))?;
+    bar.finish_and_clear();
+    let expected = (config.sessions * config.slices_per_session()) as u64;
+    let bar = ProgressBar::new(expected).with_style(
+        ProgressStyle::with_template("{elapsed_precise} {bar:30} {pos}/{len} replies  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let progress = bar.clone();
+    let on_reply: e3pose_client_sim::soak::OnReply = Arc::new(move |_, ms| {
+        progress.inc(1);
+        progress.set_message(format!("last {ms:.0} ms"));
+    });
+    let timeout = std::time::Duration::from_secs_f64(reply_timeout);
+    let server = server.to_string();
+    let report = runtime()?.block_on(run_soak(
+        move || {
+            let server = server.clone();
+            async move { e3pose_client_sim::link::GrpcLink::connect(&server, timeout).await }
+        },
+        &config,
+        Arc::new(navigators),
+        on_reply,
+    ))?;
+    bar.finish_and_clear();
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let json = out.join("soak.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let png = out.join("latency.png");
+    e3pose_client_sim::chart::histogram(
+        &report.latencies_ms,
+        60,
+        Some((e3pose_client_sim::soak::BUDGET_MS, "1 S BUDGET")),
+        &format!(
+            "ROUND-TRIP LATENCY, {} SESSIONS AT TR {} S",
+            report.sessions, report.tr_s
+        ),
+        "MS",
+    )
+    .write_png(&png)?;
+    use std::io::Write;
+    let mut stdout = std::io::stdout();
+    write!(stdout, "{}", report_text(&report))?;
+    writeln!(stdout, "wrote {} and {}", json.display(), png.display())?;
+    Ok(report.passed())
 }
 
 /// CPU time (user + system, all threads) of this process in seconds, from
@@ -173,6 +421,40 @@ fn navigator_artifacts(
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Scan {
+            server,
+            protocol: _,
+            scan: args,
+        } => scan(&server, &args)?,
+        Command::Soak {
+            server,
+            protocol: _,
+            sessions,
+            concurrency,
+            duration,
+            tr,
+            pool,
+            seed,
+            reply_timeout,
+            no_record,
+            out,
+        } => {
+            let passed = soak(
+                &server,
+                sessions,
+                concurrency,
+                duration,
+                tr,
+                pool,
+                seed,
+                reply_timeout,
+                no_record,
+                &out,
+            )?;
+            if !passed {
+                std::process::exit(1);
+            }
+        }
         Command::Preview {
             ga,
             seed,

@@ -1,0 +1,355 @@
+//! Plain line charts and histograms as PNG (the simulator's own font), for
+//! a scan's trajectory and a soak run's latency distribution.
+
+use crate::font::{draw_text, text_width};
+use crate::preview::RgbImage;
+
+pub const BLUE: [u8; 3] = [40, 110, 220];
+pub const ORANGE: [u8; 3] = [235, 130, 30];
+pub const GREEN: [u8; 3] = [40, 160, 70];
+pub const RED: [u8; 3] = [210, 40, 40];
+pub const GREY: [u8; 3] = [150, 150, 150];
+const INK: [u8; 3] = [20, 20, 20];
+const PAPER: [u8; 3] = [255, 255, 255];
+const GRID: [u8; 3] = [225, 225, 225];
+
+/// One line of a panel; `None` leaves a gap.
+#[derive(Debug, Clone)]
+pub struct Series {
+    pub name: String,
+    pub color: [u8; 3],
+    pub values: Vec<Option<f64>>,
+}
+
+/// One chart: x is the sample index, y the series' values.
+#[derive(Debug, Clone)]
+pub struct Panel {
+    pub title: String,
+    pub series: Vec<Series>,
+    /// A horizontal reference line (value, label), e.g. a budget.
+    pub reference: Option<(f64, String)>,
+}
+
+const W: usize = 900;
+const H: usize = 210;
+const LEFT: usize = 70;
+const RIGHT: usize = 20;
+const TOP: usize = 30;
+const BOTTOM: usize = 28;
+
+fn fill(img: &mut RgbImage, c: [u8; 3]) {
+    for px in img.data.chunks_exact_mut(3) {
+        px.copy_from_slice(&c);
+    }
+}
+
+fn text(img: &mut RgbImage, s: &str, x: usize, y: usize, c: [u8; 3]) {
+    draw_text(s, x, y, 1, |px, py| img.put(px, py, c));
+}
+
+/// Bresenham with a 2-pixel pen.
+fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: [u8; 3]) {
+    let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
+    let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
+    let (mut x, mut y, mut err) = (x0, y0, dx + dy);
+    loop {
+        for (ox, oy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            if x + ox >= 0 && y + oy >= 0 {
+                img.put((x + ox) as usize, (y + oy) as usize, c);
+            }
+        }
+        if x == x1 && y == y1 {
+            break;
+        }
+        let e2 = 2 * err;
+        if e2 >= dy {
+            err += dy;
+            x += sx;
+        }
+        if e2 <= dx {
+            err += dx;
+            y += sy;
+        }
+    }
+}
+
+fn hline_dashed(img: &mut RgbImage, x0: usize, x1: usize, y: usize, c: [u8; 3]) {
+    for x in (x0..x1).filter(|x| (x / 6) % 2 == 0) {
+        img.put(x, y, c);
+        img.put(x, y + 1, c);
+    }
+}
+
+fn vline_dashed(img: &mut RgbImage, x: usize, y0: usize, y1: usize, c: [u8; 3]) {
+    for y in (y0..y1).filter(|y| (y / 6) % 2 == 0) {
+        img.put(x, y, c);
+        img.put(x + 1, y, c);
+    }
+}
+
+/// A round step (1, 2 or 5 × 10ⁿ) giving about `ticks` intervals over `span`.
+fn nice_step(span: f64, ticks: f64) -> f64 {
+    let raw = (span / ticks).max(1e-12);
+    let mag = 10f64.powf(raw.log10().floor());
+    let f = raw / mag;
+    mag * if f <= 1.0 {
+        1.0
+    } else if f <= 2.0 {
+        2.0
+    } else if f <= 5.0 {
+        5.0
+    } else {
+        10.0
+    }
+}
+
+fn label(v: f64, step: f64) -> String {
+    if step >= 1.0 {
+        format!("{v:.0}")
+    } else if step >= 0.1 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+fn draw_panel(img: &mut RgbImage, p: &Panel, y_off: usize) {
+    let n = p.series.iter().map(|s| s.values.len()).max().unwrap_or(0);
+    let values = p
+        .series
+        .iter()
+        .flat_map(|s| s.values.iter().flatten())
+        .copied()
+        .chain(p.reference.as_ref().map(|r| r.0))
+        .filter(|v| v.is_finite());
+    let (lo, hi) = values.fold((0.0f64, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    let hi = if hi.is_finite() && hi > lo {
+        hi
+    } else {
+        lo + 1.0
+    };
+    let step = nice_step(hi - lo, 4.0);
+    let (lo, hi) = ((lo / step).floor() * step, (hi / step).ceil() * step);
+    let (x0, x1) = (LEFT, W - RIGHT);
+    let (y0, y1) = (y_off + TOP, y_off + H - BOTTOM);
+    let px = |i: usize| -> i64 {
+        if n <= 1 {
+            x0 as i64
+        } else {
+            (x0 as f64 + i as f64 / (n - 1) as f64 * (x1 - x0) as f64).round() as i64
+        }
+    };
+    let py =
+        |v: f64| -> i64 { (y1 as f64 - (v - lo) / (hi - lo) * (y1 - y0) as f64).round() as i64 };
+    let mut t = lo;
+    while t <= hi + step * 1e-6 {
+        let y = py(t).max(0) as usize;
+        for x in x0..x1 {
+            img.put(x, y, GRID);
+        }
+        let s = label(t, step);
+        text(
+            img,
+            &s,
+            LEFT.saturating_sub(6 + text_width(&s, 1)),
+            y.saturating_sub(3),
+            INK,
+        );
+        t += step;
+    }
+    for y in y0..=y1 {
+        img.put(x0, y, INK);
+    }
+    for x in x0..=x1 {
+        img.put(x, y1, INK);
+    }
+    let xstep = nice_step(n.max(2) as f64 - 1.0, 8.0).max(1.0) as usize;
+    for i in (0..n).step_by(xstep) {
+        let s = i.to_string();
+        text(
+            img,
+            &s,
+            (px(i) as usize).saturating_sub(text_width(&s, 1) / 2),
+            y1 + 6,
+            INK,
+        );
+    }
+    text(img, &p.title, x0, y_off + 8, INK);
+    let mut lx = x0 + text_width(&p.title, 1) + 24;
+    for s in &p.series {
+        for x in lx..lx + 16 {
+            img.put(x, y_off + 10, s.color);
+            img.put(x, y_off + 11, s.color);
+        }
+        text(img, &s.name, lx + 20, y_off + 8, s.color);
+        lx += 20 + text_width(&s.name, 1) + 24;
+    }
+    if let Some((v, name)) = &p.reference {
+        let y = py(*v).max(0) as usize;
+        hline_dashed(img, x0, x1, y, RED);
+        text(
+            img,
+            name,
+            x1.saturating_sub(text_width(name, 1)),
+            y.saturating_sub(10),
+            RED,
+        );
+    }
+    for s in &p.series {
+        let mut last: Option<(i64, i64)> = None;
+        for (i, v) in s.values.iter().enumerate() {
+            match v.filter(|v| v.is_finite()) {
+                Some(v) => {
+                    let pt = (px(i), py(v));
+                    match last {
+                        Some(l) => line(img, l, pt, s.color),
+                        None => line(img, pt, pt, s.color),
+                    }
+                    // a dot marks each sample
+                    for d in [(-1, -1), (2, -1), (-1, 2), (2, 2)] {
+                        line(img, pt, (pt.0 + d.0, pt.1 + d.1), s.color);
+                    }
+                    last = Some(pt);
+                }
+                None => last = None,
+            }
+        }
+    }
+}
+
+/// Panels stacked top to bottom, with a caption line under them.
+pub fn panels(ps: &[Panel], caption: &str) -> RgbImage {
+    let mut img = RgbImage::new(W, H * ps.len() + 24);
+    fill(&mut img, PAPER);
+    for (i, p) in ps.iter().enumerate() {
+        draw_panel(&mut img, p, i * H);
+    }
+    text(&mut img, caption, LEFT, H * ps.len() + 6, GREY);
+    img
+}
+
+/// A histogram of `values` over [0, max(values, marker)] with `bins` bars,
+/// a dashed vertical marker (e.g. the latency budget), title and caption.
+pub fn histogram(
+    values: &[f64],
+    bins: usize,
+    marker: Option<(f64, &str)>,
+    title: &str,
+    x_label: &str,
+) -> RgbImage {
+    let (w, h) = (W, 360);
+    let mut img = RgbImage::new(w, h);
+    fill(&mut img, PAPER);
+    let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    let top = finite
+        .iter()
+        .copied()
+        .chain(marker.map(|m| m.0))
+        .fold(0.0f64, f64::max)
+        * 1.05;
+    let top = if top > 0.0 { top } else { 1.0 };
+    let bins = bins.max(1);
+    let mut counts = vec![0usize; bins];
+    for v in &finite {
+        let b = ((v.max(0.0) / top) * bins as f64) as usize;
+        counts[b.min(bins - 1)] += 1;
+    }
+    let peak = counts.iter().copied().max().unwrap_or(0).max(1);
+    let (x0, x1, y0, y1) = (LEFT, w - RIGHT, TOP + 10, h - BOTTOM - 10);
+    let bar = (x1 - x0) as f64 / bins as f64;
+    for (i, &c) in counts.iter().enumerate() {
+        let bh = (c as f64 / peak as f64 * (y1 - y0) as f64).round() as usize;
+        let xa = x0 + (i as f64 * bar).round() as usize;
+        let xb = (x0 + ((i + 1) as f64 * bar).round() as usize).saturating_sub(1);
+        for x in xa..xb.max(xa + 1) {
+            for y in (y1 - bh)..y1 {
+                img.put(x, y, BLUE);
+            }
+        }
+    }
+    for y in y0..=y1 {
+        img.put(x0, y, INK);
+    }
+    for x in x0..=x1 {
+        img.put(x, y1, INK);
+    }
+    let step = nice_step(top, 8.0);
+    let mut t = 0.0;
+    while t <= top {
+        let x = x0 + (t / top * (x1 - x0) as f64).round() as usize;
+        let s = label(t, step);
+        text(
+            &mut img,
+            &s,
+            x.saturating_sub(text_width(&s, 1) / 2),
+            y1 + 6,
+            INK,
+        );
+        for y in y1..y1 + 4 {
+            img.put(x, y, INK);
+        }
+        t += step;
+    }
+    let peak_s = peak.to_string();
+    text(
+        &mut img,
+        &peak_s,
+        LEFT.saturating_sub(6 + text_width(&peak_s, 1)),
+        y0,
+        INK,
+    );
+    text(&mut img, "0", LEFT - 12, y1 - 3, INK);
+    if let Some((v, name)) = marker {
+        let x = x0 + (v / top * (x1 - x0) as f64).round() as usize;
+        vline_dashed(&mut img, x, y0, y1, RED);
+        text(&mut img, name, x + 6, y0, RED);
+    }
+    draw_text(title, x0, 10, 2, |px, py| img.put(px, py, INK));
+    text(
+        &mut img,
+        x_label,
+        x1.saturating_sub(text_width(x_label, 1)),
+        h - 14,
+        INK,
+    );
+    img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn steps_are_round() {
+        assert_eq!(nice_step(10.0, 4.0), 5.0);
+        assert_eq!(nice_step(1000.0, 8.0), 200.0);
+        assert_eq!(nice_step(0.3, 4.0), 0.1);
+    }
+
+    #[test]
+    fn charts_draw_their_series_and_markers() {
+        let p = Panel {
+            title: "T".into(),
+            series: vec![Series {
+                name: "A".into(),
+                color: GREEN,
+                values: vec![Some(1.0), None, Some(3.0), Some(2.0)],
+            }],
+            reference: Some((2.5, "REF".into())),
+        };
+        let img = panels(&[p], "CAPTION");
+        let has = |c: [u8; 3]| img.data.chunks_exact(3).any(|px| px == c);
+        assert!(has(GREEN) && has(RED));
+        let h = histogram(
+            &[100.0, 200.0, 250.0, f64::NAN],
+            20,
+            Some((1000.0, "1 S")),
+            "L",
+            "MS",
+        );
+        let has = |c: [u8; 3]| h.data.chunks_exact(3).any(|px| px == c);
+        assert!(has(BLUE) && has(RED));
+    }
+}

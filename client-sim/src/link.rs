@@ -1,0 +1,235 @@
+//! How the simulated scanner reaches a pose server: a [`PoseLink`] opens a
+//! session, trades one navigator for one prescription, and closes. Only the
+//! native gRPC API is implemented ([`GrpcLink`], the bidirectional `Stream`);
+//! the bridge protocols (ERTI, MRD) can join behind the same trait.
+
+use std::future::Future;
+use std::time::Duration;
+
+use e3pose_proto::v1;
+use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
+use thiserror::Error;
+use tokio::sync::mpsc;
+use tonic::transport::Channel;
+
+#[derive(Debug, Error)]
+pub enum LinkError {
+    #[error("cannot connect to {addr}: {reason}")]
+    Connect { addr: String, reason: String },
+    #[error("{call} failed: {status}")]
+    Call {
+        call: &'static str,
+        status: Box<tonic::Status>,
+    },
+    #[error("the server closed the stream before answering navigator {0}")]
+    StreamClosed(u32),
+    #[error("no open session (call open first)")]
+    NoSession,
+    #[error("no reply to navigator {index} within {seconds} s")]
+    Timeout { index: u32, seconds: f64 },
+}
+
+/// The wire protocol a link speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Protocol {
+    Grpc,
+}
+
+impl std::str::FromStr for Protocol {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "grpc" => Ok(Protocol::Grpc),
+            "erti" | "mrd" => Err(format!(
+                "protocol {s:?} is not implemented by the simulator yet (only grpc)"
+            )),
+            other => Err(format!("unknown protocol {other:?} (grpc)")),
+        }
+    }
+}
+
+/// What closing a session reports.
+#[derive(Debug, Clone, Default)]
+pub struct Closed {
+    pub end: v1::EndSessionResponse,
+    /// Replies that arrived after the last navigator was answered (the
+    /// server must send none: exactly one reply per navigator).
+    pub extra_replies: Vec<v1::Prescription>,
+}
+
+/// One scanner's connection to a pose server.
+pub trait PoseLink: Send {
+    fn open(
+        &mut self,
+        request: v1::StartSessionRequest,
+    ) -> impl Future<Output = Result<v1::StartSessionResponse, LinkError>> + Send;
+
+    /// Sends one navigator and waits for the reply to it.
+    fn exchange(
+        &mut self,
+        navigator: v1::Navigator,
+    ) -> impl Future<Output = Result<v1::Prescription, LinkError>> + Send;
+
+    /// Replies read while waiting that answered another navigator (a
+    /// late reply after a timeout, or a stray one); taken once.
+    fn take_stray(&mut self) -> Vec<v1::Prescription>;
+
+    fn close(&mut self) -> impl Future<Output = Result<Closed, LinkError>> + Send;
+}
+
+/// The native API: `StartSession`, then navigators on one `Stream`, then `EndSession`.
+#[derive(Debug)]
+pub struct GrpcLink {
+    client: PoseFeedbackClient<Channel>,
+    session: Option<String>,
+    stream: Option<(
+        mpsc::Sender<v1::Navigator>,
+        tonic::Streaming<v1::Prescription>,
+    )>,
+    stray: Vec<v1::Prescription>,
+    timeout: Duration,
+}
+
+/// Navigators are about 1 MiB (54×54×20 float32); leave room for finer ones.
+const MAX_MESSAGE: usize = 256 << 20;
+
+impl GrpcLink {
+    /// Connects to `addr` (`host:port` or a full `http://` URI).
+    pub async fn connect(addr: &str, timeout: Duration) -> Result<GrpcLink, LinkError> {
+        let uri = if addr.contains("://") {
+            addr.to_string()
+        } else {
+            format!("http://{addr}")
+        };
+        let connect_err = |reason: String| LinkError::Connect {
+            addr: addr.to_string(),
+            reason,
+        };
+        let endpoint = Channel::from_shared(uri)
+            .map_err(|e| connect_err(e.to_string()))?
+            .connect_timeout(Duration::from_secs(10));
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|e| connect_err(format!("{e:?}")))?;
+        Ok(GrpcLink {
+            client: PoseFeedbackClient::new(channel)
+                .max_decoding_message_size(MAX_MESSAGE)
+                .max_encoding_message_size(MAX_MESSAGE),
+            session: None,
+            stream: None,
+            stray: Vec::new(),
+            timeout,
+        })
+    }
+
+    async fn open_stream(&mut self) -> Result<(), LinkError> {
+        let (tx, rx) = mpsc::channel(4);
+        let replies = self
+            .client
+            .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .map_err(|status| LinkError::Call {
+                call: "Stream",
+                status: Box::new(status),
+            })?
+            .into_inner();
+        self.stream = Some((tx, replies));
+        Ok(())
+    }
+}
+
+impl PoseLink for GrpcLink {
+    async fn open(
+        &mut self,
+        request: v1::StartSessionRequest,
+    ) -> Result<v1::StartSessionResponse, LinkError> {
+        let response = self
+            .client
+            .start_session(request)
+            .await
+            .map_err(|status| LinkError::Call {
+                call: "StartSession",
+                status: Box::new(status),
+            })?
+            .into_inner();
+        self.session = Some(response.session_id.clone());
+        Ok(response)
+    }
+
+    async fn exchange(&mut self, navigator: v1::Navigator) -> Result<v1::Prescription, LinkError> {
+        if self.session.is_none() {
+            return Err(LinkError::NoSession);
+        }
+        if self.stream.is_none() {
+            self.open_stream().await?;
+        }
+        let index = navigator.index;
+        let timeout = self.timeout;
+        let Some((tx, replies)) = self.stream.as_mut() else {
+            return Err(LinkError::StreamClosed(index));
+        };
+        if tx.send(navigator).await.is_err() {
+            self.stream = None;
+            return Err(LinkError::StreamClosed(index));
+        }
+        let wait = async {
+            loop {
+                match replies.message().await {
+                    Ok(Some(p)) if p.index == index => return Ok(p),
+                    Ok(Some(p)) => self.stray.push(p),
+                    Ok(None) => return Err(LinkError::StreamClosed(index)),
+                    Err(status) => {
+                        return Err(LinkError::Call {
+                            call: "Stream",
+                            status: Box::new(status),
+                        });
+                    }
+                }
+            }
+        };
+        let result = match tokio::time::timeout(timeout, wait).await {
+            Ok(r) => r,
+            Err(_) => Err(LinkError::Timeout {
+                index,
+                seconds: timeout.as_secs_f64(),
+            }),
+        };
+        if matches!(
+            result,
+            Err(LinkError::StreamClosed(_) | LinkError::Call { .. })
+        ) {
+            self.stream = None;
+        }
+        result
+    }
+
+    fn take_stray(&mut self) -> Vec<v1::Prescription> {
+        std::mem::take(&mut self.stray)
+    }
+
+    async fn close(&mut self) -> Result<Closed, LinkError> {
+        let session_id = self.session.take().ok_or(LinkError::NoSession)?;
+        let mut extra_replies = std::mem::take(&mut self.stray);
+        if let Some((tx, mut replies)) = self.stream.take() {
+            // Closing our side ends the server's; whatever it still sends is extra.
+            drop(tx);
+            let drain = async {
+                while let Ok(Some(p)) = replies.message().await {
+                    extra_replies.push(p);
+                }
+            };
+            let _ = tokio::time::timeout(self.timeout, drain).await;
+        }
+        let end = self
+            .client
+            .end_session(v1::EndSessionRequest { session_id })
+            .await
+            .map_err(|status| LinkError::Call {
+                call: "EndSession",
+                status: Box::new(status),
+            })?
+            .into_inner();
+        Ok(Closed { end, extra_replies })
+    }
+}

@@ -1,0 +1,388 @@
+//! The latency soak: many simulated scanners at once, each sending one
+//! navigator per TR for the whole run, and the books kept on every reply.
+//!
+//! `sessions` scanners run, at most `concurrency` at a time (the rest wait
+//! for a slot); each streams ⌈duration / TR⌉ navigators of one stack.
+//! Starts are staggered over one TR, as independent scanners would be.
+//! Navigators come from a small pool simulated up front (a moving head with
+//! spin history), so the client's own rendering does not compete with the
+//! server for the CPU; every request still carries its own session, index
+//! and time.
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use e3pose_core::Plane;
+use e3pose_proto::v1;
+use serde::Serialize;
+
+use crate::link::{LinkError, PoseLink};
+use crate::scan::status_name;
+use crate::stats::{LedgerReport, ReplyLedger, Summary};
+use crate::wire::navigator_from_volume;
+use crate::{
+    ArtifactSpec, MotionModel, NavigatorSpec, Phantom, SimError, SpinHistory, acquire_navigator,
+};
+
+/// The latency budget a scanner allows per navigator.
+pub const BUDGET_MS: f64 = 1000.0;
+
+#[derive(Debug, Clone)]
+pub struct SoakConfig {
+    pub sessions: usize,
+    pub concurrency: usize,
+    pub duration: Duration,
+    pub tr_s: f64,
+    /// Ask the server to record the sessions (None: its configuration decides).
+    pub record: Option<bool>,
+}
+
+impl SoakConfig {
+    pub fn slices_per_session(&self) -> usize {
+        ((self.duration.as_secs_f64() / self.tr_s).ceil() as usize).clamp(1, 4096)
+    }
+
+    pub fn validate(&self) -> Result<(), SimError> {
+        if self.sessions == 0 || self.sessions > 256 {
+            return Err(SimError::param("sessions", "must be 1..=256"));
+        }
+        if self.concurrency == 0 {
+            return Err(SimError::param("concurrency", "must be at least 1"));
+        }
+        crate::check_range("TR (s)", self.tr_s, 0.01, 60.0)?;
+        crate::check_range("duration (s)", self.duration.as_secs_f64(), 0.01, 86_400.0)?;
+        Ok(())
+    }
+}
+
+/// Sees every answered request and its round trip (ms), e.g. for progress.
+pub type OnReply = Arc<dyn Fn(&v1::Prescription, f64) + Send + Sync>;
+
+/// Everything the run measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct SoakReport {
+    pub sessions: usize,
+    pub concurrency: usize,
+    pub duration_s: f64,
+    pub tr_s: f64,
+    pub slices_per_session: usize,
+    pub wall_s: f64,
+    pub requests: u64,
+    pub replies: u64,
+    pub throughput_per_s: f64,
+    /// Client round trip, navigator sent → reply received.
+    pub latency_ms: Option<Summary>,
+    pub over_budget: usize,
+    pub budget_ms: f64,
+    /// Server stage timings from the replies that carry them.
+    pub stages_ms: BTreeMap<String, Summary>,
+    pub status_counts: BTreeMap<String, u64>,
+    pub ledger: LedgerReport,
+    /// Link failures (connect, call, closed stream); timeouts count as lost replies.
+    pub link_errors: u64,
+    pub first_link_errors: Vec<String>,
+    #[serde(skip)]
+    pub latencies_ms: Vec<f64>,
+}
+
+impl SoakReport {
+    /// Exactly one reply per request and no link failure.
+    pub fn passed(&self) -> bool {
+        self.ledger.is_clean() && self.link_errors == 0
+    }
+}
+
+/// Navigators for the pool: one phantom, an active trajectory, each with the
+/// spin history of an axial slice through the head acquired 2 s before.
+pub fn navigator_pool(
+    n: usize,
+    seed: u64,
+    voxel_mm: f64,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<v1::Navigator>, SimError> {
+    let phantom = Phantom::sample(30.0, seed)?;
+    let motion = MotionModel::active();
+    let trajectory = motion.simulate(&phantom.rest_pose(), n.max(1), seed)?;
+    let mut pool = Vec::with_capacity(n);
+    for (k, s) in trajectory.samples.iter().enumerate() {
+        let slice = Plane::new(s.pose);
+        let artifacts = ArtifactSpec {
+            snr: Some(15.0),
+            spin_history: Some(SpinHistory::new(slice, 3.0, 2.0, 4.0)?),
+            ..ArtifactSpec::none()
+        };
+        let spec = NavigatorSpec::new(phantom.uterus_centre()).with_voxel_mm(voxel_mm);
+        let a = acquire_navigator(&phantom, &s.pose, &spec, &artifacts, k as u64)?;
+        pool.push(navigator_from_volume("", k as u32, 0.0, &a.volume));
+        progress(k + 1);
+    }
+    Ok(pool)
+}
+
+#[derive(Debug, Default)]
+struct SessionTally {
+    ledger: ReplyLedger,
+    latencies_ms: Vec<f64>,
+    stages: BTreeMap<&'static str, Vec<f64>>,
+    statuses: BTreeMap<&'static str, u64>,
+    requests: u64,
+    replies: u64,
+    link_errors: Vec<String>,
+}
+
+impl SessionTally {
+    fn reply(&mut self, session: &str, p: &v1::Prescription) {
+        self.replies += 1;
+        self.ledger.received(session, p.index);
+        *self.statuses.entry(status_name(p.status)).or_insert(0) += 1;
+        if let Some(t) = &p.timings {
+            for (stage, v) in [
+                ("queue", t.queue_ms),
+                ("decode", t.decode_ms),
+                ("preprocess", t.preprocess_ms),
+                ("segment", t.segment_ms),
+                ("crop", t.crop_ms),
+                ("rotate", t.rotate_ms),
+                ("total", t.total_ms),
+            ] {
+                self.stages.entry(stage).or_default().push(v);
+            }
+        }
+    }
+}
+
+fn plan(slices: usize) -> v1::StackPlan {
+    v1::StackPlan {
+        kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
+            orientation: v1::SliceOrientation::Axial as i32,
+            slices: slices as u32,
+        })),
+        thickness_mm: 3.0,
+        spacing_mm: 3.5,
+    }
+}
+
+async fn one_session<L: PoseLink>(
+    link: Result<L, LinkError>,
+    n: usize,
+    config: SoakConfig,
+    pool: Arc<Vec<v1::Navigator>>,
+    stagger: Duration,
+    on_reply: OnReply,
+) -> SessionTally {
+    let mut tally = SessionTally::default();
+    let mut link = match link {
+        Ok(l) => l,
+        Err(e) => {
+            tally.link_errors.push(e.to_string());
+            return tally;
+        }
+    };
+    let slices = config.slices_per_session();
+    let opened = link
+        .open(v1::StartSessionRequest {
+            client_name: format!("e3pose-sim soak {n}"),
+            plan: Some(plan(slices)),
+            initial_fov: None,
+            options: Some(v1::SessionOptions {
+                record: config.record,
+                label: "soak".into(),
+            }),
+        })
+        .await;
+    let session = match opened {
+        Ok(o) => o.session_id,
+        Err(e) => {
+            tally.link_errors.push(e.to_string());
+            return tally;
+        }
+    };
+    tokio::time::sleep(stagger).await;
+    let start = tokio::time::Instant::now();
+    for k in 0..slices {
+        tokio::time::sleep_until(start + Duration::from_secs_f64(k as f64 * config.tr_s)).await;
+        let template = &pool[k % pool.len()];
+        let mut nav = template.clone();
+        nav.session_id = session.clone();
+        nav.index = k as u32;
+        nav.acquisition_time_s = k as f64 * config.tr_s;
+        tally.ledger.sent(&session, nav.index);
+        tally.requests += 1;
+        let sent = Instant::now();
+        match link.exchange(nav).await {
+            Ok(p) => {
+                let ms = sent.elapsed().as_secs_f64() * 1e3;
+                tally.latencies_ms.push(ms);
+                tally.reply(&session, &p);
+                on_reply(&p, ms);
+            }
+            // A late reply may still come in: it is read as a stray below.
+            Err(LinkError::Timeout { .. }) => {}
+            Err(e) => {
+                tally.link_errors.push(e.to_string());
+                break;
+            }
+        }
+        for p in link.take_stray() {
+            tally.reply(&session, &p);
+        }
+    }
+    match link.close().await {
+        Ok(closed) => {
+            for p in &closed.extra_replies {
+                tally.reply(&session, p);
+            }
+        }
+        Err(e) => tally.link_errors.push(e.to_string()),
+    }
+    tally
+}
+
+/// Runs the soak. `connect` makes one link per simulated scanner; `on_reply`
+/// sees every answered request (for progress).
+pub async fn run_soak<L, F, Fut>(
+    connect: F,
+    config: &SoakConfig,
+    pool: Arc<Vec<v1::Navigator>>,
+    on_reply: OnReply,
+) -> Result<SoakReport, SimError>
+where
+    L: PoseLink + 'static,
+    F: Fn() -> Fut,
+    Fut: Future<Output = Result<L, LinkError>> + Send + 'static,
+{
+    config.validate()?;
+    if pool.is_empty() {
+        return Err(SimError::param("navigator pool", "is empty"));
+    }
+    let slots = Arc::new(tokio::sync::Semaphore::new(config.concurrency));
+    let t0 = Instant::now();
+    let mut tasks = tokio::task::JoinSet::new();
+    let wave = config.concurrency.min(config.sessions);
+    for n in 0..config.sessions {
+        let stagger = Duration::from_secs_f64(config.tr_s * (n % wave) as f64 / wave as f64);
+        let link = connect();
+        let (cfg, pool, slots, on_reply) = (
+            config.clone(),
+            pool.clone(),
+            slots.clone(),
+            on_reply.clone(),
+        );
+        tasks.spawn(async move {
+            let _slot = slots.acquire_owned().await;
+            one_session(link.await, n, cfg, pool, stagger, on_reply).await
+        });
+    }
+    let mut total = SessionTally::default();
+    let mut stages: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let mut link_errors = Vec::new();
+    while let Some(done) = tasks.join_next().await {
+        let t = match done {
+            Ok(t) => t,
+            Err(e) => {
+                link_errors.push(format!("session task failed: {e}"));
+                continue;
+            }
+        };
+        total.ledger.merge(t.ledger);
+        total.latencies_ms.extend(t.latencies_ms);
+        for (k, v) in t.stages {
+            stages.entry(k).or_default().extend(v);
+        }
+        for (k, v) in t.statuses {
+            *total.statuses.entry(k).or_insert(0) += v;
+        }
+        total.requests += t.requests;
+        total.replies += t.replies;
+        link_errors.extend(t.link_errors);
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    Ok(SoakReport {
+        sessions: config.sessions,
+        concurrency: config.concurrency,
+        duration_s: config.duration.as_secs_f64(),
+        tr_s: config.tr_s,
+        slices_per_session: config.slices_per_session(),
+        wall_s,
+        requests: total.requests,
+        replies: total.replies,
+        throughput_per_s: total.replies as f64 / wall_s.max(1e-9),
+        latency_ms: Summary::of(&total.latencies_ms),
+        over_budget: total
+            .latencies_ms
+            .iter()
+            .filter(|&&l| l > BUDGET_MS)
+            .count(),
+        budget_ms: BUDGET_MS,
+        stages_ms: stages
+            .into_iter()
+            .filter_map(|(k, v)| Summary::of(&v).map(|s| (k.to_string(), s)))
+            .collect(),
+        status_counts: total
+            .statuses
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+        ledger: total.ledger.report(),
+        link_errors: link_errors.len() as u64,
+        first_link_errors: link_errors.into_iter().take(5).collect(),
+        latencies_ms: total.latencies_ms,
+    })
+}
+
+/// The text report.
+pub fn report_text(r: &SoakReport) -> String {
+    let mut s = format!(
+        "soak: {} sessions ({} at a time), {} navigators each at TR {} s; {:.1} s wall\n",
+        r.sessions, r.concurrency, r.slices_per_session, r.tr_s, r.wall_s
+    );
+    s.push_str(&format!(
+        "requests {}  replies {}  throughput {:.2}/s  over the {} ms budget: {}\n",
+        r.requests, r.replies, r.throughput_per_s, r.budget_ms, r.over_budget
+    ));
+    if let Some(l) = &r.latency_ms {
+        s.push_str(&format!(
+            "latency ms  p50 {:.1}  p95 {:.1}  p99 {:.1}  max {:.1}  (mean {:.1})\n",
+            l.p50, l.p95, l.p99, l.max, l.mean
+        ));
+    }
+    s.push_str("server stage ms      p50      p95      p99      max\n");
+    for stage in [
+        "queue",
+        "decode",
+        "preprocess",
+        "segment",
+        "crop",
+        "rotate",
+        "total",
+    ] {
+        if let Some(x) = r.stages_ms.get(stage) {
+            s.push_str(&format!(
+                "  {:<12} {:>8.1} {:>8.1} {:>8.1} {:>8.1}\n",
+                stage, x.p50, x.p95, x.p99, x.max
+            ));
+        }
+    }
+    let statuses: Vec<String> = r
+        .status_counts
+        .iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect();
+    s.push_str(&format!("statuses: {}\n", statuses.join(", ")));
+    let l = &r.ledger;
+    s.push_str(&format!(
+        "replies: {} sent, {} answered once, {} lost, {} duplicate, {} unexpected; link errors {}\n",
+        l.sent, l.answered_once, l.lost, l.duplicates, l.unexpected, r.link_errors
+    ));
+    for e in &r.first_link_errors {
+        s.push_str(&format!("  link error: {e}\n"));
+    }
+    s.push_str(if r.passed() {
+        "every request got exactly one reply\n"
+    } else {
+        "FAILED: not every request got exactly one reply\n"
+    });
+    s
+}
