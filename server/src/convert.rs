@@ -122,33 +122,9 @@ pub fn navigator_volume(nav: &v1::Navigator, max_voxels: u64) -> Result<Volume, 
     Ok(volume)
 }
 
-/// Encodes a volume for the wire (float32, i fastest) — for clients and tests.
-pub fn navigator_from_volume(
-    session_id: &str,
-    index: u32,
-    time_s: f64,
-    volume: &Volume,
-) -> v1::Navigator {
-    let d = volume.dims();
-    let mut voxels = Vec::with_capacity(4 * volume.data().len());
-    for k in 0..d[2] {
-        for j in 0..d[1] {
-            for i in 0..d[0] {
-                voxels.extend_from_slice(&volume.data()[[i, j, k]].to_le_bytes());
-            }
-        }
-    }
-    v1::Navigator {
-        session_id: session_id.to_string(),
-        index,
-        acquisition_time_s: time_s,
-        dims: d.iter().map(|&x| x as u32).collect(),
-        voxel_type: v1::VoxelType::Float32 as i32,
-        voxels,
-        affine: affine_to_wire(volume.affine()),
-        previous_slice: None,
-    }
-}
+/// Encodes a volume for the wire (float32, i fastest): the simulated
+/// scanner's encoder, shared so client and server tests write the same bytes.
+pub use e3pose_client_sim::wire::navigator_from_volume;
 
 pub fn affine_from_wire(values: &[f64]) -> Result<Matrix4<f64>, InputError> {
     if values.len() != 16 {
@@ -168,11 +144,7 @@ pub fn affine_from_wire(values: &[f64]) -> Result<Matrix4<f64>, InputError> {
     Ok(m)
 }
 
-pub fn affine_to_wire(m: &Matrix4<f64>) -> Vec<f64> {
-    (0..4)
-        .flat_map(|r| (0..4).map(move |c| m[(r, c)]))
-        .collect()
-}
+pub use e3pose_client_sim::wire::affine_to_wire;
 
 pub fn vec3(v: &Vector3<f64>) -> v1::Vec3 {
     v1::Vec3 {

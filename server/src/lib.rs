@@ -1,9 +1,11 @@
 //! The e3pose daemon as a library: the pose pipeline, sessions and their
-//! safety rules, the worker pool, the gRPC and HTTP interfaces, and MCAP recording.
+//! safety rules, the worker pool, the gRPC and HTTP interfaces, MCAP recording
+//! and replay, and the loopback demo.
 
 pub mod bench;
 pub mod config;
 pub mod convert;
+pub mod demo;
 pub mod estimate;
 pub mod grpc;
 pub mod http;
@@ -11,6 +13,7 @@ pub mod metrics;
 pub mod model;
 pub mod pipeline;
 pub mod recorder;
+pub mod replay;
 pub mod safety;
 pub mod serve;
 pub mod session;

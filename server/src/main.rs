@@ -45,6 +45,14 @@ enum Format {
     Csv,
 }
 
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+enum ReplayPace {
+    /// Navigators spaced as recorded.
+    Recorded,
+    /// As fast as they can be processed.
+    Max,
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Run the feedback server (gRPC + HTTP).
@@ -85,6 +93,57 @@ enum Command {
         #[arg(long)]
         brain_threshold: Option<f32>,
         navigator: PathBuf,
+    },
+    /// Re-run a recorded session (MCAP) and compare every prescription with
+    /// the recorded one; exits non-zero when one moved beyond the limits.
+    Replay {
+        recording: PathBuf,
+        /// Replay against this live server (host:port) instead of in-process.
+        #[arg(long)]
+        against: Option<String>,
+        /// Model for the in-process replay.
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendChoice,
+        /// Server configuration whose safety limits the in-process replay applies.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "max")]
+        pace: ReplayPace,
+        #[arg(long, default_value_t = 1.0)]
+        max_rot_deg: f64,
+        #[arg(long, default_value_t = 1.0)]
+        max_trans_mm: f64,
+        /// Do not fail on status changes (OK → FALLBACK, ...).
+        #[arg(long)]
+        allow_status_changes: bool,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Start the server on loopback, run a short simulated closed-loop scan
+    /// against it over gRPC, and print and keep what happened.
+    Demo {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendChoice,
+        /// Where the session MCAP, scan.json and trajectory.png go.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 12)]
+        slices: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Run at scanner cadence (one navigator per TR) instead of flat out.
+        #[arg(long)]
+        scanner_pace: bool,
+        /// TR in seconds (the simulated clock; real time with --scanner-pace).
+        #[arg(long, default_value_t = 3.0)]
+        tr: f64,
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
     },
     /// Estimate head poses in NIfTI volumes (files or directories).
     Estimate {
@@ -211,6 +270,65 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 ExitCode::FAILURE
             })
         }
+        Command::Replay {
+            recording,
+            against,
+            model,
+            backend,
+            config,
+            pace,
+            max_rot_deg,
+            max_trans_mm,
+            allow_status_changes,
+            json,
+        } => {
+            init_logging("text", "warn");
+            replay(ReplayArgs {
+                recording,
+                against,
+                model,
+                backend,
+                config,
+                pace,
+                thresholds: e3pose_server::replay::Thresholds {
+                    max_rot_deg,
+                    max_trans_mm,
+                    allow_status_changes,
+                },
+                json,
+            })
+        }
+        Command::Demo {
+            model,
+            backend,
+            out,
+            slices,
+            seed,
+            scanner_pace,
+            tr,
+            workers,
+        } => {
+            init_logging("text", "warn");
+            let model = Model::load(&model, backend.kind())
+                .with_context(|| e3pose_server::demo::missing_model_hint(&model))?;
+            let mut scan = e3pose_client_sim::scan::ScanConfig {
+                slices,
+                seed,
+                pace: if scanner_pace {
+                    e3pose_client_sim::scan::Pace::Scanner
+                } else {
+                    e3pose_client_sim::scan::Pace::Fast
+                },
+                record: Some(true),
+                label: "e3pose demo".into(),
+                ..Default::default()
+            };
+            scan.motion.tr_s = tr;
+            let options = e3pose_server::demo::DemoOptions { out, workers, scan };
+            let mut stdout = std::io::stdout();
+            e3pose_server::demo::run(model, &options, &mut stdout)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Estimate {
             model,
             backend,
@@ -259,6 +377,101 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })
         }
     }
+}
+
+struct ReplayArgs {
+    recording: PathBuf,
+    against: Option<String>,
+    model: PathBuf,
+    backend: BackendChoice,
+    config: Option<PathBuf>,
+    pace: ReplayPace,
+    thresholds: e3pose_server::replay::Thresholds,
+    json: Option<PathBuf>,
+}
+
+fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
+    use e3pose_server::replay::{Pace, Recording, ReplayReport, compare, recorded_outcome};
+    let recording = Recording::read(&a.recording)?;
+    let pace = match a.pace {
+        ReplayPace::Recorded => Pace::Recorded,
+        ReplayPace::Max => Pace::Max,
+    };
+    let total = recording.exchanges.len() as u64;
+    let bar = indicatif::ProgressBar::new(total).with_style(
+        indicatif::ProgressStyle::with_template("replaying {bar:30} {pos}/{len} navigators")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let progress = |done: usize, _| bar.set_position(done as u64);
+    let (outcomes, model_id) = match &a.against {
+        Some(addr) => {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .context("starting the async runtime")?;
+            let o = rt.block_on(e3pose_server::replay::replay_live(
+                &recording, addr, pace, progress,
+            ))?;
+            let id = o
+                .iter()
+                .flatten()
+                .find_map(|x| match x {
+                    e3pose_server::replay::Outcome::Prescription(p) => Some(p.model_id.clone()),
+                    _ => None,
+                })
+                .unwrap_or_else(|| format!("server at {addr}"));
+            (o, id)
+        }
+        None => {
+            let cfg = match &a.config {
+                Some(p) => Config::load(p)?,
+                None => Config::default(),
+            };
+            let model = Model::load(&a.model, a.backend.kind())?;
+            let o = e3pose_server::replay::replay_offline(
+                &recording,
+                &model,
+                &cfg.safety,
+                cfg.limits.max_voxels,
+                pace,
+                progress,
+            )?;
+            (o, model.id.clone())
+        }
+    };
+    bar.finish_and_clear();
+    let comparisons = recording
+        .exchanges
+        .iter()
+        .zip(&outcomes)
+        .map(|(x, new)| {
+            compare(
+                x.navigator.index,
+                recorded_outcome(&x.recorded).as_ref(),
+                new.as_ref(),
+                &a.thresholds,
+            )
+        })
+        .collect();
+    let report = ReplayReport::build(
+        &a.recording.display().to_string(),
+        &recording,
+        &model_id,
+        a.thresholds,
+        comparisons,
+    );
+    use std::io::Write;
+    std::io::stdout().write_all(report.text().as_bytes())?;
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(if report.passed() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 async fn serve(cfg: Config, model: Model) -> anyhow::Result<()> {
