@@ -301,10 +301,17 @@ pub fn histogram(
         INK,
     );
     text(&mut img, "0", LEFT - 12, y1 - 3, INK);
+    text(&mut img, "COUNT", 4, y0 + 14, INK);
     if let Some((v, name)) = marker {
         let x = x0 + (v / top * (x1 - x0) as f64).round() as usize;
         vline_dashed(&mut img, x, y0, y1, RED);
-        text(&mut img, name, x + 6, y0, RED);
+        let tw = text_width(name, 1);
+        let tx = if x + 6 + tw < w {
+            x + 6
+        } else {
+            x.saturating_sub(6 + tw)
+        };
+        text(&mut img, name, tx, y0, RED);
     }
     draw_text(title, x0, 10, 2, |px, py| img.put(px, py, INK));
     text(

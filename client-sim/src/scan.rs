@@ -292,6 +292,18 @@ fn score(acquired: &Plane, target: &Plane) -> (f64, f64, f64) {
     )
 }
 
+/// The phantom and head trajectory a scan with `config` simulates (one
+/// sample past the last slice, so slice times interpolate).
+pub fn scene(config: &ScanConfig) -> Result<(Phantom, crate::Trajectory), SimError> {
+    let phantom = Phantom::sample(config.ga_weeks, config.seed)?;
+    let trajectory = config.motion.simulate(
+        &phantom.rest_pose(),
+        config.slices + 2,
+        crate::rng::derive_seed(config.seed, 1, 0x5343_414e),
+    )?;
+    Ok((phantom, trajectory))
+}
+
 /// Runs one stack over `link`, calling `on_slice` as each slice is done.
 pub async fn run_scan<L: PoseLink>(
     link: &mut L,
@@ -307,7 +319,8 @@ pub async fn run_scan<L: PoseLink>(
     if config.slices == 0 || config.slices > u32::MAX as usize {
         return Err(SimError::param("slices", "must be at least 1").into());
     }
-    let phantom = Arc::new(Phantom::sample(config.ga_weeks, config.seed)?);
+    let (phantom, trajectory) = scene(config)?;
+    let phantom = Arc::new(phantom);
     let plan = StackPlan::parallel(
         config.orientation,
         config.slices,
@@ -315,12 +328,6 @@ pub async fn run_scan<L: PoseLink>(
         config.spacing_mm,
     )?;
     let tr = config.motion.tr_s;
-    // One sample past the last slice, so slice times interpolate.
-    let trajectory = config.motion.simulate(
-        &phantom.rest_pose(),
-        config.slices + 2,
-        crate::rng::derive_seed(config.seed, 1, 0x5343_414e),
-    )?;
     let first_spec = NavigatorSpec::new(phantom.uterus_centre()).with_voxel_mm(config.voxel_mm);
     first_spec.validate()?;
     let opened = link
@@ -457,7 +464,7 @@ pub fn slice_line(r: &SliceRecord) -> String {
             "({:7.1},{:7.1},{:7.1}) n=({:5.2},{:5.2},{:5.2})",
             p.origin[0], p.origin[1], p.origin[2], p.normal[0], p.normal[1], p.normal[2]
         ),
-        None => "none".into(),
+        None => format!("none: {}", r.reason),
     };
     format!(
         "{:>3} {:<14} {:>8.1} {:>6.1} {} {} {} {} {} {}  {}",

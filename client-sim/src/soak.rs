@@ -138,6 +138,9 @@ impl SessionTally {
         self.ledger.received(session, p.index);
         *self.statuses.entry(status_name(p.status)).or_insert(0) += 1;
         if let Some(t) = &p.timings {
+            // A failed pipeline (no brain, ...) reports queue, decode and total
+            // only; its zeros must not pull the stage percentiles down.
+            let completed = t.segment_ms > 0.0;
             for (stage, v) in [
                 ("queue", t.queue_ms),
                 ("decode", t.decode_ms),
@@ -147,7 +150,9 @@ impl SessionTally {
                 ("rotate", t.rotate_ms),
                 ("total", t.total_ms),
             ] {
-                self.stages.entry(stage).or_default().push(v);
+                if completed || matches!(stage, "queue" | "decode" | "total") {
+                    self.stages.entry(stage).or_default().push(v);
+                }
             }
         }
     }

@@ -64,7 +64,7 @@ fn due(recording: &Recording, n: usize) -> std::time::Duration {
 /// What the recording says a navigator got.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Recorded {
-    Prescription(v1::Prescription),
+    Prescription(Box<v1::Prescription>),
     /// Refused as invalid input (topic /error).
     Refused(v1::RecordedError),
     /// The recording ends before its answer (a crash mid-exchange).
@@ -161,7 +161,7 @@ impl Recording {
                         &mut exchanges,
                         &mut open,
                         p.index,
-                        Recorded::Prescription(p),
+                        Recorded::Prescription(Box::new(p)),
                     )?;
                 }
                 "/error" => {
@@ -192,7 +192,7 @@ impl Recording {
 /// A reply to compare: a prescription, or a refusal of the input.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
-    Prescription(v1::Prescription),
+    Prescription(Box<v1::Prescription>),
     Refused(String),
 }
 
@@ -253,7 +253,11 @@ pub fn replay_offline(
                     Err(e) => Outcome::Refused(e.to_string()),
                     Ok(volume) => {
                         let est = estimate_pose(backend.as_mut(), &model.preprocess, &volume);
-                        Outcome::Prescription(session.prescribe(x.navigator.index, &est, limits))
+                        Outcome::Prescription(Box::new(session.prescribe(
+                            x.navigator.index,
+                            &est,
+                            limits,
+                        )))
                     }
                 },
             ),
@@ -294,7 +298,7 @@ pub async fn replay_live(
             _ => {
                 let mut nav = x.navigator.clone();
                 nav.session_id = session.clone();
-                Some(Outcome::Prescription(link.exchange(nav).await?))
+                Some(Outcome::Prescription(Box::new(link.exchange(nav).await?)))
             }
         };
         out.push(outcome);
@@ -616,8 +620,8 @@ mod tests {
     fn cmp(a: &v1::Prescription, b: &v1::Prescription, th: &Thresholds) -> Comparison {
         compare(
             a.index,
-            Some(&Outcome::Prescription(a.clone())),
-            Some(&Outcome::Prescription(b.clone())),
+            Some(&Outcome::Prescription(Box::new(a.clone()))),
+            Some(&Outcome::Prescription(Box::new(b.clone()))),
             th,
         )
     }
@@ -675,7 +679,7 @@ mod tests {
         let c = compare(
             3,
             Some(&Outcome::Refused("voxel 1 is not finite".into())),
-            Some(&Outcome::Prescription(streamed)),
+            Some(&Outcome::Prescription(Box::new(streamed))),
             &th,
         );
         assert!(c.identical && c.failures.is_empty(), "{c:?}");
@@ -684,7 +688,7 @@ mod tests {
         let c = compare(
             3,
             Some(&Outcome::Refused("x".into())),
-            Some(&Outcome::Prescription(ok)),
+            Some(&Outcome::Prescription(Box::new(ok))),
             &th,
         );
         assert!(!c.failures.is_empty());
