@@ -1,11 +1,12 @@
 //! The e3pose daemon as a library: the pose pipeline, sessions and their
 //! safety rules, the worker pool, the gRPC and HTTP interfaces, the scanner
-//! bridges (ERTI, MRD), and MCAP recording.
+//! bridges (ERTI, MRD), MCAP recording and replay, and the loopback demo.
 
 pub mod bench;
 pub mod bridge;
 pub mod config;
 pub mod convert;
+pub mod demo;
 pub mod estimate;
 pub mod grpc;
 pub mod http;
@@ -13,6 +14,7 @@ pub mod metrics;
 pub mod model;
 pub mod pipeline;
 pub mod recorder;
+pub mod replay;
 pub mod safety;
 pub mod serve;
 pub mod session;
