@@ -17,6 +17,10 @@ Usage (from ``train/``)::
     python bench_torch.py --config light --reps 5
     python bench_torch.py --config paper --reps 1 --warmup 0 --variants e3_eager,e3_cached
     python bench_torch.py --bundle fixtures/golden/tiny --reps 5 --json out.json
+    python bench_torch.py --bundle /tmp/bench-bundles/paper --device cuda --variants unet,e3_cached
+
+``--device cuda`` runs every variant on the GPU (timings wait for the
+device with ``torch.cuda.synchronize``).
 
 With ``--bundle`` the weights come from the bundle (``weights.safetensors``
 for the ``*_bundle`` variants, ``torch_state.safetensors`` for the PyTorch
@@ -75,7 +79,7 @@ def _models(config: str, unet_grid: int | None, seed: int):
 
 def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIANTS, reps: int = 5,
         warmup: int = 1, threads: int | None = None, unet_grid: int | None = None, seed: int = 0,
-        log=print) -> dict:
+        log=print, device: str = "cpu") -> dict:
     """Time the variants; returns {"meta": ..., "results": {variant: {...}}} with seconds."""
     variants = tuple(variants)
     bad = set(variants) - set(ALL_VARIANTS)
@@ -100,11 +104,16 @@ def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIA
         if "e3_bundle" in variants:
             sec, w = _e3cnn_ops_and_weights(e3)
             manifest["e3cnn"], W = sec, {**W, **w}
+    dev = torch.device(device)
+    unet, e3 = unet.to(dev), e3.to(dev)
+    W = {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in W.items()}
     setup_s = time.perf_counter() - t0
 
     g = torch.Generator().manual_seed(seed + 1)
-    xu = torch.rand(1, 1, *unet.config.input_grid, generator=g)
-    xe = torch.rand(1, 1, *e3.config.input_grid, generator=g)
+    xu = torch.rand(1, 1, *unet.config.input_grid, generator=g).to(dev)
+    xe = torch.rand(1, 1, *e3.config.input_grid, generator=g).to(dev)
+    # GPU kernels run asynchronously: a timing must wait for them.
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
 
     e3c = None
     cache_s = None
@@ -112,8 +121,10 @@ def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIA
         # a second instance so that e3_eager stays eager in the interleaved loop
         e3c = E3CNN(e3.config).eval()
         e3c.load_state_dict(e3.state_dict())
+        e3c = e3c.to(dev)
         t = time.perf_counter()
         e3c.cache_kernels()
+        sync()
         cache_s = time.perf_counter() - t
 
     fns = {
@@ -130,6 +141,7 @@ def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIA
             for v in variants:
                 t = time.perf_counter()
                 out = fns[v]()
+                sync()
                 dt = time.perf_counter() - t
                 if r >= warmup:
                     times[v].append(dt)
@@ -158,6 +170,7 @@ def run(config: str = "light", bundle: str | None = None, variants=DEFAULT_VARIA
         "reps": reps, "warmup": warmup, "threads": torch.get_num_threads(),
         "torch": torch.__version__, "e3nn": __import__("e3nn").__version__,
         "machine": platform.processor() or platform.machine(),
+        "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
         "setup_s": setup_s, "kernel_cache_build_s": cache_s,
         "max_rel_diff_vs_e3_eager": agree,
     }
@@ -176,12 +189,14 @@ def main(argv=None) -> int:
     ap.add_argument("--unet-grid", type=int, default=None, help="U-Net cubic input size (default 128, tiny 16)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write results to this file")
+    ap.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
     a = ap.parse_args(argv)
     res = run(config=a.config, bundle=a.bundle, variants=[v for v in a.variants.split(",") if v], reps=a.reps,
-              warmup=a.warmup, threads=a.threads, unet_grid=a.unet_grid, seed=a.seed)
+              warmup=a.warmup, threads=a.threads, unet_grid=a.unet_grid, seed=a.seed, device=a.device)
     m = res["meta"]
     print(f"config {m['config']}: U-Net {m['unet_features']} on {m['unet_grid']}, E3CNN on {m['e3cnn_grid']} "
-          f"({m['e3cnn_dense_gmac']:.1f} dense GMAC), {m['threads']} threads, torch {m['torch']}, e3nn {m['e3nn']}")
+          f"({m['e3cnn_dense_gmac']:.1f} dense GMAC), {m['threads']} threads, torch {m['torch']}, e3nn {m['e3nn']}, "
+          f"device {m['device']}")
     if m["kernel_cache_build_s"] is not None:
         print(f"kernel cache build: {m['kernel_cache_build_s']:.3f}s")
     for v, r in res["results"].items():

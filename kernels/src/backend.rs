@@ -66,4 +66,15 @@ pub trait Backend: Send {
 
     /// Runs the E3CNN on a cubic crop already rescaled to [0, 1].
     fn rotation_axes(&mut self, input: &Array3<f32>) -> Result<RawAxes, KernelError>;
+
+    /// The GPU adapter doing the work, if any.
+    fn adapter(&self) -> Option<crate::gpu::AdapterSummary> {
+        None
+    }
+
+    /// Why the last call was answered by a fallback backend (once per
+    /// switch; `None` when nothing changed). A caller flags that reply.
+    fn take_fallback_notice(&mut self) -> Option<String> {
+        None
+    }
 }

@@ -98,7 +98,7 @@ fn copies_of(ir: &Irreps) -> Vec<IrrepCopy> {
 /// spherical harmonics of parity `(-1)^l` connect `0e` only to {0e, 1o, 2e…},
 /// `0o` only to {0o, 1e, 2o…}; ordering channels [0e | natural l>0 |
 /// unnatural l>0 | 0o] makes every output group read one contiguous range.
-fn class_keys(ir: &Irreps) -> Vec<u8> {
+pub(crate) fn class_keys(ir: &Irreps) -> Vec<u8> {
     let mut keys = Vec::with_capacity(ir.dim());
     for b in ir.blocks() {
         let key = match (b.ir.l, b.ir.p == b.ir.sh_parity()) {
