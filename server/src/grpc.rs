@@ -38,6 +38,8 @@ pub struct AppState {
     pub pool: parking_lot::Mutex<Option<WorkerPool>>,
     pub model_id: String,
     pub backend: String,
+    /// The GPU adapter the backend runs on (`None` on the CPU).
+    pub adapter: Option<e3pose_kernels::AdapterSummary>,
     pub metrics: Metrics,
     pub recording: RecordingSettings,
 }

@@ -32,6 +32,8 @@ async fn readyz(State(s): State<HttpState>) -> impl IntoResponse {
         "ready": ready,
         "model_id": s.app.model_id,
         "backend": s.app.backend,
+        "adapter": s.app.adapter,
+        "backend_fallbacks": s.app.metrics.backend_fallbacks.get(),
         "sessions_open": s.app.sessions.len(),
     });
     let code = if ready {

@@ -23,20 +23,35 @@ struct Cli {
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum BackendChoice {
-    /// A hardware GPU when there is one, else the CPU.
+    /// A hardware GPU when there is one (never a software rasteriser), else the CPU.
     Auto,
     Cpu,
+    /// The GPU backend on the best adapter there is, a software one included; fails without one.
     Gpu,
 }
 
-impl BackendChoice {
-    fn kind(self) -> BackendKind {
-        match self {
-            // No GPU backend in this build yet: auto means the CPU.
-            BackendChoice::Auto | BackendChoice::Cpu => BackendKind::Cpu,
-            BackendChoice::Gpu => BackendKind::Gpu,
-        }
-    }
+/// Loads the model on the chosen backend. `auto` takes the GPU only when
+/// wgpu sees a hardware adapter, and the CPU when that GPU cannot run the model.
+fn load_model(dir: &std::path::Path, choice: BackendChoice) -> anyhow::Result<Model> {
+    let model = match choice {
+        BackendChoice::Cpu => Model::load(dir, BackendKind::Cpu)?,
+        BackendChoice::Gpu => Model::load(dir, BackendKind::Gpu)?,
+        BackendChoice::Auto => match e3pose_kernels::gpu::hardware_adapter() {
+            None => {
+                tracing::info!("backend auto: no hardware GPU adapter; using the CPU");
+                Model::load(dir, BackendKind::Cpu)?
+            }
+            Some(a) => match Model::load(dir, BackendKind::Gpu) {
+                Ok(m) => m,
+                Err(e @ e3pose_server::model::ModelError::Backend { .. }) => {
+                    tracing::warn!(adapter = %a, error = %e, "backend auto: the GPU cannot run the model; using the CPU");
+                    Model::load(dir, BackendKind::Cpu)?
+                }
+                Err(e) => return Err(e.into()),
+            },
+        },
+    };
+    Ok(model)
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -157,7 +172,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             cfg.validate()?;
             init_logging(&cfg.logging.format, &cfg.logging.filter);
-            let model = Model::load(&cfg.model.dir, backend.kind())?;
+            let model = load_model(&cfg.model.dir, backend)?;
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(2)
                 .enable_all()
@@ -175,7 +190,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             navigator,
         } => {
             init_logging("text", "warn");
-            let mut model = Model::load(&model, backend.kind())?;
+            let mut model = load_model(&model, backend)?;
             if let Some(t) = brain_threshold {
                 model.preprocess.brain_threshold = t;
             }
@@ -219,7 +234,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             inputs,
         } => {
             init_logging("text", "warn");
-            let model = Model::load(&model, backend.kind())?;
+            let model = load_model(&model, backend)?;
             let mut engine = (model.factory)().context("building the backend")?;
             let limits = e3pose_server::safety::SafetyLimits::default();
             let files = expand_inputs(&inputs).context("listing inputs")?;

@@ -1,8 +1,8 @@
 //! Prometheus metrics: per-stage latency, replies by status, queue depth.
 
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
-    TextEncoder,
+    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Registry, TextEncoder,
 };
 
 #[derive(Debug, Clone)]
@@ -16,6 +16,10 @@ pub struct Metrics {
     pub sessions_open: IntGauge,
     pub recording_dropped: IntCounter,
     pub backend_info: IntCounterVec,
+    /// The GPU adapter in use (value 1), absent on the CPU backend.
+    pub gpu_adapter_info: IntGaugeVec,
+    /// Workers that left the GPU for the CPU after a device failure.
+    pub backend_fallbacks: IntCounter,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -62,6 +66,19 @@ impl Metrics {
             &["backend", "model"],
         )
         .expect("static metric");
+        let gpu_adapter_info = IntGaugeVec::new(
+            Opts::new(
+                "gpu_adapter_info",
+                "The GPU adapter the backend runs on (value 1)",
+            ),
+            &["name", "device_type", "driver", "api"],
+        )
+        .expect("static metric");
+        let backend_fallbacks = IntCounter::new(
+            "backend_fallbacks_total",
+            "Workers switched from the GPU to the CPU backend after a device failure",
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -71,6 +88,8 @@ impl Metrics {
             Box::new(sessions_open.clone()),
             Box::new(recording_dropped.clone()),
             Box::new(backend_info.clone()),
+            Box::new(gpu_adapter_info.clone()),
+            Box::new(backend_fallbacks.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -84,6 +103,8 @@ impl Metrics {
             sessions_open,
             recording_dropped,
             backend_info,
+            gpu_adapter_info,
+            backend_fallbacks,
         }
     }
 

@@ -59,16 +59,24 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
     })
     .await??;
     let backend = pool.backend_description.clone();
+    let adapter = pool.adapter.clone();
     metrics
         .backend_info
         .with_label_values(&[&backend, &model_id])
         .inc();
-    tracing::info!(model = %model_id, backend = %backend, threads = config.workers.threads, "workers ready");
+    if let Some(a) = &adapter {
+        metrics
+            .gpu_adapter_info
+            .with_label_values(&[&a.name, &a.device_type, &a.driver, &a.api])
+            .set(1);
+    }
+    tracing::info!(model = %model_id, backend = %backend, adapter = ?adapter.as_ref().map(|a| a.to_string()), threads = config.workers.threads, "workers ready");
     let state = Arc::new(AppState {
         sessions: Default::default(),
         pool: parking_lot::Mutex::new(Some(pool)),
         model_id,
         backend,
+        adapter,
         metrics,
         recording: RecordingSettings {
             dir: Some(config.recording.dir.clone()),

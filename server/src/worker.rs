@@ -65,6 +65,8 @@ pub struct WorkerPool {
     shared: Arc<Shared>,
     threads: Vec<JoinHandle<()>>,
     pub backend_description: String,
+    /// The GPU adapter the workers run on, if any.
+    pub adapter: Option<e3pose_kernels::AdapterSummary>,
 }
 
 impl std::fmt::Debug for WorkerPool {
@@ -96,9 +98,14 @@ impl WorkerPool {
         for _ in 0..threads {
             let mut b = (model.factory)()?;
             warm_up(b.as_mut())?;
+            if let Some(why) = b.take_fallback_notice() {
+                tracing::warn!(reason = %why, "backend fell back during warm-up");
+                metrics.backend_fallbacks.inc();
+            }
             backends.push(b);
         }
         let backend_description = backends[0].describe();
+        let adapter = backends[0].adapter();
         let shared = Arc::new(Shared {
             queue: Mutex::new(QueueState::default()),
             ready: Condvar::new(),
@@ -124,6 +131,7 @@ impl WorkerPool {
             shared,
             threads,
             backend_description,
+            adapter,
         })
     }
 
@@ -252,6 +260,9 @@ fn process(
     let outcome = estimate_pose(backend, &shared.model.preprocess, &volume);
     let mut reply = session.prescribe(navigator.index, &outcome, &shared.settings.limits);
     let m = &shared.metrics;
+    if let Some(why) = backend.take_fallback_notice() {
+        flag_backend_fallback(m, session, &mut reply, why);
+    }
     let mut timings = v1::StageTimings {
         queue_ms: queue_s * 1e3,
         decode_ms: decode_s * 1e3,
@@ -293,6 +304,28 @@ fn process(
     }
     finish(m, session, navigator, &reply);
     Ok(reply)
+}
+
+/// The GPU failed while estimating this navigator and the CPU answered it:
+/// the reply says so (FALLBACK unless it is already worse), and the worker
+/// stays on the CPU.
+fn flag_backend_fallback(
+    metrics: &Metrics,
+    session: &Session,
+    reply: &mut v1::Prescription,
+    why: String,
+) {
+    tracing::warn!(session = %session.id, index = reply.index, reason = %why, "compute backend fell back to the CPU");
+    metrics.backend_fallbacks.inc();
+    let worse = [v1::Status::Fallback as i32, v1::Status::Error as i32];
+    if !worse.contains(&reply.status) {
+        reply.status = v1::Status::Fallback as i32;
+    }
+    reply.reason = if reply.reason.is_empty() {
+        why
+    } else {
+        format!("{why}; {}", reply.reason)
+    };
 }
 
 /// Counts and records a reply (with the navigator it answers).
