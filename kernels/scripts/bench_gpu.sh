@@ -6,6 +6,12 @@
 #
 #   bash kernels/scripts/bench_gpu.sh [BUNDLES_DIR] [ROUNDS]
 #
+# A machine that cannot reach crates.io can run a bench binary built
+# elsewhere: BENCH_BIN=path/to/backends-<hash> (from
+# `cargo bench -p e3pose-kernels --bench backends --no-run`). It loads
+# libvulkan.so.1 at run time, so the machine needs the Vulkan loader and its
+# vendor's ICD.
+#
 # BUNDLES_DIR holds light/ and paper/ (kernels/scripts/export_bench_bundles.py
 # writes them; made here if missing and torch is importable). Every step says
 # what it could not do instead of failing silently; the exit code is non-zero
@@ -34,12 +40,16 @@ if [ ! -f "$bundles/paper/manifest.json" ]; then
     echo "no $bundles/paper and no torch+e3nn to export it: copy the bundles here first"
   fi
 fi
-set -- 
+bundles="$(cd "$bundles" 2>/dev/null && pwd)" || { echo "no bundle directory"; exit 1; }
+# Absolute paths: cargo runs the bench from the kernels crate, bench_torch from train/.
+set --
 for c in light paper; do [ -f "$bundles/$c/manifest.json" ] && set -- "$@" "$bundles/$c"; done
 [ $# -gt 0 ] || { echo "no bundle to bench"; exit 1; }
 
 echo "== Rust: CPU and GPU backends (release)"
-if command -v cargo >/dev/null; then
+if [ -n "${BENCH_BIN:-}" ]; then
+  "$BENCH_BIN" --rounds "$rounds" --adapter any "$@" || status=1
+elif command -v cargo >/dev/null; then
   cargo bench -p e3pose-kernels --bench backends -- --rounds "$rounds" --adapter any "$@" || status=1
 else
   echo "cargo: not found"; status=1
