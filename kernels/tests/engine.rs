@@ -65,11 +65,26 @@ fn engine_runs_both_networks_and_checks_inputs() {
     ));
 }
 
+/// A GPU engine that may only take hardware runs where there is some, and
+/// is refused with a reason naming what was seen where there is none
+/// (lavapipe alone, as in CI).
 #[test]
-fn gpu_engine_is_refused_with_a_reason() {
+fn hardware_only_gpu_engine_runs_or_is_refused_with_a_reason() {
     let b = bundle();
-    assert!(matches!(
-        Engine::new(BackendKind::Gpu, &b),
-        Err(KernelError::Device { backend: "gpu", .. })
-    ));
+    let got = Engine::gpu(&b, e3pose_kernels::AdapterPolicy::HardwareOnly);
+    match e3pose_kernels::gpu::hardware_adapter() {
+        Some(a) => {
+            let e = got.unwrap_or_else(|e| panic!("hardware adapter {a} but no engine: {e}"));
+            assert_eq!(e.kind(), BackendKind::Gpu);
+        }
+        None => match got {
+            Err(KernelError::Device {
+                backend: "gpu",
+                reason,
+            }) => {
+                assert!(reason.starts_with("no "), "{reason}");
+            }
+            other => panic!("expected a refusal, got {other:?}"),
+        },
+    }
 }

@@ -134,6 +134,14 @@ async fn a_gpu_failure_is_answered_by_the_cpu_and_flagged() {
     let id = c
         .start_session(v1::StartSessionRequest {
             client_name: "test".into(),
+            plan: Some(v1::StackPlan {
+                kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
+                    orientation: v1::SliceOrientation::Coronal as i32,
+                    slices: 4,
+                })),
+                thickness_mm: 3.0,
+                spacing_mm: 3.5,
+            }),
             ..Default::default()
         })
         .await
