@@ -1,8 +1,8 @@
 //! Prometheus metrics: per-stage latency, replies by status, queue depth.
 
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
-    TextEncoder,
+    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Registry, TextEncoder,
 };
 
 #[derive(Debug, Clone)]
@@ -17,6 +17,10 @@ pub struct Metrics {
     pub recording_dropped: IntCounter,
     pub backend_info: IntCounterVec,
     pub bridge_errors: IntCounterVec,
+    /// The GPU adapter in use (value 1), absent on the CPU backend.
+    pub gpu_adapter_info: IntGaugeVec,
+    /// Workers that left the GPU for the CPU after a device failure.
+    pub backend_fallbacks: IntCounter,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -71,6 +75,19 @@ impl Metrics {
             &["protocol", "kind"],
         )
         .expect("static metric");
+        let gpu_adapter_info = IntGaugeVec::new(
+            Opts::new(
+                "gpu_adapter_info",
+                "The GPU adapter the backend runs on (value 1)",
+            ),
+            &["name", "device_type", "driver", "api"],
+        )
+        .expect("static metric");
+        let backend_fallbacks = IntCounter::new(
+            "backend_fallbacks_total",
+            "Workers switched from the GPU to the CPU backend after a device failure",
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -81,6 +98,8 @@ impl Metrics {
             Box::new(recording_dropped.clone()),
             Box::new(backend_info.clone()),
             Box::new(bridge_errors.clone()),
+            Box::new(gpu_adapter_info.clone()),
+            Box::new(backend_fallbacks.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -95,6 +114,8 @@ impl Metrics {
             recording_dropped,
             backend_info,
             bridge_errors,
+            gpu_adapter_info,
+            backend_fallbacks,
         }
     }
 
