@@ -6,10 +6,19 @@ use crate::geometry::{Plane, Pose};
 use crate::mask::Mask;
 use crate::volume::Grid;
 
-/// Geodesic distance arccos((tr(R_a R_bᵀ) − 1)/2) in radians (0..π).
+/// Geodesic distance between two rotations, the angle of R_a R_bᵀ, in radians (0..π).
 pub fn rotation_error(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
-    let tr = (a * b.inverse()).matrix().trace();
-    ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
+    // atan2 of the skew part against the trace: arccos((tr − 1)/2) loses
+    // about 1e-8 rad near 0 (a pose compared with itself reads 1e-6°), and
+    // replay compares prescriptions at that scale.
+    let e = (a * b.inverse()).into_inner();
+    let cos = (e.trace() - 1.0) / 2.0;
+    let skew = nalgebra::Vector3::new(
+        e[(2, 1)] - e[(1, 2)],
+        e[(0, 2)] - e[(2, 0)],
+        e[(1, 0)] - e[(0, 1)],
+    );
+    (skew.norm() / 2.0).atan2(cos)
 }
 
 /// Distance between the translations, in mm.
@@ -74,6 +83,18 @@ mod tests {
             let base = Rotation3::from_euler_angles(0.3, 0.2, 0.1);
             let err = rotation_error(&(r * base), &base).to_degrees();
             assert!((err - deg).abs() < 1e-6, "{err} vs {deg}");
+        }
+    }
+
+    #[test]
+    fn rotation_error_is_accurate_at_tiny_angles() {
+        let axis = Unit::new_normalize(Vector3::new(-0.3, 1.0, 0.7));
+        for (i, deg) in [0.0f64, 1e-9, 1e-6, 1e-3, 179.999].into_iter().enumerate() {
+            let base = Rotation3::from_euler_angles(0.3 * i as f64, -1.1, 2.0);
+            let r = Rotation3::from_axis_angle(&axis, deg.to_radians()) * base;
+            let err = rotation_error(&r, &base).to_degrees();
+            // arccos of the trace would read ~1e-6° for the identical pair
+            assert!((err - deg).abs() < 1e-9 * deg.max(1.0), "{err} vs {deg}");
         }
     }
 
