@@ -192,6 +192,10 @@ def main(argv=None):
     ap.add_argument("--loss", default="paper", choices=["paper", "half", "geodesic"])
     ap.add_argument("--axes", default="xyz", choices=["xyz", "yz"])
     ap.add_argument("--no-artifact-aug", action="store_true", help="no extra spin-history band augmentation")
+    ap.add_argument("--intensity", default="paper", choices=["paper", "mild", "none"],
+                    help="intensity augmentation: the paper's E3CNN ranges (log γ ∈ [−2, 0.1]), "
+                         "the U-Net's milder gamma (log γ ∈ [−0.8, 0]), or none")
+    ap.add_argument("--p-low-res", type=float, default=0.9, help="probability of the low-resolution blur")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -222,7 +226,8 @@ def main(argv=None):
         val_samples = load_split(args.data, "val", args.val_n, bar.update)
     vgen = torch.Generator().manual_seed(12345)
     val = [rotation_crop(s, n, CropAug.none(), vgen)[:2] for s in val_samples]
-    aug = CropAug(intensity=IntensityAug(), p_band=0.0 if args.no_artifact_aug else 0.5)
+    intensity = {"paper": IntensityAug(), "mild": IntensityAug.unet(), "none": None}[args.intensity]
+    aug = CropAug(intensity=intensity, p_band=0.0 if args.no_artifact_aug else 0.5, p_low_res=args.p_low_res)
 
     model.train()
     start = time.monotonic()
