@@ -55,6 +55,7 @@ pub mod acquisition;
 pub mod annotation;
 pub mod artifacts;
 pub mod bridge_client;
+pub mod bridge_link;
 pub mod chart;
 pub mod dataset;
 mod font;

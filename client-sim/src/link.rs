@@ -1,7 +1,8 @@
 //! How the simulated scanner reaches a pose server: a [`PoseLink`] opens a
-//! session, trades one navigator for one prescription, and closes. Only the
-//! native gRPC API is implemented ([`GrpcLink`], the bidirectional `Stream`);
-//! the bridge protocols (ERTI, MRD) can join behind the same trait.
+//! session, trades one navigator for one prescription, and closes. The
+//! native gRPC API is [`GrpcLink`] (the bidirectional `Stream`); the scanner
+//! bridges are [`crate::bridge_link::ErtiLink`] and
+//! [`crate::bridge_link::MrdLink`], behind the same trait.
 
 use std::future::Future;
 use std::time::Duration;
@@ -27,12 +28,39 @@ pub enum LinkError {
     NoSession,
     #[error("no reply to navigator {index} within {seconds} s")]
     Timeout { index: u32, seconds: f64 },
+    #[error("{protocol} bridge: {source}")]
+    Bridge {
+        protocol: &'static str,
+        #[source]
+        source: crate::bridge_client::BridgeClientError,
+    },
+    #[error("{protocol} bridge: {reason}")]
+    Protocol {
+        protocol: &'static str,
+        reason: String,
+    },
+    #[error("bridge I/O thread failed: {0}")]
+    Task(String),
 }
 
 /// The wire protocol a link speaks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Protocol {
     Grpc,
+    /// MURFI/"ERTI" images and "ping" transform pulls.
+    Erti,
+    /// MRD (ISMRMRD) streaming, as FIRE clients speak it.
+    Mrd,
+}
+
+impl Protocol {
+    pub fn name(self) -> &'static str {
+        match self {
+            Protocol::Grpc => "grpc",
+            Protocol::Erti => "erti",
+            Protocol::Mrd => "mrd",
+        }
+    }
 }
 
 impl std::str::FromStr for Protocol {
@@ -40,10 +68,9 @@ impl std::str::FromStr for Protocol {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "grpc" => Ok(Protocol::Grpc),
-            "erti" | "mrd" => Err(format!(
-                "protocol {s:?} is not implemented by the simulator yet (only grpc)"
-            )),
-            other => Err(format!("unknown protocol {other:?} (grpc)")),
+            "erti" => Ok(Protocol::Erti),
+            "mrd" => Ok(Protocol::Mrd),
+            other => Err(format!("unknown protocol {other:?} (grpc, erti, mrd)")),
         }
     }
 }
@@ -55,6 +82,9 @@ pub struct Closed {
     /// Replies that arrived after the last navigator was answered (the
     /// server must send none: exactly one reply per navigator).
     pub extra_replies: Vec<v1::Prescription>,
+    /// The server's name for the session, when the link learnt it only
+    /// from the replies (an MRD connection on the server's own plan).
+    pub session_id: Option<String>,
 }
 
 /// One scanner's connection to a pose server.
@@ -73,6 +103,12 @@ pub trait PoseLink: Send {
     /// Replies read while waiting that answered another navigator (a
     /// late reply after a timeout, or a stray one); taken once.
     fn take_stray(&mut self) -> Vec<v1::Prescription>;
+
+    /// Whether replies carry the server's status (OK, FALLBACK, ...). ERTI
+    /// answers carry only a slice frame or "none".
+    fn carries_status(&self) -> bool {
+        true
+    }
 
     fn close(&mut self) -> impl Future<Output = Result<Closed, LinkError>> + Send;
 }
@@ -230,6 +266,10 @@ impl PoseLink for GrpcLink {
                 status: Box::new(status),
             })?
             .into_inner();
-        Ok(Closed { end, extra_replies })
+        Ok(Closed {
+            end,
+            extra_replies,
+            session_id: None,
+        })
     }
 }

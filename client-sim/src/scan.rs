@@ -411,7 +411,13 @@ pub async fn run_scan<L: PoseLink>(
             index,
             navigator_time_s: t_nav,
             slice_time_s: t_slice,
-            status: status_name(reply.status),
+            status: if link.carries_status() {
+                status_name(reply.status)
+            } else if geometry.is_some() {
+                "PING_MATRIX"
+            } else {
+                "PING_NONE"
+            },
             reason: reply.reason.clone(),
             latency_ms,
             server: reply.timings.as_ref().map(ServerTimings::from),
@@ -439,7 +445,7 @@ pub async fn run_scan<L: PoseLink>(
     }
     let closed = link.close().await?;
     Ok(ScanReport {
-        session_id: session,
+        session_id: closed.session_id.clone().unwrap_or(session),
         model_id: opened.model_id,
         recording: if closed.end.recording.is_empty() {
             opened.recording

@@ -46,6 +46,47 @@ pub fn navigator_from_volume(
     }
 }
 
+/// The inverse of [`navigator_from_volume`]: a float32 navigator back into a
+/// volume, for links whose wire format is not `e3pose.v1` (the bridges).
+pub fn volume_from_navigator(nav: &v1::Navigator) -> Result<Volume, WireError> {
+    let bad = |field, reason: String| WireError::Invalid { field, reason };
+    if nav.voxel_type != v1::VoxelType::Float32 as i32 {
+        return Err(bad(
+            "voxel_type",
+            "only float32 navigators are re-encoded".into(),
+        ));
+    }
+    let [n0, n1, n2] = match nav.dims[..] {
+        [a, b, c] => [a as usize, b as usize, c as usize],
+        _ => return Err(bad("dims", format!("need 3, got {}", nav.dims.len()))),
+    };
+    if nav.voxels.len() != 4 * n0 * n1 * n2 {
+        return Err(bad(
+            "voxels",
+            format!("{} bytes for {n0}×{n1}×{n2} float32", nav.voxels.len()),
+        ));
+    }
+    if nav.affine.len() != 16 {
+        return Err(bad(
+            "affine",
+            format!("need 16 numbers, got {}", nav.affine.len()),
+        ));
+    }
+    let affine = Matrix4::from_row_slice(&nav.affine);
+    // i runs fastest on the wire (Fortran order).
+    let at = |i: usize, j: usize, k: usize| 4 * (i + n0 * (j + n1 * k));
+    let data = ndarray::Array3::from_shape_fn((n0, n1, n2), |(i, j, k)| {
+        let o = at(i, j, k);
+        f32::from_le_bytes([
+            nav.voxels[o],
+            nav.voxels[o + 1],
+            nav.voxels[o + 2],
+            nav.voxels[o + 3],
+        ])
+    });
+    Volume::new(data, affine).map_err(|e| bad("navigator", e.to_string()))
+}
+
 pub fn affine_to_wire(m: &Matrix4<f64>) -> Vec<f64> {
     (0..4)
         .flat_map(|r| (0..4).map(move |c| m[(r, c)]))
@@ -157,5 +198,23 @@ mod tests {
             pose_from_wire(&bad, "pose"),
             Err(WireError::Invalid { .. })
         ));
+    }
+
+    #[test]
+    fn navigators_decode_back_to_their_volume() {
+        let data = ndarray::Array3::from_shape_fn((3, 4, 5), |(i, j, k)| {
+            (i as f32) + 10.0 * j as f32 + 100.0 * k as f32
+        });
+        let mut affine = Matrix4::identity();
+        affine[(0, 3)] = -7.5;
+        affine[(1, 1)] = 2.0;
+        let v = Volume::new(data, affine).expect("volume");
+        let nav = navigator_from_volume("s", 0, 0.0, &v);
+        let back = volume_from_navigator(&nav).expect("decodes");
+        assert_eq!(back.data(), v.data());
+        assert_eq!(back.affine(), v.affine());
+        let mut short = nav.clone();
+        short.voxels.pop();
+        assert!(volume_from_navigator(&short).is_err());
     }
 }

@@ -119,12 +119,16 @@ enum Command {
     /// the pose error, the acquired slice's obliqueness and offset against the
     /// true target, the latency and the status, with a motion-blind baseline.
     Scan {
-        /// Server address (host:port or http://host:port).
+        /// The server's gRPC address (host:port or http://host:port): the
+        /// link for grpc, the planning session for erti and for mrd with
+        /// --bridge-plan session.
         #[arg(long, default_value = "127.0.0.1:50051")]
         server: String,
-        /// Wire protocol (only grpc today; erti and mrd are planned).
+        /// Wire protocol: grpc (native), erti (images + "ping"), mrd (FIRE).
         #[arg(long, default_value = "grpc")]
         protocol: e3pose_client_sim::link::Protocol,
+        #[command(flatten)]
+        bridge: BridgeArgs,
         #[command(flatten)]
         scan: ScanArgs,
     },
@@ -133,6 +137,7 @@ enum Command {
     Soak {
         #[arg(long, default_value = "127.0.0.1:50051")]
         server: String,
+        /// Only grpc (scan drives the bridges).
         #[arg(long, default_value = "grpc")]
         protocol: e3pose_client_sim::link::Protocol,
         /// Simulated scanners (sessions) in all.
@@ -179,6 +184,33 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// Where the scanner bridges listen, and how a bridge session gets its plan.
+#[derive(clap::Args, Debug)]
+struct BridgeArgs {
+    /// ERTI image port (the ICE "vsend" target).
+    #[arg(long, default_value = "127.0.0.1:15000")]
+    erti_images: String,
+    /// ERTI transform port (the sequence's "ping").
+    #[arg(long, default_value = "127.0.0.1:15001")]
+    erti_transforms: String,
+    /// Send ERTI images as mosaics (else plain).
+    #[arg(long)]
+    erti_mosaic: bool,
+    /// Send ERTI images without the 8-byte pre-header.
+    #[arg(long)]
+    erti_no_pre_header: bool,
+    /// MRD port (FIRE).
+    #[arg(long, default_value = "127.0.0.1:9002")]
+    mrd: String,
+    /// Where a bridge session's stack plan comes from: "session" (a gRPC
+    /// StartSession on --server that the bridge claims; the server's
+    /// section needs plan = "session") or "config" (the server's
+    /// [mrd.stack], which must equal this scan's plan). Default: session
+    /// for erti (the only choice), config for mrd.
+    #[arg(long)]
+    bridge_plan: Option<String>,
 }
 
 /// The simulated stack of `scan` (shared with `e3pose demo`).
@@ -283,20 +315,63 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the async runtime")
 }
 
-fn scan(server: &str, args: &ScanArgs) -> Result<()> {
+fn scan(
+    server: &str,
+    protocol: e3pose_client_sim::link::Protocol,
+    bridge: &BridgeArgs,
+    args: &ScanArgs,
+) -> Result<()> {
+    use e3pose_client_sim::bridge_link::{BridgePlan, ErtiLink, ErtiLinkOptions, MrdLink};
+    use e3pose_client_sim::link::{GrpcLink, Protocol};
+    use e3pose_client_sim::scan::run_study;
     let config = args.config()?;
     let timeout = std::time::Duration::from_secs(60);
     let server = server.to_string();
+    let plan = match (protocol, bridge.bridge_plan.as_deref()) {
+        (Protocol::Grpc, None) => None,
+        (Protocol::Grpc, Some(_)) => anyhow::bail!("--bridge-plan is for --protocol erti or mrd"),
+        (Protocol::Erti, None | Some("session")) => Some(BridgePlan::Session(server.clone())),
+        (Protocol::Erti, Some("config")) => anyhow::bail!(
+            "ERTI carries no stack plan and no session end, so the simulator cannot score \
+             its prescriptions against a plan it did not send: run the server with \
+             [erti] plan = \"session\" and let this scan start the session on --server"
+        ),
+        (Protocol::Mrd, None | Some("config")) => Some(BridgePlan::Config),
+        (Protocol::Mrd, Some("session")) => Some(BridgePlan::Session(server.clone())),
+        (_, Some(other)) => anyhow::bail!("--bridge-plan {other:?}: session or config"),
+    };
+    let out_dir = Some(args.out.as_path());
     let study = runtime()?.block_on(async {
         let mut stdout = std::io::stdout();
-        e3pose_client_sim::scan::run_study(
-            || e3pose_client_sim::link::GrpcLink::connect(&server, timeout),
-            &config,
-            args.stacks,
-            &mut stdout,
-            Some(&args.out),
-        )
-        .await
+        match (protocol, plan) {
+            (Protocol::Erti, _) => {
+                let options = ErtiLinkOptions {
+                    wire: e3pose_client_sim::bridge_client::erti::ErtiOptions {
+                        pre_header: !bridge.erti_no_pre_header,
+                        mosaic: bridge.erti_mosaic,
+                    },
+                    timeout,
+                    ..Default::default()
+                };
+                let connect = || {
+                    ErtiLink::connect(
+                        &bridge.erti_images,
+                        &bridge.erti_transforms,
+                        &server,
+                        options,
+                    )
+                };
+                run_study(connect, &config, args.stacks, &mut stdout, out_dir).await
+            }
+            (Protocol::Mrd, Some(plan)) => {
+                let connect = || MrdLink::connect(&bridge.mrd, plan.clone(), timeout);
+                run_study(connect, &config, args.stacks, &mut stdout, out_dir).await
+            }
+            _ => {
+                let connect = || GrpcLink::connect(&server, timeout);
+                run_study(connect, &config, args.stacks, &mut stdout, out_dir).await
+            }
+        }
     })?;
     let extra: usize = study.stacks.iter().map(|s| s.extra_replies).sum();
     anyhow::ensure!(
@@ -429,12 +504,13 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Scan {
             server,
-            protocol: _,
+            protocol,
+            bridge,
             scan: args,
-        } => scan(&server, &args)?,
+        } => scan(&server, protocol, &bridge, &args)?,
         Command::Soak {
             server,
-            protocol: _,
+            protocol,
             sessions,
             concurrency,
             duration,
@@ -445,6 +521,12 @@ fn main() -> Result<()> {
             no_record,
             out,
         } => {
+            anyhow::ensure!(
+                protocol == e3pose_client_sim::link::Protocol::Grpc,
+                "soak drives gRPC only, not --protocol {} (an ERTI server has one \
+                 transform port, so it serves one scanner at a time)",
+                protocol.name()
+            );
             let passed = soak(
                 &server,
                 sessions,

@@ -6,8 +6,9 @@ use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
 
-use e3pose_core::Volume;
-use nalgebra::Point3;
+use e3pose_core::geometry::rotation_from_matrix;
+use e3pose_core::{Pose, Volume};
+use nalgebra::{Matrix3, Point3, Vector3};
 
 use super::{BridgeClientError, SliceFrame, axes};
 
@@ -72,12 +73,15 @@ pub fn encode_image(volume: &Volume, image_index: u16) -> Result<Vec<u8>, Bridge
 /// One prescription as the server's TEXT reply carries it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MrdReply {
+    pub session_id: String,
     pub index: Option<u32>,
     pub image_index: Option<u16>,
     pub status: String,
     pub reason: String,
     pub frame: Option<SliceFrame>,
     pub fov_centre: Option<Point3<f64>>,
+    /// The head pose T the prescription follows (head → LPS world).
+    pub pose: Option<Pose>,
 }
 
 pub fn parse_reply(text: &str) -> Result<MrdReply, BridgeClientError> {
@@ -96,7 +100,21 @@ pub fn parse_reply(text: &str) -> Result<MrdReply, BridgeClientError> {
     let fov_centre = numbers(&v["fov_centre"])
         .filter(|c| c.len() == 3)
         .map(|c| Point3::new(c[0], c[1], c[2]));
+    let pose = match (
+        numbers(&v["pose"]["rotation"]),
+        numbers(&v["pose"]["translation"]),
+    ) {
+        (Some(r), Some(t)) if r.len() == 9 && t.len() == 3 => {
+            let rotation = rotation_from_matrix(&Matrix3::from_row_slice(&r))
+                .map_err(|e| bad(&format!("pose rotation: {e}")))?;
+            Some(Pose::new(rotation, Vector3::new(t[0], t[1], t[2])))
+        }
+        (None, None) => None,
+        _ => return Err(bad("pose needs 9 rotation and 3 translation numbers")),
+    };
     Ok(MrdReply {
+        session_id: v["session_id"].as_str().unwrap_or("").into(),
+        pose,
         index: v["index"].as_u64().map(|i| i as u32),
         image_index: v["image_index"].as_u64().map(|i| i as u16),
         status: v["status"].as_str().unwrap_or("").into(),
@@ -195,7 +213,7 @@ impl MrdClient {
     }
 
     /// Sends CLOSE and collects the remaining replies up to the server's CLOSE.
-    pub fn close(mut self) -> Result<Vec<MrdReply>, BridgeClientError> {
+    pub fn close(&mut self) -> Result<Vec<MrdReply>, BridgeClientError> {
         self.stream.write_all(&CLOSE.to_le_bytes())?;
         let mut rest = Vec::new();
         loop {
