@@ -2,7 +2,7 @@
 //! against one real in-process server running the shipped default model:
 //! every navigator gets exactly one reply, the session's MCAP holds every
 //! exchange, and what each link reports is what the server computed (the
-//! recorded prescription): exactly for gRPC and MRD, and to the 9 decimals
+//! recorded prescription): exactly for gRPC and MRD (to rounding), and to the 9 decimals
 //! of the ERTI wire for the pose the ERTI link derives as T = P̃·P⁻¹.
 
 use std::net::SocketAddr;
@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use e3pose_client_sim::bridge_link::{BridgePlan, ErtiLink, ErtiLinkOptions, MrdLink};
 use e3pose_client_sim::link::{Closed, GrpcLink, LinkError, PoseLink};
-use e3pose_client_sim::scan::{Pace, ScanConfig, ScanReport, run_scan};
+use e3pose_client_sim::scan::{Pace, ScanConfig, ScanReport, run_scan, slice_line};
 use e3pose_client_sim::wire::{plane_from_wire, pose_from_wire};
 use e3pose_core::geometry::Orientation;
 use e3pose_kernels::BackendKind;
@@ -186,7 +186,9 @@ async fn the_closed_loop_runs_over_grpc_erti_and_mrd() {
         inner: GrpcLink::connect(&grpc, WAIT).await.expect("grpc"),
         replies: Vec::new(),
     };
-    let report = run_scan(&mut g, &config, |_| {}).await.expect("grpc scan");
+    let report = run_scan(&mut g, &config, |r| eprintln!("{}", slice_line(r)))
+        .await
+        .expect("grpc scan");
     let rec = check("grpc", dir.path(), &report, &g.replies, 0.0);
     let recorded: Vec<v1::Prescription> = topic(&rec, "/prescription");
     for (r, p) in report.slices.iter().zip(&recorded) {
@@ -208,7 +210,9 @@ async fn the_closed_loop_runs_over_grpc_erti_and_mrd() {
         .expect("erti"),
         replies: Vec::new(),
     };
-    let report = run_scan(&mut e, &config, |_| {}).await.expect("erti scan");
+    let report = run_scan(&mut e, &config, |r| eprintln!("{}", slice_line(r)))
+        .await
+        .expect("erti scan");
     // 16 numbers at %0.9f: the derived pose is the server's to 1e-8 or so.
     let rec = check("erti", dir.path(), &report, &e.replies, 1e-6);
     let recorded: Vec<v1::Prescription> = topic(&rec, "/prescription");
@@ -234,8 +238,11 @@ async fn the_closed_loop_runs_over_grpc_erti_and_mrd() {
             .expect("mrd"),
         replies: Vec::new(),
     };
-    let report = run_scan(&mut m, &config, |_| {}).await.expect("mrd scan");
-    let rec = check("mrd", dir.path(), &report, &m.replies, 0.0);
+    let report = run_scan(&mut m, &config, |r| eprintln!("{}", slice_line(r)))
+        .await
+        .expect("mrd scan");
+    // JSON numbers round-trip exactly; the link re-orthonormalises the frame (1 ulp).
+    let rec = check("mrd", dir.path(), &report, &m.replies, 1e-12);
     let recorded: Vec<v1::Prescription> = topic(&rec, "/prescription");
     for ((r, p), got) in report.slices.iter().zip(&recorded).zip(&m.replies) {
         assert_eq!(r.status, e3pose_client_sim::scan::status_name(p.status));
@@ -252,6 +259,15 @@ async fn the_closed_loop_runs_over_grpc_erti_and_mrd() {
     assert_eq!(control.len(), 3, "CONFIG_FILE, HEADER, CLOSE: {control:?}");
     assert_eq!(control[2], "CLOSE");
 
+    // The same navigators as over gRPC, but with the geometry in MRD's
+    // float32 header fields: the same statuses and, to float32 rounding, the
+    // same prescriptions (the pipeline is deterministic). ERTI cannot be held
+    // to this: its pixels are int16 and its FOV never moves.
+    for (k, (mr, gr)) in m.replies.iter().zip(&g.replies).enumerate() {
+        assert_eq!(mr.status, gr.status, "slice {k}: MRD and gRPC statuses");
+        let gap = geometry_gap(mr, gr).expect("both have a pose or neither");
+        assert!(gap < 1e-3, "slice {k}: MRD is {gap:e} from gRPC");
+    }
     s.shutdown().await.expect("clean shutdown");
 }
 
@@ -269,7 +285,7 @@ async fn mrd_on_a_server_with_another_plan_is_refused_clearly() {
     let mut m = MrdLink::connect(&mrd, BridgePlan::Config, WAIT)
         .await
         .expect("mrd");
-    let err = run_scan(&mut m, &config, |_| {})
+    let err = run_scan(&mut m, &config, |r| eprintln!("{}", slice_line(r)))
         .await
         .expect_err("another plan must not be scored");
     let text = err.to_string();
