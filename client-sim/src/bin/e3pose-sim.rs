@@ -523,8 +523,8 @@ fn main() -> Result<()> {
         } => {
             anyhow::ensure!(
                 protocol == e3pose_client_sim::link::Protocol::Grpc,
-                "soak drives gRPC only, not --protocol {} (an ERTI server has one \
-                 transform port, so it serves one scanner at a time)",
+                "soak drives gRPC only, not --protocol {} (scan drives the bridges; \
+                 an ERTI server has one transform port, so one scanner at a time)",
                 protocol.name()
             );
             let passed = soak(
