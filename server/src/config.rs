@@ -64,6 +64,11 @@ pub struct WorkersConfig {
     pub threads: usize,
     /// Navigators that may wait for a worker (at most one per session).
     pub queue_capacity: usize,
+    /// A navigator that has waited this long for a worker is answered at once
+    /// without being estimated ("deadline exceeded"): its slice can no longer
+    /// be prescribed in time, and working on it would delay the fresh ones.
+    /// 0 turns the deadline off.
+    pub max_queue_wait_ms: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -303,6 +308,7 @@ impl Default for WorkersConfig {
         Self {
             threads: 1,
             queue_capacity: 32,
+            max_queue_wait_ms: 1000,
         }
     }
 }
@@ -356,6 +362,11 @@ impl Config {
         if self.workers.threads == 0 || self.workers.threads > 64 {
             return Err(ConfigError::Invalid(
                 "workers.threads must be 1..=64".into(),
+            ));
+        }
+        if self.workers.max_queue_wait_ms > 600_000 {
+            return Err(ConfigError::Invalid(
+                "workers.max_queue_wait_ms must be at most 600000 (10 min; 0 turns it off)".into(),
             ));
         }
         if self.workers.queue_capacity == 0 {

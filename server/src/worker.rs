@@ -4,14 +4,18 @@
 //! Overload policy: when a session's navigator is still waiting and a newer
 //! one arrives, the newer one takes its place and the older is answered at
 //! once (FALLBACK, "superseded"). When the queue is full, a new navigator is
-//! answered at once (FALLBACK or ERROR, "server overloaded"). Every navigator
-//! gets exactly one reply.
+//! answered at once (FALLBACK or ERROR, "server overloaded"). A navigator
+//! that waited longer than `max_queue_wait` when a worker takes it is
+//! answered without being estimated (FALLBACK or ERROR, "deadline exceeded"):
+//! under sustained overload the queue then sheds stale work instead of
+//! growing a backlog that makes every reply late. Every navigator gets
+//! exactly one reply.
 
 use std::collections::{HashMap, VecDeque};
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use e3pose_kernels::Backend;
 use e3pose_proto::v1;
@@ -49,6 +53,8 @@ struct QueueState {
 pub struct WorkerSettings {
     pub threads: usize,
     pub queue_capacity: usize,
+    /// Longest wait for a worker before a navigator is answered unestimated.
+    pub max_queue_wait: Option<Duration>,
     pub max_voxels: u64,
     pub limits: SafetyLimits,
 }
@@ -219,6 +225,19 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
             enqueued,
             reply,
         } = job;
+        let waited = enqueued.elapsed();
+        if let Some(limit) = shared.settings.max_queue_wait.filter(|l| waited > *l) {
+            let why = format!(
+                "deadline exceeded: waited {} ms for a worker (limit {} ms)",
+                waited.as_millis(),
+                limit.as_millis()
+            );
+            tracing::warn!(session = %session.id, index = navigator.index, waited_ms = waited.as_millis() as u64, "navigator answered unestimated: queue wait over the limit");
+            let p = session.unprocessed(navigator.index, &why);
+            finish(&shared.metrics, &session, &navigator, &p);
+            let _ = reply.send(Ok(p));
+            continue;
+        }
         let run = std::panic::catch_unwind(AssertUnwindSafe(|| {
             process(shared, backend.as_mut(), &session, &navigator, enqueued)
         }));

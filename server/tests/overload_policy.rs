@@ -116,6 +116,7 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
     let settings = WorkerSettings {
         threads: 1,
         queue_capacity: 1,
+        max_queue_wait: None,
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
@@ -157,6 +158,64 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
     let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
     let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
     assert_eq!((a0.index, a0.status), (0, v1::Status::Ok as i32));
+    assert_eq!((b1.index, b1.status), (1, v1::Status::Ok as i32));
+    pool.shutdown();
+}
+
+#[test]
+fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
+    let gate = Arc::new((Mutex::new(false), std::sync::Condvar::new()));
+    let started = Arc::new(Mutex::new(0u32));
+    let (g, s2) = (gate.clone(), started.clone());
+    let model = Model {
+        id: "gated".into(),
+        preprocess: config(),
+        factory: Arc::new(move || {
+            Ok(Box::new(Gated {
+                inner: Oracle::new(),
+                gate: g.clone(),
+                started: s2.clone(),
+                warmed_up: false,
+            }) as Box<dyn Backend>)
+        }),
+    };
+    let limit = Duration::from_millis(50);
+    let settings = WorkerSettings {
+        threads: 1,
+        queue_capacity: 4,
+        max_queue_wait: Some(limit),
+        max_voxels: 1 << 24,
+        limits: SafetyLimits::default(),
+    };
+    let mut pool = WorkerPool::start(model, settings, Metrics::new()).expect("pool");
+    let (a, b) = (session("a"), session("b"));
+    let (j, a0) = job(&a, 0);
+    pool.submit(j).expect("queued");
+    wait_until(|| *started.lock().expect("lock") == 1);
+    // b0 waits behind a0 for longer than the limit.
+    let (j, b0) = job(&b, 0);
+    pool.submit(j).expect("queued");
+    std::thread::sleep(limit * 3);
+    *gate.0.lock().expect("lock") = true;
+    gate.1.notify_all();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .expect("rt");
+    let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
+    let b0 = rt.block_on(b0).expect("b0 answered").expect("valid");
+    assert_eq!((a0.index, a0.status), (0, v1::Status::Ok as i32));
+    assert!(b0.reason.contains("deadline exceeded"), "{}", b0.reason);
+    assert_eq!(
+        b0.status,
+        v1::Status::Error as i32,
+        "no good pose yet in session b: ERROR, not a guess"
+    );
+    // Only a0 reached the backend: b0 was never estimated.
+    assert_eq!(*started.lock().expect("lock"), 1);
+    // A fresh navigator of b is estimated normally.
+    let (j, b1) = job(&b, 1);
+    pool.submit(j).expect("queued");
+    let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
     assert_eq!((b1.index, b1.status), (1, v1::Status::Ok as i32));
     pool.shutdown();
 }
