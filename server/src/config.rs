@@ -64,11 +64,11 @@ pub struct WorkersConfig {
     pub threads: usize,
     /// Navigators that may wait for a worker (at most one per session).
     pub queue_capacity: usize,
-    /// A navigator that has waited this long for a worker is answered at once
-    /// without being estimated ("deadline exceeded"): its slice can no longer
-    /// be prescribed in time, and working on it would delay the fresh ones.
-    /// 0 turns the deadline off.
-    pub max_queue_wait_ms: u64,
+    /// The scanner's reply budget, ms. A navigator whose queue wait plus the
+    /// recent compute time would overrun it is answered at once without being
+    /// estimated ("deadline"): its reply would come too late to be used, and
+    /// working on it would delay the fresh ones. 0 never sheds.
+    pub reply_budget_ms: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -308,7 +308,7 @@ impl Default for WorkersConfig {
         Self {
             threads: 1,
             queue_capacity: 32,
-            max_queue_wait_ms: 1000,
+            reply_budget_ms: 1000,
         }
     }
 }
@@ -364,9 +364,10 @@ impl Config {
                 "workers.threads must be 1..=64".into(),
             ));
         }
-        if self.workers.max_queue_wait_ms > 600_000 {
+        if self.workers.reply_budget_ms > 600_000 {
             return Err(ConfigError::Invalid(
-                "workers.max_queue_wait_ms must be at most 600000 (10 min; 0 turns it off)".into(),
+                "workers.reply_budget_ms must be at most 600000 (10 min; 0 turns shedding off)"
+                    .into(),
             ));
         }
         if self.workers.queue_capacity == 0 {

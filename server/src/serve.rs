@@ -55,8 +55,8 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
     let settings = WorkerSettings {
         threads: config.workers.threads,
         queue_capacity: config.workers.queue_capacity,
-        max_queue_wait: (config.workers.max_queue_wait_ms > 0)
-            .then(|| std::time::Duration::from_millis(config.workers.max_queue_wait_ms)),
+        reply_budget: (config.workers.reply_budget_ms > 0)
+            .then(|| std::time::Duration::from_millis(config.workers.reply_budget_ms)),
         max_voxels: config.limits.max_voxels,
         limits: config.safety.clone(),
     };

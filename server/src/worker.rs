@@ -4,16 +4,20 @@
 //! Overload policy: when a session's navigator is still waiting and a newer
 //! one arrives, the newer one takes its place and the older is answered at
 //! once (FALLBACK, "superseded"). When the queue is full, a new navigator is
-//! answered at once (FALLBACK or ERROR, "server overloaded"). A navigator
-//! that waited longer than `max_queue_wait` when a worker takes it is
-//! answered without being estimated (FALLBACK or ERROR, "deadline exceeded"):
-//! under sustained overload the queue then sheds stale work instead of
-//! growing a backlog that makes every reply late. Every navigator gets
-//! exactly one reply.
+//! answered at once (FALLBACK or ERROR, "server overloaded"). When a worker
+//! takes a navigator whose queue wait plus the recent compute time (a moving
+//! average) would overrun the reply budget, it answers it without estimating
+//! (FALLBACK or ERROR, "deadline"): a reply after the scanner's budget is of
+//! no use, and under sustained overload shedding keeps the estimated replies
+//! inside it instead of growing a backlog that makes every reply late. On a
+//! machine whose compute alone exceeds the budget, only a wait longer than
+//! the whole budget sheds, so poses still come. Every navigator gets exactly
+//! one reply.
 
 use std::collections::{HashMap, VecDeque};
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -53,8 +57,8 @@ struct QueueState {
 pub struct WorkerSettings {
     pub threads: usize,
     pub queue_capacity: usize,
-    /// Longest wait for a worker before a navigator is answered unestimated.
-    pub max_queue_wait: Option<Duration>,
+    /// The scanner's reply budget; `None` never sheds.
+    pub reply_budget: Option<Duration>,
     pub max_voxels: u64,
     pub limits: SafetyLimits,
 }
@@ -65,6 +69,8 @@ struct Shared {
     settings: WorkerSettings,
     model: Model,
     metrics: Metrics,
+    /// Moving average of decode-to-reply compute time, µs (0 until measured).
+    compute_us: AtomicU64,
 }
 
 pub struct WorkerPool {
@@ -118,6 +124,7 @@ impl WorkerPool {
             settings,
             model,
             metrics,
+            compute_us: AtomicU64::new(0),
         });
         let threads = backends
             .into_iter()
@@ -226,21 +233,35 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
             reply,
         } = job;
         let waited = enqueued.elapsed();
-        if let Some(limit) = shared.settings.max_queue_wait.filter(|l| waited > *l) {
+        let compute = Duration::from_micros(shared.compute_us.load(Ordering::Relaxed));
+        // A machine slower than the budget still answers with poses: then only
+        // a wait longer than the whole budget sheds.
+        let allowed_wait = |b: &Duration| if compute < *b { *b - compute } else { *b };
+        if let Some(budget) = shared
+            .settings
+            .reply_budget
+            .filter(|b| waited > allowed_wait(b))
+        {
             let why = format!(
-                "deadline exceeded: waited {} ms for a worker (limit {} ms)",
+                "deadline: waited {} ms for a worker; with ~{} ms of compute the reply would miss the {} ms budget",
                 waited.as_millis(),
-                limit.as_millis()
+                compute.as_millis(),
+                budget.as_millis()
             );
-            tracing::warn!(session = %session.id, index = navigator.index, waited_ms = waited.as_millis() as u64, "navigator answered unestimated: queue wait over the limit");
+            tracing::warn!(session = %session.id, index = navigator.index, waited_ms = waited.as_millis() as u64, "navigator answered unestimated: it would miss the reply budget");
             let p = session.unprocessed(navigator.index, &why);
             finish(&shared.metrics, &session, &navigator, &p);
             let _ = reply.send(Ok(p));
             continue;
         }
+        let started = Instant::now();
         let run = std::panic::catch_unwind(AssertUnwindSafe(|| {
             process(shared, backend.as_mut(), &session, &navigator, enqueued)
         }));
+        let took = started.elapsed().as_micros() as u64;
+        let old = shared.compute_us.load(Ordering::Relaxed);
+        let avg = if old == 0 { took } else { (4 * old + took) / 5 };
+        shared.compute_us.store(avg, Ordering::Relaxed);
         let result = match run {
             Ok(r) => r,
             Err(_) => {

@@ -116,7 +116,7 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
     let settings = WorkerSettings {
         threads: 1,
         queue_capacity: 1,
-        max_queue_wait: None,
+        reply_budget: None,
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
@@ -183,7 +183,7 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     let settings = WorkerSettings {
         threads: 1,
         queue_capacity: 4,
-        max_queue_wait: Some(limit),
+        reply_budget: Some(limit),
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
@@ -204,7 +204,7 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
     let b0 = rt.block_on(b0).expect("b0 answered").expect("valid");
     assert_eq!((a0.index, a0.status), (0, v1::Status::Ok as i32));
-    assert!(b0.reason.contains("deadline exceeded"), "{}", b0.reason);
+    assert!(b0.reason.contains("deadline"), "{}", b0.reason);
     assert_eq!(
         b0.status,
         v1::Status::Error as i32,
@@ -212,7 +212,8 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     );
     // Only a0 reached the backend: b0 was never estimated.
     assert_eq!(*started.lock().expect("lock"), 1);
-    // A fresh navigator of b is estimated normally.
+    // A fresh navigator of b is estimated normally, although the gated a0 made
+    // the compute average longer than the whole budget.
     let (j, b1) = job(&b, 1);
     pool.submit(j).expect("queued");
     let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
