@@ -179,7 +179,9 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
             }) as Box<dyn Backend>)
         }),
     };
-    let limit = Duration::from_millis(50);
+    // Wide enough that picking up a fresh navigator never nears it on a loaded
+    // machine: only b0's deliberate wait (3× the budget) may cross it.
+    let limit = Duration::from_millis(500);
     let settings = WorkerSettings {
         threads: 1,
         queue_capacity: 4,
