@@ -4,7 +4,9 @@
 //! python kernels/scripts/export_bench_bundles.py /tmp/bench-bundles
 //! cargo bench -p e3pose-kernels --bench e3pose -- /tmp/bench-bundles/light /tmp/bench-bundles/paper
 //! ```
-//! Options: `--rounds N` (default 7), `--e3-only`. Every round runs the GEMM
+//! Options: `--rounds N` (default 7), `--e3-only`, `--profile`,
+//! `--unet-algorithm A`, `--e3-algorithm A` (force every conv of that network
+//! to A = direct|winograd2d|winograd3d). Every round runs the GEMM
 //! probes and every network once (interleaved), so a slow minute on a shared
 //! machine hits all of them alike; min and median over rounds are printed.
 
@@ -57,6 +59,15 @@ impl Series {
     }
 }
 
+fn algorithm_arg(name: Option<String>) -> Algorithm {
+    match name.as_deref() {
+        Some("direct") => Algorithm::Direct,
+        Some("winograd2d") => Algorithm::Winograd2d,
+        Some("winograd3d") => Algorithm::Winograd3d,
+        other => panic!("an algorithm is direct|winograd2d|winograd3d, not {other:?}"),
+    }
+}
+
 fn time<R>(f: impl FnOnce() -> R) -> f64 {
     let t = Instant::now();
     std::hint::black_box(f());
@@ -67,6 +78,8 @@ fn main() {
     let mut rounds = 7usize;
     let mut e3_only = false;
     let mut profile = false;
+    let mut unet_algorithm = None;
+    let mut e3_algorithm = None;
     let mut dirs = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -79,6 +92,8 @@ fn main() {
             }
             "--e3-only" => e3_only = true,
             "--profile" => profile = true,
+            "--unet-algorithm" => unet_algorithm = Some(algorithm_arg(args.next())),
+            "--e3-algorithm" => e3_algorithm = Some(algorithm_arg(args.next())),
             "--convs" => {
                 conv_modes(rounds);
                 return;
@@ -133,8 +148,8 @@ fn main() {
             let bundle = Bundle::load(dir).unwrap_or_else(|e| panic!("{dir}: {e}"));
             let load = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let unet = (!e3_only).then(|| UNet::new(&bundle));
-            let e3 = E3Cnn::new(&bundle);
+            let unet = (!e3_only).then(|| UNet::with_algorithm(&bundle, unet_algorithm));
+            let e3 = E3Cnn::with_algorithm(&bundle, e3_algorithm);
             let build = t.elapsed().as_secs_f64();
             let id = &bundle.manifest().model_id;
             let (macs_e3, dense_e3) = e3.macs();

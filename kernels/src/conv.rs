@@ -341,8 +341,26 @@ impl PackedConv {
         scratch: &mut ConvScratch,
         elu: Option<f32>,
     ) {
+        self.forward_parts(&[x], dims, out, scratch, elu);
+    }
+
+    /// [`Self::forward_elu`] on the channel concatenation of `parts`, which
+    /// is never materialised: the parts are padded straight into the scratch.
+    pub fn forward_parts(
+        &self,
+        parts: &[&[f32]],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut ConvScratch,
+        elu: Option<f32>,
+    ) {
         let n: usize = dims.iter().product();
-        assert_eq!(x.len(), self.c_in * n, "conv input size");
+        let x_len: usize = parts.iter().map(|x| x.len()).sum();
+        assert_eq!(x_len, self.c_in * n, "conv input size");
+        assert!(
+            n == 0 || parts.iter().all(|x| x.len() % n == 0),
+            "conv input parts must hold whole channels"
+        );
         assert_eq!(out.len(), self.c_out * n, "conv output size");
         if n == 0 {
             return;
@@ -351,7 +369,7 @@ impl PackedConv {
         let p = self.k / 2;
         let pd = dims.map(|d| d + 2 * p);
         let vp = pd[0] * pd[1] * pd[2];
-        pad_into(x, self.c_in, dims, p, &mut scratch.xpad);
+        pad_into(parts, dims, p, &mut scratch.xpad);
         scratch.tap_off.clear();
         for a in 0..self.k {
             for c in 0..self.k {
@@ -828,32 +846,45 @@ fn run_part_body<const FMA: bool>(
     }
 }
 
-/// Copies `x` `[c, X, Y, Z]` into `dst` `[c, X+2p, Y+2p, Z+2p]` with a zero border.
-pub fn pad_into(x: &[f32], c: usize, dims: [usize; 3], p: usize, dst: &mut Vec<f32>) {
+/// Copies the channels of `parts` (one tensor, or the operands of a
+/// channel concatenation, in order) into `dst` with `p` zeros on every side
+/// of each channel's grid, plus the zeroed slack the strips may read.
+pub fn pad_into(parts: &[&[f32]], dims: [usize; 3], p: usize, dst: &mut Vec<f32>) {
     let pd = dims.map(|d| d + 2 * p);
     let vp = pd[0] * pd[1] * pd[2];
     let n = dims[0] * dims[1] * dims[2];
+    if n == 0 {
+        return;
+    }
+    let c: usize = parts.iter().map(|x| x.len() / n).sum();
     if dst.len() < c * vp + SLACK {
         dst.resize(c * vp + SLACK, 0.0);
     }
-    dst[c * vp..].fill(0.0);
-    dst[..c * vp]
-        .par_chunks_mut(vp)
-        .zip(x.par_chunks(n))
-        .for_each(|(d, s)| {
-            for xp in 0..pd[0] {
-                for yp in 0..pd[1] {
-                    let row = &mut d[(xp * pd[1] + yp) * pd[2]..][..pd[2]];
-                    let inside = xp >= p && xp < p + dims[0] && yp >= p && yp < p + dims[1];
-                    if inside {
-                        row[..p].fill(0.0);
-                        row[p + dims[2]..].fill(0.0);
-                        let from = ((xp - p) * dims[1] + (yp - p)) * dims[2];
-                        row[p..p + dims[2]].copy_from_slice(&s[from..from + dims[2]]);
-                    } else {
-                        row.fill(0.0);
+    // Only the slack is cleared here: the buffer is sized for the network's
+    // largest conv, and clearing all of it on every call was a full-buffer
+    // memset on one thread even for the smallest conv.
+    dst[c * vp..c * vp + SLACK].fill(0.0);
+    let mut rest = &mut dst[..c * vp];
+    for x in parts {
+        let (mine, tail) = rest.split_at_mut(x.len() / n * vp);
+        rest = tail;
+        mine.par_chunks_mut(vp)
+            .zip(x.par_chunks(n))
+            .for_each(|(d, s)| {
+                for xp in 0..pd[0] {
+                    for yp in 0..pd[1] {
+                        let row = &mut d[(xp * pd[1] + yp) * pd[2]..][..pd[2]];
+                        let inside = xp >= p && xp < p + dims[0] && yp >= p && yp < p + dims[1];
+                        if inside {
+                            row[..p].fill(0.0);
+                            row[p + dims[2]..].fill(0.0);
+                            let from = ((xp - p) * dims[1] + (yp - p)) * dims[2];
+                            row[p..p + dims[2]].copy_from_slice(&s[from..from + dims[2]]);
+                        } else {
+                            row.fill(0.0);
+                        }
                     }
                 }
-            }
-        });
+            });
+    }
 }

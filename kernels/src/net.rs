@@ -23,19 +23,17 @@ struct Slots {
 }
 
 impl Slots {
-    /// `fused[i]`: node `i` may write node `i + 1`'s output, so its inputs
-    /// must live through `i + 1`.
-    fn plan<K>(g: &Graph<K>, keep: &[usize], fused: &[bool]) -> Self {
+    /// `reads_until[i]`: node `i` runs as part of a fused step that writes
+    /// the output of node `reads_until[i]` (≥ `i`) while still reading node
+    /// `i`'s inputs, so those inputs must live through that node. Missing
+    /// entries mean `i` (no fusion).
+    fn plan<K>(g: &Graph<K>, keep: &[usize], reads_until: &[usize]) -> Self {
         let nv = g.values.len();
         // Last op that touches each value (its definition if nothing reads it).
         let mut last_use = vec![0usize; nv];
         for (i, node) in g.nodes.iter().enumerate() {
             last_use[node.output] = i;
-            let until = if fused.get(i).copied().unwrap_or(false) {
-                i + 1
-            } else {
-                i
-            };
+            let until = reads_until.get(i).copied().unwrap_or(i).max(i);
             for &v in &node.inputs {
                 last_use[v] = last_use[v].max(until);
             }
@@ -150,13 +148,71 @@ enum UnetOpC {
 pub struct UNet {
     graph: Graph<UnetNode>,
     ops: Vec<UnetOpC>,
-    /// `fuse[i]`: node `i` is a conv whose only reader is the ELU at `i + 1`;
-    /// without an observer both run as one pass.
-    fuse: Vec<bool>,
+    /// The fused schedule run without an observer (see [`UnetStep`]).
+    steps: Vec<UnetStep>,
     slots: Slots,
     scratch: ConvOpScratch,
+    upsample_scratch: Vec<f32>,
     probs: usize,
     macs: f64,
+}
+
+/// One pass of the fused U-Net schedule: op `op` (an index into the graph's
+/// nodes) reading `node.inputs` and writing `node.output`. A conv whose only
+/// reader is an ELU writes the ELU's value, the ELU applied as results leave
+/// the register tile; a concat whose only reader is a conv is never built,
+/// the conv padding its operands straight into its scratch.
+#[derive(Debug, Clone)]
+struct UnetStep {
+    op: usize,
+    node: Node<UnetNode>,
+    elu: Option<f32>,
+}
+
+/// The fused schedule of `graph` and, per node, the last node of the step
+/// that contains it (for [`Slots::plan`]).
+fn unet_schedule(graph: &Graph<UnetNode>, keep: &[usize]) -> (Vec<UnetStep>, Vec<usize>) {
+    let nodes = &graph.nodes;
+    let sole_reader = |i: usize, want: &dyn Fn(&UnetNode) -> bool| -> bool {
+        let v = nodes[i].output;
+        nodes
+            .get(i + 1)
+            .is_some_and(|m| want(&m.kind) && m.inputs == [v])
+            && !keep.contains(&v)
+            && nodes.iter().filter(|m| m.inputs.contains(&v)).count() == 1
+    };
+    let is_conv = |k: &UnetNode| matches!(k, UnetNode::Conv { .. });
+    let is_elu = |k: &UnetNode| matches!(k, UnetNode::Elu { .. });
+    let mut steps = Vec::new();
+    let mut reads_until: Vec<usize> = (0..nodes.len()).collect();
+    let mut i = 0;
+    while i < nodes.len() {
+        let concat_folded = matches!(nodes[i].kind, UnetNode::Concat) && sole_reader(i, &is_conv);
+        let conv = if concat_folded { i + 1 } else { i };
+        let elu = match (&nodes[conv].kind, nodes.get(conv + 1).map(|n| &n.kind)) {
+            (UnetNode::Conv { .. }, Some(UnetNode::Elu { alpha }))
+                if sole_reader(conv, &is_elu) =>
+            {
+                Some(*alpha)
+            }
+            _ => None,
+        };
+        let last = conv + usize::from(elu.is_some());
+        steps.push(UnetStep {
+            op: conv,
+            node: Node {
+                inputs: nodes[i].inputs.clone(),
+                output: nodes[last].output,
+                kind: nodes[conv].kind.clone(),
+            },
+            elu,
+        });
+        for r in &mut reads_until[i..=last] {
+            *r = last;
+        }
+        i = last + 1;
+    }
+    (steps, reads_until)
 }
 
 fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
@@ -230,29 +286,15 @@ impl UNet {
             })
             .collect();
         let keep = [bundle.unet_logits, bundle.unet_probs];
-        let fuse = (0..graph.nodes.len())
-            .map(|i| {
-                let n = &graph.nodes[i];
-                matches!(n.kind, UnetNode::Conv { .. })
-                    && graph.nodes.get(i + 1).is_some_and(|m| {
-                        matches!(m.kind, UnetNode::Elu { .. }) && m.inputs == [n.output]
-                    })
-                    && !keep.contains(&n.output)
-                    && graph
-                        .nodes
-                        .iter()
-                        .filter(|m| m.inputs.contains(&n.output))
-                        .count()
-                        == 1
-            })
-            .collect::<Vec<bool>>();
-        let slots = Slots::plan(&graph, &keep, &fuse);
+        let (steps, reads_until) = unet_schedule(&graph, &keep);
+        let slots = Slots::plan(&graph, &keep, &reads_until);
         Self {
             graph,
             ops,
-            fuse,
+            steps,
             slots,
             scratch: ConvOpScratch::default(),
+            upsample_scratch: Vec::new(),
             probs: bundle.unet_probs,
             macs,
         }
@@ -281,44 +323,48 @@ impl UNet {
             input.len()
         );
         self.slots.bufs[is][..want].copy_from_slice(input);
-        let mut skip = false;
-        for (i, (node, op)) in g.nodes.iter().zip(&self.ops).enumerate() {
-            if std::mem::take(&mut skip) {
-                continue;
-            }
-            let fused = observe.is_none() && self.fuse[i];
-            // A fused conv writes (conv → ELU) straight into the ELU's value.
-            let (node, elu) = match (fused, g.nodes.get(i + 1), self.ops.get(i + 1)) {
-                (true, Some(next), Some(UnetOpC::Elu(a))) => {
-                    skip = true;
-                    (
-                        &Node {
-                            inputs: node.inputs.clone(),
-                            output: next.output,
-                            kind: node.kind.clone(),
-                        },
-                        Some(*a),
-                    )
-                }
-                _ => (node, None),
-            };
+        // With an observer every node runs on its own, so each value exists.
+        let unfused: Vec<UnetStep>;
+        let steps = if observe.is_some() {
+            unfused = (0..g.nodes.len())
+                .map(|i| UnetStep {
+                    op: i,
+                    node: g.nodes[i].clone(),
+                    elu: None,
+                })
+                .collect();
+            &unfused
+        } else {
+            &self.steps
+        };
+        for step in steps {
+            let node = &step.node;
+            let op = &self.ops[step.op];
             let ov = &g.values[node.output];
             let iv = &g.values[node.inputs[0]];
             let n_in: usize = iv.dims.iter().product();
             let scratch = &mut self.scratch;
+            let upsample_scratch = &mut self.upsample_scratch;
             with_io(
                 &mut self.slots,
                 node,
                 |ins, out| match op {
                     UnetOpC::Conv(c) => {
-                        c.forward_elu(&ins[0][..iv.len()], iv.dims, out, scratch, elu)
+                        // The operands of a folded concat, each cut to its value's length.
+                        let mut parts: [&[f32]; MAX_INPUTS] = [&[]; MAX_INPUTS];
+                        for ((part, buf), &v) in parts.iter_mut().zip(ins).zip(&node.inputs) {
+                            *part = &buf[..g.values[v].len()];
+                        }
+                        c.forward_parts(&parts[..ins.len()], iv.dims, out, scratch, step.elu)
                     }
                     UnetOpC::Elu(a) => ops::elu(&ins[0][..iv.len()], *a, out),
                     UnetOpC::Affine(s, t) => {
                         ops::channel_affine(&ins[0][..iv.len()], n_in, s, t, out)
                     }
                     UnetOpC::MaxPool => ops::maxpool2(&ins[0][..iv.len()], iv.dims, out),
-                    UnetOpC::Upsample => ops::upsample2(&ins[0][..iv.len()], iv.dims, out),
+                    UnetOpC::Upsample => {
+                        ops::upsample2(&ins[0][..iv.len()], iv.dims, out, upsample_scratch)
+                    }
                     UnetOpC::Concat => {
                         let mut at = 0;
                         for (k, &v) in node.inputs.iter().enumerate() {

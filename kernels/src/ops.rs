@@ -111,53 +111,93 @@ pub fn upsample_taps(n: usize) -> Vec<(usize, usize, f32)> {
 }
 
 /// Trilinear ×2 upsampling (PyTorch `align_corners=False`) of every channel.
-pub fn upsample2(x: &[f32], dims: [usize; 3], y: &mut [f32]) {
+///
+/// Separable: z is upsampled first into `scratch` (`[C, X, Y, 2Z]`), then each
+/// output row is a blend of four such rows (x and y taps), so every inner loop
+/// runs over contiguous memory. `scratch` is grown once and reused.
+pub fn upsample2(x: &[f32], dims: [usize; 3], y: &mut [f32], scratch: &mut Vec<f32>) {
     let n = plane_len(dims);
+    if n == 0 {
+        return;
+    }
+    let channels = x.len() / n;
     let od = dims.map(|d| 2 * d);
     let on = plane_len(od);
+    let zn = n * 2; // one channel after the z pass
+    if scratch.len() < channels * zn {
+        scratch.resize(channels * zn, 0.0);
+    }
     let tx = upsample_taps(dims[0]);
     let ty = upsample_taps(dims[1]);
     let tz = upsample_taps(dims[2]);
-    y.par_chunks_mut(on)
+    let rows = dims[0] * dims[1];
+    scratch[..channels * zn]
+        .par_chunks_mut(zn)
+        .zip(y.par_chunks_mut(on))
         .zip(x.par_chunks(n))
-        .for_each(|(yo, xi)| {
+        .for_each(|((zs, yo), xi)| {
+            for (zrow, xrow) in zs.chunks_exact_mut(od[2]).zip(xi.chunks_exact(dims[2])) {
+                for (o, &(z0, z1, lz)) in zrow.iter_mut().zip(&tz) {
+                    *o = (1.0 - lz) * xrow[z0] + lz * xrow[z1];
+                }
+            }
+            debug_assert_eq!(zs.len(), rows * od[2]);
             for (ox, &(x0, x1, lx)) in tx.iter().enumerate() {
                 for (oy, &(y0, y1, ly)) in ty.iter().enumerate() {
-                    let r00 = &xi[(x0 * dims[1] + y0) * dims[2]..][..dims[2]];
-                    let r01 = &xi[(x0 * dims[1] + y1) * dims[2]..][..dims[2]];
-                    let r10 = &xi[(x1 * dims[1] + y0) * dims[2]..][..dims[2]];
-                    let r11 = &xi[(x1 * dims[1] + y1) * dims[2]..][..dims[2]];
+                    let r00 = &zs[(x0 * dims[1] + y0) * od[2]..][..od[2]];
+                    let r01 = &zs[(x0 * dims[1] + y1) * od[2]..][..od[2]];
+                    let r10 = &zs[(x1 * dims[1] + y0) * od[2]..][..od[2]];
+                    let r11 = &zs[(x1 * dims[1] + y1) * od[2]..][..od[2]];
                     let w00 = (1.0 - lx) * (1.0 - ly);
                     let w01 = (1.0 - lx) * ly;
                     let w10 = lx * (1.0 - ly);
                     let w11 = lx * ly;
                     let out = &mut yo[(ox * od[1] + oy) * od[2]..][..od[2]];
-                    for (o, &(z0, z1, lz)) in out.iter_mut().zip(&tz) {
-                        let a = w00 * r00[z0] + w01 * r01[z0] + w10 * r10[z0] + w11 * r11[z0];
-                        let b = w00 * r00[z1] + w01 * r01[z1] + w10 * r10[z1] + w11 * r11[z1];
-                        *o = (1.0 - lz) * a + lz * b;
+                    for ((((o, &a), &b), &c), &d) in
+                        out.iter_mut().zip(r00).zip(r01).zip(r10).zip(r11)
+                    {
+                        *o = w00 * a + w01 * b + w10 * c + w11 * d;
                     }
                 }
             }
         });
 }
 
-/// Softmax over channels at every voxel.
+/// Softmax over channels at every voxel, on runs of voxels so that the
+/// max, `exp` and the normalisation each sweep contiguous memory.
 pub fn softmax_channels(x: &[f32], c: usize, n: usize, y: &mut [f32]) {
-    for p in 0..n {
-        let m = (0..c)
-            .map(|k| x[k * n + p])
-            .fold(f32::NEG_INFINITY, f32::max);
-        let mut s = 0.0f32;
-        for k in 0..c {
-            let e = (x[k * n + p] - m).exp();
-            y[k * n + p] = e;
-            s += e;
+    const RUN: usize = 256;
+    let mut m = [0.0f32; RUN];
+    let mut s = [0.0f32; RUN];
+    let mut p0 = 0;
+    while p0 < n && c > 0 {
+        let len = RUN.min(n - p0);
+        let (m, s) = (&mut m[..len], &mut s[..len]);
+        m.copy_from_slice(&x[p0..p0 + len]);
+        for k in 1..c {
+            for (mi, &v) in m.iter_mut().zip(&x[k * n + p0..][..len]) {
+                *mi = mi.max(v);
+            }
         }
-        let inv = 1.0 / s;
+        s.fill(0.0);
         for k in 0..c {
-            y[k * n + p] *= inv;
+            let xs = &x[k * n + p0..][..len];
+            let ys = &mut y[k * n + p0..][..len];
+            for (((o, &v), &mi), si) in ys.iter_mut().zip(xs).zip(m.iter()).zip(s.iter_mut()) {
+                let e = fast_exp(v - mi);
+                *o = e;
+                *si += e;
+            }
         }
+        for si in s.iter_mut() {
+            *si = 1.0 / *si;
+        }
+        for k in 0..c {
+            for (o, &inv) in y[k * n + p0..][..len].iter_mut().zip(s.iter()) {
+                *o *= inv;
+            }
+        }
+        p0 += len;
     }
 }
 

@@ -272,12 +272,24 @@ impl WinogradConv {
         out: &mut [f32],
         scratch: &mut WinogradScratch,
     ) {
+        self.forward_parts(&[x], dims, out, scratch);
+    }
+
+    /// [`Self::forward`] on the channel concatenation of `parts`.
+    pub fn forward_parts(
+        &self,
+        parts: &[&[f32]],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut WinogradScratch,
+    ) {
         let n: usize = dims.iter().product();
-        assert_eq!(x.len(), self.c_in * n, "conv input size");
+        let x_len: usize = parts.iter().map(|x| x.len()).sum();
+        assert_eq!(x_len, self.c_in * n, "conv input size");
         assert_eq!(out.len(), self.c_out * n, "conv output size");
         assert!(Self::supports(dims), "winograd needs even sizes");
         let p = self.r / 2;
-        crate::conv::pad_into(x, self.c_in, dims, p, &mut scratch.xpad);
+        crate::conv::pad_into(parts, dims, p, &mut scratch.xpad);
         let td = dims.map(|d| d / M);
         let n_threads = rayon::current_num_threads().clamp(1, td[0]);
         if scratch.threads.len() < n_threads {
@@ -686,7 +698,9 @@ impl ConvOp {
     /// Winograd-2D for the 5-tap E3CNN kernels on planes of at least 16×16
     /// with 8+ input channels (measured 1.2–1.9× faster than direct there),
     /// else direct/packed. The 3-tap U-Net convs stay direct: with 8–64
-    /// channels the transforms eat the gain; so do 8³ and 4³ planes.
+    /// channels the transforms eat the gain; so do 8³ and 4³ planes. (Timed
+    /// op by op, the light E3CNN's 30→36 conv on 32³ looked faster direct;
+    /// in the whole network Winograd-2D there was 4–6 ms faster.)
     pub fn default_algorithm(k: usize, c_in: usize, dims: [usize; 3]) -> Algorithm {
         if k == 5 && c_in >= 8 && dims[1] >= 16 && dims[2] >= 16 && Winograd2d::supports(dims) {
             Algorithm::Winograd2d
@@ -803,20 +817,33 @@ impl ConvOp {
         scratch: &mut ConvOpScratch,
         elu: Option<f32>,
     ) {
+        self.forward_parts(&[x], dims, out, scratch, elu);
+    }
+
+    /// [`Self::forward_elu`] on the channel concatenation of `parts` (a
+    /// U-Net skip and its upsampled partner), never materialised.
+    pub fn forward_parts(
+        &self,
+        parts: &[&[f32]],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut ConvOpScratch,
+        elu: Option<f32>,
+    ) {
         let done = match (&self.wino, &self.wino2) {
             (Some(w), _) if dims == self.dims => {
-                w.forward(x, dims, out, &mut scratch.wino);
+                w.forward_parts(parts, dims, out, &mut scratch.wino);
                 true
             }
             (_, Some(w)) if dims == self.dims => {
-                w.forward(x, dims, out, &mut scratch.wino2);
+                w.forward_parts(parts, dims, out, &mut scratch.wino2);
                 true
             }
             _ => false,
         };
         if !done {
             self.direct
-                .forward_elu(x, dims, out, &mut scratch.direct, elu);
+                .forward_parts(parts, dims, out, &mut scratch.direct, elu);
         } else if let Some(a) = elu {
             for v in out.iter_mut() {
                 if *v <= 0.0 {
@@ -977,15 +1004,27 @@ impl Winograd2d {
         out: &mut [f32],
         scratch: &mut Winograd2dScratch,
     ) {
+        self.forward_parts(&[x], dims, out, scratch);
+    }
+
+    /// [`Self::forward`] on the channel concatenation of `parts`.
+    pub fn forward_parts(
+        &self,
+        parts: &[&[f32]],
+        dims: [usize; 3],
+        out: &mut [f32],
+        scratch: &mut Winograd2dScratch,
+    ) {
         let n: usize = dims.iter().product();
-        assert_eq!(x.len(), self.c_in * n, "conv input size");
+        let x_len: usize = parts.iter().map(|x| x.len()).sum();
+        assert_eq!(x_len, self.c_in * n, "conv input size");
         assert_eq!(out.len(), self.c_out * n, "conv output size");
         assert!(
             Self::supports(dims),
             "winograd-2d needs even X, Y and Z a multiple of {NR}"
         );
         let p = self.r / 2;
-        crate::conv::pad_into(x, self.c_in, dims, p, &mut scratch.xpad);
+        crate::conv::pad_into(parts, dims, p, &mut scratch.xpad);
         let tx = dims[0] / M;
         let n_threads = rayon::current_num_threads().clamp(1, tx);
         if scratch.threads.len() < n_threads {

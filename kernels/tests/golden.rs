@@ -195,3 +195,39 @@ fn e3cnn_matches_golden_with_winograd() {
         }
     }
 }
+
+/// The shipped light model has three folded concats and conv+ELU pairs at
+/// every level: its fused schedule (buffers shared by liveness across the
+/// folded steps) must give what the node-by-node run gives.
+#[test]
+fn fused_unet_schedule_matches_node_by_node_on_the_default_model() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default");
+    let bundle = Bundle::load(&dir).expect("the shipped model loads");
+    let mut net = UNet::new(&bundle);
+    let n: usize = net.input_dims().iter().product();
+    let mut s = 0x2545_f491_4f6c_dd1du64;
+    let input: Vec<f32> = (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        })
+        .collect();
+    let mut seen = 0;
+    let mut obs = |_: &e3pose_kernels::graph::ValueInfo, _: &[f32]| seen += 1;
+    let node_by_node = net.forward(&input, Some(&mut obs)).to_vec();
+    assert!(seen > 20, "the observer saw only {seen} values");
+    let fused = net.forward(&input, None).to_vec();
+    let e = rel_err(&fused, &node_by_node);
+    assert!(
+        e <= 1e-5,
+        "fused U-Net probabilities off the node-by-node ones by {e:.2e}"
+    );
+    // Run again: a stale buffer from the previous call must not leak in.
+    let again = net.forward(&input, None).to_vec();
+    assert_eq!(
+        again, fused,
+        "a second fused forward differs from the first"
+    );
+}

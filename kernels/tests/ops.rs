@@ -305,7 +305,7 @@ fn maxpool_and_upsample() {
     let n = 24;
     let x = rng.vec(2 * n);
     let mut y = vec![0.0; 2 * 8 * n];
-    ops::upsample2(&x, d, &mut y);
+    ops::upsample2(&x, d, &mut y, &mut Vec::new());
     let src = |t: usize, len: usize| {
         let s = ((t as f64 + 0.5) / 2.0 - 0.5).max(0.0);
         let i0 = s.floor() as usize;
