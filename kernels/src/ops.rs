@@ -266,13 +266,42 @@ pub enum GateChan {
     Gated { src: usize, gate: usize },
 }
 
+/// `tanh` from [`fast_exp`], exactly odd (`tanh(−v) = −tanh(v)` bit for bit,
+/// which the reflection equivariance of `0o` scalars relies on). Absolute
+/// error below 3e-7.
+#[inline(always)]
+pub fn fast_tanh(v: f32) -> f32 {
+    let e = fast_exp(-2.0 * v.abs());
+    ((1.0 - e) / (1.0 + e)).copysign(v)
+}
+
 /// e3nn `Gate`: normalised ReLU/tanh on scalars, sigmoid gates on the rest.
-/// `consts` are `[relu, tanh, sigmoid]` second-moment constants.
+/// `consts` are `[relu, tanh, sigmoid]` second-moment constants. The output
+/// channels gated by one gate channel (the components of one irrep copy) run
+/// together, so each sigmoid is computed once per voxel, on runs of voxels.
 pub fn gate(x: &[f32], n: usize, chans: &[GateChan], consts: [f32; 3], y: &mut [f32]) {
     let [cr, ct, cs] = consts;
-    y.par_chunks_mut(n)
-        .zip(chans.par_iter())
-        .for_each(|(out, ch)| match *ch {
+    let mut groups = Vec::with_capacity(chans.len());
+    let mut rest: &mut [f32] = y;
+    let mut c0 = 0;
+    while c0 < chans.len() {
+        let mut len = 1;
+        if let GateChan::Gated { gate, .. } = chans[c0] {
+            while chans
+                .get(c0 + len)
+                .is_some_and(|c| matches!(*c, GateChan::Gated { gate: g, .. } if g == gate))
+            {
+                len += 1;
+            }
+        }
+        let (head, tail) = rest.split_at_mut(len * n);
+        groups.push((&chans[c0..c0 + len], head));
+        rest = tail;
+        c0 += len;
+    }
+    groups
+        .into_par_iter()
+        .for_each(|(group, out)| match group[0] {
             GateChan::Relu { src } => {
                 for (o, &v) in out.iter_mut().zip(&x[src * n..(src + 1) * n]) {
                     *o = cr * v.max(0.0);
@@ -280,13 +309,31 @@ pub fn gate(x: &[f32], n: usize, chans: &[GateChan], consts: [f32; 3], y: &mut [
             }
             GateChan::Tanh { src } => {
                 for (o, &v) in out.iter_mut().zip(&x[src * n..(src + 1) * n]) {
-                    *o = ct * v.tanh();
+                    *o = ct * fast_tanh(v);
                 }
             }
-            GateChan::Gated { src, gate } => {
+            GateChan::Gated { gate, .. } => {
+                const RUN: usize = 256;
+                let mut sig = [0.0f32; RUN];
                 let g = &x[gate * n..(gate + 1) * n];
-                for ((o, &v), &gv) in out.iter_mut().zip(&x[src * n..(src + 1) * n]).zip(g) {
-                    *o = v * (cs / (1.0 + (-gv).exp()));
+                let mut p0 = 0;
+                while p0 < n {
+                    let len = RUN.min(n - p0);
+                    for (s, &gv) in sig[..len].iter_mut().zip(&g[p0..p0 + len]) {
+                        *s = cs / (1.0 + fast_exp(-gv));
+                    }
+                    for (k, ch) in group.iter().enumerate() {
+                        let GateChan::Gated { src, .. } = *ch else {
+                            continue;
+                        };
+                        let xs = &x[src * n + p0..][..len];
+                        for ((o, &v), &s) in
+                            out[k * n + p0..][..len].iter_mut().zip(xs).zip(&sig[..len])
+                        {
+                            *o = v * s;
+                        }
+                    }
+                    p0 += len;
                 }
             }
         });

@@ -436,7 +436,8 @@ fn e3norm_matches_e3nn_formula() {
 #[test]
 fn gate_matches_formula() {
     let mut rng = Rng(10);
-    let n = 20;
+    // More voxels than one run of the gate's sigmoid buffer, not a multiple of it.
+    let n = 600;
     // in: [0o, 0e, gate0e, gate0e, 1o(3), 2e(5)] -> out: [0e, 0o, 1o, 2e]
     let x = rng.vec(12 * n);
     let chans: Vec<GateChan> = [GateChan::Relu { src: 1 }, GateChan::Tanh { src: 0 }]
@@ -566,4 +567,25 @@ fn fast_exp_is_accurate() {
     assert!(worst < 5e-7, "fast_exp relative error {worst:.2e}");
     assert!(ops::fast_exp(-1000.0) >= 0.0 && ops::fast_exp(-1000.0) < 1e-37);
     assert!(ops::fast_exp(1000.0).is_finite());
+}
+
+#[test]
+fn fast_tanh_is_accurate_and_exactly_odd() {
+    let mut worst = 0.0f64;
+    let mut x = -20.0f32;
+    while x < 20.0 {
+        let got = ops::fast_tanh(x);
+        let want = f64::from(x).tanh();
+        worst = worst.max((f64::from(got) - want).abs());
+        assert_eq!(
+            ops::fast_tanh(-x).to_bits(),
+            (-got).to_bits(),
+            "tanh(-{x}) is not -tanh({x})"
+        );
+        x += 0.00731;
+    }
+    assert!(worst < 3e-7, "fast_tanh absolute error {worst:.2e}");
+    assert_eq!(ops::fast_tanh(0.0), 0.0);
+    assert_eq!(ops::fast_tanh(1e4), 1.0);
+    assert_eq!(ops::fast_tanh(-1e4), -1.0);
 }
