@@ -405,10 +405,62 @@ enum E3OpC {
 pub struct E3Cnn {
     graph: Graph<E3Node>,
     ops: Vec<E3OpC>,
+    /// The fused schedule run without an observer (see [`E3Step`]).
+    steps: Vec<E3Step>,
     slots: Slots,
     scratch: ConvOpScratch,
+    /// Per-channel `(a, b)` of the instance norm a gate applies on the fly.
+    norm_affine: Vec<(f32, f32)>,
     macs: f64,
     macs_dense: f64,
+}
+
+/// One pass of the fused E3CNN schedule: op `op` reading `node.inputs` and
+/// writing `node.output`. An instance norm whose only reader is a gate is
+/// folded into it (`norm`: the norm's op): the gate reads the conv output
+/// and applies the norm's per-channel map itself.
+#[derive(Debug, Clone)]
+struct E3Step {
+    op: usize,
+    node: Node<E3Node>,
+    norm: Option<usize>,
+}
+
+fn e3_schedule(graph: &Graph<E3Node>, keep: &[usize]) -> (Vec<E3Step>, Vec<usize>) {
+    let nodes = &graph.nodes;
+    let mut steps = Vec::new();
+    let mut reads_until: Vec<usize> = (0..nodes.len()).collect();
+    let mut i = 0;
+    while i < nodes.len() {
+        let v = nodes[i].output;
+        let fold = matches!(nodes[i].kind, E3Node::Norm { .. })
+            && nodes
+                .get(i + 1)
+                .is_some_and(|m| matches!(m.kind, E3Node::Gate { .. }) && m.inputs == [v])
+            && !keep.contains(&v)
+            && nodes.iter().filter(|m| m.inputs.contains(&v)).count() == 1;
+        if fold {
+            steps.push(E3Step {
+                op: i + 1,
+                node: Node {
+                    inputs: nodes[i].inputs.clone(),
+                    output: nodes[i + 1].output,
+                    kind: nodes[i + 1].kind.clone(),
+                },
+                norm: Some(i),
+            });
+            reads_until[i] = i + 1;
+            i += 2;
+        } else {
+            steps.push(E3Step {
+                op: i,
+                node: nodes[i].clone(),
+                norm: None,
+            });
+            i += 1;
+        }
+    }
+    (steps, reads_until)
 }
 
 fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
@@ -541,12 +593,17 @@ impl E3Cnn {
                 E3Node::Heads { pools, eps } => E3OpC::Heads(*pools, *eps),
             })
             .collect();
-        let slots = Slots::plan(&graph, &[bundle.e3cnn_output], &[]);
+        let keep = [bundle.e3cnn_output];
+        let (steps, reads_until) = e3_schedule(&graph, &keep);
+        let slots = Slots::plan(&graph, &keep, &reads_until);
+        let widest = graph.values.iter().map(|v| v.channels).max().unwrap_or(0);
         Self {
             graph,
             ops,
+            steps,
             slots,
             scratch: ConvOpScratch::default(),
+            norm_affine: vec![(1.0, 0.0); widest],
             macs,
             macs_dense,
         }
@@ -576,11 +633,29 @@ impl E3Cnn {
         );
         self.slots.bufs[is][..want].copy_from_slice(input);
         let mut result = [[0.0f32; 3]; 3];
-        for (node, op) in g.nodes.iter().zip(&self.ops) {
+        // With an observer every node runs on its own, so each value exists.
+        let unfused: Vec<E3Step>;
+        let steps = if observe.is_some() {
+            unfused = (0..g.nodes.len())
+                .map(|i| E3Step {
+                    op: i,
+                    node: g.nodes[i].clone(),
+                    norm: None,
+                })
+                .collect();
+            &unfused
+        } else {
+            &self.steps
+        };
+        for step in steps {
+            let node = &step.node;
+            let op = &self.ops[step.op];
             let ov = &g.values[node.output];
             let iv = &g.values[node.inputs[0]];
             let n_in: usize = iv.dims.iter().product();
             let scratch = &mut self.scratch;
+            let affine = &mut self.norm_affine[..iv.channels];
+            let norm = step.norm.map(|i| &self.ops[i]);
             with_io(
                 &mut self.slots,
                 node,
@@ -589,7 +664,16 @@ impl E3Cnn {
                     match op {
                         E3OpC::Conv(c) => c.forward(x, iv.dims, out, scratch),
                         E3OpC::Norm(copies, eps) => ops::e3norm(x, n_in, copies, *eps, out),
-                        E3OpC::Gate(chans, consts) => ops::gate(x, n_in, chans, *consts, out),
+                        E3OpC::Gate(chans, consts) => {
+                            let pre = match norm {
+                                Some(E3OpC::Norm(copies, eps)) => {
+                                    ops::e3norm_affine(x, n_in, copies, *eps, affine);
+                                    Some(&affine[..])
+                                }
+                                _ => None,
+                            };
+                            ops::gate_after(x, n_in, pre, chans, *consts, out)
+                        }
                         E3OpC::Pool(copies) => ops::e3pool(x, iv.dims, copies, out),
                         E3OpC::Heads(pools, eps) => {
                             result = ops::output_heads(x, n_in, *pools, *eps);

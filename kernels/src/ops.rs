@@ -222,11 +222,32 @@ pub struct NormCopy {
 /// `0e` copies centred; every copy scaled by `weight / sqrt(mean_p mean_m x̃² + eps)`;
 /// `0e` copies get the bias.
 pub fn e3norm(x: &[f32], n: usize, copies: &[NormCopy], eps: f32, y: &mut [f32]) {
-    // Split `y` into the copies' channel ranges (copies tile the channels in order).
-    let mut rest: &mut [f32] = y;
+    let mut affine = vec![(1.0, 0.0); copies.iter().map(|c| c.copy.dim).sum()];
+    e3norm_affine(x, n, copies, eps, &mut affine);
+    y.par_chunks_mut(n)
+        .zip(x.par_chunks(n))
+        .zip(affine.par_iter())
+        .for_each(|((out, xs), &(a, b))| {
+            for (o, &v) in out.iter_mut().zip(xs) {
+                *o = v * a + b;
+            }
+        });
+}
+
+/// The instance norm of [`e3norm`] as a per-channel map `x ↦ a·x + b`
+/// (`affine[c] = (a, b)`), so that the next op can apply it on the fly.
+/// `b` is exactly 0 on `l > 0` channels, which keeps the map equivariant.
+pub fn e3norm_affine(
+    x: &[f32],
+    n: usize,
+    copies: &[NormCopy],
+    eps: f32,
+    affine: &mut [(f32, f32)],
+) {
+    let mut rest: &mut [(f32, f32)] = affine;
     let mut parts = Vec::with_capacity(copies.len());
     for nc in copies {
-        let (head, tail) = rest.split_at_mut(nc.copy.dim * n);
+        let (head, tail) = rest.split_at_mut(nc.copy.dim);
         parts.push((nc, head));
         rest = tail;
     }
@@ -249,12 +270,12 @@ pub fn e3norm(x: &[f32], n: usize, copies: &[NormCopy], eps: f32, y: &mut [f32])
             .map(|b| f64::from(b.iter().map(|&v| (v - m32) * (v - m32)).sum::<f32>()))
             .sum();
         let var = sq / (n * c.dim) as f64;
-        let scale = (f64::from(nc.weight) / (var + f64::from(eps)).sqrt()) as f32;
-        let mean = mean as f32;
-        let bias = nc.bias.unwrap_or(0.0);
-        for (o, &v) in out.iter_mut().zip(xs) {
-            *o = (v - mean) * scale + bias;
-        }
+        let scale = f64::from(nc.weight) / (var + f64::from(eps)).sqrt();
+        let shift = match nc.bias {
+            Some(bias) => (f64::from(bias) - mean * scale) as f32,
+            None => 0.0,
+        };
+        out.fill((scale as f32, shift));
     });
 }
 
@@ -280,7 +301,22 @@ pub fn fast_tanh(v: f32) -> f32 {
 /// channels gated by one gate channel (the components of one irrep copy) run
 /// together, so each sigmoid is computed once per voxel, on runs of voxels.
 pub fn gate(x: &[f32], n: usize, chans: &[GateChan], consts: [f32; 3], y: &mut [f32]) {
+    gate_after(x, n, None, chans, consts, y);
+}
+
+/// [`gate`] of `a·x + b` per input channel (`pre[c] = (a, b)`, an instance
+/// norm from [`e3norm_affine`]) when `pre` is given: the normalised tensor
+/// is never written.
+pub fn gate_after(
+    x: &[f32],
+    n: usize,
+    pre: Option<&[(f32, f32)]>,
+    chans: &[GateChan],
+    consts: [f32; 3],
+    y: &mut [f32],
+) {
     let [cr, ct, cs] = consts;
+    let map = |c: usize| pre.map_or((1.0, 0.0), |p| p[c]);
     let mut groups = Vec::with_capacity(chans.len());
     let mut rest: &mut [f32] = y;
     let mut c0 = 0;
@@ -303,34 +339,38 @@ pub fn gate(x: &[f32], n: usize, chans: &[GateChan], consts: [f32; 3], y: &mut [
         .into_par_iter()
         .for_each(|(group, out)| match group[0] {
             GateChan::Relu { src } => {
+                let (a, b) = map(src);
                 for (o, &v) in out.iter_mut().zip(&x[src * n..(src + 1) * n]) {
-                    *o = cr * v.max(0.0);
+                    *o = cr * (v * a + b).max(0.0);
                 }
             }
             GateChan::Tanh { src } => {
+                let (a, b) = map(src);
                 for (o, &v) in out.iter_mut().zip(&x[src * n..(src + 1) * n]) {
-                    *o = ct * fast_tanh(v);
+                    *o = ct * fast_tanh(v * a + b);
                 }
             }
             GateChan::Gated { gate, .. } => {
                 const RUN: usize = 256;
                 let mut sig = [0.0f32; RUN];
                 let g = &x[gate * n..(gate + 1) * n];
+                let (ga, gb) = map(gate);
                 let mut p0 = 0;
                 while p0 < n {
                     let len = RUN.min(n - p0);
                     for (s, &gv) in sig[..len].iter_mut().zip(&g[p0..p0 + len]) {
-                        *s = cs / (1.0 + fast_exp(-gv));
+                        *s = cs / (1.0 + fast_exp(-(gv * ga + gb)));
                     }
                     for (k, ch) in group.iter().enumerate() {
                         let GateChan::Gated { src, .. } = *ch else {
                             continue;
                         };
+                        let (a, b) = map(src);
                         let xs = &x[src * n + p0..][..len];
                         for ((o, &v), &s) in
                             out[k * n + p0..][..len].iter_mut().zip(xs).zip(&sig[..len])
                         {
-                            *o = v * s;
+                            *o = (v * a + b) * s;
                         }
                     }
                     p0 += len;

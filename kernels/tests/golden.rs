@@ -166,6 +166,12 @@ fn e3cnn_matches_golden() {
             rel_err(&flat, want) <= MAX_REL,
             "vectors {flat:?} vs {want:?}"
         );
+        // Without an observer each norm is folded into its gate: same vectors.
+        let fused: Vec<f32> = net.forward(input, None).iter().flatten().copied().collect();
+        assert!(
+            rel_err(&fused, want) <= MAX_REL,
+            "fused vectors {fused:?} vs {want:?}"
+        );
     }
 }
 
