@@ -84,6 +84,10 @@ pub struct Recording {
     pub started: v1::SessionStarted,
     pub exchanges: Vec<Exchange>,
     pub ended: Option<v1::SessionEnded>,
+    /// Set when the file stops mid-record (the server was killed or the
+    /// disk filled): what was read up to there is replayed, and this says
+    /// where it stopped.
+    pub truncated: Option<String>,
 }
 
 impl Recording {
@@ -107,9 +111,26 @@ impl Recording {
         let mut exchanges: Vec<Exchange> = Vec::new();
         // Index into `exchanges` of the navigator still waiting for its answer.
         let mut open: Option<usize> = None;
+        let mut truncated = None;
         for (n, m) in stream.enumerate() {
-            let m =
-                m.map_err(|e| not_mcap(format!("truncated or corrupt after {n} messages ({e})")))?;
+            let m = match m {
+                Ok(m) => m,
+                // A crash leaves every exchange before it whole (the recorder
+                // closes a chunk per exchange): keep what was read.
+                Err(e) if started.is_some() => {
+                    truncated = Some(format!(
+                        "the recording stops mid-record after {n} messages ({e}); \
+                         the {} navigators before that point are replayed",
+                        exchanges.len()
+                    ));
+                    break;
+                }
+                Err(e) => {
+                    return Err(not_mcap(format!(
+                        "truncated or corrupt after {n} messages, before any /session ({e})"
+                    )));
+                }
+            };
             let topic = m.channel.topic.as_str();
             let bad = |reason: String| ReplayError::BadMessage {
                 path: origin.to_string(),
@@ -185,6 +206,7 @@ impl Recording {
             started,
             exchanges,
             ended,
+            truncated,
         })
     }
 }
@@ -488,6 +510,8 @@ pub struct ReplayReport {
     pub max_rotation_delta_deg: f64,
     pub max_translation_delta_mm: f64,
     pub failed: usize,
+    /// Why the recording was read only in part (see [`Recording::truncated`]).
+    pub truncated: Option<String>,
     pub comparisons: Vec<Comparison>,
 }
 
@@ -525,6 +549,7 @@ impl ReplayReport {
             max_rotation_delta_deg: max(&|c| [c.rotation_delta_deg, c.plane_delta_deg]),
             max_translation_delta_mm: max(&|c| [c.translation_delta_mm, c.plane_offset_mm]),
             failed: compared.iter().filter(|c| !c.failures.is_empty()).count(),
+            truncated: recording.truncated.clone(),
             comparisons,
         }
     }
@@ -539,6 +564,9 @@ impl ReplayReport {
             "replay of {} (session {}, recorded with model {}, now {})\n",
             self.recording, self.session_id, self.recorded_model, self.model
         );
+        if let Some(why) = &self.truncated {
+            s.push_str(&format!("recording cut off: {why}\n"));
+        }
         s.push_str(&format!(
             "{:>4} {:<15} {:<15} {:>9} {:>9} {:>9} {:>9}  {}\n",
             "k", "recorded", "now", "pose Δ°", "pose Δmm", "plane Δ°", "plane Δmm", "verdict"
@@ -714,6 +742,7 @@ mod tests {
             started: v1::SessionStarted::default(),
             exchanges: Vec::new(),
             ended: None,
+            truncated: None,
         };
         let r = ReplayReport::build("f.mcap", &recording, "m", th, comparisons);
         assert_eq!(
@@ -764,6 +793,42 @@ mod tests {
     use std::path::PathBuf;
 
     #[test]
+    fn a_recording_cut_off_by_a_crash_replays_what_it_holds() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = write_recording(dir.path(), "crash", true);
+        let good = std::fs::read(&path).expect("read");
+        let whole = Recording::parse(&good, "crash.mcap").expect("whole file");
+        assert!(whole.truncated.is_none());
+        assert!(!whole.exchanges.is_empty());
+        // Only the footer lost: every exchange is still there.
+        let cut = Recording::parse(&good[..good.len() - 20], "crash.mcap").expect("footer cut");
+        let why = cut.truncated.as_deref().expect("the cut is reported");
+        assert!(why.contains("stops mid-record"), "{why}");
+        assert_eq!(cut.exchanges.len(), whole.exchanges.len());
+        assert_eq!(cut.exchanges[0].navigator, whole.exchanges[0].navigator);
+        // Every cut after the session message reads a prefix of the exchanges,
+        // in order, and says it was cut.
+        let first_cut = (16..good.len())
+            .find(|&k| Recording::parse(&good[..k], "crash.mcap").is_ok())
+            .expect("some prefix holds the session");
+        for keep in (first_cut..good.len()).step_by(97) {
+            let r = Recording::parse(&good[..keep], "crash.mcap").expect("a readable prefix");
+            assert!(r.truncated.is_some(), "cut at {keep} not reported");
+            assert!(r.exchanges.len() <= whole.exchanges.len());
+            for (a, b) in r.exchanges.iter().zip(&whole.exchanges) {
+                assert_eq!(a.navigator.index, b.navigator.index, "cut at {keep}");
+            }
+        }
+        let report =
+            ReplayReport::build("crash.mcap", &cut, "m", Thresholds::default(), Vec::new());
+        assert!(
+            report.text().contains("recording cut off"),
+            "{}",
+            report.text()
+        );
+    }
+
+    #[test]
     fn a_recording_reads_back_as_exchanges() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = write_recording(dir.path(), "good", true);
@@ -788,11 +853,11 @@ mod tests {
         let missing = Recording::read(&dir.path().join("absent.mcap")).expect_err("absent");
         assert!(matches!(missing, ReplayError::Io { .. }), "{missing}");
 
+        // Cut inside the header: nothing to replay.
         let good = std::fs::read(write_recording(dir.path(), "cut", true)).expect("read");
-        for keep in [good.len() / 2, good.len() - 20, 12] {
-            let e = Recording::parse(&good[..keep], "cut.mcap").expect_err("truncated");
-            assert!(matches!(e, ReplayError::NotMcap { .. }), "{keep}: {e}");
-        }
+        let e = Recording::parse(&good[..12], "cut.mcap").expect_err("header only");
+        assert!(matches!(e, ReplayError::NotMcap { .. }), "{e}");
+        assert!(e.to_string().contains("cut.mcap"), "{e}");
 
         let no_session = write_recording(dir.path(), "nosession", false);
         let e = Recording::read(&no_session).expect_err("no session");

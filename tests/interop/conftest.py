@@ -71,6 +71,7 @@ class Server:
         self.http_port = _free_port()
         self.record_dir = tmp / "recordings"
         model = permissive_bundle(tmp / "bundle")
+        self.model = model
         config = []
         if config_text:
             path = tmp / "e3pose.toml"

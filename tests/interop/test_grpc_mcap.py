@@ -1,7 +1,9 @@
 """The server against independent peers: a grpcio client with stubs from
 grpcio-tools, and the Python mcap + mcap-protobuf-support readers."""
+import json
 import queue
 import signal
+import subprocess
 import time
 
 import urllib.request
@@ -16,6 +18,8 @@ from mcap.exceptions import EndOfFile
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
+
+from conftest import _binary
 
 K = 4
 THICKNESS, SPACING = 3.0, 3.5
@@ -177,6 +181,20 @@ def test_sigkill_mid_session_leaves_a_readable_recording(server, stubs):
         except EndOfFile:
             pass  # no footer: the process died before closing the file
     assert sum(seen.values()) >= 1 + 2 * 3, f"messages recovered per channel: {seen}"
+
+    # `e3pose replay` reads the same crashed file: it says where it stops and
+    # replays the three exchanges before that point through the same model.
+    report = server.record_dir.parent / "crash-replay.json"
+    rep = subprocess.run(
+        [str(_binary()), "replay", str(path), "--model", str(server.model), "--backend", "cpu",
+         "--max-rot-deg", "1e-6", "--max-trans-mm", "1e-6", "--json", str(report)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert rep.returncode == 0, rep.stderr + rep.stdout
+    assert "recording cut off" in rep.stdout, rep.stdout
+    r = json.loads(report.read_text())
+    assert r["truncated"] and "stops mid-record" in r["truncated"], r["truncated"]
+    assert (r["navigators"], r["compared"], r["failed"]) == (3, 3, 0), rep.stdout
 
 
 def test_standard_health_and_reflection_services(server):
