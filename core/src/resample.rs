@@ -2,6 +2,7 @@
 
 use nalgebra::{Matrix4, Point3, Vector3};
 use ndarray::Array3;
+use rayon::prelude::*;
 
 use crate::volume::{Grid, Volume, VolumeError};
 
@@ -55,17 +56,24 @@ impl Volume {
         let d = target.dims();
         let col = |c: usize| Vector3::new(m[(0, c)], m[(1, c)], m[(2, c)]);
         let (di, dj, dk, o) = (col(0), col(1), col(2), col(3));
-        let mut out = Array3::<f32>::zeros((d[0], d[1], d[2]));
         let src = self.data();
-        for i in 0..d[0] {
-            for j in 0..d[1] {
-                let row = o + di * i as f64 + dj * j as f64;
-                for k in 0..d[2] {
-                    let p = row + dk * k as f64;
-                    out[[i, j, k]] = trilinear(src, [p.x, p.y, p.z], fill);
+        // Planes of the target in parallel: every voxel is computed on its
+        // own, so the result does not depend on the thread count.
+        let plane = d[1] * d[2];
+        let mut out = Array3::<f32>::zeros((d[0], d[1], d[2]));
+        out.as_slice_mut()
+            .expect("a freshly made array is contiguous")
+            .par_chunks_mut(plane.max(1))
+            .enumerate()
+            .for_each(|(i, dst)| {
+                for j in 0..d[1] {
+                    let row = o + di * i as f64 + dj * j as f64;
+                    for (k, v) in dst[j * d[2]..(j + 1) * d[2]].iter_mut().enumerate() {
+                        let p = row + dk * k as f64;
+                        *v = trilinear(src, [p.x, p.y, p.z], fill);
+                    }
                 }
-            }
-        }
+            });
         Volume::from_parts(out, target.clone())
     }
 
