@@ -79,6 +79,10 @@ pub struct SoakReport {
     /// Server stage timings from the replies that carry them.
     pub stages_ms: BTreeMap<String, Summary>,
     pub status_counts: BTreeMap<String, u64>,
+    /// Replies the server gave without running the pipeline, by cause
+    /// (shed past the reply budget, superseded, overloaded); they are also
+    /// counted in `status_counts` under their FALLBACK/ERROR status.
+    pub unestimated_counts: BTreeMap<String, u64>,
     pub ledger: LedgerReport,
     /// Link failures (connect, call, closed stream); timeouts count as lost replies.
     pub link_errors: u64,
@@ -127,6 +131,7 @@ struct SessionTally {
     latencies_ms: Vec<f64>,
     stages: BTreeMap<&'static str, Vec<f64>>,
     statuses: BTreeMap<&'static str, u64>,
+    unestimated: BTreeMap<&'static str, u64>,
     requests: u64,
     replies: u64,
     link_errors: Vec<String>,
@@ -137,6 +142,9 @@ impl SessionTally {
         self.replies += 1;
         self.ledger.received(session, p.index);
         *self.statuses.entry(status_name(p.status)).or_insert(0) += 1;
+        if let Some(cause) = unestimated_cause(&p.reason) {
+            *self.unestimated.entry(cause).or_insert(0) += 1;
+        }
         if let Some(t) = &p.timings {
             // A failed pipeline (no brain, ...) reports queue, decode and total
             // only; its zeros must not pull the stage percentiles down.
@@ -299,6 +307,9 @@ where
         for (k, v) in t.statuses {
             *total.statuses.entry(k).or_insert(0) += v;
         }
+        for (k, v) in t.unestimated {
+            *total.unestimated.entry(k).or_insert(0) += v;
+        }
         total.requests += t.requests;
         total.replies += t.replies;
         link_errors.extend(t.link_errors);
@@ -330,11 +341,30 @@ where
             .into_iter()
             .map(|(k, v)| (k.to_string(), v))
             .collect(),
+        unestimated_counts: total
+            .unestimated
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
         ledger: total.ledger.report(),
         link_errors: link_errors.len() as u64,
         first_link_errors: link_errors.into_iter().take(5).collect(),
         latencies_ms: total.latencies_ms,
     })
+}
+
+/// Why the server answered without estimating, from the reply's reason (the
+/// worker pool's wording: "deadline: …", "superseded …", "server overloaded").
+fn unestimated_cause(reason: &str) -> Option<&'static str> {
+    if reason.starts_with("deadline") {
+        Some("shed past the reply budget")
+    } else if reason.starts_with("superseded") {
+        Some("superseded")
+    } else if reason.starts_with("server overloaded") {
+        Some("overloaded")
+    } else {
+        None
+    }
 }
 
 /// The text report.
@@ -376,6 +406,14 @@ pub fn report_text(r: &SoakReport) -> String {
         .map(|(k, v)| format!("{k} {v}"))
         .collect();
     s.push_str(&format!("statuses: {}\n", statuses.join(", ")));
+    if !r.unestimated_counts.is_empty() {
+        let causes: Vec<String> = r
+            .unestimated_counts
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
+        s.push_str(&format!("answered unestimated: {}\n", causes.join(", ")));
+    }
     let l = &r.ledger;
     s.push_str(&format!(
         "replies: {} sent, {} answered once, {} lost, {} duplicate, {} unexpected; link errors {}\n",
@@ -390,4 +428,26 @@ pub fn report_text(r: &SoakReport) -> String {
         "FAILED: not every request got exactly one reply\n"
     });
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unestimated_replies_are_told_apart_by_the_servers_reason() {
+        let cases = [
+            (
+                "deadline: waited 1200 ms for a worker; with ~300 ms of compute the reply would miss the 1000 ms budget",
+                Some("shed past the reply budget"),
+            ),
+            ("superseded by a newer navigator", Some("superseded")),
+            ("server overloaded", Some("overloaded")),
+            ("no brain found above posterior 0.9", None),
+            ("", None),
+        ];
+        for (reason, want) in cases {
+            assert_eq!(unestimated_cause(reason), want, "{reason:?}");
+        }
+    }
 }
