@@ -99,6 +99,10 @@ pub struct PackedConv {
     c_in: usize,
     c_out: usize,
     k: usize,
+    /// Taps with a non-zero weight for some channel pair (an e3nn kernel's
+    /// radial basis vanishes at the corners of the cube); only these are run.
+    live_taps: Vec<usize>,
+    /// `live_taps.len()`: the K extent of one input channel.
     taps: usize,
     in_order: Vec<usize>,
     groups: Vec<Group>,
@@ -172,11 +176,11 @@ impl PackedConv {
         k: usize,
         classes: Option<(&[u8], &[u8])>,
     ) -> Self {
-        let taps = k * k * k;
-        assert_eq!(weight.len(), c_out * c_in * taps, "weight size");
+        let all_taps = k * k * k;
+        assert_eq!(weight.len(), c_out * c_in * all_taps, "weight size");
         let centre_tap = (k / 2) * k * k + (k / 2) * k + k / 2;
         let w = |o: usize, i: usize, t: usize| {
-            let mut v = weight[(o * c_in + i) * taps + t];
+            let mut v = weight[(o * c_in + i) * all_taps + t];
             if t == centre_tap
                 && let Some(c) = centre
             {
@@ -184,6 +188,13 @@ impl PackedConv {
             }
             v
         };
+        let mut live_taps: Vec<usize> = (0..all_taps)
+            .filter(|&t| (0..c_out).any(|o| (0..c_in).any(|i| w(o, i, t) != 0.0)))
+            .collect();
+        if live_taps.is_empty() {
+            live_taps.push(centre_tap);
+        }
+        let taps = live_taps.len();
         let (in_order, out_order) = match classes {
             Some((ki, ko)) => (order_by(ki), order_by(ko)),
             None => ((0..c_in).collect(), (0..c_out).collect()),
@@ -209,7 +220,8 @@ impl PackedConv {
                 at += rows.len();
                 let nonzero = |pos: usize| {
                     let i = in_order[pos];
-                    rows.iter().any(|&o| (0..taps).any(|t| w(o, i, t) != 0.0))
+                    rows.iter()
+                        .any(|&o| live_taps.iter().any(|&t| w(o, i, t) != 0.0))
                 };
                 let ci0 = (0..c_in).find(|&p| nonzero(p)).unwrap_or(0);
                 let ci1 = (0..c_in).rev().find(|&p| nonzero(p)).map_or(0, |p| p + 1);
@@ -217,9 +229,9 @@ impl PackedConv {
                 let mut a = vec![0.0f32; (ci1 - ci0) * taps * mr];
                 for pos in ci0..ci1 {
                     let i = in_order[pos];
-                    for t in 0..taps {
+                    for (ti, &t) in live_taps.iter().enumerate() {
                         for (r, &o) in rows.iter().enumerate() {
-                            a[((pos - ci0) * taps + t) * mr + r] = w(o, i, t);
+                            a[((pos - ci0) * taps + ti) * mr + r] = w(o, i, t);
                         }
                     }
                 }
@@ -241,6 +253,7 @@ impl PackedConv {
             c_in,
             c_out,
             k,
+            live_taps,
             taps,
             in_order,
             groups,
@@ -250,7 +263,7 @@ impl PackedConv {
             isa: Isa::detect(),
             mode: None,
             macs_issued,
-            macs_dense: c_out * c_in * taps,
+            macs_dense: c_out * c_in * all_taps,
         }
     }
 
@@ -270,6 +283,11 @@ impl PackedConv {
     /// Multiply-adds issued per output voxel.
     pub fn macs_per_voxel(&self) -> usize {
         self.macs_issued
+    }
+
+    /// Taps the direct path runs (those with a non-zero weight), of `k³`.
+    pub fn live_taps(&self) -> usize {
+        self.taps
     }
 
     /// The input channel visited at each K position.
@@ -371,12 +389,10 @@ impl PackedConv {
         let vp = pd[0] * pd[1] * pd[2];
         pad_into(parts, dims, p, &mut scratch.xpad);
         scratch.tap_off.clear();
-        for a in 0..self.k {
-            for c in 0..self.k {
-                for e in 0..self.k {
-                    scratch.tap_off.push((a * pd[1] + c) * pd[2] + e);
-                }
-            }
+        let k = self.k;
+        for &t in &self.live_taps {
+            let (a, c, e) = (t / (k * k), (t / k) % k, t % k);
+            scratch.tap_off.push((a * pd[1] + c) * pd[2] + e);
         }
         scratch.koff.clear();
         for &ch in &self.in_order {

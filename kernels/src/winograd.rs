@@ -777,12 +777,14 @@ impl ConvOp {
     /// products only for Winograd).
     pub fn macs(&self) -> f64 {
         let n = (self.dims[0] * self.dims[1] * self.dims[2]) as f64;
-        let per = self.direct.macs_per_voxel() as f64;
         let k = self.direct.kernel_size() as f64;
+        // Winograd transforms the whole cube, zero corner taps included.
+        let per = self.direct.macs_per_voxel() as f64;
+        let per_all = per * k.powi(3) / self.direct.live_taps() as f64;
         let a = k + 1.0;
         match self.algorithm() {
-            Algorithm::Winograd3d => per / k.powi(3) * a.powi(3) / 8.0 * n,
-            Algorithm::Winograd2d => per / k.powi(3) * a.powi(2) * k / 4.0 * n,
+            Algorithm::Winograd3d => per_all / k.powi(3) * a.powi(3) / 8.0 * n,
+            Algorithm::Winograd2d => per_all / k.powi(3) * a.powi(2) * k / 4.0 * n,
             Algorithm::Direct => per * n,
         }
     }

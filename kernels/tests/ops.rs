@@ -589,3 +589,44 @@ fn fast_tanh_is_accurate_and_exactly_odd() {
     assert_eq!(ops::fast_tanh(1e4), 1.0);
     assert_eq!(ops::fast_tanh(-1e4), -1.0);
 }
+
+/// Taps zero for every channel pair (an e3nn kernel's corners, where its
+/// radial basis vanishes) are not run; the result must not change, in
+/// either mode and on every instruction set.
+#[test]
+fn conv_skips_taps_that_are_zero_for_every_channel_pair() {
+    let (ci, co, k, d) = (6, 10, 5, [5, 4, 36]);
+    let taps = k * k * k;
+    let mut rng = Rng(31);
+    let mut w = rng.vec(co * ci * taps);
+    let dead: Vec<usize> = (0..taps)
+        .filter(|&t| {
+            let (a, b, c) = (t / 25, (t / 5) % 5, t % 5);
+            let corner = [a, b, c].iter().all(|&v| v == 0 || v == 4);
+            corner || t % 17 == 3
+        })
+        .collect();
+    for o in 0..co {
+        for i in 0..ci {
+            for &t in &dead {
+                w[(o * ci + i) * taps + t] = 0.0;
+            }
+        }
+    }
+    let n = d[0] * d[1] * d[2];
+    let x = rng.vec(ci * n);
+    let b = rng.vec(co);
+    let want = naive_conv(&x, &w, Some(&b), ci, co, k, d);
+    for isa in [Isa::Avx512, Isa::Avx2, Isa::Generic] {
+        for mode in [Mode::Direct, Mode::Packed] {
+            let conv = PackedConv::new(&w, None, Some(&b), co, ci, k, None)
+                .with_mode(mode)
+                .with_isa(isa);
+            assert_eq!(conv.live_taps(), taps - dead.len());
+            let mut out = vec![0.0; co * n];
+            conv.forward(&x, d, &mut out, &mut ConvScratch::default());
+            let e = max_rel(&out, &want);
+            assert!(e < 1e-5, "{isa:?} {mode:?}: max rel error {e:.2e}");
+        }
+    }
+}
