@@ -55,6 +55,31 @@ pub enum Mode {
     Packed,
 }
 
+/// What happens to a conv's results as they leave the register tile:
+/// `y = (act(conv + bias))·scale[o] + shift[o]`, with `act` an ELU of
+/// `alpha` when given and the per-channel affine (a U-Net block's folded
+/// BatchNorm) when given. One pass over memory instead of three.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    pub elu: Option<f32>,
+    pub affine: Option<(&'a [f32], &'a [f32])>,
+}
+
+impl Epilogue<'_> {
+    /// The epilogue applied to an already-biased value of channel `o`.
+    #[inline(always)]
+    pub fn apply(&self, o: usize, v: f32) -> f32 {
+        let v = match self.elu {
+            Some(a) if v <= 0.0 => a * (crate::ops::fast_exp(v) - 1.0),
+            _ => v,
+        };
+        match self.affine {
+            Some((scale, shift)) => v * scale[o] + shift[o],
+            None => v,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Group {
     /// Range of input channels, in `in_order` positions, with a non-zero weight.
@@ -359,7 +384,7 @@ impl PackedConv {
         scratch: &mut ConvScratch,
         elu: Option<f32>,
     ) {
-        self.forward_parts(&[x], dims, out, scratch, elu);
+        self.forward_parts(&[x], dims, out, scratch, Epilogue { elu, affine: None });
     }
 
     /// [`Self::forward_elu`] on the channel concatenation of `parts`, which
@@ -370,7 +395,7 @@ impl PackedConv {
         dims: [usize; 3],
         out: &mut [f32],
         scratch: &mut ConvScratch,
-        elu: Option<f32>,
+        epi: Epilogue<'_>,
     ) {
         let n: usize = dims.iter().product();
         let x_len: usize = parts.iter().map(|x| x.len()).sum();
@@ -426,7 +451,7 @@ impl PackedConv {
             .zip(scratch.threads.par_iter_mut())
             .for_each(|((x0, x1, part), ts)| {
                 ts.plan(mode, x0, x1, dims, pd);
-                self.run_part(mode, part, xpad, koff, ts, elu);
+                self.run_part(mode, part, xpad, koff, ts, epi);
             });
     }
 
@@ -438,7 +463,7 @@ impl PackedConv {
         xpad: &[f32],
         koff: &[usize],
         ts: &mut ThreadScratch,
-        elu: Option<f32>,
+        epi: Epilogue<'_>,
     ) {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
@@ -447,14 +472,14 @@ impl PackedConv {
             Isa::Avx512
                 if std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts, elu) },
+            unsafe { run_part_avx512(self, mode, part, xpad, koff, ts, epi) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for avx2 and fma.
             Isa::Avx2
                 if std::is_x86_feature_detected!("avx2")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts, elu) },
-            _ => run_part_body::<false>(self, mode, part, xpad, koff, ts, elu),
+            unsafe { run_part_avx2(self, mode, part, xpad, koff, ts, epi) },
+            _ => run_part_body::<false>(self, mode, part, xpad, koff, ts, epi),
         }
     }
 }
@@ -560,9 +585,9 @@ fn run_part_avx512(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
-    elu: Option<f32>,
+    epi: Epilogue<'_>,
 ) {
-    run_part_body::<true>(c, mode, part, xpad, koff, ts, elu);
+    run_part_body::<true>(c, mode, part, xpad, koff, ts, epi);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -574,9 +599,9 @@ fn run_part_avx2(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
-    elu: Option<f32>,
+    epi: Epilogue<'_>,
 ) {
-    run_part_body::<true>(c, mode, part, xpad, koff, ts, elu);
+    run_part_body::<true>(c, mode, part, xpad, koff, ts, epi);
 }
 
 #[inline(always)]
@@ -754,7 +779,7 @@ fn run_part_body<const FMA: bool>(
     xpad: &[f32],
     koff: &[usize],
     ts: &mut ThreadScratch,
-    elu: Option<f32>,
+    epi: Epilogue<'_>,
 ) {
     let taps = cv.taps;
     let kc = cv.chunk_ch * taps;
@@ -844,16 +869,25 @@ fn run_part_body<const FMA: bool>(
                         let dst = row[run.out..run.out + run.len]
                             .iter_mut()
                             .zip(&tile[run.j..run.j + run.len]);
-                        match elu {
-                            None => dst.for_each(|(d, &v)| *d = v + bias),
-                            Some(a) => dst.for_each(|(d, &v)| {
-                                let v = v + bias;
-                                *d = if v > 0.0 {
-                                    v
-                                } else {
-                                    a * (crate::ops::fast_exp(v) - 1.0)
-                                };
-                            }),
+                        // One loop per case, each free of branches so it vectorises.
+                        let elu = |a: f32, v: f32| {
+                            if v > 0.0 {
+                                v
+                            } else {
+                                a * (crate::ops::fast_exp(v) - 1.0)
+                            }
+                        };
+                        match (epi.elu, epi.affine) {
+                            (None, None) => dst.for_each(|(d, &v)| *d = v + bias),
+                            (Some(a), None) => dst.for_each(|(d, &v)| *d = elu(a, v + bias)),
+                            (Some(a), Some((sc, sh))) => {
+                                let (s, t) = (sc[o], sh[o]);
+                                dst.for_each(|(d, &v)| *d = elu(a, v + bias) * s + t);
+                            }
+                            (None, Some((sc, sh))) => {
+                                let (s, t) = (sc[o], sh[o]);
+                                dst.for_each(|(d, &v)| *d = (v + bias) * s + t);
+                            }
                         }
                     }
                 }

@@ -3,6 +3,7 @@
 //! buffers when their lifetimes do not overlap).
 
 use crate::bundle::Bundle;
+use crate::conv::Epilogue;
 use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
 use crate::irreps::Irreps;
 use crate::manifest::{GateSegment, HeadPool, ScalarAct};
@@ -159,14 +160,17 @@ pub struct UNet {
 
 /// One pass of the fused U-Net schedule: op `op` (an index into the graph's
 /// nodes) reading `node.inputs` and writing `node.output`. A conv whose only
-/// reader is an ELU writes the ELU's value, the ELU applied as results leave
-/// the register tile; a concat whose only reader is a conv is never built,
+/// reader is an ELU writes the ELU's value (or the value of the channel
+/// affine that alone reads the ELU), both applied as results leave the
+/// register tile; a concat whose only reader is a conv is never built,
 /// the conv padding its operands straight into its scratch.
 #[derive(Debug, Clone)]
 struct UnetStep {
     op: usize,
     node: Node<UnetNode>,
     elu: Option<f32>,
+    /// The channel affine (folded BatchNorm) node applied after the ELU.
+    affine: Option<usize>,
 }
 
 /// The fused schedule of `graph` and, per node, the last node of the step
@@ -197,7 +201,9 @@ fn unet_schedule(graph: &Graph<UnetNode>, keep: &[usize]) -> (Vec<UnetStep>, Vec
             }
             _ => None,
         };
-        let last = conv + usize::from(elu.is_some());
+        let is_affine = |k: &UnetNode| matches!(k, UnetNode::Affine { .. });
+        let affine = (elu.is_some() && sole_reader(conv + 1, &is_affine)).then_some(conv + 2);
+        let last = affine.unwrap_or(conv + usize::from(elu.is_some()));
         steps.push(UnetStep {
             op: conv,
             node: Node {
@@ -206,6 +212,7 @@ fn unet_schedule(graph: &Graph<UnetNode>, keep: &[usize]) -> (Vec<UnetStep>, Vec
                 kind: nodes[conv].kind.clone(),
             },
             elu,
+            affine,
         });
         for r in &mut reads_until[i..=last] {
             *r = last;
@@ -331,6 +338,7 @@ impl UNet {
                     op: i,
                     node: g.nodes[i].clone(),
                     elu: None,
+                    affine: None,
                 })
                 .collect();
             &unfused
@@ -339,7 +347,8 @@ impl UNet {
         };
         for step in steps {
             let node = &step.node;
-            let op = &self.ops[step.op];
+            let ops_all = &self.ops;
+            let op = &ops_all[step.op];
             let ov = &g.values[node.output];
             let iv = &g.values[node.inputs[0]];
             let n_in: usize = iv.dims.iter().product();
@@ -355,7 +364,15 @@ impl UNet {
                         for ((part, buf), &v) in parts.iter_mut().zip(ins).zip(&node.inputs) {
                             *part = &buf[..g.values[v].len()];
                         }
-                        c.forward_parts(&parts[..ins.len()], iv.dims, out, scratch, step.elu)
+                        let affine = match step.affine.map(|a| &ops_all[a]) {
+                            Some(UnetOpC::Affine(scale, shift)) => Some((&scale[..], &shift[..])),
+                            _ => None,
+                        };
+                        let epi = Epilogue {
+                            elu: step.elu,
+                            affine,
+                        };
+                        c.forward_parts(&parts[..ins.len()], iv.dims, out, scratch, epi)
                     }
                     UnetOpC::Elu(a) => ops::elu(&ins[0][..iv.len()], *a, out),
                     UnetOpC::Affine(s, t) => {

@@ -819,7 +819,8 @@ impl ConvOp {
         scratch: &mut ConvOpScratch,
         elu: Option<f32>,
     ) {
-        self.forward_parts(&[x], dims, out, scratch, elu);
+        let epi = crate::conv::Epilogue { elu, affine: None };
+        self.forward_parts(&[x], dims, out, scratch, epi);
     }
 
     /// [`Self::forward_elu`] on the channel concatenation of `parts` (a
@@ -830,7 +831,7 @@ impl ConvOp {
         dims: [usize; 3],
         out: &mut [f32],
         scratch: &mut ConvOpScratch,
-        elu: Option<f32>,
+        epi: crate::conv::Epilogue<'_>,
     ) {
         let done = match (&self.wino, &self.wino2) {
             (Some(w), _) if dims == self.dims => {
@@ -845,11 +846,12 @@ impl ConvOp {
         };
         if !done {
             self.direct
-                .forward_parts(parts, dims, out, &mut scratch.direct, elu);
-        } else if let Some(a) = elu {
-            for v in out.iter_mut() {
-                if *v <= 0.0 {
-                    *v = a * (crate::ops::fast_exp(*v) - 1.0);
+                .forward_parts(parts, dims, out, &mut scratch.direct, epi);
+        } else if epi.elu.is_some() || epi.affine.is_some() {
+            let n: usize = dims.iter().product();
+            for (o, ch) in out.chunks_mut(n.max(1)).enumerate() {
+                for v in ch.iter_mut() {
+                    *v = epi.apply(o, *v);
                 }
             }
         }
