@@ -39,6 +39,28 @@ pub struct Config {
     pub logging: LoggingConfig,
     pub erti: ErtiConfig,
     pub mrd: MrdConfig,
+    pub auth: AuthConfig,
+    pub tls: TlsConfig,
+}
+
+/// The optional bearer token that every gRPC call and every HTTP route but
+/// `/healthz` must present (`E3POSE_TOKEN` is the other way to give it).
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    /// A file holding the token (one line); refused when other users may read it.
+    pub token_file: Option<PathBuf>,
+}
+
+/// Optional TLS on the gRPC and HTTP listeners (both or neither). With it on,
+/// plaintext connections are refused. The scanner bridges stay plaintext.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TlsConfig {
+    /// PEM certificate chain, the server's certificate first.
+    pub cert_file: Option<PathBuf>,
+    /// PEM private key (PKCS#8, PKCS#1 or SEC1); refused when other users may read it.
+    pub key_file: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -413,6 +435,18 @@ impl Config {
                 "mrd.max_text_kib must be 1..=65536".into(),
             ));
         }
+        if self.tls.cert_file.is_some() != self.tls.key_file.is_some() {
+            return Err(ConfigError::Invalid(
+                "tls.cert_file and tls.key_file go together: set both, or neither for plaintext"
+                    .into(),
+            ));
+        }
+        let empty = |p: &Option<PathBuf>| p.as_ref().is_some_and(|p| p.as_os_str().is_empty());
+        if empty(&self.auth.token_file) || empty(&self.tls.cert_file) || empty(&self.tls.key_file) {
+            return Err(ConfigError::Invalid(
+                "auth.token_file, tls.cert_file and tls.key_file must not be empty paths (leave the key out instead)".into(),
+            ));
+        }
         let s = &self.safety;
         if s.min_brain_ml.partial_cmp(&s.max_brain_ml) != Some(std::cmp::Ordering::Less) {
             return Err(ConfigError::Invalid(
@@ -436,6 +470,8 @@ mod tests {
         assert!(c.erti.images.ip().is_loopback());
         assert!(c.erti.transforms.ip().is_loopback());
         assert!(c.mrd.listen.ip().is_loopback());
+        assert_eq!(c.auth, AuthConfig::default());
+        assert_eq!(c.tls, TlsConfig::default());
         assert_eq!(
             [
                 c.erti.images.port(),
@@ -462,6 +498,9 @@ mod tests {
             "[mrd]\nmessage_timeout_s = 0.0\n",
             "[erti]\nmax_connections = 0\n",
             "[erti]\nmax_pixel_mib = 0\n",
+            "[tls]\ncert_file = \"/etc/e3pose/cert.pem\"\n",
+            "[tls]\nkey_file = \"/etc/e3pose/key.pem\"\n",
+            "[auth]\ntoken_file = \"\"\n",
         ] {
             assert!(
                 matches!(Config::from_toml(bad, "t"), Err(ConfigError::Invalid(_))),

@@ -1,6 +1,7 @@
 //! The e3pose daemon as a library: the pose pipeline, sessions and their
 //! safety rules, the worker pool, the gRPC and HTTP interfaces, the scanner
-//! bridges (ERTI, MRD), MCAP recording and replay, and the loopback demo.
+//! bridges (ERTI, MRD), MCAP recording and replay, the loopback demo, the
+//! optional bearer token and TLS, and the pre-exam check.
 
 pub mod bench;
 pub mod bridge;
@@ -16,6 +17,8 @@ pub mod pipeline;
 pub mod recorder;
 pub mod replay;
 pub mod safety;
+pub mod security;
 pub mod serve;
 pub mod session;
+pub mod tls;
 pub mod worker;

@@ -91,7 +91,8 @@ pub fn unix_now_ns() -> u64 {
 }
 
 impl Recorder {
-    /// Creates `<dir>/<session_id>.mcap` (owner read/write only: it holds patient data).
+    /// Creates `<dir>/<session_id>.mcap` (owner read/write only: it holds
+    /// patient data), and `dir` (owner only) when it does not exist yet.
     pub fn create(
         dir: &Path,
         session_id: &str,
@@ -102,7 +103,15 @@ impl Recorder {
             path: path.display().to_string(),
             source,
         };
-        std::fs::create_dir_all(dir).map_err(create_err)?;
+        // The directory is private too (0700), like each file in it.
+        let mut dirs = std::fs::DirBuilder::new();
+        dirs.recursive(true);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::DirBuilderExt;
+            dirs.mode(0o700);
+        }
+        dirs.create(dir).map_err(create_err)?;
         let mut options = OpenOptions::new();
         options.write(true).create_new(true);
         #[cfg(unix)]
@@ -306,5 +315,29 @@ fn timestamp(unix_ns: u64) -> prost_types::Timestamp {
     prost_types::Timestamp {
         seconds: (unix_ns / 1_000_000_000) as i64,
         nanos: (unix_ns % 1_000_000_000) as i32,
+    }
+}
+
+#[cfg(all(test, unix))]
+mod permissions {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    fn mode(p: &Path) -> u32 {
+        std::fs::metadata(p).expect("stat").permissions().mode() & 0o7777
+    }
+
+    /// Recordings hold patient images: the directories the recorder creates
+    /// and the files in them are for the service user alone.
+    #[test]
+    fn new_recording_directories_are_0700_and_files_0600() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dir = tmp.path().join("site").join("recordings");
+        let counter = prometheus::IntCounter::new("dropped", "test").expect("counter");
+        let rec = Recorder::create(&dir, "s1", counter).expect("recorder");
+        assert_eq!(mode(&tmp.path().join("site")), 0o700);
+        assert_eq!(mode(&dir), 0o700);
+        assert_eq!(mode(&dir.join("s1.mcap")), 0o600);
+        drop(rec);
     }
 }

@@ -16,6 +16,8 @@ use crate::grpc::{AppState, RecordingSettings, Service};
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
 use crate::model::Model;
+use crate::security::{GrpcAuth, HttpAuth, Security, require_http_token};
+use crate::tls::TlsListener;
 use crate::worker::{WorkerPool, WorkerSettings};
 
 /// A running server's addresses and a handle to stop it.
@@ -49,8 +51,19 @@ impl Running {
     }
 }
 
-/// Binds both listeners, starts the workers and serves in the background.
+/// Binds both listeners, starts the workers and serves in the background,
+/// with the token and TLS files the configuration names (no `E3POSE_TOKEN`).
 pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
+    let security = Security::load(config, None)?;
+    start_secured(config, model, security).await
+}
+
+/// As [`start`], with security settings already loaded.
+pub async fn start_secured(
+    config: &Config,
+    model: Model,
+    security: Security,
+) -> anyhow::Result<Running> {
     let metrics = Metrics::new();
     let settings = WorkerSettings {
         threads: config.workers.threads,
@@ -132,27 +145,58 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
     .max_encoding_message_size(max);
 
     let ready = Arc::new(AtomicBool::new(true));
-    let http = axum::serve(
-        http_listener,
-        router(HttpState {
-            app: state.clone(),
-            ready: ready.clone(),
-        }),
-    );
+    // The token check wraps the whole router, so every route is covered,
+    // whichever module adds it (only /healthz is let through; see security.rs).
+    let app = router(HttpState {
+        app: state.clone(),
+        ready: ready.clone(),
+    })
+    .layer(axum::middleware::from_fn_with_state(
+        HttpAuth(security.token.clone()),
+        require_http_token,
+    ));
+    let mut http_stop = stop_rx.clone();
+    let http_shutdown = async move {
+        let _ = http_stop.wait_for(|s| *s).await;
+    };
+    let http: std::pin::Pin<Box<dyn std::future::Future<Output = std::io::Result<()>> + Send>> =
+        match &security.tls {
+            Some(tls) => Box::pin(
+                axum::serve(TlsListener::new(http_listener, tls.http.clone())?, app)
+                    .with_graceful_shutdown(http_shutdown)
+                    .into_future(),
+            ),
+            None => Box::pin(
+                axum::serve(http_listener, app)
+                    .with_graceful_shutdown(http_shutdown)
+                    .into_future(),
+            ),
+        };
+    let mut grpc_builder = tonic::transport::Server::builder();
+    if let Some(tls) = &security.tls {
+        grpc_builder = grpc_builder.tls_config(
+            tonic::transport::ServerTlsConfig::new()
+                .identity(tonic::transport::Identity::from_pem(
+                    &tls.cert_pem,
+                    &tls.key_pem,
+                ))
+                .timeout(crate::tls::HANDSHAKE_TIMEOUT),
+        )?;
+    }
+    let mut grpc_builder = grpc_builder.layer(tonic::service::InterceptorLayer::new(GrpcAuth(
+        security.token.clone(),
+    )));
+    log_security(&security, grpc_addr, http_addr);
     let task_state = state.clone();
     let task = tokio::spawn(async move {
-        let mut grpc_stop = stop_rx.clone();
-        let mut http_stop = stop_rx;
-        let grpc = tonic::transport::Server::builder()
+        let mut grpc_stop = stop_rx;
+        let grpc = grpc_builder
             .add_service(health_service)
             .add_service(reflection)
             .add_service(service)
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
                 let _ = grpc_stop.wait_for(|s| *s).await;
             });
-        let http = http.with_graceful_shutdown(async move {
-            let _ = http_stop.wait_for(|s| *s).await;
-        });
         let (g, h) = tokio::join!(grpc, http);
         while bridges.join_next().await.is_some() {}
         ready.store(false, Ordering::Release);
@@ -179,4 +223,28 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
         stop,
         task,
     })
+}
+
+/// Says at start-up what protects the listeners (never the token itself).
+fn log_security(security: &Security, grpc: SocketAddr, http: SocketAddr) {
+    let auth = security
+        .token_origin
+        .as_ref()
+        .map(|o| format!("bearer token ({o})"));
+    let tls = security
+        .tls
+        .as_ref()
+        .map(|t| format!("on ({})", t.cert_file.display()));
+    tracing::info!(
+        auth = auth.as_deref().unwrap_or("none"),
+        tls = tls.as_deref().unwrap_or("off"),
+        "gRPC and HTTP access"
+    );
+    let exposed = [grpc, http].into_iter().any(|a| !a.ip().is_loopback());
+    if exposed && security.token.is_none() {
+        tracing::warn!(%grpc, %http, "listening beyond loopback without a bearer token: anyone who reaches these ports is served");
+    }
+    if exposed && security.tls.is_none() {
+        tracing::warn!(%grpc, %http, "listening beyond loopback without TLS: traffic (navigators hold patient images) is readable on the network");
+    }
 }
