@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod bridge;
+pub mod check;
 pub mod config;
 pub mod convert;
 pub mod demo;

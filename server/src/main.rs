@@ -5,10 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
-use e3pose_kernels::BackendKind;
 use e3pose_server::config::Config;
 use e3pose_server::estimate::{CSV_HEADER, csv_row, estimate_file, expand_inputs};
-use e3pose_server::model::Model;
+use e3pose_server::model::{BackendRequest, Model};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -30,28 +29,19 @@ enum BackendChoice {
     Gpu,
 }
 
-/// Loads the model on the chosen backend. `auto` takes the GPU only when
-/// wgpu sees a hardware adapter, and the CPU when that GPU cannot run the model.
+/// Loads the model on the chosen backend (the rule is `model::load_model`'s).
 fn load_model(dir: &std::path::Path, choice: BackendChoice) -> anyhow::Result<Model> {
-    let model = match choice {
-        BackendChoice::Cpu => Model::load(dir, BackendKind::Cpu)?,
-        BackendChoice::Gpu => Model::load(dir, BackendKind::Gpu)?,
-        BackendChoice::Auto => match e3pose_kernels::gpu::hardware_adapter() {
-            None => {
-                tracing::info!("backend auto: no hardware GPU adapter; using the CPU");
-                Model::load(dir, BackendKind::Cpu)?
-            }
-            Some(a) => match Model::load(dir, BackendKind::Gpu) {
-                Ok(m) => m,
-                Err(e @ e3pose_server::model::ModelError::Backend { .. }) => {
-                    tracing::warn!(adapter = %a, error = %e, "backend auto: the GPU cannot run the model; using the CPU");
-                    Model::load(dir, BackendKind::Cpu)?
-                }
-                Err(e) => return Err(e.into()),
-            },
-        },
-    };
-    Ok(model)
+    Ok(e3pose_server::model::load_model(dir, choice.request())?)
+}
+
+impl BackendChoice {
+    fn request(self) -> BackendRequest {
+        match self {
+            BackendChoice::Auto => BackendRequest::Auto,
+            BackendChoice::Cpu => BackendRequest::Cpu,
+            BackendChoice::Gpu => BackendRequest::Gpu,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -68,30 +58,93 @@ enum ReplayPace {
     Max,
 }
 
+/// What `serve` and `check` share: the configuration and its overrides.
+#[derive(clap::Args, Debug)]
+struct ServerArgs {
+    /// TOML configuration (every key documented in deploy/e3pose.toml).
+    #[arg(long, env = "E3POSE_CONFIG")]
+    config: Option<PathBuf>,
+    /// Model bundle directory (overrides model.dir).
+    #[arg(long, env = "E3POSE_MODEL")]
+    model: Option<PathBuf>,
+    #[arg(long, env = "E3POSE_BACKEND", value_enum, default_value = "auto")]
+    backend: BackendChoice,
+    /// gRPC listen address (overrides listen.grpc).
+    #[arg(long, env = "E3POSE_GRPC_LISTEN")]
+    grpc_listen: Option<std::net::SocketAddr>,
+    /// HTTP listen address (overrides listen.http).
+    #[arg(long, env = "E3POSE_HTTP_LISTEN")]
+    http_listen: Option<std::net::SocketAddr>,
+    /// Recording directory (overrides recording.dir).
+    #[arg(long, env = "E3POSE_RECORD_DIR")]
+    record_dir: Option<PathBuf>,
+    /// Worker threads (overrides workers.threads).
+    #[arg(long, env = "E3POSE_WORKERS")]
+    workers: Option<usize>,
+}
+
+impl ServerArgs {
+    /// The configuration file (or the defaults) with the flags applied, validated.
+    fn config(&self) -> anyhow::Result<Config> {
+        let mut cfg = match &self.config {
+            Some(p) => Config::load(p)?,
+            None => Config::default(),
+        };
+        if let Some(m) = &self.model {
+            cfg.model.dir = m.clone();
+        }
+        if let Some(a) = self.grpc_listen {
+            cfg.listen.grpc = a;
+        }
+        if let Some(a) = self.http_listen {
+            cfg.listen.http = a;
+        }
+        if let Some(d) = &self.record_dir {
+            cfg.recording.dir = d.clone();
+        }
+        if let Some(w) = self.workers {
+            cfg.workers.threads = w;
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// The token from the environment, if set (not as a flag: flags show in `ps`).
+fn env_token() -> anyhow::Result<Option<String>> {
+    match std::env::var(e3pose_server::security::TOKEN_ENV) {
+        Ok(t) => Ok(Some(t)),
+        Err(std::env::VarError::NotPresent) => Ok(None),
+        Err(std::env::VarError::NotUnicode(_)) => {
+            anyhow::bail!("{} is not valid text", e3pose_server::security::TOKEN_ENV)
+        }
+    }
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run the feedback server (gRPC + HTTP).
+    /// Run the feedback server (gRPC + HTTP). The bearer token may come
+    /// from E3POSE_TOKEN instead of auth.token_file.
     Serve {
-        /// TOML configuration (every key documented in deploy/e3pose.toml).
-        #[arg(long, env = "E3POSE_CONFIG")]
-        config: Option<PathBuf>,
-        /// Model bundle directory (overrides model.dir).
-        #[arg(long, env = "E3POSE_MODEL")]
-        model: Option<PathBuf>,
-        #[arg(long, env = "E3POSE_BACKEND", value_enum, default_value = "auto")]
-        backend: BackendChoice,
-        /// gRPC listen address (overrides listen.grpc).
-        #[arg(long, env = "E3POSE_GRPC_LISTEN")]
-        grpc_listen: Option<std::net::SocketAddr>,
-        /// HTTP listen address (overrides listen.http).
-        #[arg(long, env = "E3POSE_HTTP_LISTEN")]
-        http_listen: Option<std::net::SocketAddr>,
-        /// Recording directory (overrides recording.dir).
-        #[arg(long, env = "E3POSE_RECORD_DIR")]
-        record_dir: Option<PathBuf>,
-        /// Worker threads (overrides workers.threads).
-        #[arg(long, env = "E3POSE_WORKERS")]
-        workers: Option<usize>,
+        #[command(flatten)]
+        server: ServerArgs,
+    },
+    /// Pre-exam check: configuration, security files, model bundle, backend,
+    /// a timed warm-up estimate, ports, recording directory and disk space.
+    /// Prints PASS or FAIL per item; exits non-zero on any FAIL.
+    Check {
+        #[command(flatten)]
+        server: ServerArgs,
+        /// Navigator (NIfTI) for the warm-up estimate; the built-in example
+        /// (docs/examples/navigator-ga30-6mm.nii.gz, a 30-week head) by default.
+        #[arg(long)]
+        navigator: Option<PathBuf>,
+        /// Budget for the warm-up estimate, ms (default: workers.reply_budget_ms, or 1000 when that is 0).
+        #[arg(long)]
+        budget_ms: Option<u64>,
+        /// Least free space on the recording file system, MiB.
+        #[arg(long, default_value_t = e3pose_server::check::DEFAULT_MIN_FREE_MIB)]
+        min_free_mib: u64,
     },
     /// Time the whole pipeline per stage on one navigator (NIfTI).
     Bench {
@@ -201,44 +254,48 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Command::Serve {
-            config,
-            model,
-            backend,
-            grpc_listen,
-            http_listen,
-            record_dir,
-            workers,
-        } => {
-            let mut cfg = match &config {
-                Some(p) => Config::load(p)?,
-                None => Config::default(),
-            };
-            if let Some(m) = model {
-                cfg.model.dir = m;
-            }
-            if let Some(a) = grpc_listen {
-                cfg.listen.grpc = a;
-            }
-            if let Some(a) = http_listen {
-                cfg.listen.http = a;
-            }
-            if let Some(d) = record_dir {
-                cfg.recording.dir = d;
-            }
-            if let Some(w) = workers {
-                cfg.workers.threads = w;
-            }
-            cfg.validate()?;
+        Command::Serve { server } => {
+            let cfg = server.config()?;
             init_logging(&cfg.logging.format, &cfg.logging.filter);
-            let model = load_model(&cfg.model.dir, backend)?;
+            // Secrets are checked before the model loads: a bad token file fails fast.
+            let security = e3pose_server::security::Security::load(&cfg, env_token()?)?;
+            let model = load_model(&cfg.model.dir, server.backend)?;
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(2)
                 .enable_all()
                 .build()
                 .context("starting the async runtime")?;
-            rt.block_on(serve(cfg, model))?;
+            rt.block_on(serve(cfg, model, security))?;
             Ok(ExitCode::SUCCESS)
+        }
+        Command::Check {
+            server,
+            navigator,
+            budget_ms,
+            min_free_mib,
+        } => {
+            init_logging("text", "error");
+            let origin = match &server.config {
+                Some(p) => p.display().to_string(),
+                None => "built-in defaults (no --config)".into(),
+            };
+            let options = e3pose_server::check::CheckOptions {
+                // `{e}`: the config errors name their cause themselves.
+                config: server.config().map_err(|e| e.to_string()),
+                config_origin: origin,
+                backend: server.backend.request(),
+                navigator,
+                budget_ms,
+                min_free_mib,
+                env_token: env_token()?,
+            };
+            let mut stdout = std::io::stdout();
+            let passed = e3pose_server::check::run(&options, &mut stdout)?;
+            Ok(if passed {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
         }
         Command::Bench {
             model,
@@ -489,8 +546,12 @@ fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
     })
 }
 
-async fn serve(cfg: Config, model: Model) -> anyhow::Result<()> {
-    let running = e3pose_server::serve::start(&cfg, model).await?;
+async fn serve(
+    cfg: Config,
+    model: Model,
+    security: e3pose_server::security::Security,
+) -> anyhow::Result<()> {
+    let running = e3pose_server::serve::start_secured(&cfg, model, security).await?;
     tracing::info!(grpc = %running.grpc_addr, http = %running.http_addr, "e3pose serving");
     let stop = running.stopper();
     tokio::spawn(async move {

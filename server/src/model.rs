@@ -130,3 +130,36 @@ impl Model {
         })
     }
 }
+
+/// Which backend a command asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BackendRequest {
+    /// A hardware GPU when there is one (never a software rasteriser), else the CPU.
+    Auto,
+    Cpu,
+    /// The GPU backend on the best adapter there is; fails without one.
+    Gpu,
+}
+
+/// Loads the model on the requested backend. `Auto` takes the GPU only when
+/// wgpu sees a hardware adapter, and the CPU when that GPU cannot run the model.
+pub fn load_model(dir: &Path, request: BackendRequest) -> Result<Model, ModelError> {
+    match request {
+        BackendRequest::Cpu => Model::load(dir, BackendKind::Cpu),
+        BackendRequest::Gpu => Model::load(dir, BackendKind::Gpu),
+        BackendRequest::Auto => match e3pose_kernels::gpu::hardware_adapter() {
+            None => {
+                tracing::info!("backend auto: no hardware GPU adapter; using the CPU");
+                Model::load(dir, BackendKind::Cpu)
+            }
+            Some(a) => match Model::load(dir, BackendKind::Gpu) {
+                Ok(m) => Ok(m),
+                Err(e @ ModelError::Backend { .. }) => {
+                    tracing::warn!(adapter = %a, error = %e, "backend auto: the GPU cannot run the model; using the CPU");
+                    Model::load(dir, BackendKind::Cpu)
+                }
+                Err(e) => Err(e),
+            },
+        },
+    }
+}
