@@ -52,6 +52,8 @@ pub struct AppState {
     pub adapter: Option<e3pose_kernels::AdapterSummary>,
     pub metrics: Metrics,
     pub recording: RecordingSettings,
+    /// The live dashboard's hub (what the workers publish to).
+    pub dashboard: crate::dashboard::Dashboard,
 }
 
 impl AppState {
@@ -85,7 +87,13 @@ impl AppState {
                 SubmitError::ShuttingDown(j) => (j, "server shutting down"),
             };
             let reply = job.session.unprocessed(job.navigator.index, why);
-            finish(&self.metrics, &job.session, &job.navigator, &reply);
+            finish(
+                &self.metrics,
+                &self.dashboard,
+                &job.session,
+                &job.navigator,
+                &reply,
+            );
             let _ = job.reply.send(Ok(reply));
         }
         rx

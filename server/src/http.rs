@@ -1,4 +1,5 @@
-//! HTTP side: liveness, readiness and Prometheus metrics (axum).
+//! HTTP side: liveness, readiness, Prometheus metrics and the live
+//! dashboard (its routes live in `dashboard::http`) (axum).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,6 +24,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .merge(crate::dashboard::http::routes())
         .with_state(state)
 }
 

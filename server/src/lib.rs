@@ -6,6 +6,7 @@ pub mod bench;
 pub mod bridge;
 pub mod config;
 pub mod convert;
+pub mod dashboard;
 pub mod demo;
 pub mod estimate;
 pub mod grpc;

@@ -12,6 +12,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 use crate::bridge::erti_net::{self, Erti};
 use crate::bridge::mrd_net::{self, Mrd};
 use crate::config::Config;
+use crate::dashboard::Dashboard;
 use crate::grpc::{AppState, RecordingSettings, Service};
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
@@ -61,9 +62,15 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
         limits: config.safety.clone(),
     };
     let model_id = model.id.clone();
+    // The latency chart marks the reply budget (1 s when shedding is off).
+    let dashboard = Dashboard::new(match config.workers.reply_budget_ms {
+        0 => 1000.0,
+        ms => ms as f64,
+    });
     let pool = tokio::task::spawn_blocking({
         let metrics = metrics.clone();
-        move || WorkerPool::start(model, settings, metrics)
+        let dashboard = dashboard.clone();
+        move || WorkerPool::start(model, settings, metrics, dashboard)
     })
     .await??;
     let backend = pool.backend_description.clone();
@@ -90,6 +97,7 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
             dir: Some(config.recording.dir.clone()),
             by_default: config.recording.enabled,
         },
+        dashboard,
     });
 
     // The bridges bind first: once the gRPC port accepts, every port does.
@@ -150,8 +158,10 @@ pub async fn start(config: &Config, model: Model) -> anyhow::Result<Running> {
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
                 let _ = grpc_stop.wait_for(|s| *s).await;
             });
+        let dashboard = task_state.dashboard.clone();
         let http = http.with_graceful_shutdown(async move {
             let _ = http_stop.wait_for(|s| *s).await;
+            dashboard.close();
         });
         let (g, h) = tokio::join!(grpc, http);
         while bridges.join_next().await.is_some() {}

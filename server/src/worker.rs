@@ -27,6 +27,7 @@ use parking_lot::{Condvar, Mutex};
 use tokio::sync::oneshot;
 
 use crate::convert::{InputError, navigator_volume};
+use crate::dashboard::{Dashboard, SliceJob};
 use crate::metrics::Metrics;
 use crate::model::Model;
 use crate::pipeline::estimate_pose;
@@ -69,6 +70,7 @@ struct Shared {
     settings: WorkerSettings,
     model: Model,
     metrics: Metrics,
+    dashboard: Dashboard,
     /// Moving average of decode-to-reply compute time, µs (0 until measured).
     compute_us: AtomicU64,
 }
@@ -104,6 +106,7 @@ impl WorkerPool {
         model: Model,
         settings: WorkerSettings,
         metrics: Metrics,
+        dashboard: Dashboard,
     ) -> Result<Self, e3pose_kernels::KernelError> {
         let threads = settings.threads.max(1);
         let mut backends = Vec::with_capacity(threads);
@@ -124,6 +127,7 @@ impl WorkerPool {
             settings,
             model,
             metrics,
+            dashboard,
             compute_us: AtomicU64::new(0),
         });
         let threads = backends
@@ -164,7 +168,13 @@ impl WorkerPool {
             let reply = old
                 .session
                 .unprocessed(old.navigator.index, "superseded by a newer navigator");
-            finish(&self.shared.metrics, &old.session, &old.navigator, &reply);
+            finish(
+                &self.shared.metrics,
+                &self.shared.dashboard,
+                &old.session,
+                &old.navigator,
+                &reply,
+            );
             let _ = old.reply.send(Ok(reply));
             q.pending.insert(key, job);
             return Ok(());
@@ -250,7 +260,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
             );
             tracing::warn!(session = %session.id, index = navigator.index, waited_ms = waited.as_millis() as u64, "navigator answered unestimated: it would miss the reply budget");
             let p = session.unprocessed(navigator.index, &why);
-            finish(&shared.metrics, &session, &navigator, &p);
+            finish(&shared.metrics, &shared.dashboard, &session, &navigator, &p);
             let _ = reply.send(Ok(p));
             continue;
         }
@@ -262,7 +272,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         let old = shared.compute_us.load(Ordering::Relaxed);
         let avg = if old == 0 { took } else { (4 * old + took) / 5 };
         shared.compute_us.store(avg, Ordering::Relaxed);
-        let result = match run {
+        let (result, slices) = match run {
             Ok(r) => r,
             Err(_) => {
                 tracing::error!(session = %session.id, index = navigator.index, "worker panicked; rebuilding its backend");
@@ -271,12 +281,16 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                 }
                 let p = session
                     .unprocessed(navigator.index, "internal error while estimating the pose");
-                finish(&shared.metrics, &session, &navigator, &p);
-                Ok(p)
+                finish(&shared.metrics, &shared.dashboard, &session, &navigator, &p);
+                (Ok(p), None)
             }
         };
         // The requester may have gone (stream closed); the reply is recorded anyway.
         let _ = reply.send(result);
+        // The dashboard's drawing starts only once the reply is on its way.
+        if let Some(job) = slices {
+            shared.dashboard.offer_slices(job);
+        }
     }
 }
 
@@ -286,14 +300,14 @@ fn process(
     session: &Session,
     navigator: &v1::Navigator,
     enqueued: Instant,
-) -> JobResult {
+) -> (JobResult, Option<SliceJob>) {
     let queue_s = enqueued.elapsed().as_secs_f64();
     let t0 = Instant::now();
     let volume = match navigator_volume(navigator, shared.settings.max_voxels) {
         Ok(v) => v,
         Err(e) => {
-            record_input_error(&shared.metrics, session, navigator, &e);
-            return Err(e);
+            record_input_error(&shared.metrics, &shared.dashboard, session, navigator, &e);
+            return (Err(e), None);
         }
     };
     let decode_s = t0.elapsed().as_secs_f64();
@@ -329,11 +343,11 @@ fn process(
     timings.total_ms = total * 1e3;
     m.observe_stage("total", total);
     reply.timings = Some(timings);
-    if let Some(pose) = reply
+    let pose = reply
         .pose
         .as_ref()
-        .and_then(|p| crate::convert::pose_from_wire(p).ok())
-    {
+        .and_then(|p| crate::convert::pose_from_wire(p).ok());
+    if let Some(pose) = pose {
         session.record(|r| {
             let now = unix_now_ns();
             r.foxglove_views(
@@ -342,8 +356,18 @@ fn process(
             );
         });
     }
-    finish(m, session, navigator, &reply);
-    Ok(reply)
+    finish(m, &shared.dashboard, session, navigator, &reply);
+    // Only a watched dashboard takes the navigator (moved, not copied);
+    // otherwise it is freed here as before.
+    let slices = shared.dashboard.wants_slices().then(|| SliceJob {
+        session: session.id.clone(),
+        index: reply.index,
+        status: crate::dashboard::status_name(reply.status),
+        volume,
+        estimate: outcome.ok(),
+        pose,
+    });
+    (Ok(reply), slices)
 }
 
 /// The GPU failed while estimating this navigator and the CPU answered it:
@@ -371,6 +395,7 @@ fn flag_backend_fallback(
 /// Counts and records a reply (with the navigator it answers).
 pub fn finish(
     metrics: &Metrics,
+    dashboard: &Dashboard,
     session: &Session,
     navigator: &v1::Navigator,
     reply: &v1::Prescription,
@@ -381,6 +406,7 @@ pub fn finish(
         .with_label_values(&[status.as_str_name()])
         .inc();
     session.count(reply);
+    dashboard.exchange(&session.id, reply);
     session.record(|r| {
         r.navigator(navigator);
         r.prescription(reply);
@@ -393,6 +419,7 @@ pub fn finish(
 /// Records an input that could not be decoded (the navigator and the error).
 pub fn record_input_error(
     metrics: &Metrics,
+    dashboard: &Dashboard,
     session: &Session,
     navigator: &v1::Navigator,
     e: &InputError,
@@ -405,6 +432,7 @@ pub fn record_input_error(
         .errors
         .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     tracing::warn!(session = %session.id, index = navigator.index, error = %e, "invalid navigator");
+    dashboard.invalid_input(&session.id, navigator.index, &e.to_string());
     session.record(|r| {
         r.navigator(navigator);
         r.error(&v1::RecordedError {

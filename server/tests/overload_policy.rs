@@ -12,6 +12,7 @@ use e3pose_core::{Grid, Pose};
 use e3pose_kernels::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use e3pose_proto::v1;
 use e3pose_server::convert::navigator_from_volume;
+use e3pose_server::dashboard::Dashboard;
 use e3pose_server::metrics::Metrics;
 use e3pose_server::model::Model;
 use e3pose_server::safety::SafetyLimits;
@@ -120,7 +121,8 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
-    let mut pool = WorkerPool::start(model, settings, Metrics::new()).expect("pool");
+    let mut pool =
+        WorkerPool::start(model, settings, Metrics::new(), Dashboard::default()).expect("pool");
     let (a, b, c) = (session("a"), session("b"), session("c"));
 
     // a0 occupies the only worker.
@@ -189,7 +191,8 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
-    let mut pool = WorkerPool::start(model, settings, Metrics::new()).expect("pool");
+    let mut pool =
+        WorkerPool::start(model, settings, Metrics::new(), Dashboard::default()).expect("pool");
     let (a, b) = (session("a"), session("b"));
     let (j, a0) = job(&a, 0);
     pool.submit(j).expect("queued");
