@@ -345,7 +345,7 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
                 v["name"]
             );
             assert!(
-                outline.iter().any(|&o| o == 1),
+                outline.contains(&1),
                 "{}: the mask outline is drawn",
                 v["name"]
             );
