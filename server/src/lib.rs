@@ -8,6 +8,7 @@ pub mod bridge;
 pub mod check;
 pub mod config;
 pub mod convert;
+pub mod dashboard;
 pub mod demo;
 pub mod estimate;
 pub mod grpc;

@@ -12,6 +12,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 use crate::bridge::erti_net::{self, Erti};
 use crate::bridge::mrd_net::{self, Mrd};
 use crate::config::Config;
+use crate::dashboard::Dashboard;
 use crate::grpc::{AppState, RecordingSettings, Service};
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
@@ -74,9 +75,15 @@ pub async fn start_secured(
         limits: config.safety.clone(),
     };
     let model_id = model.id.clone();
+    // The latency chart marks the reply budget (1 s when shedding is off).
+    let dashboard = Dashboard::new(match config.workers.reply_budget_ms {
+        0 => 1000.0,
+        ms => ms as f64,
+    });
     let pool = tokio::task::spawn_blocking({
         let metrics = metrics.clone();
-        move || WorkerPool::start(model, settings, metrics)
+        let dashboard = dashboard.clone();
+        move || WorkerPool::start(model, settings, metrics, dashboard)
     })
     .await??;
     let backend = pool.backend_description.clone();
@@ -103,6 +110,7 @@ pub async fn start_secured(
             dir: Some(config.recording.dir.clone()),
             by_default: config.recording.enabled,
         },
+        dashboard,
     });
 
     // The bridges bind first: once the gRPC port accepts, every port does.
@@ -156,8 +164,12 @@ pub async fn start_secured(
         require_http_token,
     ));
     let mut http_stop = stop_rx.clone();
+    // Open dashboard streams end with the server, so they never hold up the
+    // graceful shutdown.
+    let dashboard = state.dashboard.clone();
     let http_shutdown = async move {
         let _ = http_stop.wait_for(|s| *s).await;
+        dashboard.close();
     };
     let http: std::pin::Pin<Box<dyn std::future::Future<Output = std::io::Result<()>> + Send>> =
         match &security.tls {
