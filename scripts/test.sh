@@ -9,7 +9,7 @@ venv="${E3POSE_VENV:-.venv}"
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
+"$venv/bin/python" -m pip install --quiet --no-cache-dir --disable-pip-version-check \
   -r train/requirements.txt -r tests/interop/requirements.txt
 # nextest also builds the e3pose binary that the interop tests start.
 cargo nextest run --workspace --no-fail-fast

@@ -20,15 +20,15 @@ use e3pose_proto::v1;
 use crate::bridge_client::erti::{ErtiClient, ErtiOptions, PingReply};
 use crate::bridge_client::mrd::{MrdClient, MrdReply, ServerMessage};
 use crate::bridge_client::{BridgeClientError, SliceFrame};
-use crate::link::{Closed, GrpcLink, LinkError, PoseLink};
+use crate::link::{Closed, GrpcLink, GrpcTarget, LinkError, PoseLink};
 use crate::wire::{plane_from_wire, plane_to_wire, vec3, volume_from_navigator};
 
 /// Where a bridge session's stack plan comes from.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub enum BridgePlan {
     /// A gRPC `StartSession` at this address carries the plan; the bridge
     /// claims that session (server: `plan = "session"`).
-    Session(String),
+    Session(GrpcTarget),
     /// The server's configured stack (server: `plan = "config"`), which
     /// must equal the scan's plan.
     Config,
@@ -262,7 +262,7 @@ impl ErtiLink {
     pub async fn connect(
         images: &str,
         transforms: &str,
-        grpc: &str,
+        grpc: impl Into<GrpcTarget>,
         options: ErtiLinkOptions,
     ) -> Result<ErtiLink, LinkError> {
         Ok(ErtiLink {
@@ -569,7 +569,7 @@ impl PoseLink for MrdLink {
                     reason: format!(
                         "answered for session {:?}, not {id:?}{}",
                         reply.session_id,
-                        if self.plan == BridgePlan::Config {
+                        if matches!(self.plan, BridgePlan::Config) {
                             ""
                         } else {
                             ": the server's [mrd] section needs plan = \"session\""

@@ -57,6 +57,7 @@ pub mod artifacts;
 pub mod bridge_client;
 pub mod bridge_link;
 pub mod chart;
+pub mod cli_security;
 pub mod dataset;
 mod font;
 pub mod link;

@@ -5,13 +5,17 @@
 //! [`crate::bridge_link::MrdLink`], behind the same trait.
 
 use std::future::Future;
+use std::path::Path;
 use std::time::Duration;
 
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use thiserror::Error;
 use tokio::sync::mpsc;
-use tonic::transport::Channel;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 
 #[derive(Debug, Error)]
 pub enum LinkError {
@@ -41,6 +45,159 @@ pub enum LinkError {
     },
     #[error("bridge I/O thread failed: {0}")]
     Task(String),
+}
+
+/// What a client needs to reach a secured server (the server's `[auth]` and
+/// `[tls]` sections): the bearer token, and the CA that signed the server's
+/// certificate. The default is a plaintext, token-less connection.
+#[derive(Clone, Default)]
+pub struct ClientSecurity {
+    token: Option<MetadataValue<Ascii>>,
+    tls: Option<ClientTls>,
+}
+
+#[derive(Clone)]
+struct ClientTls {
+    ca_pem: Vec<u8>,
+    domain: Option<String>,
+}
+
+impl std::fmt::Debug for ClientSecurity {
+    // The token is a credential: never printed.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientSecurity")
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("tls", &self.tls.as_ref().map(|t| &t.domain))
+            .finish()
+    }
+}
+
+/// A token or CA file that cannot be used, with the file and the reason.
+#[derive(Debug, Error)]
+pub enum SecurityError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the token {0} (it is sent as an HTTP/2 header value)")]
+    BadToken(&'static str),
+    #[error("{path} holds no PEM certificate")]
+    NotPem { path: String },
+}
+
+impl ClientSecurity {
+    /// The bearer token, trimmed of surrounding whitespace (as the server reads its file).
+    pub fn with_token(mut self, token: &str) -> Result<Self, SecurityError> {
+        let token = token.trim();
+        if token.is_empty() {
+            return Err(SecurityError::BadToken("is empty"));
+        }
+        if !token.chars().all(|c| c.is_ascii_graphic()) {
+            return Err(SecurityError::BadToken(
+                "must be printable ASCII without spaces",
+            ));
+        }
+        let value = format!("Bearer {token}")
+            .parse()
+            .map_err(|_| SecurityError::BadToken("is not a valid header value"))?;
+        self.token = Some(value);
+        Ok(self)
+    }
+
+    pub fn with_token_file(self, path: &Path) -> Result<Self, SecurityError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SecurityError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        self.with_token(&text)
+    }
+
+    /// TLS, trusting the CA certificate(s) in the PEM file `ca_file`; the
+    /// server's name is checked against `domain`, else the address's host.
+    pub fn with_tls_ca_file(
+        mut self,
+        ca_file: &Path,
+        domain: Option<String>,
+    ) -> Result<Self, SecurityError> {
+        let ca_pem = std::fs::read(ca_file).map_err(|source| SecurityError::Read {
+            path: ca_file.display().to_string(),
+            source,
+        })?;
+        if !String::from_utf8_lossy(&ca_pem).contains("-----BEGIN CERTIFICATE-----") {
+            return Err(SecurityError::NotPem {
+                path: ca_file.display().to_string(),
+            });
+        }
+        self.tls = Some(ClientTls { ca_pem, domain });
+        Ok(self)
+    }
+
+    pub fn uses_tls(&self) -> bool {
+        self.tls.is_some()
+    }
+}
+
+/// A server's gRPC address and how to reach it securely. Plain strings
+/// convert into a plaintext, token-less target.
+#[derive(Debug, Clone)]
+pub struct GrpcTarget {
+    pub addr: String,
+    pub security: ClientSecurity,
+}
+
+impl GrpcTarget {
+    pub fn new(addr: impl Into<String>, security: ClientSecurity) -> Self {
+        GrpcTarget {
+            addr: addr.into(),
+            security,
+        }
+    }
+}
+
+impl From<&str> for GrpcTarget {
+    fn from(addr: &str) -> Self {
+        GrpcTarget::new(addr, ClientSecurity::default())
+    }
+}
+
+impl From<&String> for GrpcTarget {
+    fn from(addr: &String) -> Self {
+        GrpcTarget::new(addr.as_str(), ClientSecurity::default())
+    }
+}
+
+impl From<&GrpcTarget> for GrpcTarget {
+    fn from(t: &GrpcTarget) -> Self {
+        t.clone()
+    }
+}
+
+/// Adds `authorization: Bearer …` to every call when a token is set.
+#[derive(Clone)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl std::fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "BearerToken(<redacted>)"
+        } else {
+            "BearerToken(none)"
+        })
+    }
+}
+
+impl Interceptor for BearerToken {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            request.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(request)
+    }
 }
 
 /// The wire protocol a link speaks.
@@ -116,7 +273,7 @@ pub trait PoseLink: Send {
 /// The native API: `StartSession`, then navigators on one `Stream`, then `EndSession`.
 #[derive(Debug)]
 pub struct GrpcLink {
-    client: PoseFeedbackClient<Channel>,
+    client: PoseFeedbackClient<InterceptedService<Channel, BearerToken>>,
     session: Option<String>,
     stream: Option<(
         mpsc::Sender<v1::Navigator>,
@@ -130,26 +287,46 @@ pub struct GrpcLink {
 const MAX_MESSAGE: usize = 256 << 20;
 
 impl GrpcLink {
-    /// Connects to `addr` (`host:port` or a full `http://` URI).
-    pub async fn connect(addr: &str, timeout: Duration) -> Result<GrpcLink, LinkError> {
-        let uri = if addr.contains("://") {
-            addr.to_string()
-        } else {
-            format!("http://{addr}")
-        };
+    /// Connects to `target` (`host:port` or a full `http://`/`https://`
+    /// URI; with TLS configured a bare `host:port` means `https://`).
+    pub async fn connect(
+        target: impl Into<GrpcTarget>,
+        timeout: Duration,
+    ) -> Result<GrpcLink, LinkError> {
+        let GrpcTarget { addr, security } = target.into();
         let connect_err = |reason: String| LinkError::Connect {
-            addr: addr.to_string(),
+            addr: addr.clone(),
             reason,
         };
-        let endpoint = Channel::from_shared(uri)
+        let uri = match (addr.split_once("://"), &security.tls) {
+            (Some(("http", _)), Some(_)) => {
+                return Err(connect_err(
+                    "an http:// address with a TLS CA given: use https:// or host:port".into(),
+                ));
+            }
+            (Some(_), _) => addr.clone(),
+            (None, Some(_)) => format!("https://{addr}"),
+            (None, None) => format!("http://{addr}"),
+        };
+        let mut endpoint = Channel::from_shared(uri)
             .map_err(|e| connect_err(e.to_string()))?
             .connect_timeout(Duration::from_secs(10));
+        if let Some(tls) = &security.tls {
+            let mut config =
+                ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&tls.ca_pem));
+            if let Some(domain) = &tls.domain {
+                config = config.domain_name(domain.clone());
+            }
+            endpoint = endpoint
+                .tls_config(config)
+                .map_err(|e| connect_err(format!("TLS: {e}")))?;
+        }
         let channel = endpoint
             .connect()
             .await
             .map_err(|e| connect_err(format!("{e:?}")))?;
         Ok(GrpcLink {
-            client: PoseFeedbackClient::new(channel)
+            client: PoseFeedbackClient::with_interceptor(channel, BearerToken(security.token))
                 .max_decoding_message_size(MAX_MESSAGE)
                 .max_encoding_message_size(MAX_MESSAGE),
             session: None,

@@ -189,6 +189,9 @@ enum Command {
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Token and TLS for --against a secured server.
+        #[command(flatten)]
+        security: e3pose_client_sim::cli_security::ClientSecurityArgs,
     },
     /// Start the server on loopback, run a short simulated closed-loop scan
     /// against it over gRPC, and print and keep what happened.
@@ -353,6 +356,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             max_trans_mm,
             allow_status_changes,
             json,
+            security,
         } => {
             init_logging("text", "warn");
             replay(ReplayArgs {
@@ -368,6 +372,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     allow_status_changes,
                 },
                 json,
+                security,
             })
         }
         Command::Demo {
@@ -460,6 +465,7 @@ struct ReplayArgs {
     pace: ReplayPace,
     thresholds: e3pose_server::replay::Thresholds,
     json: Option<PathBuf>,
+    security: e3pose_client_sim::cli_security::ClientSecurityArgs,
 }
 
 fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
@@ -482,8 +488,9 @@ fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
                 .enable_all()
                 .build()
                 .context("starting the async runtime")?;
+            let target = a.security.target(addr)?;
             let o = rt.block_on(e3pose_server::replay::replay_live(
-                &recording, addr, pace, progress,
+                &recording, target, pace, progress,
             ))?;
             let id = o
                 .iter()

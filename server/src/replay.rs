@@ -295,12 +295,12 @@ pub fn replay_offline(
 /// insists), over the simulator's gRPC link.
 pub async fn replay_live(
     recording: &Recording,
-    addr: &str,
+    target: impl Into<e3pose_client_sim::link::GrpcTarget>,
     pace: Pace,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Vec<Option<Outcome>>, ReplayError> {
     use e3pose_client_sim::link::{GrpcLink, PoseLink};
-    let mut link = GrpcLink::connect(addr, std::time::Duration::from_secs(60)).await?;
+    let mut link = GrpcLink::connect(target, std::time::Duration::from_secs(60)).await?;
     let mut request = recording.started.request.clone().unwrap_or_default();
     request.client_name = format!("e3pose replay of {}", recording.started.session_id);
     request.options = Some(v1::SessionOptions {

@@ -3,6 +3,7 @@ stack (BoringSSL) with a metadata token, and Python's urllib/ssl for HTTP,
 talking to the real `e3pose serve`. The CA and the server certificate are
 made here by the openssl command line, valid for a day, and thrown away."""
 import http.client
+import json
 import os
 import ssl
 import subprocess
@@ -12,7 +13,7 @@ import urllib.request
 import grpc
 import pytest
 
-from conftest import Server
+from conftest import Server, _binary
 
 TOKEN = "interop-" + "7d1e0c5b9a3f4e2d8c6b"
 
@@ -116,3 +117,69 @@ def test_http_needs_tls_and_the_token(secure_server):
     # Plaintext HTTP gets no HTTP answer (a TLS alert, or a closed connection).
     with pytest.raises((http.client.HTTPException, urllib.error.URLError, OSError)):
         _get(f"http://127.0.0.1:{secure_server.http_port}/healthz")
+
+
+def _sim(*args, env=None):
+    sim = _binary().parent / "e3pose-sim"
+    assert sim.exists(), "e3pose-sim not built: run cargo build -p e3pose-client-sim first"
+    return subprocess.run([str(sim), *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, **(env or {})})
+
+
+def test_simulator_and_replay_reach_a_secured_server(secure_server, tmp_path):
+    """The project's own clients (e3pose-sim scan and soak, e3pose replay
+    --against) speak TLS and send the token, and fail clearly without them."""
+    s = secure_server
+    token_file = tmp_path / "client-token"
+    token_file.write_text(TOKEN + "\n")
+    scan = ["scan", "--server", s.target, "--slices", "2", "--fast", "--seed", "5"]
+
+    ok = _sim(*scan, "--out", str(tmp_path / "ok"), "--token-file", str(token_file),
+              "--tls-ca", s.ca_file, "--tls-domain", "localhost")
+    assert ok.returncode == 0, ok.stderr + ok.stdout
+    study = json.loads((tmp_path / "ok" / "scan.json").read_text())
+    stack = study["stacks"][0]
+    assert [x["index"] for x in stack["slices"]] == [0, 1]
+
+    # The token from the environment, as the server itself can take it.
+    env_ok = _sim(*scan, "--out", str(tmp_path / "env"), "--tls-ca", s.ca_file,
+                  "--tls-domain", "localhost", env={"E3POSE_TOKEN": TOKEN})
+    assert env_ok.returncode == 0, env_ok.stderr + env_ok.stdout
+
+    no_token = _sim(*scan, "--out", str(tmp_path / "nt"), "--tls-ca", s.ca_file,
+                    "--tls-domain", "localhost", env={"E3POSE_TOKEN": ""})
+    assert no_token.returncode != 0
+    # An empty E3POSE_TOKEN is refused by the client before any call.
+    assert "token" in no_token.stderr.lower(), no_token.stderr
+
+    wrong = tmp_path / "wrong-token"
+    wrong.write_text("not-the-token-0000000\n")
+    refused = _sim(*scan, "--out", str(tmp_path / "wt"), "--token-file", str(wrong),
+                   "--tls-ca", s.ca_file, "--tls-domain", "localhost")
+    assert refused.returncode != 0
+    assert "Unauthenticated" in refused.stderr or "bearer token" in refused.stderr, refused.stderr
+
+    plaintext = _sim(*scan, "--out", str(tmp_path / "pt"), "--token-file", str(token_file))
+    assert plaintext.returncode != 0, "a plaintext client was served by a TLS server"
+
+    soak = _sim("soak", "--server", s.target, "--sessions", "1", "--duration", "4s", "--tr", "1s",
+                "--pool", "2", "--out", str(tmp_path / "soak"), "--token-file", str(token_file),
+                "--tls-ca", s.ca_file, "--tls-domain", "localhost")
+    assert soak.returncode == 0, soak.stderr + soak.stdout
+
+    # Replay of the recorded session against the same secured server.
+    recording = stack["recording"]
+    report = tmp_path / "replay.json"
+    rep = subprocess.run(
+        [str(_binary()), "replay", recording, "--against", s.target, "--token-file", str(token_file),
+         "--tls-ca", s.ca_file, "--tls-domain", "localhost",
+         "--max-rot-deg", "1e-6", "--max-trans-mm", "1e-6", "--json", str(report)],
+        capture_output=True, text=True, timeout=600)
+    assert rep.returncode == 0, rep.stderr + rep.stdout
+    r = json.loads(report.read_text())
+    assert (r["compared"], r["failed"]) == (2, 0), rep.stdout
+    rep = subprocess.run(
+        [str(_binary()), "replay", recording, "--against", s.target, "--tls-ca", s.ca_file,
+         "--tls-domain", "localhost"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "E3POSE_TOKEN": ""})
+    assert rep.returncode != 0

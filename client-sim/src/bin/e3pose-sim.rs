@@ -6,6 +6,8 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::time::Instant;
 
+use e3pose_client_sim::cli_security::ClientSecurityArgs;
+use e3pose_client_sim::link::GrpcTarget;
 use e3pose_client_sim::{
     ArtifactSpec, BiasField, MotionModel, NavigatorSpec, Phantom, PhantomOptions, RenderOptions,
     SpinHistory, acquire, acquire_navigator,
@@ -131,6 +133,8 @@ enum Command {
         bridge: BridgeArgs,
         #[command(flatten)]
         scan: ScanArgs,
+        #[command(flatten)]
+        security: ClientSecurityArgs,
     },
     /// Many concurrent simulated scanners at TR cadence: latency percentiles,
     /// throughput, statuses, and exactly one reply per request.
@@ -166,6 +170,8 @@ enum Command {
         /// Writes soak.json and latency.png here.
         #[arg(long, default_value = "out/soak")]
         out: PathBuf,
+        #[command(flatten)]
+        security: ClientSecurityArgs,
     },
     /// Simulate a head motion trajectory (one pose per TR) and write it as CSV.
     Motion {
@@ -316,7 +322,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 }
 
 fn scan(
-    server: &str,
+    server: &GrpcTarget,
     protocol: e3pose_client_sim::link::Protocol,
     bridge: &BridgeArgs,
     args: &ScanArgs,
@@ -326,7 +332,6 @@ fn scan(
     use e3pose_client_sim::scan::run_study;
     let config = args.config()?;
     let timeout = std::time::Duration::from_secs(60);
-    let server = server.to_string();
     let plan = match (protocol, bridge.bridge_plan.as_deref()) {
         (Protocol::Grpc, None) => None,
         (Protocol::Grpc, Some(_)) => anyhow::bail!("--bridge-plan is for --protocol erti or mrd"),
@@ -357,7 +362,7 @@ fn scan(
                     ErtiLink::connect(
                         &bridge.erti_images,
                         &bridge.erti_transforms,
-                        &server,
+                        server,
                         options,
                     )
                 };
@@ -368,7 +373,7 @@ fn scan(
                 run_study(connect, &config, args.stacks, &mut stdout, out_dir).await
             }
             _ => {
-                let connect = || GrpcLink::connect(&server, timeout);
+                let connect = || GrpcLink::connect(server, timeout);
                 run_study(connect, &config, args.stacks, &mut stdout, out_dir).await
             }
         }
@@ -383,7 +388,7 @@ fn scan(
 
 #[allow(clippy::too_many_arguments)]
 fn soak(
-    server: &str,
+    server: &GrpcTarget,
     sessions: usize,
     concurrency: Option<usize>,
     duration: f64,
@@ -423,11 +428,11 @@ fn soak(
         progress.set_message(format!("last {ms:.0} ms"));
     });
     let timeout = std::time::Duration::from_secs_f64(reply_timeout);
-    let server = server.to_string();
+    let server = server.clone();
     let report = runtime()?.block_on(run_soak(
         move || {
             let server = server.clone();
-            async move { e3pose_client_sim::link::GrpcLink::connect(&server, timeout).await }
+            async move { e3pose_client_sim::link::GrpcLink::connect(server, timeout).await }
         },
         &config,
         Arc::new(navigators),
@@ -507,7 +512,8 @@ fn main() -> Result<()> {
             protocol,
             bridge,
             scan: args,
-        } => scan(&server, protocol, &bridge, &args)?,
+            security,
+        } => scan(&security.target(&server)?, protocol, &bridge, &args)?,
         Command::Soak {
             server,
             protocol,
@@ -520,6 +526,7 @@ fn main() -> Result<()> {
             reply_timeout,
             no_record,
             out,
+            security,
         } => {
             anyhow::ensure!(
                 protocol == e3pose_client_sim::link::Protocol::Grpc,
@@ -528,7 +535,7 @@ fn main() -> Result<()> {
                 protocol.name()
             );
             let passed = soak(
-                &server,
+                &security.target(&server)?,
                 sessions,
                 concurrency,
                 duration,
