@@ -519,6 +519,116 @@ fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
     chans
 }
 
+/// For every value of the E3CNN, which channels are exactly zero whatever
+/// the input. Parity selection makes some vanish: a `0e` input has no
+/// tensor-product path to `0o`, `1e` or `2o` outputs, and the instance norm
+/// (no bias off `0e`), the gate (ReLU(0) = tanh(0) = 0, a zero irrep stays
+/// zero whatever its gate) and the pool keep a zero channel zero. A
+/// convolution that reads such a channel can leave its weights out: in the
+/// light and paper networks that is half the input of the first block's
+/// second convolution, the largest one.
+pub(crate) fn structurally_zero(bundle: &Bundle, graph: &Graph<E3Node>) -> Vec<Vec<bool>> {
+    let mut zero: Vec<Vec<bool>> = graph
+        .values
+        .iter()
+        .map(|v| vec![false; v.channels])
+        .collect();
+    for node in &graph.nodes {
+        let input = &zero[node.inputs[0]];
+        let out_channels = graph.values[node.output].channels;
+        let out: Vec<bool> = match &node.kind {
+            E3Node::Conv {
+                kernel,
+                self_connection,
+                k,
+                irreps_in,
+                irreps_out,
+                ..
+            } => {
+                let (w, sc) = (tensor(bundle, kernel), tensor(bundle, self_connection));
+                let (c_in, c_out, taps) = (irreps_in.dim(), irreps_out.dim(), k * k * k);
+                if w.len() != c_out * c_in * taps || sc.len() != c_out * c_in || input.len() != c_in
+                {
+                    vec![false; out_channels]
+                } else {
+                    (0..c_out)
+                        .map(|o| {
+                            (0..c_in).all(|i| {
+                                input[i]
+                                    || (sc[o * c_in + i] == 0.0
+                                        && w[(o * c_in + i) * taps..][..taps]
+                                            .iter()
+                                            .all(|&v| v == 0.0))
+                            })
+                        })
+                        .collect()
+                }
+            }
+            E3Node::Norm { irreps, bias, .. } => {
+                let b = tensor(bundle, bias);
+                let mut out = input.clone();
+                let mut ib = 0;
+                for copy in copies_of(irreps) {
+                    if copy.scalar {
+                        // A zero 0e channel is centred to 0, then gets its bias.
+                        let has_bias = b.get(ib).is_none_or(|&v| v != 0.0);
+                        ib += 1;
+                        if has_bias {
+                            out[copy.offset..copy.offset + copy.dim].fill(false);
+                        }
+                    }
+                }
+                out
+            }
+            E3Node::Gate {
+                c_out, segments, ..
+            } => gate_chans(*c_out, segments)
+                .iter()
+                .map(|c| match *c {
+                    GateChan::Relu { src }
+                    | GateChan::Tanh { src }
+                    | GateChan::Gated { src, .. } => input.get(src).copied().unwrap_or(false),
+                })
+                .collect(),
+            E3Node::Pool { .. } => input.clone(),
+            E3Node::Heads { .. } => vec![false; out_channels],
+        };
+        zero[node.output] = if out.len() == out_channels {
+            out
+        } else {
+            vec![false; out_channels]
+        };
+    }
+    zero
+}
+
+/// [`structurally_zero`] of a bundle's E3CNN, by value name (graph order).
+pub fn structurally_zero_channels(bundle: &Bundle) -> Vec<(String, Vec<bool>)> {
+    let graph = &bundle.e3cnn;
+    graph
+        .values
+        .iter()
+        .map(|v| v.name.clone())
+        .zip(structurally_zero(bundle, graph))
+        .collect()
+}
+
+/// `weight` `[c_out, c_in, …]` with the blocks of the `zero` input channels cleared.
+fn without_zero_inputs(weight: &[f32], c_out: usize, zero: &[bool]) -> Vec<f32> {
+    let mut w = weight.to_vec();
+    let c_in = zero.len();
+    if c_in == 0 || c_out == 0 || !w.len().is_multiple_of(c_out * c_in) {
+        return w;
+    }
+    let per = w.len() / (c_out * c_in);
+    for o in 0..c_out {
+        for (i, _) in zero.iter().enumerate().filter(|(_, z)| **z) {
+            w[(o * c_in + i) * per..][..per].fill(0.0);
+        }
+    }
+    w
+}
+
 impl E3Cnn {
     /// The algorithm of every convolution: (output value, "winograd" | "direct").
     pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
@@ -547,6 +657,7 @@ impl E3Cnn {
     /// As [`Self::new`], with every convolution's algorithm forced (tests).
     pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
         let graph = bundle.e3cnn.clone();
+        let zero = structurally_zero(bundle, &graph);
         let (mut macs, mut macs_dense) = (0.0, 0.0);
         let ops = graph
             .nodes
@@ -561,9 +672,17 @@ impl E3Cnn {
                     ..
                 } => {
                     let (ki, ko) = (class_keys(irreps_in), class_keys(irreps_out));
+                    let zero_in = &zero[n.inputs[0]];
+                    let weight =
+                        without_zero_inputs(tensor(bundle, kernel), irreps_out.dim(), zero_in);
+                    let centre = without_zero_inputs(
+                        tensor(bundle, self_connection),
+                        irreps_out.dim(),
+                        zero_in,
+                    );
                     let conv = ConvOp::new(
-                        tensor(bundle, kernel),
-                        Some(tensor(bundle, self_connection)),
+                        &weight,
+                        Some(&centre),
                         None,
                         irreps_out.dim(),
                         irreps_in.dim(),

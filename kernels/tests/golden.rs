@@ -237,3 +237,57 @@ fn fused_unet_schedule_matches_node_by_node_on_the_default_model() {
         "a second fused forward differs from the first"
     );
 }
+
+/// The engine leaves the weights of structurally-zero input channels out of
+/// its convolutions. Every channel the analysis calls zero must be exactly
+/// zero in a real forward, and the analysis must find some (the first
+/// block's 0o, 1e and 2o channels), else this test proves nothing.
+#[test]
+fn channels_left_out_as_structurally_zero_are_exactly_zero() {
+    let mut dirs: Vec<PathBuf> = fixtures().into_iter().map(|(d, _)| d).collect();
+    dirs.push(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default"));
+    for dir in dirs {
+        let bundle = Bundle::load(&dir).expect("bundle loads");
+        let zero: HashMap<String, Vec<bool>> =
+            e3pose_kernels::net::structurally_zero_channels(&bundle)
+                .into_iter()
+                .collect();
+        let flagged = zero
+            .get("l0.gate1")
+            .map_or(0, |z| z.iter().filter(|&&z| z).count());
+        assert!(
+            flagged > 0,
+            "{}: no zero channel found after the first gate (l0.gate1)",
+            dir.display()
+        );
+        let mut net = E3Cnn::new(&bundle);
+        let n = net.input_size().pow(3);
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        let input: Vec<f32> = (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 24) as f32
+            })
+            .collect();
+        let mut wrong = Vec::new();
+        let mut obs = |v: &e3pose_kernels::graph::ValueInfo, data: &[f32]| {
+            let Some(z) = zero.get(&v.name) else {
+                return;
+            };
+            let per = data.len() / v.channels.max(1);
+            for (c, _) in z.iter().enumerate().filter(|(_, z)| **z) {
+                if data[c * per..(c + 1) * per].iter().any(|&x| x != 0.0) {
+                    wrong.push(format!("{} channel {c}", v.name));
+                }
+            }
+        };
+        net.forward(&input, Some(&mut obs));
+        assert!(
+            wrong.is_empty(),
+            "{}: called zero but not: {wrong:?}",
+            dir.display()
+        );
+    }
+}
