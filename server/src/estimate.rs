@@ -9,7 +9,7 @@ use e3pose_kernels::Backend;
 use serde::Serialize;
 
 use crate::model::Model;
-use crate::pipeline::{PoseEstimate, estimate_pose, pose_in_voxels};
+use crate::pipeline::{PoseEstimate, StageTimings, estimate_pose_timed, pose_in_voxels};
 use crate::safety::{SafetyLimits, implausibilities};
 
 /// One input's result, as written out.
@@ -75,11 +75,26 @@ pub fn estimate_file(
         }
     };
     let read_ms = t0.elapsed().as_secs_f64() * 1e3;
-    match estimate_pose(backend, &model.preprocess, &volume) {
+    let mut stages = StageTimings::default();
+    match estimate_pose_timed(backend, &model.preprocess, &volume, &mut stages) {
         Ok(est) => fill(&mut rec, &est, &volume, limits, read_ms),
         Err(e) => rec.reason = e.to_string(),
     }
+    // A failed estimate still says where its time went.
+    rec.timings_ms = Some(timings_ms(&stages, read_ms));
     rec
+}
+
+fn timings_ms(tm: &StageTimings, read_ms: f64) -> Timings {
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    Timings {
+        read: read_ms,
+        preprocess: ms(tm.preprocess),
+        segment: ms(tm.segment),
+        crop: ms(tm.crop),
+        rotate: ms(tm.rotate),
+        total: read_ms + ms(tm.total),
+    }
 }
 
 fn fill(
@@ -104,16 +119,7 @@ fn fill(
     rec.brain_centre_lps_mm = Some([t.x, t.y, t.z]);
     rec.brain_volume_ml = Some(est.brain_volume_ml);
     rec.axis_norms = Some(est.axes.norms);
-    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
-    let tm = &est.timings;
-    rec.timings_ms = Some(Timings {
-        read: read_ms,
-        preprocess: ms(tm.preprocess),
-        segment: ms(tm.segment),
-        crop: ms(tm.crop),
-        rotate: ms(tm.rotate),
-        total: read_ms + ms(tm.total),
-    });
+    rec.timings_ms = Some(timings_ms(&est.timings, read_ms));
 }
 
 /// CSV header matching [`csv_row`].

@@ -89,7 +89,37 @@ pub fn estimate_pose(
     config: &PreprocessConfig,
     volume: &Volume,
 ) -> Result<PoseEstimate, PipelineError> {
+    let mut timings = StageTimings::default();
+    estimate_pose_timed(backend, config, volume, &mut timings)
+}
+
+/// [`estimate_pose`], with the time of every stage that ran written to
+/// `timings` as it finishes, so a failed estimate still says where its time
+/// went (a "no brain found" has its preprocess and segment times; `total`
+/// is the time until the failure).
+pub fn estimate_pose_timed(
+    backend: &mut dyn Backend,
+    config: &PreprocessConfig,
+    volume: &Volume,
+    timings: &mut StageTimings,
+) -> Result<PoseEstimate, PipelineError> {
     let t0 = Instant::now();
+    *timings = StageTimings::default();
+    let result = run_stages(backend, config, volume, t0, timings);
+    timings.total = t0.elapsed();
+    result.map(|mut est| {
+        est.timings = *timings;
+        est
+    })
+}
+
+fn run_stages(
+    backend: &mut dyn Backend,
+    config: &PreprocessConfig,
+    volume: &Volume,
+    t0: Instant,
+    timings: &mut StageTimings,
+) -> Result<PoseEstimate, PipelineError> {
     if backend.unet_input_dims() != config.unet_dims {
         return Err(PipelineError::GridMismatch {
             backend: backend.unet_input_dims(),
@@ -115,9 +145,12 @@ pub fn estimate_pose(
     let mut unet_input = normalised.resample_antialiased(&unet_grid, 0.0);
     unet_input.rescale_unit();
     let t1 = Instant::now();
+    timings.preprocess = t1 - t0;
 
     // 2. Segment; brain = posterior ≥ threshold, largest 6-connected component.
-    let seg = backend.segment(unet_input.data())?;
+    let seg = backend.segment(unet_input.data());
+    timings.segment = t1.elapsed();
+    let seg = seg?;
     let brain_p = seg.probabilities.index_axis(Axis(0), 1);
     let brain_mask = Mask::new(brain_p.mapv(|p| p > config.brain_threshold))
         .largest_component_with(config.connectivity);
@@ -127,15 +160,17 @@ pub fn estimate_pose(
         .iter()
         .filter(|&&p| p > config.eye_threshold)
         .count();
-    let (Some(com), Some(bbox)) = (
+    let found = (
         brain_mask.centre_of_mass_world(&unet_grid),
         brain_mask.bounding_box(),
-    ) else {
+    );
+    let t2 = Instant::now();
+    timings.segment = t2 - t1;
+    let (Some(com), Some(bbox)) = found else {
         return Err(PipelineError::NoBrain(config.brain_threshold));
     };
     let brain_voxels = brain_mask.count();
     let brain_volume_ml = brain_voxels as f64 * config.unet_spacing_mm.powi(3) / 1000.0;
-    let t2 = Instant::now();
 
     // 3. A cube about the brain, the brain filling `crop_fraction` of its side,
     //    resampled from the full-resolution normalised volume.
@@ -146,16 +181,21 @@ pub fn estimate_pose(
     let mut crop = normalised.resample_antialiased(&crop_grid, 0.0);
     crop.rescale_unit();
     let t3 = Instant::now();
+    timings.crop = t3 - t2;
 
     // 4. Equivariant CNN. Its vectors live in the crop's tensor axes; the
     //    crop's direction cosines take them to world.
-    let raw = backend.rotation_axes(crop.data())?;
+    let raw = backend.rotation_axes(crop.data());
+    timings.rotate = t3.elapsed();
+    let raw = raw?;
     let crop_direction = crop_grid.direction();
     let to_world = |v: [f32; 3]| -> Vector3<f64> {
         crop_direction * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
     };
-    let axes = rotation_from_axes(to_world(raw.e_x), to_world(raw.e_y), to_world(raw.e_z))?;
+    let axes = rotation_from_axes(to_world(raw.e_x), to_world(raw.e_y), to_world(raw.e_z));
     let t4 = Instant::now();
+    timings.rotate = t4 - t3;
+    let axes = axes?;
 
     Ok(PoseEstimate {
         pose: Pose::new(axes.rotation, com.coords),
@@ -167,11 +207,8 @@ pub fn estimate_pose(
         brain_mask,
         crop_grid,
         timings: StageTimings {
-            preprocess: t1 - t0,
-            segment: t2 - t1,
-            crop: t3 - t2,
-            rotate: t4 - t3,
             total: t4 - t0,
+            ..*timings
         },
     })
 }

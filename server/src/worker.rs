@@ -30,7 +30,7 @@ use crate::convert::{InputError, navigator_volume};
 use crate::dashboard::{Dashboard, SliceJob};
 use crate::metrics::Metrics;
 use crate::model::Model;
-use crate::pipeline::estimate_pose;
+use crate::pipeline::{StageTimings, estimate_pose_timed};
 use crate::recorder::unix_now_ns;
 use crate::safety::SafetyLimits;
 use crate::session::Session;
@@ -311,7 +311,8 @@ fn process(
         }
     };
     let decode_s = t0.elapsed().as_secs_f64();
-    let outcome = estimate_pose(backend, &shared.model.preprocess, &volume);
+    let mut stages = StageTimings::default();
+    let outcome = estimate_pose_timed(backend, &shared.model.preprocess, &volume, &mut stages);
     let mut reply = session.prescribe(navigator.index, &outcome, &shared.settings.limits);
     let m = &shared.metrics;
     if let Some(why) = backend.take_fallback_notice() {
@@ -324,18 +325,21 @@ fn process(
     };
     m.observe_stage("queue", queue_s);
     m.observe_stage("decode", decode_s);
-    if let Ok(est) = &outcome {
-        let t = &est.timings;
-        timings.preprocess_ms = t.preprocess.as_secs_f64() * 1e3;
-        timings.segment_ms = t.segment.as_secs_f64() * 1e3;
-        timings.crop_ms = t.crop.as_secs_f64() * 1e3;
-        timings.rotate_ms = t.rotate.as_secs_f64() * 1e3;
-        for (stage, d) in [
-            ("preprocess", t.preprocess),
-            ("segment", t.segment),
-            ("crop", t.crop),
-            ("rotate", t.rotate),
-        ] {
+    // Stage times are reported for failed estimates too (a "no brain" still
+    // shows what the segmentation cost); a stage that never ran reads 0 in
+    // the reply and stays out of the histograms.
+    let t = &stages;
+    timings.preprocess_ms = t.preprocess.as_secs_f64() * 1e3;
+    timings.segment_ms = t.segment.as_secs_f64() * 1e3;
+    timings.crop_ms = t.crop.as_secs_f64() * 1e3;
+    timings.rotate_ms = t.rotate.as_secs_f64() * 1e3;
+    for (stage, d) in [
+        ("preprocess", t.preprocess),
+        ("segment", t.segment),
+        ("crop", t.crop),
+        ("rotate", t.rotate),
+    ] {
+        if !d.is_zero() {
             m.observe_stage(stage, d.as_secs_f64());
         }
     }

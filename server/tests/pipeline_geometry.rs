@@ -9,7 +9,7 @@ mod support;
 
 use e3pose_core::nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose, Volume};
-use e3pose_server::pipeline::{PipelineError, estimate_pose};
+use e3pose_server::pipeline::{PipelineError, StageTimings, estimate_pose, estimate_pose_timed};
 use ndarray::Array3;
 use support::{Oracle, config, navigator};
 
@@ -83,6 +83,34 @@ fn empty_volume_reports_no_brain() {
         estimate_pose(&mut oracle, &config(), &nav),
         Err(PipelineError::NoBrain(_))
     ));
+}
+
+/// A failed estimate still says where its time went: "no brain" comes after
+/// the segmentation, so preprocess and segment have run and crop and rotate
+/// have not; a success fills every stage and returns the same timings.
+#[test]
+fn a_failed_estimate_keeps_the_times_of_the_stages_that_ran() {
+    let mut oracle = Oracle {
+        unet: config().unet_dims,
+        crop: config().e3cnn_size,
+    };
+    let mut t = StageTimings::default();
+    let empty = Volume::zeros(grid(Matrix3::identity()));
+    let r = estimate_pose_timed(&mut oracle, &config(), &empty, &mut t);
+    assert!(matches!(r, Err(PipelineError::NoBrain(_))));
+    assert!(!t.preprocess.is_zero() && !t.segment.is_zero(), "{t:?}");
+    assert!(t.crop.is_zero() && t.rotate.is_zero(), "{t:?}");
+    assert!(t.total >= t.preprocess + t.segment, "{t:?}");
+
+    let head = Pose::new(Rotation3::identity(), Vector3::new(10.0, -25.0, 45.0));
+    let nav = navigator(&grid(Matrix3::identity()), &head);
+    let est = estimate_pose_timed(&mut oracle, &config(), &nav, &mut t).expect("estimates");
+    assert_eq!(est.timings, t, "the estimate carries the timings written");
+    assert!(!t.crop.is_zero() && !t.rotate.is_zero(), "{t:?}");
+    assert!(
+        t.total >= t.preprocess + t.segment + t.crop + t.rotate,
+        "{t:?}"
+    );
 }
 
 #[test]
