@@ -9,9 +9,9 @@ pub const ORANGE: [u8; 3] = [235, 130, 30];
 pub const GREEN: [u8; 3] = [40, 160, 70];
 pub const RED: [u8; 3] = [210, 40, 40];
 pub const GREY: [u8; 3] = [150, 150, 150];
-const INK: [u8; 3] = [20, 20, 20];
-const PAPER: [u8; 3] = [255, 255, 255];
-const GRID: [u8; 3] = [225, 225, 225];
+pub(crate) const INK: [u8; 3] = [20, 20, 20];
+pub(crate) const PAPER: [u8; 3] = [255, 255, 255];
+pub(crate) const GRID: [u8; 3] = [225, 225, 225];
 
 /// One line of a panel; `None` leaves a gap.
 #[derive(Debug, Clone)]
@@ -37,13 +37,13 @@ const RIGHT: usize = 20;
 const TOP: usize = 30;
 const BOTTOM: usize = 28;
 
-fn fill(img: &mut RgbImage, c: [u8; 3]) {
+pub(crate) fn fill(img: &mut RgbImage, c: [u8; 3]) {
     for px in img.data.chunks_exact_mut(3) {
         px.copy_from_slice(&c);
     }
 }
 
-fn text(img: &mut RgbImage, s: &str, x: usize, y: usize, c: [u8; 3]) {
+pub(crate) fn text(img: &mut RgbImage, s: &str, x: usize, y: usize, c: [u8; 3]) {
     draw_text(s, x, y, 1, |px, py| img.put(px, py, c));
 }
 
@@ -88,7 +88,7 @@ fn vline_dashed(img: &mut RgbImage, x: usize, y0: usize, y1: usize, c: [u8; 3]) 
 }
 
 /// A round step (1, 2 or 5 × 10ⁿ) giving about `ticks` intervals over `span`.
-fn nice_step(span: f64, ticks: f64) -> f64 {
+pub(crate) fn nice_step(span: f64, ticks: f64) -> f64 {
     let raw = (span / ticks).max(1e-12);
     let mag = 10f64.powf(raw.log10().floor());
     let f = raw / mag;
@@ -103,7 +103,7 @@ fn nice_step(span: f64, ticks: f64) -> f64 {
     }
 }
 
-fn label(v: f64, step: f64) -> String {
+pub(crate) fn label(v: f64, step: f64) -> String {
     if step >= 1.0 {
         format!("{v:.0}")
     } else if step >= 0.1 {
@@ -359,4 +359,117 @@ mod tests {
         let has = |c: [u8; 3]| h.data.chunks_exact(3).any(|px| px == c);
         assert!(has(BLUE) && has(RED));
     }
+}
+
+/// One group of points of a scatter plot.
+#[derive(Debug, Clone)]
+pub struct PointSet {
+    pub name: String,
+    pub color: [u8; 3],
+    pub points: Vec<(f64, f64)>,
+}
+
+fn axis_range(values: impl Iterator<Item = f64>, from_zero: bool) -> (f64, f64, f64) {
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+    let (lo, hi) = if lo.is_finite() {
+        (if from_zero { lo.min(0.0) } else { lo }, hi)
+    } else {
+        (0.0, 1.0)
+    };
+    let hi = if hi > lo { hi } else { lo + 1.0 };
+    let step = nice_step(hi - lo, 6.0);
+    ((lo / step).floor() * step, (hi / step).ceil() * step, step)
+}
+
+/// A scatter plot with labelled axes (the y axis starts at 0) and a legend.
+pub fn scatter(sets: &[PointSet], title: &str, x_label: &str, y_label: &str) -> RgbImage {
+    let (w, h) = (W, 420);
+    let mut img = RgbImage::new(w, h);
+    fill(&mut img, PAPER);
+    let (x0, x1, y0, y1) = (LEFT + 14, w - RIGHT, TOP + 10, h - BOTTOM - 22);
+    let (xlo, xhi, xstep) = axis_range(
+        sets.iter().flat_map(|s| s.points.iter().map(|p| p.0)),
+        false,
+    );
+    let (ylo, yhi, ystep) =
+        axis_range(sets.iter().flat_map(|s| s.points.iter().map(|p| p.1)), true);
+    let px = |x: f64| (x0 as f64 + (x - xlo) / (xhi - xlo) * (x1 - x0) as f64).round() as i64;
+    let py = |y: f64| (y1 as f64 - (y - ylo) / (yhi - ylo) * (y1 - y0) as f64).round() as i64;
+    let mut t = ylo;
+    while t <= yhi + ystep * 1e-6 {
+        let y = py(t).max(0) as usize;
+        for x in x0..x1 {
+            img.put(x, y, GRID);
+        }
+        let s = label(t, ystep);
+        text(
+            &mut img,
+            &s,
+            x0.saturating_sub(6 + text_width(&s, 1)),
+            y.saturating_sub(3),
+            INK,
+        );
+        t += ystep;
+    }
+    let mut t = xlo;
+    while t <= xhi + xstep * 1e-6 {
+        let x = px(t).max(0) as usize;
+        for y in y1..y1 + 4 {
+            img.put(x, y, INK);
+        }
+        let s = label(t, xstep);
+        text(
+            &mut img,
+            &s,
+            x.saturating_sub(text_width(&s, 1) / 2),
+            y1 + 7,
+            INK,
+        );
+        t += xstep;
+    }
+    for y in y0..=y1 {
+        img.put(x0, y, INK);
+    }
+    for x in x0..=x1 {
+        img.put(x, y1, INK);
+    }
+    text(
+        &mut img,
+        x_label,
+        (x0 + x1) / 2 - text_width(x_label, 1) / 2,
+        y1 + 20,
+        INK,
+    );
+    // The y label stands above the axis (the font has no rotated glyphs).
+    text(&mut img, y_label, 8, y0.saturating_sub(14), INK);
+    text(&mut img, title, x0, 6, INK);
+    let mut lx = x0 + text_width(title, 1) + 30;
+    for s in sets {
+        for (dx, dy) in disc() {
+            img.put((lx as i64 + 4 + dx) as usize, (10 + dy) as usize, s.color);
+        }
+        text(&mut img, &s.name, lx + 12, 6, s.color);
+        lx += 12 + text_width(&s.name, 1) + 24;
+        for &(x, y) in &s.points {
+            if x.is_finite() && y.is_finite() {
+                for (dx, dy) in disc() {
+                    let (a, b) = (px(x) + dx, py(y) + dy);
+                    if a >= 0 && b >= 0 {
+                        img.put(a as usize, b as usize, s.color);
+                    }
+                }
+            }
+        }
+    }
+    img
+}
+
+fn disc() -> impl Iterator<Item = (i64, i64)> {
+    (-3i64..=3)
+        .flat_map(|dx| (-3i64..=3).map(move |dy| (dx, dy)))
+        .filter(|(dx, dy)| dx * dx + dy * dy <= 9)
 }

@@ -69,6 +69,8 @@ pub mod scan;
 mod sdf;
 pub mod soak;
 pub mod stats;
+pub mod study;
+pub mod study_chart;
 pub mod wire;
 
 pub use acquisition::{

@@ -254,6 +254,20 @@ pub struct ScanReport {
     pub summary: ScanSummary,
     /// Replies beyond one per navigator (must be 0).
     pub extra_replies: usize,
+    /// Where every slice was really acquired relative to the moving head,
+    /// both ways (for coverage); not part of scan.json.
+    #[serde(skip)]
+    pub acquired: Vec<AcquiredSlice>,
+}
+
+/// One slice as acquired, in the head frame at its acquisition time: the
+/// world plane carried back by the inverse of the true head pose then.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AcquiredSlice {
+    /// The closed-loop plane (the scanner's guess while no pose was known).
+    pub e3pose_head: Plane,
+    /// The motion-blind plane (the same guess until the first pose came back).
+    pub blind_head: Plane,
 }
 
 /// The initial navigator field of view: centred on the uterus, LPS axes.
@@ -352,6 +366,7 @@ pub async fn run_scan<L: PoseLink>(
     let mut previous_slice: Option<Plane> = None;
     let mut blind_pose: Option<Pose> = None;
     let mut records = Vec::with_capacity(config.slices);
+    let mut acquired_slices = Vec::with_capacity(config.slices);
     let wall_start = tokio::time::Instant::now();
     for k in 0..config.slices {
         let index = k as u32;
@@ -406,7 +421,15 @@ pub async fn run_scan<L: PoseLink>(
             None => plan.slices[k].transformed(&guess),
         };
         let closed = geometry.as_ref().map(|_| score(&acquired, &target));
-        let blind = blind_pose.map(|p| score(&plan.slices[k].transformed(&p), &target));
+        let blind_plane = blind_pose.map(|p| plan.slices[k].transformed(&p));
+        let blind = blind_plane.map(|b| score(&b, &target));
+        let head_from_world = truth_slice.inverse();
+        acquired_slices.push(AcquiredSlice {
+            e3pose_head: acquired.transformed(&head_from_world),
+            blind_head: blind_plane
+                .unwrap_or(acquired)
+                .transformed(&head_from_world),
+        });
         let record = SliceRecord {
             index,
             navigator_time_s: t_nav,
@@ -456,6 +479,7 @@ pub async fn run_scan<L: PoseLink>(
         summary: ScanSummary::of(&records),
         slices: records,
         extra_replies: closed.extra_replies.len(),
+        acquired: acquired_slices,
     })
 }
 

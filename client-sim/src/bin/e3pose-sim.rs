@@ -136,6 +136,20 @@ enum Command {
         #[command(flatten)]
         security: ClientSecurityArgs,
     },
+    /// The slice-prescription simulation study: N closed-loop stacks on test
+    /// phantoms across GA, E(3)-Pose against motion-blind prescriptions
+    /// (coverage gap, obliqueness, coverage irregularity, slice offset),
+    /// with a paired Wilcoxon test per metric. Writes study.json, study.md
+    /// and PNGs to --out.
+    Study {
+        /// The server's gRPC address (host:port or http://host:port).
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        server: String,
+        #[command(flatten)]
+        study: StudyArgs,
+        #[command(flatten)]
+        security: ClientSecurityArgs,
+    },
     /// Many concurrent simulated scanners at TR cadence: latency percentiles,
     /// throughput, statuses, and exactly one reply per request.
     Soak {
@@ -286,6 +300,146 @@ impl ScanArgs {
             ..Default::default()
         })
     }
+}
+
+/// The study's flags (see `e3pose_client_sim::study::StudyConfig`).
+#[derive(clap::Args, Debug)]
+struct StudyArgs {
+    /// Stacks (sagittal, coronal, axial in turn).
+    #[arg(long, default_value_t = 60)]
+    stacks: usize,
+    /// Stack n uses seed SEED + n (default: test seeds, never used for training).
+    #[arg(long, default_value_t = 700_000)]
+    seed: u64,
+    /// Gestational ages spread evenly from --ga-min to --ga-max (weeks).
+    #[arg(long, default_value_t = 20.0)]
+    ga_min: f64,
+    #[arg(long, default_value_t = 38.0)]
+    ga_max: f64,
+    /// Head motion: still, default or active.
+    #[arg(long, default_value = "default")]
+    motion: String,
+    /// Navigator cadence, e.g. 3s.
+    #[arg(long, default_value = "3s", value_parser = parse_seconds)]
+    tr: f64,
+    /// Navigator → slice acquisition delay, e.g. 1s.
+    #[arg(long, default_value = "1s", value_parser = parse_seconds)]
+    slice_delay: f64,
+    /// Square in-plane FOV of each slice (mm, 1 mm pixels).
+    #[arg(long, default_value_t = 256.0)]
+    fov: f64,
+    /// Wait one TR of wall-clock time per navigator (default: as fast as replies come).
+    #[arg(long)]
+    scanner_pace: bool,
+    /// Ask the server not to record the sessions.
+    #[arg(long)]
+    no_record: bool,
+    #[arg(long, default_value = "out/study")]
+    out: PathBuf,
+}
+
+fn motion_model(name: &str, tr: f64) -> Result<MotionModel> {
+    let mut motion = match name {
+        "still" => MotionModel::still(),
+        "default" => MotionModel::default(),
+        "active" => MotionModel::active(),
+        other => anyhow::bail!("unknown motion model {other:?} (still, default, active)"),
+    };
+    motion.tr_s = tr;
+    Ok(motion)
+}
+
+fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
+    use e3pose_client_sim::link::GrpcLink;
+    use e3pose_client_sim::scan::Pace;
+    use e3pose_client_sim::study::{StudyConfig, StudyProgress, markdown, run_slice_study};
+    use e3pose_client_sim::study_chart::{coverage_map_png, obliqueness_scatter_png};
+    let config = StudyConfig {
+        stacks: args.stacks,
+        base_seed: args.seed,
+        ga_min_weeks: args.ga_min,
+        ga_max_weeks: args.ga_max,
+        fov_mm: args.fov,
+        motion: motion_model(&args.motion, args.tr)?,
+        slice_delay_s: args.slice_delay,
+        pace: if args.scanner_pace {
+            Pace::Scanner
+        } else {
+            Pace::Fast
+        },
+        record: if args.no_record { Some(false) } else { None },
+        ..Default::default()
+    };
+    config.validate()?;
+    anyhow::ensure!(
+        args.slice_delay < args.tr,
+        "--slice-delay must be shorter than --tr"
+    );
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let bar = ProgressBar::new(config.stacks as u64).with_style(
+        ProgressStyle::with_template("{elapsed_precise} {bar:30} {pos}/{len} stacks  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let started = Instant::now();
+    let timeout = std::time::Duration::from_secs(60);
+    let report = runtime()?.block_on(async {
+        let mut slices_done = 0usize;
+        let mut stack_slices = 0usize;
+        run_slice_study(
+            |_| GrpcLink::connect(server, timeout),
+            &config,
+            |p| match p {
+                StudyProgress::Stack { index, slices } => {
+                    if index > 0 {
+                        bar.inc(1);
+                    }
+                    slices_done = 0;
+                    stack_slices = slices;
+                    bar.set_message(format!("stack {index}: brain grid, {slices} slices"));
+                }
+                StudyProgress::Slice => {
+                    slices_done += 1;
+                    bar.set_message(format!("slice {slices_done}/{stack_slices}"));
+                }
+            },
+        )
+        .await
+    })?;
+    bar.finish_and_clear();
+    let extra: usize = report.stacks.iter().map(|s| s.extra_replies).sum();
+    let json = args.out.join("study.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let md = args.out.join("study.md");
+    let text = markdown(&report);
+    std::fs::write(&md, &text).with_context(|| format!("writing {}", md.display()))?;
+    let mut pngs = Vec::new();
+    for map in &report.maps {
+        let path = args.out.join(format!("coverage_stack{}.png", map.stack));
+        coverage_map_png(map, &report.stacks[map.stack]).write_png(&path)?;
+        pngs.push(path);
+    }
+    let scatter = args.out.join("obliqueness_vs_ga.png");
+    obliqueness_scatter_png(&report.stacks).write_png(&scatter)?;
+    pngs.push(scatter);
+    print!("{text}");
+    println!(
+        "{} stacks in {:.1} s; wrote {}, {} and {}",
+        report.stacks.len(),
+        started.elapsed().as_secs_f64(),
+        json.display(),
+        md.display(),
+        pngs.iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    anyhow::ensure!(
+        extra == 0,
+        "the server sent {extra} replies beyond one per navigator"
+    );
+    Ok(())
 }
 
 /// "3s", "500ms", "10m", "1h" or plain seconds.
@@ -514,6 +668,11 @@ fn main() -> Result<()> {
             scan: args,
             security,
         } => scan(&security.target(&server)?, protocol, &bridge, &args)?,
+        Command::Study {
+            server,
+            study: args,
+            security,
+        } => study(&security.target(&server)?, &args)?,
         Command::Soak {
             server,
             protocol,
