@@ -318,6 +318,8 @@ mod tests {
     // method=...) with its defaults otherwise (two-sided, zero_method="wilcox",
     // correction=False).
     const A: [f64; 10] = [1.83, 0.50, 1.62, 2.48, 1.68, 1.88, 1.55, 3.06, 1.30, 2.01];
+    // 3.14 is a measurement here, not π.
+    #[allow(clippy::approx_constant)]
     const B: [f64; 10] = [0.878, 0.647, 0.598, 2.05, 1.06, 1.29, 1.06, 3.14, 1.29, 1.7];
 
     #[test]

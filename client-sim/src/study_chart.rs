@@ -55,7 +55,8 @@ pub fn coverage_map_png(map: &CoverageMap, result: &StackResult) -> RgbImage {
     let (pw, ph) = (nw * ZOOM, nh * ZOOM);
     let (left, top, gap) = (70usize, 48usize, 70usize);
     let legend_h = 90;
-    let width = left + 2 * pw + gap + 30;
+    // Wide enough for the title and the legend even for a small brain.
+    let width = (left + 2 * pw + gap + 30).max(780);
     let height = top + ph + 50 + legend_h;
     let mut img = RgbImage::new(width, height);
     fill(&mut img, PAPER);

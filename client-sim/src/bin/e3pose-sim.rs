@@ -423,8 +423,11 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     let scatter = args.out.join("obliqueness_vs_ga.png");
     obliqueness_scatter_png(&report.stacks).write_png(&scatter)?;
     pngs.push(scatter);
-    print!("{text}");
-    println!(
+    use std::io::Write as _;
+    let mut stdout = std::io::stdout();
+    write!(stdout, "{text}")?;
+    writeln!(
+        stdout,
         "{} stacks in {:.1} s; wrote {}, {} and {}",
         report.stacks.len(),
         started.elapsed().as_secs_f64(),
@@ -434,7 +437,7 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
             .map(|p| p.display().to_string())
             .collect::<Vec<_>>()
             .join(", ")
-    );
+    )?;
     anyhow::ensure!(
         extra == 0,
         "the server sent {extra} replies beyond one per navigator"
