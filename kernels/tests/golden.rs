@@ -202,6 +202,19 @@ fn e3cnn_matches_golden_with_winograd() {
     }
 }
 
+/// `n` values in [0, 1) from a xorshift64 stream: reproducible test input.
+fn uniform_input(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        })
+        .collect()
+}
+
 /// The shipped light model has three folded concats and conv+ELU pairs at
 /// every level: its fused schedule (buffers shared by liveness across the
 /// folded steps) must give what the node-by-node run gives.
@@ -211,15 +224,7 @@ fn fused_unet_schedule_matches_node_by_node_on_the_default_model() {
     let bundle = Bundle::load(&dir).expect("the shipped model loads");
     let mut net = UNet::new(&bundle);
     let n: usize = net.input_dims().iter().product();
-    let mut s = 0x2545_f491_4f6c_dd1du64;
-    let input: Vec<f32> = (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect();
+    let input = uniform_input(n, 0x2545_f491_4f6c_dd1d);
     let mut seen = 0;
     let mut obs = |_: &e3pose_kernels::graph::ValueInfo, _: &[f32]| seen += 1;
     let node_by_node = net.forward(&input, Some(&mut obs)).to_vec();
@@ -262,15 +267,7 @@ fn channels_left_out_as_structurally_zero_are_exactly_zero() {
         );
         let mut net = E3Cnn::new(&bundle);
         let n = net.input_size().pow(3);
-        let mut s = 0x9e37_79b9_7f4a_7c15u64;
-        let input: Vec<f32> = (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 24) as f32
-            })
-            .collect();
+        let input = uniform_input(n, 0x9e37_79b9_7f4a_7c15);
         let mut wrong = Vec::new();
         let mut obs = |v: &e3pose_kernels::graph::ValueInfo, data: &[f32]| {
             let Some(z) = zero.get(&v.name) else {
