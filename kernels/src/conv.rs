@@ -97,7 +97,7 @@ struct Group {
 /// Splits `n` rows of one class into tiles of 12, 8 and 4 rows, the
 /// cheapest way counting padding rows: relative cost per row 1.0 (12-row
 /// tile), 1.05 (8), 1.2 (4: B is loaded once per 4 rows).
-fn tile_heights(n: usize) -> Vec<usize> {
+pub(crate) fn tile_heights(n: usize) -> Vec<usize> {
     const TILES: [(usize, f64); 3] = [(12, 1.0), (8, 1.05), (4, 1.2)];
     // best[m]: cheapest cost to cover m rows, and the tile that starts it.
     let mut best = vec![(0.0f64, 0usize); n + 1];

@@ -45,6 +45,7 @@ pub mod irreps;
 pub mod manifest;
 pub mod net;
 pub mod ops;
+pub mod tapwise;
 pub mod winograd;
 
 pub use backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};

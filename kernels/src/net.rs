@@ -228,7 +228,7 @@ fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
 }
 
 impl UNet {
-    /// The algorithm of every convolution: (output value, "winograd" | "direct").
+    /// The algorithm of every convolution: (output value, "direct" | "winograd" | "tapwise").
     pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
         self.graph
             .nodes
@@ -237,11 +237,7 @@ impl UNet {
             .filter_map(|(n, op)| match op {
                 UnetOpC::Conv(c) => Some((
                     self.graph.values[n.output].name.clone(),
-                    if c.is_winograd() {
-                        "winograd"
-                    } else {
-                        "direct"
-                    },
+                    c.algorithm().family(),
                 )),
                 _ => None,
             })
@@ -630,7 +626,7 @@ fn without_zero_inputs(weight: &[f32], c_out: usize, zero: &[bool]) -> Vec<f32> 
 }
 
 impl E3Cnn {
-    /// The algorithm of every convolution: (output value, "winograd" | "direct").
+    /// The algorithm of every convolution: (output value, "direct" | "winograd" | "tapwise").
     pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
         self.graph
             .nodes
@@ -639,11 +635,7 @@ impl E3Cnn {
             .filter_map(|(n, op)| match op {
                 E3OpC::Conv(c) => Some((
                     self.graph.values[n.output].name.clone(),
-                    if c.is_winograd() {
-                        "winograd"
-                    } else {
-                        "direct"
-                    },
+                    c.algorithm().family(),
                 )),
                 _ => None,
             })

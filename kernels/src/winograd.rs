@@ -664,6 +664,13 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
     }
 }
 
+/// Grids with every side at most this run 5-tap convs tap by tap by default:
+/// on 4³, 66% of the (tap, position) pairs fall in the padding, and the light
+/// E3CNN's 4³ convs ran 1.4–1.7× faster tap by tap. On 8³ (39% padding) the
+/// tap-wise path issued fewer MACs but ran 1.2–1.4× slower than the packed
+/// strips (more, shorter register-tile calls), so it stops at 4.
+pub const TAPWISE_MAX_SIDE: usize = 4;
+
 /// Which algorithm a [`ConvOp`] runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Algorithm {
@@ -673,6 +680,20 @@ pub enum Algorithm {
     Winograd2d,
     /// [`WinogradConv`]: F(2×2×2, r³) (opt-in; memory-bound here).
     Winograd3d,
+    /// [`crate::tapwise::TapConv`]: one GEMM per tap over the positions it
+    /// reaches (default on small grids, where most taps read padding).
+    Tapwise,
+}
+
+impl Algorithm {
+    /// The family name reports and tests use: "direct", "winograd", "tapwise".
+    pub fn family(self) -> &'static str {
+        match self {
+            Algorithm::Direct => "direct",
+            Algorithm::Winograd2d | Algorithm::Winograd3d => "winograd",
+            Algorithm::Tapwise => "tapwise",
+        }
+    }
 }
 
 /// A convolution with its algorithm fixed at build time for the input size
@@ -682,6 +703,7 @@ pub struct ConvOp {
     direct: crate::conv::PackedConv,
     wino: Option<WinogradConv>,
     wino2: Option<Winograd2d>,
+    tap: Option<crate::tapwise::TapConv>,
     dims: [usize; 3],
 }
 
@@ -691,6 +713,7 @@ pub struct ConvOpScratch {
     pub direct: crate::conv::ConvScratch,
     pub wino: WinogradScratch,
     pub wino2: Winograd2dScratch,
+    pub tap: crate::tapwise::TapScratch,
 }
 
 impl ConvOp {
@@ -704,6 +727,8 @@ impl ConvOp {
     pub fn default_algorithm(k: usize, c_in: usize, dims: [usize; 3]) -> Algorithm {
         if k == 5 && c_in >= 8 && dims[1] >= 16 && dims[2] >= 16 && Winograd2d::supports(dims) {
             Algorithm::Winograd2d
+        } else if k == 5 && dims.iter().all(|&d| d <= TAPWISE_MAX_SIDE) {
+            Algorithm::Tapwise
         } else {
             Algorithm::Direct
         }
@@ -753,24 +778,51 @@ impl ConvOp {
                     &direct.group_plan(),
                 )
             });
+        let tap = (algo == Algorithm::Tapwise)
+            .then(|| {
+                crate::tapwise::TapConv::new(
+                    weight,
+                    centre,
+                    bias,
+                    c_out,
+                    c_in,
+                    k,
+                    classes,
+                    dims,
+                    direct.in_order().to_vec(),
+                )
+            })
+            // By default only where it saves work: with few output channels
+            // (the 9-channel output conv) its dead lanes cost more than the
+            // padding taps it skips.
+            .filter(|t| {
+                let n: usize = dims.iter().product();
+                algorithm.is_some()
+                    || (t.macs() as f64) < 0.75 * (direct.macs_per_voxel() * n) as f64
+            });
         Self {
             direct,
             wino,
             wino2,
+            tap,
             dims,
         }
     }
 
     pub fn algorithm(&self) -> Algorithm {
-        match (&self.wino, &self.wino2) {
-            (Some(_), _) => Algorithm::Winograd3d,
-            (_, Some(_)) => Algorithm::Winograd2d,
+        match (&self.wino, &self.wino2, &self.tap) {
+            (Some(_), _, _) => Algorithm::Winograd3d,
+            (_, Some(_), _) => Algorithm::Winograd2d,
+            (_, _, Some(_)) => Algorithm::Tapwise,
             _ => Algorithm::Direct,
         }
     }
 
     pub fn is_winograd(&self) -> bool {
-        self.algorithm() != Algorithm::Direct
+        matches!(
+            self.algorithm(),
+            Algorithm::Winograd2d | Algorithm::Winograd3d
+        )
     }
 
     /// Multiply-adds issued per forward on the planned size (per-point
@@ -785,6 +837,7 @@ impl ConvOp {
         match self.algorithm() {
             Algorithm::Winograd3d => per_all / k.powi(3) * a.powi(3) / 8.0 * n,
             Algorithm::Winograd2d => per_all / k.powi(3) * a.powi(2) * k / 4.0 * n,
+            Algorithm::Tapwise => self.tap.as_ref().map_or(per * n, |t| t.macs() as f64),
             Algorithm::Direct => per * n,
         }
     }
@@ -833,6 +886,12 @@ impl ConvOp {
         scratch: &mut ConvOpScratch,
         epi: crate::conv::Epilogue<'_>,
     ) {
+        if let Some(t) = &self.tap
+            && dims == t.dims()
+        {
+            t.forward_parts(parts, out, &mut scratch.tap, epi);
+            return;
+        }
         let done = match (&self.wino, &self.wino2) {
             (Some(w), _) if dims == self.dims => {
                 w.forward_parts(parts, dims, out, &mut scratch.wino);

@@ -123,30 +123,33 @@ fn a_flip_negates_the_pseudovector_relative_to_the_vectors() {
 }
 
 #[test]
-fn winograd_2d_network_is_equivariant_too() {
-    // Winograd-2D treats (x, y) and z differently: permutations that move z
-    // into the plane check that it still computes the same convolution.
+fn winograd_2d_and_tapwise_networks_are_equivariant_too() {
+    // Winograd-2D treats (x, y) and z differently, and the tap-wise path
+    // plans its positions per tap: permutations that move z into the plane
+    // check that each still computes the same convolution.
     use e3pose_kernels::E3Cnn;
     use e3pose_kernels::winograd::Algorithm;
     let bundle = Bundle::load(bundle_dir()).expect("fixture bundle loads");
-    let mut net = E3Cnn::with_algorithm(&bundle, Some(Algorithm::Winograd2d));
-    let x = input(net.input_size());
-    let run = |net: &mut E3Cnn, a: &Array3<f32>| {
-        net.forward(a.as_slice().expect("standard layout"), None)
-    };
-    let base = run(&mut net, &x);
-    for perm in [[2, 0, 1], [1, 2, 0], [0, 2, 1]] {
-        for flips in [[false, false, false], [true, false, true]] {
-            let (y, r) = transform(&x, perm, flips);
-            let out = run(&mut net, &y);
-            let d = det(&r);
-            for (row, scale) in [(0, d), (1, 1.0), (2, 1.0)] {
-                let want = apply(&r, base[row], scale);
-                let e = rel(out[row], want);
-                assert!(
-                    e < 1e-4,
-                    "perm {perm:?} flips {flips:?} row {row}: rel {e:.2e}"
-                );
+    for algo in [Algorithm::Winograd2d, Algorithm::Tapwise] {
+        let mut net = E3Cnn::with_algorithm(&bundle, Some(algo));
+        let x = input(net.input_size());
+        let run = |net: &mut E3Cnn, a: &Array3<f32>| {
+            net.forward(a.as_slice().expect("standard layout"), None)
+        };
+        let base = run(&mut net, &x);
+        for perm in [[2, 0, 1], [1, 2, 0], [0, 2, 1]] {
+            for flips in [[false, false, false], [true, false, true]] {
+                let (y, r) = transform(&x, perm, flips);
+                let out = run(&mut net, &y);
+                let d = det(&r);
+                for (row, scale) in [(0, d), (1, 1.0), (2, 1.0)] {
+                    let want = apply(&r, base[row], scale);
+                    let e = rel(out[row], want);
+                    assert!(
+                        e < 1e-4,
+                        "{algo:?} perm {perm:?} flips {flips:?} row {row}: rel {e:.2e}"
+                    );
+                }
             }
         }
     }

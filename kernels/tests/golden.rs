@@ -176,18 +176,25 @@ fn e3cnn_matches_golden() {
 }
 
 /// The same fixture with every 5-tap conv forced through each Winograd
-/// variant (the default picks them only on planes of 16² and up).
+/// variant (the default picks them only on planes of 16² and up) and the
+/// tap-wise path (the default on grids of side 8 and less).
 #[test]
-fn e3cnn_matches_golden_with_winograd() {
+fn e3cnn_matches_golden_with_winograd_and_tapwise() {
     use e3pose_kernels::winograd::Algorithm;
     for (dir, golden) in fixtures() {
         eprintln!("== {}", dir.display());
         let bundle = Bundle::load(&dir).expect("golden bundle loads");
         let golden = load_golden(&golden);
-        for algo in [Algorithm::Winograd2d, Algorithm::Winograd3d] {
+        for algo in [
+            Algorithm::Winograd2d,
+            Algorithm::Winograd3d,
+            Algorithm::Tapwise,
+        ] {
             let mut net = E3Cnn::with_algorithm(&bundle, Some(algo));
             assert!(
-                net.conv_algorithms().iter().any(|(_, a)| *a == "winograd"),
+                net.conv_algorithms()
+                    .iter()
+                    .any(|(_, a)| *a == algo.family()),
                 "{algo:?} not used"
             );
             let mut got = HashMap::new();
@@ -200,6 +207,22 @@ fn e3cnn_matches_golden_with_winograd() {
             assert!(n >= 8);
         }
     }
+}
+
+/// The shipped model runs its 4³ level tap by tap by default (and only
+/// there: the 8³ and larger levels stay on the strip and Winograd paths).
+#[test]
+fn default_model_runs_its_smallest_level_tap_by_tap() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default");
+    let bundle = Bundle::load(&dir).expect("default bundle loads");
+    let net = E3Cnn::new(&bundle);
+    let algos = net.conv_algorithms();
+    let tapwise: Vec<&str> = algos
+        .iter()
+        .filter(|(_, a)| *a == "tapwise")
+        .map(|(n, _)| n.as_str())
+        .collect();
+    assert_eq!(tapwise, ["l3.conv1", "l3.conv2"], "{algos:?}");
 }
 
 /// `n` values in [0, 1) from a xorshift64 stream: reproducible test input.

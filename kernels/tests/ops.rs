@@ -2,9 +2,10 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
+use e3pose_kernels::conv::{ConvScratch, Epilogue, Isa, Mode, PackedConv};
 use e3pose_kernels::manifest::HeadPool;
 use e3pose_kernels::ops::{self, GateChan, IrrepCopy, NormCopy};
+use e3pose_kernels::tapwise::{TapConv, TapScratch};
 use e3pose_kernels::winograd::{Winograd2d, Winograd2dScratch, WinogradConv, WinogradScratch};
 
 struct Rng(u64);
@@ -216,6 +217,33 @@ fn check_conv(
                 "winograd-2d {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}"
             );
         }
+        if mode == Mode::Direct {
+            let tap = TapConv::new(
+                &w,
+                Some(&centre_z),
+                bias.then_some(&b[..]),
+                co,
+                ci,
+                k,
+                Some((&ki, &ko)),
+                d,
+                conv.in_order().to_vec(),
+            )
+            .with_isa(isa);
+            let mut ts = TapScratch::default();
+            // Split as a U-Net concat would be: the parts are read in place.
+            let cut = (ci / 2) * n;
+            for parts in [vec![&x[..]], vec![&x[..cut], &x[cut..]]] {
+                let mut tout = vec![f32::NAN; co * n];
+                tap.forward_parts(&parts, &mut tout, &mut ts, Epilogue::default());
+                let e = max_rel(&tout, &want);
+                assert!(
+                    e < 1e-5,
+                    "tap-wise {ci}->{co} k{k} {d:?} {isa:?} ({} parts): rel err {e:.2e}",
+                    parts.len()
+                );
+            }
+        }
         // A second call reuses the scratch and gives the same answer.
         let mut again = vec![0.0; co * n];
         conv.forward(&x, d, &mut again, &mut sc);
@@ -237,6 +265,43 @@ fn conv_k5_matches_naive_with_zero_blocks() {
     check_conv(91, 6, 5, [2, 6, 36], false, true, 21);
     check_conv(4, 6, 3, [2, 3, 64], true, false, 18);
     check_conv(5, 20, 3, [2, 4, 32], true, false, 20);
+}
+
+#[test]
+fn tapwise_conv_issues_only_taps_that_reach_the_grid() {
+    // 32 -> 32 channels, one class: on 4³ a 5³ kernel reaches 14³ = 2744
+    // of the 8000 (tap, position) pairs (34.3%); the tap-wise path issues
+    // those plus the overhang of its 12/8/4-row tiles, the strip paths 100%.
+    let (ci, co, k, d) = (32, 32, 5, [4, 4, 4]);
+    let mut rng = Rng(41);
+    let w = rng.vec(co * ci * k * k * k);
+    let x = rng.vec(ci * 64);
+    let tap = TapConv::new(&w, None, None, co, ci, k, None, d, (0..ci).collect());
+    let dense = co * ci * 125 * 64;
+    let ratio = tap.macs() as f64 / dense as f64;
+    assert!((0.343..0.36).contains(&ratio), "issued {ratio:.3} of dense");
+    let mut out = vec![f32::NAN; co * 64];
+    tap.forward_parts(
+        &[&x],
+        &mut out,
+        &mut TapScratch::default(),
+        Epilogue::default(),
+    );
+    let want = naive_conv(&x, &w, None, ci, co, k, d);
+    assert!(max_rel(&out, &want) < 1e-5);
+    // Epilogue: ELU then a per-channel affine, as the direct path applies it.
+    let (scale, shift) = (rng.vec(co), rng.vec(co));
+    let epi = Epilogue {
+        elu: Some(1.0),
+        affine: Some((&scale, &shift)),
+    };
+    tap.forward_parts(&[&x], &mut out, &mut TapScratch::default(), epi);
+    let want: Vec<f32> = want
+        .iter()
+        .enumerate()
+        .map(|(j, &v)| epi.apply(j / 64, v))
+        .collect();
+    assert!(max_rel(&out, &want) < 1e-5);
 }
 
 #[test]
