@@ -72,6 +72,8 @@ pub struct TapScratch {
     threads: Vec<TapThread>,
     /// Per output channel: (thread, lane column in that thread's accumulators).
     lane_of: Vec<(usize, usize)>,
+    /// Thread `t` runs lane groups `bounds[t]..bounds[t + 1]`.
+    bounds: Vec<usize>,
 }
 
 impl TapConv {
@@ -249,7 +251,9 @@ impl TapConv {
             scratch.threads.resize_with(n_threads, TapThread::default);
         }
         let work: usize = self.groups.iter().map(|g| g.ci1 - g.ci0 + 1).sum();
-        let mut bounds = vec![0usize; n_threads + 1];
+        let bounds = &mut scratch.bounds;
+        bounds.clear();
+        bounds.resize(n_threads + 1, 0);
         let mut acc_work = 0;
         let mut t = 1;
         for (gi, g) in self.groups.iter().enumerate() {
@@ -272,6 +276,7 @@ impl TapConv {
                 }
             }
         }
+        let bounds = &scratch.bounds[..];
         let xcat = &scratch.xcat[..];
         scratch.threads[..n_threads]
             .par_iter_mut()
