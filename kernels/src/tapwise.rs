@@ -38,8 +38,9 @@ struct LaneGroup {
 struct TapRows {
     out: Vec<usize>,
     src: Vec<usize>,
-    /// `(first row, tile height)`, covering `out` (the last tile may overhang).
-    tiles: Vec<(usize, usize)>,
+    /// `x_start[x]`: the first row whose output lies on plane `x` or later
+    /// (rows are in row-major order), `dims[0] + 1` entries.
+    x_start: Vec<usize>,
 }
 
 /// A convolution planned tap by tap for one input size.
@@ -51,13 +52,17 @@ pub struct TapConv {
     in_order: Vec<usize>,
     groups: Vec<LaneGroup>,
     taps: Vec<TapRows>,
+    /// `tiles[m]`: the register-tile heights that cover `m` rows.
+    tiles: Vec<Vec<usize>>,
+    /// Per output channel, its lane column in the accumulators.
+    lane_of: Vec<usize>,
     bias: Vec<f32>,
     isa: Isa,
     macs_issued: usize,
 }
 
-/// Scratch of one worker thread: the packed A tile and the accumulators of
-/// the thread's lane groups.
+/// Scratch of one worker thread: the packed A tiles of one tap and the
+/// accumulators (`[position][lane]`) of the thread's output planes.
 #[derive(Debug, Default, Clone)]
 struct TapThread {
     apack: Vec<f32>,
@@ -70,10 +75,6 @@ pub struct TapScratch {
     /// The input channels in `in_order`, concatenated: `[C_in][N]`.
     xcat: Vec<f32>,
     threads: Vec<TapThread>,
-    /// Per output channel: (thread, lane column in that thread's accumulators).
-    lane_of: Vec<(usize, usize)>,
-    /// Thread `t` runs lane groups `bounds[t]..bounds[t + 1]`.
-    bounds: Vec<usize>,
 }
 
 impl TapConv {
@@ -170,13 +171,21 @@ impl TapConv {
                 lane_group(chans, range, &live, &in_order, &w)
             })
             .collect();
+        let n: usize = dims.iter().product();
+        let tiles: Vec<Vec<usize>> = (0..=n).map(tile_heights).collect();
+        let mut lane_of = vec![0; c_out];
+        for (gi, g) in groups.iter().enumerate() {
+            for (l, &o) in g.chans.iter().enumerate() {
+                lane_of[o] = gi * NR + l;
+            }
+        }
         let macs_issued = groups
             .iter()
             .map(|g| {
                 taps.iter()
                     .zip(&g.tap_live)
                     .filter(|(_, l)| **l)
-                    .map(|(r, _)| r.tiles.iter().map(|t| t.1).sum::<usize>())
+                    .map(|(r, _)| tiles[r.out.len()].iter().sum::<usize>())
                     .sum::<usize>()
                     * (g.ci1 - g.ci0)
                     * NR
@@ -187,8 +196,10 @@ impl TapConv {
             c_out,
             dims,
             in_order,
+            lane_of,
             groups,
             taps,
+            tiles,
             bias: bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec),
             isa: Isa::detect(),
             macs_issued,
@@ -245,61 +256,39 @@ impl TapConv {
                 c -= here;
             }
         }
-        // Contiguous runs of lane groups per thread, balanced by K extent.
-        let n_threads = rayon::current_num_threads().clamp(1, self.groups.len().max(1));
+        // Each thread owns a contiguous range of output planes (as the
+        // strip path splits): equal work, and each packs only its own rows.
+        let n_threads = rayon::current_num_threads().clamp(1, self.dims[0]);
         if scratch.threads.len() < n_threads {
             scratch.threads.resize_with(n_threads, TapThread::default);
         }
-        let work: usize = self.groups.iter().map(|g| g.ci1 - g.ci0 + 1).sum();
-        let bounds = &mut scratch.bounds;
-        bounds.clear();
-        bounds.resize(n_threads + 1, 0);
-        let mut acc_work = 0;
-        let mut t = 1;
-        for (gi, g) in self.groups.iter().enumerate() {
-            acc_work += g.ci1 - g.ci0 + 1;
-            while t < n_threads && acc_work * n_threads >= work * t {
-                bounds[t] = gi + 1;
-                t += 1;
-            }
-        }
-        bounds[n_threads] = self.groups.len();
-        for t in 1..n_threads {
-            bounds[t] = bounds[t].max(bounds[t - 1]);
-        }
-        scratch.lane_of.clear();
-        scratch.lane_of.resize(self.c_out, (0, 0));
-        for t in 0..n_threads {
-            for (gl, g) in self.groups[bounds[t]..bounds[t + 1]].iter().enumerate() {
-                for (l, &o) in g.chans.iter().enumerate() {
-                    scratch.lane_of[o] = (t, gl * NR + l);
-                }
-            }
-        }
-        let bounds = &scratch.bounds[..];
+        let x_n = self.dims[0];
         let xcat = &scratch.xcat[..];
         scratch.threads[..n_threads]
             .par_iter_mut()
             .enumerate()
             .for_each(|(t, ts)| {
-                let groups = &self.groups[bounds[t]..bounds[t + 1]];
-                self.run_thread(groups, xcat, n, ts);
+                let planes = (x_n * t / n_threads, x_n * (t + 1) / n_threads);
+                self.run_thread(planes, xcat, n, ts);
             });
-        let threads = &scratch.threads[..];
-        let lane_of = &scratch.lane_of[..];
+        let threads = &scratch.threads[..n_threads];
+        let plane = n / x_n;
+        let lanes = self.groups.len() * NR;
         out.par_chunks_mut(n).enumerate().for_each(|(o, row)| {
-            let (t, col) = lane_of[o];
-            let ts = &threads[t];
-            let lanes = ts.acc.len() / n;
             let bias = self.bias[o];
-            for (p, d) in row.iter_mut().enumerate() {
-                *d = epi.apply(o, ts.acc[p * lanes + col] + bias);
+            let col = self.lane_of[o];
+            for (t, ts) in threads.iter().enumerate() {
+                let p0 = x_n * t / n_threads * plane;
+                let p1 = x_n * (t + 1) / n_threads * plane;
+                for (p, d) in row[p0..p1].iter_mut().enumerate() {
+                    *d = epi.apply(o, ts.acc[p * lanes + col] + bias);
+                }
             }
         });
     }
 
     #[allow(unsafe_code)]
-    fn run_thread(&self, groups: &[LaneGroup], xcat: &[f32], n: usize, ts: &mut TapThread) {
+    fn run_thread(&self, planes: (usize, usize), xcat: &[f32], n: usize, ts: &mut TapThread) {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: entered only after runtime detection of avx512f and
@@ -307,14 +296,14 @@ impl TapConv {
             Isa::Avx512
                 if std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_thread_avx512(self, groups, xcat, n, ts) },
+            unsafe { run_thread_avx512(self, planes, xcat, n, ts) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for avx2 and fma.
             Isa::Avx2
                 if std::is_x86_feature_detected!("avx2")
                     && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_thread_avx2(self, groups, xcat, n, ts) },
-            _ => run_thread_body::<false>(self, groups, xcat, n, ts),
+            unsafe { run_thread_avx2(self, planes, xcat, n, ts) },
+            _ => run_thread_body::<false>(self, planes, xcat, n, ts),
         }
     }
 }
@@ -373,8 +362,7 @@ fn lane_group(
     }
 }
 
-/// The output positions whose input `p + d` lies inside `dims`, row-major,
-/// split into register tiles.
+/// The output positions whose input `p + d` lies inside `dims`, row-major.
 fn tap_rows(dims: [usize; 3], d: [isize; 3]) -> TapRows {
     let range = |a: usize| {
         let n = dims[a] as isize;
@@ -394,11 +382,10 @@ fn tap_rows(dims: [usize; 3], d: [isize; 3]) -> TapRows {
             }
         }
     }
-    let mut at = 0;
-    for mr in tile_heights(rows.out.len()) {
-        rows.tiles.push((at, mr));
-        at += mr;
-    }
+    let plane = dims[1] * dims[2];
+    rows.x_start = (0..=dims[0])
+        .map(|x| rows.out.partition_point(|&p| p < x * plane))
+        .collect();
     rows
 }
 
@@ -406,49 +393,62 @@ fn tap_rows(dims: [usize; 3], d: [isize; 3]) -> TapRows {
 #[target_feature(enable = "avx512f,avx2,fma")]
 fn run_thread_avx512(
     c: &TapConv,
-    groups: &[LaneGroup],
+    planes: (usize, usize),
     xcat: &[f32],
     n: usize,
     ts: &mut TapThread,
 ) {
-    run_thread_body::<true>(c, groups, xcat, n, ts);
+    run_thread_body::<true>(c, planes, xcat, n, ts);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn run_thread_avx2(c: &TapConv, groups: &[LaneGroup], xcat: &[f32], n: usize, ts: &mut TapThread) {
-    run_thread_body::<true>(c, groups, xcat, n, ts);
+fn run_thread_avx2(
+    c: &TapConv,
+    planes: (usize, usize),
+    xcat: &[f32],
+    n: usize,
+    ts: &mut TapThread,
+) {
+    run_thread_body::<true>(c, planes, xcat, n, ts);
 }
 
 #[inline(always)]
 fn run_thread_body<const FMA: bool>(
     c: &TapConv,
-    groups: &[LaneGroup],
+    (x0, x1): (usize, usize),
     xcat: &[f32],
     n: usize,
     ts: &mut TapThread,
 ) {
+    let groups = &c.groups[..];
     let lanes = groups.len() * NR;
+    let plane = n / c.dims[0];
+    let p0 = x0 * plane;
     ts.acc.clear();
-    ts.acc.resize(n * lanes, 0.0);
-    if groups.is_empty() {
+    ts.acc.resize((x1 - x0) * plane * lanes, 0.0);
+    if groups.is_empty() || x1 <= x0 {
         return;
     }
-    // The input range any of this thread's groups reads.
+    // The input range any group reads.
     let lo = groups.iter().map(|g| g.ci0).min().unwrap_or(0);
     let hi = groups.iter().map(|g| g.ci1).max().unwrap_or(0);
     let kr = hi - lo;
     for (ti, rows) in c.taps.iter().enumerate() {
+        // This thread's rows of the tap: those on its planes.
+        let (ra, rb) = (rows.x_start[x0], rows.x_start[x1]);
+        let tiles = &c.tiles[rb - ra];
         // A for every tile of this tap, then group by group over the tiles:
         // a group's weights for the tap (K × NR) stay in L1 across its
         // tiles, and the packed A (tiles × K × MR) streams from L2.
-        let rows_padded: usize = rows.tiles.iter().map(|t| t.1).sum();
+        let rows_padded: usize = tiles.iter().sum();
         if ts.apack.len() < rows_padded * kr {
             ts.apack.resize(rows_padded * kr, 0.0);
         }
         let mut at = 0;
-        for &(r0, mr) in &rows.tiles {
-            let real = mr.min(rows.out.len() - r0);
+        let mut r0 = ra;
+        for &mr in tiles {
+            let real = mr.min(rb - r0);
             let a = &mut ts.apack[at..at + kr * mr];
             for (pos, ak) in (lo..hi).zip(a.chunks_exact_mut(mr)) {
                 let ch = &xcat[pos * n..(pos + 1) * n];
@@ -457,6 +457,7 @@ fn run_thread_body<const FMA: bool>(
                 }
             }
             at += kr * mr;
+            r0 += real;
         }
         for (gl, g) in groups.iter().enumerate() {
             if !g.tap_live[ti] || g.ci1 == g.ci0 {
@@ -466,34 +467,39 @@ fn run_thread_body<const FMA: bool>(
             let b = &g.w[ti * kk * NR..(ti + 1) * kk * NR];
             let col = gl * NR;
             let mut at = 0;
-            for &(r0, mr) in &rows.tiles {
-                let real = mr.min(rows.out.len() - r0);
+            let mut r0 = ra;
+            for &mr in tiles {
+                let real = mr.min(rb - r0);
                 let out_rows = &rows.out[r0..r0 + real];
                 let a = &ts.apack[at + (g.ci0 - lo) * mr..at + (g.ci1 - lo) * mr];
+                let acc = &mut ts.acc[..];
                 match mr {
-                    4 => tile::<FMA, 4>(a, b, &mut ts.acc, out_rows, lanes, col),
-                    8 => tile::<FMA, 8>(a, b, &mut ts.acc, out_rows, lanes, col),
-                    _ => tile::<FMA, 12>(a, b, &mut ts.acc, out_rows, lanes, col),
+                    4 => tile::<FMA, 4>(a, b, acc, out_rows, p0, lanes, col),
+                    8 => tile::<FMA, 8>(a, b, acc, out_rows, p0, lanes, col),
+                    _ => tile::<FMA, 12>(a, b, acc, out_rows, p0, lanes, col),
                 }
                 at += kr * mr;
+                r0 += real;
             }
         }
     }
 }
 
-/// One register tile: rows `out_rows` (≤ MR) of the accumulators, lanes
-/// `col..col + NR`, plus `a · b`.
+/// One register tile: output positions `out_rows` (≤ MR; accumulator row
+/// `p - p0`), lanes `col..col + NR`, plus `a · b`.
 #[inline(always)]
 fn tile<const FMA: bool, const MR: usize>(
     a: &[f32],
     b: &[f32],
     acc_buf: &mut [f32],
     out_rows: &[usize],
+    p0: usize,
     lanes: usize,
     col: usize,
 ) {
     let mut acc = [[0.0f32; NR]; MR];
     for (row, &p) in acc.iter_mut().zip(out_rows) {
+        let p = p - p0;
         if let Some(Ok(src)) = acc_buf
             .get(p * lanes + col..p * lanes + col + NR)
             .map(<&[f32; NR]>::try_from)
@@ -507,6 +513,7 @@ fn tile<const FMA: bool, const MR: usize>(
         microkernel_packed::<FMA, MR>(a, b, &mut acc);
     }
     for (row, &p) in acc.iter().zip(out_rows) {
+        let p = p - p0;
         if let Some(Ok(dst)) = acc_buf
             .get_mut(p * lanes + col..p * lanes + col + NR)
             .map(<&mut [f32; NR]>::try_from)

@@ -666,9 +666,10 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
 
 /// Grids with every side at most this run 5-tap convs tap by tap by default:
 /// on 4³, 66% of the (tap, position) pairs fall in the padding, and the light
-/// E3CNN's 4³ convs ran 1.4–1.7× faster tap by tap. On 8³ (39% padding) the
-/// tap-wise path issued fewer MACs but ran 1.2–1.4× slower than the packed
-/// strips (more, shorter register-tile calls), so it stops at 4.
+/// E3CNN's 4³ convs ran 1.8–2.0× faster tap by tap (minima, alternated). On
+/// 8³ (39% padding) it issued fewer MACs but ran no faster than the packed
+/// strips (light l2.conv1 7.8 vs 6.4 ms, l2.conv2 12.1 vs 12.1: more and
+/// shorter register-tile calls eat the saving), so it stops at 4.
 pub const TAPWISE_MAX_SIDE: usize = 4;
 
 /// Which algorithm a [`ConvOp`] runs.
