@@ -473,3 +473,287 @@ fn disc() -> impl Iterator<Item = (i64, i64)> {
         .flat_map(|dx| (-3i64..=3).map(move |dy| (dx, dy)))
         .filter(|(dx, dy)| dx * dx + dy * dy <= 9)
 }
+
+/// One line of a [`line_chart`]: points joined in order of x. A point is
+/// (x, y, error-bar half length); a `None` y leaves a gap (e.g. every
+/// navigator of that point failed).
+#[derive(Debug, Clone)]
+pub struct Line {
+    pub name: String,
+    pub color: [u8; 3],
+    pub dashed: bool,
+    pub points: Vec<(f64, Option<f64>, Option<f64>)>,
+}
+
+/// A line chart with numeric x: labelled axes (units in the labels), a
+/// legend over the plot, optional named x ticks and a fixed y range.
+#[derive(Debug, Clone, Default)]
+pub struct LineChart {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub caption: String,
+    /// Tick positions and their labels; empty: round numbers over the data.
+    pub x_ticks: Vec<(f64, String)>,
+    /// y axis range; `None`: from 0 to the data's (and error bars') top.
+    pub y_range: Option<(f64, f64)>,
+    pub lines: Vec<Line>,
+}
+
+/// Bresenham with a 2-pixel pen, drawn only on alternate 6-pixel runs when dashed.
+fn segment(img: &mut RgbImage, a: (i64, i64), b: (i64, i64), c: [u8; 3], dashed: bool) {
+    let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
+    let (sx, sy) = (
+        if a.0 < b.0 { 1 } else { -1 },
+        if a.1 < b.1 { 1 } else { -1 },
+    );
+    let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
+    let mut step = 0usize;
+    loop {
+        if !dashed || (step / 6) % 2 == 0 {
+            for (ox, oy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                if x + ox >= 0 && y + oy >= 0 {
+                    img.put((x + ox) as usize, (y + oy) as usize, c);
+                }
+            }
+        }
+        if x == b.0 && y == b.1 {
+            break;
+        }
+        step += 1;
+        let e2 = 2 * err;
+        if e2 >= dy {
+            err += dy;
+            x += sx;
+        }
+        if e2 <= dx {
+            err += dx;
+            y += sy;
+        }
+    }
+}
+
+/// Draws a [`LineChart`]. Lines are nudged apart by a few pixels in x so
+/// that error bars at the same x stay readable.
+pub fn line_chart(chart: &LineChart) -> RgbImage {
+    let w = W;
+    // legend rows: as many entries per row as fit
+    let (x0, x1) = (LEFT + 14, w - RIGHT);
+    let mut rows: Vec<Vec<usize>> = vec![Vec::new()];
+    let mut lx = x0;
+    for (i, l) in chart.lines.iter().enumerate() {
+        let wd = 26 + text_width(&l.name, 1) + 18;
+        if lx + wd > x1 && !rows.last().is_some_and(|r| r.is_empty()) {
+            rows.push(Vec::new());
+            lx = x0;
+        }
+        if let Some(r) = rows.last_mut() {
+            r.push(i);
+        }
+        lx += wd;
+    }
+    let legend_h = rows.len() * 14;
+    let top = 26 + legend_h + 8;
+    let h = top + 330 + 60;
+    let mut img = RgbImage::new(w, h);
+    fill(&mut img, PAPER);
+    let (y0, y1) = (top, h - 60);
+    let xs = chart
+        .lines
+        .iter()
+        .flat_map(|l| l.points.iter().map(|p| p.0))
+        .chain(chart.x_ticks.iter().map(|t| t.0));
+    let (xlo, xhi) = xs
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+    let (xlo, xhi) = if xlo.is_finite() && xhi > xlo {
+        (xlo, xhi)
+    } else if xlo.is_finite() {
+        (xlo - 1.0, xlo + 1.0)
+    } else {
+        (0.0, 1.0)
+    };
+    let pad = (xhi - xlo) * 0.04;
+    let (xlo, xhi) = (xlo - pad, xhi + pad);
+    let (ylo, yhi, ystep) = match chart.y_range {
+        Some((a, b)) if a.is_finite() && b.is_finite() && b > a => (a, b, nice_step(b - a, 6.0)),
+        _ => axis_range(
+            chart.lines.iter().flat_map(|l| {
+                l.points
+                    .iter()
+                    .filter_map(|p| p.1.map(|y| y + p.2.unwrap_or(0.0).max(0.0)))
+            }),
+            true,
+        ),
+    };
+    let px = |x: f64| (x0 as f64 + (x - xlo) / (xhi - xlo) * (x1 - x0) as f64).round() as i64;
+    let py = |y: f64| {
+        let y = y.clamp(ylo, yhi);
+        (y1 as f64 - (y - ylo) / (yhi - ylo) * (y1 - y0) as f64).round() as i64
+    };
+    let mut t = ylo;
+    while t <= yhi + ystep * 1e-6 {
+        let y = py(t).max(0) as usize;
+        for x in x0..x1 {
+            img.put(x, y, GRID);
+        }
+        let s = label(t, ystep);
+        text(
+            &mut img,
+            &s,
+            x0.saturating_sub(6 + text_width(&s, 1)),
+            y.saturating_sub(3),
+            INK,
+        );
+        t += ystep;
+    }
+    let ticks: Vec<(f64, String)> = if chart.x_ticks.is_empty() {
+        let step = nice_step(xhi - xlo, 8.0);
+        let mut v = Vec::new();
+        let mut t = (xlo / step).ceil() * step;
+        while t <= xhi {
+            v.push((t, label(t, step)));
+            t += step;
+        }
+        v
+    } else {
+        chart.x_ticks.clone()
+    };
+    for (t, s) in &ticks {
+        let x = px(*t).max(0) as usize;
+        for y in y1..y1 + 4 {
+            img.put(x, y, INK);
+        }
+        text(
+            &mut img,
+            s,
+            x.saturating_sub(text_width(s, 1) / 2),
+            y1 + 7,
+            INK,
+        );
+    }
+    for y in y0..=y1 {
+        img.put(x0, y, INK);
+    }
+    for x in x0..=x1 {
+        img.put(x, y1, INK);
+    }
+    text(
+        &mut img,
+        &chart.x_label,
+        (x0 + x1) / 2 - text_width(&chart.x_label, 1) / 2,
+        y1 + 22,
+        INK,
+    );
+    text(&mut img, &chart.y_label, 8, y0.saturating_sub(12), INK);
+    draw_text(&chart.title, x0, 6, 1, |a, b| img.put(a, b, INK));
+    for (r, row) in rows.iter().enumerate() {
+        let mut lx = x0;
+        let ly = 24 + r * 14;
+        for &i in row {
+            let l = &chart.lines[i];
+            segment(
+                &mut img,
+                (lx as i64, ly as i64 + 3),
+                (lx as i64 + 20, ly as i64 + 3),
+                l.color,
+                false,
+            );
+            if l.dashed {
+                // a gap in the middle of the legend swatch marks a dashed line
+                for x in lx + 8..lx + 13 {
+                    for y in ly + 2..ly + 6 {
+                        img.put(x, y, PAPER);
+                    }
+                }
+            }
+            text(&mut img, &l.name, lx + 26, ly, l.color);
+            lx += 26 + text_width(&l.name, 1) + 18;
+        }
+    }
+    let n = chart.lines.len() as f64;
+    for (i, l) in chart.lines.iter().enumerate() {
+        let nudge = ((i as f64 - (n - 1.0) / 2.0) * 3.0).round() as i64;
+        let mut pts: Vec<&(f64, Option<f64>, Option<f64>)> =
+            l.points.iter().filter(|p| p.0.is_finite()).collect();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut last: Option<(i64, i64)> = None;
+        for p in pts {
+            let Some(y) = p.1.filter(|y| y.is_finite()) else {
+                last = None;
+                continue;
+            };
+            let pt = (px(p.0) + nudge, py(y));
+            if let Some(e) = p.2.filter(|e| e.is_finite() && *e > 0.0) {
+                let (a, b) = (py(y - e), py(y + e));
+                for yy in b.min(a)..=b.max(a) {
+                    if yy >= 0 && pt.0 >= 0 {
+                        img.put(pt.0 as usize, yy as usize, l.color);
+                    }
+                }
+                for cap in [a, b] {
+                    for xx in pt.0 - 3..=pt.0 + 3 {
+                        if xx >= 0 && cap >= 0 {
+                            img.put(xx as usize, cap as usize, l.color);
+                        }
+                    }
+                }
+            }
+            if let Some(prev) = last {
+                segment(&mut img, prev, pt, l.color, l.dashed);
+            }
+            for (dx, dy) in disc() {
+                let (a, b) = (pt.0 + dx, pt.1 + dy);
+                if a >= 0 && b >= 0 {
+                    img.put(a as usize, b as usize, l.color);
+                }
+            }
+            last = Some(pt);
+        }
+    }
+    text(&mut img, &chart.caption, x0, h - 14, GREY);
+    img
+}
+
+#[cfg(test)]
+mod line_chart_tests {
+    use super::*;
+
+    #[test]
+    fn line_chart_draws_lines_legend_and_gaps() {
+        let chart = LineChart {
+            title: "T".into(),
+            x_label: "X (MM)".into(),
+            y_label: "Y (°)".into(),
+            caption: "C".into(),
+            x_ticks: vec![(3.0, "3".into()), (8.0, "8".into())],
+            y_range: None,
+            lines: vec![
+                Line {
+                    name: "A".into(),
+                    color: GREEN,
+                    dashed: false,
+                    points: vec![
+                        (3.0, Some(10.0), Some(2.0)),
+                        (5.0, None, None),
+                        (8.0, Some(30.0), None),
+                    ],
+                },
+                Line {
+                    name: "B".into(),
+                    color: ORANGE,
+                    dashed: true,
+                    points: vec![(3.0, Some(5.0), None), (8.0, Some(6.0), None)],
+                },
+            ],
+        };
+        let img = line_chart(&chart);
+        let count = |c: [u8; 3]| img.data.chunks_exact(3).filter(|px| *px == c).count();
+        assert!(count(GREEN) > 50 && count(ORANGE) > 50);
+        // no line for an empty chart, but no panic either
+        let empty = line_chart(&LineChart::default());
+        assert!(!empty.data.chunks_exact(3).any(|px| px == GREEN));
+    }
+}

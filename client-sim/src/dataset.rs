@@ -283,6 +283,7 @@ pub fn generate_sample(
                 LesionKind::Hemorrhage
             },
             side: None,
+            beyond_hemisphere: false,
         }),
         sulci: true,
     };

@@ -144,6 +144,7 @@ fn hemispheres_are_mirror_symmetric_up_to_the_lesion() {
             diameter_mm: 12.0,
             kind: LesionKind::Cyst,
             side: Some(Side::Right),
+            beyond_hemisphere: false,
         }),
         ..PhantomOptions::default()
     };
@@ -209,6 +210,7 @@ fn biometry_scales_the_head_with_age() {
             diameter_mm: -3.0,
             kind: LesionKind::Cyst,
             side: None,
+            beyond_hemisphere: false,
         }),
         ..PhantomOptions::default()
     };

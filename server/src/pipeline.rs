@@ -71,8 +71,11 @@ pub struct PoseEstimate {
     /// Brain voxels kept (largest component) on the U-Net grid, and their volume.
     pub brain_voxels: usize,
     pub brain_volume_ml: f64,
-    /// Eye voxels above the eye threshold on the U-Net grid.
+    /// Eye voxels above the eye threshold on the U-Net grid, and their mask
+    /// (all of them, no component selection: the landmark baseline of
+    /// `e3pose sensitivity` splits it into two eyes itself).
     pub eye_voxels: usize,
+    pub eye_mask: Mask,
     /// Rotation recovery diagnostics (raw output norms, sign flip, residual).
     pub axes: AxisEstimate,
     /// Grid of the U-Net input and the brain mask on it.
@@ -154,12 +157,12 @@ fn run_stages(
     let brain_p = seg.probabilities.index_axis(Axis(0), 1);
     let brain_mask = Mask::new(brain_p.mapv(|p| p > config.brain_threshold))
         .largest_component_with(config.connectivity);
-    let eye_voxels = seg
-        .probabilities
-        .index_axis(Axis(0), 2)
-        .iter()
-        .filter(|&&p| p > config.eye_threshold)
-        .count();
+    let eye_mask = Mask::new(
+        seg.probabilities
+            .index_axis(Axis(0), 2)
+            .mapv(|p| p > config.eye_threshold),
+    );
+    let eye_voxels = eye_mask.count();
     let found = (
         brain_mask.centre_of_mass_world(&unet_grid),
         brain_mask.bounding_box(),
@@ -202,6 +205,7 @@ fn run_stages(
         brain_voxels,
         brain_volume_ml,
         eye_voxels,
+        eye_mask,
         axes,
         unet_grid,
         brain_mask,

@@ -726,6 +726,7 @@ fn main() -> Result<()> {
                     diameter_mm: d,
                     kind: LesionKind::Cyst,
                     side: None,
+                    beyond_hemisphere: false,
                 }),
                 ..PhantomOptions::default()
             };
@@ -894,6 +895,7 @@ fn main() -> Result<()> {
                     diameter_mm: d,
                     kind: LesionKind::Cyst,
                     side: None,
+                    beyond_hemisphere: false,
                 }),
                 ..PhantomOptions::default()
             };

@@ -298,7 +298,12 @@ impl Fetus {
                     }
                 }
             };
-            let radius = (spec.diameter_mm / 2.0).min(0.4 * cer.x);
+            let cap = if spec.beyond_hemisphere {
+                0.9 * cer.y
+            } else {
+                0.4 * cer.x
+            };
+            let radius = (spec.diameter_mm / 2.0).min(cap);
             Lesion {
                 centre: v3(
                     s * uniform(rng, 0.32, 0.55) * cer.x,

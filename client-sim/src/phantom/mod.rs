@@ -57,6 +57,12 @@ pub struct LesionSpec {
     pub kind: LesionKind,
     /// `None`: either side at random.
     pub side: Option<Side>,
+    /// `false` (the training data's rule): the radius is capped at 0.4 of the
+    /// cerebrum's half-width, so the lesion stays inside one hemisphere.
+    /// `true`: capped at 0.9 of the cerebrum's antero-posterior semi-axis
+    /// instead, so a large lesion (sensitivity studies go to 70 mm) keeps
+    /// its size and crosses the midline; its centre stays in one hemisphere.
+    pub beyond_hemisphere: bool,
 }
 
 /// Options of [`Phantom::sample_with`].
@@ -132,7 +138,7 @@ impl Phantom {
         options: &PhantomOptions,
     ) -> Result<Phantom, SimError> {
         if let Some(l) = &options.lesion {
-            crate::check_range("lesion diameter (mm)", l.diameter_mm, 0.5, 40.0)?;
+            crate::check_range("lesion diameter (mm)", l.diameter_mm, 0.5, 80.0)?;
         }
         let mut rng = rng_from_seed(derive_seed(seed, 0, 0x5048_414e));
         let biometry = Biometry::sample(ga_weeks, &mut rng)?;
