@@ -20,6 +20,7 @@ pub mod recorder;
 pub mod replay;
 pub mod safety;
 pub mod security;
+pub mod sensitivity;
 pub mod serve;
 pub mod session;
 pub mod tls;

@@ -216,6 +216,35 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         workers: usize,
     },
+    /// Rotation-error sensitivity study: navigator voxel size (with and
+    /// without the spin-history band), initial head orientation and lesion
+    /// size; E(3)-Pose in-process against motion-blind and an eyes-and-brain
+    /// landmark baseline (on the U-Net's masks and on the true labels), all
+    /// on the same simulated navigators. Writes sensitivity.json,
+    /// sensitivity.md and three PNG figures to --out.
+    Sensitivity {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, default_value = "out/sensitivity")]
+        out: PathBuf,
+        /// Navigators (test phantoms) per point.
+        #[arg(long, default_value_t = 20)]
+        per_point: usize,
+        /// First phantom seed (case n uses seed + n; never a training seed by default).
+        #[arg(long, default_value_t = e3pose_server::sensitivity::DEFAULT_BASE_SEED)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendChoice,
+        /// Voxel sizes (mm) of the voxel-size study, comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = e3pose_server::sensitivity::VOXEL_SIZES_MM)]
+        voxel_mm: Vec<f64>,
+        /// Equal bins of the rotation angle (0–180°) of the orientation study.
+        #[arg(long, default_value_t = e3pose_server::sensitivity::ORIENTATION_BINS)]
+        orientation_bins: usize,
+        /// Lesion diameters (mm; 0 = none) of the lesion study, comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = e3pose_server::sensitivity::LESION_SIZES_MM)]
+        lesion_mm: Vec<f64>,
+    },
     /// Estimate head poses in NIfTI volumes (files or directories).
     Estimate {
         #[arg(long, default_value = "models/default")]
@@ -406,6 +435,30 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             e3pose_server::demo::run(model, &options, &mut stdout)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Sensitivity {
+            model,
+            out,
+            per_point,
+            seed,
+            backend,
+            voxel_mm,
+            orientation_bins,
+            lesion_mm,
+        } => {
+            init_logging("text", "warn");
+            let config = e3pose_server::sensitivity::SensitivityConfig {
+                per_point,
+                base_seed: seed,
+                voxel_sizes_mm: voxel_mm,
+                orientation_bins,
+                lesion_sizes_mm: lesion_mm,
+                ..Default::default()
+            };
+            // Refuse bad parameters before the model loads.
+            config.validate()?;
+            let model = load_model(&model, backend)?;
+            sensitivity(&model, &config, &out)
+        }
         Command::Estimate {
             model,
             backend,
@@ -454,6 +507,51 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })
         }
     }
+}
+
+fn sensitivity(
+    model: &e3pose_server::model::Model,
+    config: &e3pose_server::sensitivity::SensitivityConfig,
+    out: &std::path::Path,
+) -> anyhow::Result<ExitCode> {
+    use e3pose_server::sensitivity;
+    let total = (config.points().len() * config.per_point) as u64;
+    let bar = indicatif::ProgressBar::new(total).with_style(
+        indicatif::ProgressStyle::with_template(
+            "sensitivity {bar:30} {pos}/{len} navigators, {elapsed} (eta {eta})  {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut on_navigator = |p: sensitivity::Progress<'_>| {
+        bar.set_position(p.done as u64);
+        let show = |m: &str| {
+            p.record
+                .outcomes
+                .iter()
+                .find(|o| o.method == m)
+                .and_then(|o| o.error_deg)
+                .map_or("fail".to_string(), |e| format!("{e:.0}°"))
+        };
+        bar.set_message(format!(
+            "{} {}: e3pose {}, landmark U-Net {}, oracle {}",
+            p.point.study.name(),
+            p.point.label(),
+            show("e3pose"),
+            show("landmark_unet"),
+            show("landmark_oracle")
+        ));
+    };
+    let report = sensitivity::run(model, config, &mut on_navigator)?;
+    bar.finish_and_clear();
+    let written = sensitivity::write_outputs(&report, out)?;
+    let mut text = sensitivity::markdown(&report);
+    text.push('\n');
+    for w in &written {
+        text.push_str(&format!("wrote {}\n", w.display()));
+    }
+    use std::io::Write;
+    std::io::stdout().write_all(text.as_bytes())?;
+    Ok(ExitCode::SUCCESS)
 }
 
 struct ReplayArgs {

@@ -1,0 +1,1078 @@
+//! `e3pose sensitivity`: rotation error against voxel size (with and without
+//! the spin-history artifact), against the initial head orientation and
+//! against the size of an asymmetric lesion, for E(3)-Pose and three
+//! baselines, all on the same simulated navigators.
+//!
+//! It lives in the server crate, not in `e3pose-sim`, because it runs the
+//! pipeline in-process: the landmark baseline needs the U-Net's eye mask,
+//! which never travels over the wire (and `e3pose-client-sim` cannot link
+//! the server).
+//!
+//! # Navigators
+//! Case n (0 ≤ n < `per_point`) is one test phantom, seed `base_seed + n`
+//! (default 800000: training used the hashed `derive_seed(1, i, 1)` seeds of
+//! `e3pose-sim dataset --seed 1`, the held-out set `--seed 424242`, the study
+//! 700000 + n; see [`training_phantom_seeds`] and its test), GA spread evenly
+//! over [`GA_RANGE_WEEKS`], at its rest pose (a plausible position in the
+//! uterus, orientation spread over SO(3)). Every point of a study images the
+//! same cases with the same FOV jitter, bias field, noise seed and previous
+//! slice, so the curves are paired: only the studied parameter changes.
+//! A navigator is the default 324×324×120 mm FOV, axes along the scanner's
+//! (LPS), centred on the true head centre plus N(0, 8 mm) per axis, SNR 15,
+//! a random order-3 bias field (coefficients ≤ 0.3) and, "with artifact",
+//! the spin-history band of the previous slice: a 3 mm slice of the case's
+//! standard orientation (sagittal, coronal, axial by n mod 3) in the head
+//! frame, offset up to ±0.4 of the half BPD, Δt = 2 s before the navigator
+//! (slice 1 s after the previous navigator, TR 3 s), T1 = 4 s, so α = 0.61.
+//!
+//! # Studies
+//! 1. voxel size 3–8 mm, each with and without the spin-history band;
+//! 2. initial orientation: uniform SO(3) samples (rejection-sampled into
+//!    equal quotas per bin) binned by their angle from the canonical
+//!    orientation (head axes along the scanner axes, R = I), at 6 mm with
+//!    the band; the head sits at the case's rest position;
+//! 3. asymmetric lesion 0–70 mm (a cyst for even n, a haemorrhage for odd,
+//!    side at random) at 6 mm with the band; lesions may cross the midline
+//!    ([`LesionSpec::beyond_hemisphere`]) and are capped at 0.9 of the
+//!    cerebrum's A–P semi-axis, so the effective size is reported too.
+//!
+//! # Methods
+//! - `e3pose`: the full pipeline with the given model, in-process;
+//! - `motion_blind`: the pose of the stack's reference navigator kept for
+//!   every slice. The case's navigator is slice k of a [`STACK_SLICES`]-slice
+//!   stack (k uniform in 1..STACK_SLICES), one navigator per TR of 3 s; the
+//!   head moved under [`MotionModel::default`] for those k TRs. Its error is
+//!   the angle of that motion, which the model (rotations compose as
+//!   ΔR·R) makes independent of the absolute pose and of the image;
+//! - `landmark_unet`: [`landmark::landmark_pose`] on the pipeline's own brain
+//!   mask and eye mask (U-Net grid, thresholds of the bundle);
+//! - `landmark_oracle`: the same on the simulator's true labels on the
+//!   navigator grid (the method's best case).
+//!
+//! The error is the geodesic angle between estimated and true rotation (°).
+//! A failure (the pipeline refuses or finds no brain; fewer than two eye
+//! clusters) is counted per point, never dropped silently; mean ± sd and
+//! median are over the navigators that gave a rotation.
+
+pub mod landmark;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use e3pose_client_sim::chart::{self, Line, LineChart};
+use e3pose_client_sim::phantom::{LABEL_BRAIN, LABEL_EYES};
+use e3pose_client_sim::rng::{derive_seed, normal, rng_from_seed, uniform, uniform_rotation};
+use e3pose_client_sim::stats::{mean_sd, percentile};
+use e3pose_client_sim::{
+    Acquisition, ArtifactSpec, BiasField, LesionKind, LesionSpec, MotionModel, NavigatorSpec,
+    Phantom, PhantomOptions, RenderOptions, SimError, SpinHistory, acquire,
+};
+use e3pose_core::metrics::rotation_error;
+use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
+use e3pose_core::{Mask, Orientation, Plane, Pose};
+use e3pose_kernels::KernelError;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::model::Model;
+use crate::pipeline::estimate_pose;
+
+/// Default first phantom seed (cases use `base_seed + n`).
+pub const DEFAULT_BASE_SEED: u64 = 800_000;
+pub const GA_RANGE_WEEKS: (f64, f64) = (20.0, 38.0);
+pub const VOXEL_SIZES_MM: [f64; 6] = [3.0, 4.0, 5.0, 6.0, 7.0, 8.0];
+pub const LESION_SIZES_MM: [f64; 8] = [0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0];
+pub const ORIENTATION_BINS: usize = 6;
+/// Voxel size of the orientation and lesion studies.
+pub const STUDY_VOXEL_MM: f64 = 6.0;
+pub const SNR: f64 = 15.0;
+pub const BIAS_MAX_COEFFICIENT: f64 = 0.3;
+pub const FOV_JITTER_MM: f64 = 8.0;
+pub const PREVIOUS_SLICE_MM: f64 = 3.0;
+pub const SPIN_HISTORY_DT_S: f64 = 2.0;
+pub const T1_S: f64 = 4.0;
+/// Slices (one navigator each) of the motion-blind baseline's stack.
+pub const STACK_SLICES: usize = 30;
+/// Most uniform SO(3) draws the orientation quotas may take.
+const MAX_ORIENTATION_DRAWS: usize = 50_000_000;
+
+/// The methods, in report order.
+pub const METHODS: [&str; 4] = ["e3pose", "motion_blind", "landmark_unet", "landmark_oracle"];
+
+#[derive(Debug, Error)]
+pub enum SensitivityError {
+    #[error("invalid sensitivity parameter {name}: {reason}")]
+    Param { name: &'static str, reason: String },
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error("building the backend: {0}")]
+    Backend(#[from] KernelError),
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("encoding the report: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("orientation bin {bin} got {got} of {want} samples in {draws} uniform draws")]
+    OrientationQuota {
+        bin: usize,
+        got: usize,
+        want: usize,
+        draws: usize,
+    },
+}
+
+fn param(name: &'static str, reason: impl Into<String>) -> SensitivityError {
+    SensitivityError::Param {
+        name,
+        reason: reason.into(),
+    }
+}
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct SensitivityConfig {
+    /// Navigators (cases) per point.
+    pub per_point: usize,
+    pub base_seed: u64,
+    pub voxel_sizes_mm: Vec<f64>,
+    pub orientation_bins: usize,
+    pub lesion_sizes_mm: Vec<f64>,
+    pub motion: MotionModel,
+}
+
+impl Default for SensitivityConfig {
+    fn default() -> Self {
+        Self {
+            per_point: 20,
+            base_seed: DEFAULT_BASE_SEED,
+            voxel_sizes_mm: VOXEL_SIZES_MM.to_vec(),
+            orientation_bins: ORIENTATION_BINS,
+            lesion_sizes_mm: LESION_SIZES_MM.to_vec(),
+            motion: MotionModel::default(),
+        }
+    }
+}
+
+impl SensitivityConfig {
+    pub fn validate(&self) -> Result<(), SensitivityError> {
+        if self.per_point == 0 || self.per_point > 10_000 {
+            return Err(param(
+                "per-point",
+                format!("{} is not in 1..=10000", self.per_point),
+            ));
+        }
+        if self.base_seed.checked_add(self.per_point as u64).is_none() {
+            return Err(param(
+                "seed",
+                format!("{} + per-point overflows 64 bits", self.base_seed),
+            ));
+        }
+        if self.voxel_sizes_mm.is_empty()
+            || self
+                .voxel_sizes_mm
+                .iter()
+                .any(|v| !(v.is_finite() && (1.0..=12.0).contains(v)))
+        {
+            return Err(param(
+                "voxel sizes",
+                format!(
+                    "{:?}: need at least one, each in 1..=12 mm",
+                    self.voxel_sizes_mm
+                ),
+            ));
+        }
+        if self.orientation_bins == 0 || self.orientation_bins > 36 {
+            return Err(param(
+                "orientation bins",
+                format!("{} is not in 1..=36", self.orientation_bins),
+            ));
+        }
+        if self.lesion_sizes_mm.is_empty()
+            || self
+                .lesion_sizes_mm
+                .iter()
+                .any(|v| !(v.is_finite() && (0.0..=80.0).contains(v)) || (*v > 0.0 && *v < 0.5))
+        {
+            return Err(param(
+                "lesion sizes",
+                format!(
+                    "{:?}: need at least one, each 0 (none) or in 0.5..=80 mm",
+                    self.lesion_sizes_mm
+                ),
+            ));
+        }
+        self.motion.validate()?;
+        Ok(())
+    }
+
+    /// Gestational age of case `n`.
+    pub fn ga_of(&self, n: usize) -> f64 {
+        let (lo, hi) = GA_RANGE_WEEKS;
+        if self.per_point <= 1 {
+            return 0.5 * (lo + hi);
+        }
+        lo + (hi - lo) * n as f64 / (self.per_point - 1) as f64
+    }
+
+    /// Every point of the three studies, in report order.
+    pub fn points(&self) -> Vec<Point> {
+        let mut v = Vec::new();
+        for &mm in &self.voxel_sizes_mm {
+            for spin in [false, true] {
+                v.push(Point {
+                    study: Study::VoxelSize,
+                    voxel_mm: mm,
+                    spin_history: spin,
+                    orientation_bin: None,
+                    lesion_mm: 0.0,
+                });
+            }
+        }
+        for b in 0..self.orientation_bins {
+            v.push(Point {
+                study: Study::Orientation,
+                voxel_mm: STUDY_VOXEL_MM,
+                spin_history: true,
+                orientation_bin: Some(bin_range_deg(b, self.orientation_bins)),
+                lesion_mm: 0.0,
+            });
+        }
+        for &mm in &self.lesion_sizes_mm {
+            v.push(Point {
+                study: Study::Lesion,
+                voxel_mm: STUDY_VOXEL_MM,
+                spin_history: true,
+                orientation_bin: None,
+                lesion_mm: mm,
+            });
+        }
+        v
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Study {
+    VoxelSize,
+    Orientation,
+    Lesion,
+}
+
+impl Study {
+    pub fn name(self) -> &'static str {
+        match self {
+            Study::VoxelSize => "voxel_size",
+            Study::Orientation => "orientation",
+            Study::Lesion => "lesion",
+        }
+    }
+}
+
+/// One point of a study: the parameters its navigators share.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Point {
+    pub study: Study,
+    pub voxel_mm: f64,
+    pub spin_history: bool,
+    /// [lo, hi) degrees from the canonical orientation (orientation study).
+    pub orientation_bin: Option<[f64; 2]>,
+    /// Requested lesion diameter (0: none).
+    pub lesion_mm: f64,
+}
+
+impl Point {
+    pub fn label(&self) -> String {
+        match self.study {
+            Study::VoxelSize => format!(
+                "{} mm, {}",
+                self.voxel_mm,
+                if self.spin_history {
+                    "spin history"
+                } else {
+                    "no spin history"
+                }
+            ),
+            Study::Orientation => {
+                let [a, b] = self.orientation_bin.unwrap_or([0.0, 180.0]);
+                format!("{a:.0}–{b:.0}°")
+            }
+            Study::Lesion => format!("{} mm", self.lesion_mm),
+        }
+    }
+}
+
+/// [lo, hi) of bin `b` of `bins` equal bins over 0–180°.
+pub fn bin_range_deg(b: usize, bins: usize) -> [f64; 2] {
+    let w = 180.0 / bins.max(1) as f64;
+    [b as f64 * w, (b + 1) as f64 * w]
+}
+
+/// The bin of a rotation angle (radians, 0..=π; π falls in the last bin).
+/// `None` for a non-finite or out-of-range angle or no bins.
+pub fn orientation_bin(angle_rad: f64, bins: usize) -> Option<usize> {
+    let pi = std::f64::consts::PI;
+    if bins == 0 || !angle_rad.is_finite() || !(0.0..=pi + 1e-12).contains(&angle_rad) {
+        return None;
+    }
+    Some(((angle_rad / pi * bins as f64) as usize).min(bins - 1))
+}
+
+/// `per_bin` rotations per bin, drawn uniformly on SO(3) (rejection into
+/// the bins of their angle), reproducible from `seed`.
+pub fn orientation_samples(
+    bins: usize,
+    per_bin: usize,
+    seed: u64,
+) -> Result<Vec<Vec<Rotation3<f64>>>, SensitivityError> {
+    if bins == 0 {
+        return Err(param("orientation bins", "0"));
+    }
+    let mut rng = rng_from_seed(derive_seed(seed, 0, 0x4f52_4945));
+    let mut out: Vec<Vec<Rotation3<f64>>> = vec![Vec::with_capacity(per_bin); bins];
+    let mut draws = 0;
+    while out.iter().any(|b| b.len() < per_bin) {
+        if draws >= MAX_ORIENTATION_DRAWS {
+            let (bin, got) = out
+                .iter()
+                .enumerate()
+                .map(|(i, b)| (i, b.len()))
+                .find(|(_, l)| *l < per_bin)
+                .unwrap_or((0, 0));
+            return Err(SensitivityError::OrientationQuota {
+                bin,
+                got,
+                want: per_bin,
+                draws,
+            });
+        }
+        draws += 1;
+        let r = uniform_rotation(&mut rng);
+        if let Some(b) = orientation_bin(r.angle(), bins)
+            && out[b].len() < per_bin
+        {
+            out[b].push(r);
+        }
+    }
+    Ok(out)
+}
+
+/// The phantom seeds `e3pose-sim dataset --seed S --n N` uses.
+pub fn training_phantom_seeds(dataset_seed: u64, n: usize) -> impl Iterator<Item = u64> {
+    (0..n as u64).map(move |i| derive_seed(dataset_seed, i, 1))
+}
+
+/// One method's result on one navigator.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Outcome {
+    pub method: &'static str,
+    pub error_deg: Option<f64>,
+    /// Why it gave no rotation.
+    pub failure: Option<String>,
+}
+
+impl Outcome {
+    fn of(method: &'static str, r: Result<f64, String>) -> Self {
+        match r {
+            Ok(e) => Outcome {
+                method,
+                error_deg: Some(e),
+                failure: None,
+            },
+            Err(f) => Outcome {
+                method,
+                error_deg: None,
+                failure: Some(f),
+            },
+        }
+    }
+}
+
+/// One navigator and what every method made of it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NavigatorRecord {
+    pub point: usize,
+    pub study: Study,
+    pub case: usize,
+    pub phantom_seed: u64,
+    pub ga_weeks: f64,
+    pub voxel_mm: f64,
+    pub spin_history: bool,
+    /// Angle of the true head rotation from the canonical orientation (°).
+    pub true_angle_deg: f64,
+    pub lesion_mm: f64,
+    /// Diameter of the lesion as drawn (after the anatomical cap).
+    pub effective_lesion_mm: f64,
+    /// TRs since the motion-blind reference navigator.
+    pub motion_blind_trs: usize,
+    pub e3pose_ms: Option<f64>,
+    pub outcomes: Vec<Outcome>,
+}
+
+/// One method at one point.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MethodSummary {
+    pub method: &'static str,
+    /// Navigators tried; `failures` of them gave no rotation; the statistics
+    /// are over the other n − failures.
+    pub n: usize,
+    pub failures: usize,
+    pub mean_deg: Option<f64>,
+    pub sd_deg: Option<f64>,
+    pub median_deg: Option<f64>,
+}
+
+impl MethodSummary {
+    fn of(method: &'static str, outcomes: &[&Outcome]) -> Self {
+        let ok: Vec<f64> = outcomes.iter().filter_map(|o| o.error_deg).collect();
+        let ms = mean_sd(&ok);
+        MethodSummary {
+            method,
+            n: outcomes.len(),
+            failures: outcomes.len() - ok.len(),
+            mean_deg: ms.map(|m| m.0),
+            sd_deg: ms.map(|m| m.1),
+            median_deg: percentile(&ok, 50.0),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PointResult {
+    pub index: usize,
+    #[serde(flatten)]
+    pub point: Point,
+    pub label: String,
+    pub effective_lesion_mm_mean: Option<f64>,
+    pub methods: Vec<MethodSummary>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SensitivityReport {
+    pub generator: String,
+    pub model_id: String,
+    pub per_point: usize,
+    pub base_seed: u64,
+    pub ga_range_weeks: [f64; 2],
+    pub methods: Vec<&'static str>,
+    pub definitions: std::collections::BTreeMap<&'static str, &'static str>,
+    pub elapsed_s: f64,
+    pub points: Vec<PointResult>,
+    pub navigators: Vec<NavigatorRecord>,
+}
+
+const DEFINITIONS: [(&str, &str); 8] = [
+    (
+        "error",
+        "geodesic angle between estimated and true head rotation, degrees: arccos((trace(R_est R_true^T) - 1) / 2)",
+    ),
+    (
+        "failure",
+        "the method gave no rotation (pipeline refused or found no brain; fewer than two eye clusters); counted, not dropped; mean, sd and median are over the other navigators",
+    ),
+    (
+        "navigator",
+        "324x324x120 mm FOV along the scanner axes, centred on the head + N(0, 8 mm), SNR 15, order-3 bias field (coefficients <= 0.3); with spin history: the band of a 3 mm previous slice (sagittal/coronal/axial of the head by case), dt 2 s, T1 4 s (alpha 0.61)",
+    ),
+    (
+        "cases",
+        "case n: phantom seed base_seed + n, GA evenly over 20-38 weeks, rest pose; the same cases, FOV jitter, bias, noise seed and previous slice at every point of a study (paired)",
+    ),
+    (
+        "motion_blind",
+        "the pose of the stack's reference navigator kept: the navigator is slice k (uniform 1..29) of a 30-slice stack at TR 3 s, the head moved under the default motion model for k TRs; error = angle of that motion (independent of the absolute pose and of the image)",
+    ),
+    (
+        "landmark_unet",
+        "brain centre of mass + two eye centroids (2-means on the eye voxels within 90 mm of the brain centre) from the pipeline's own U-Net masks, head frame by the ground truth's rule; left/right from the brain shape (e_y along the brain's long A-P axis, not e_z)",
+    ),
+    (
+        "landmark_oracle",
+        "the same landmark method on the simulator's true labels (1 brain, 2 eyes) on the navigator grid",
+    ),
+    (
+        "orientation",
+        "uniform SO(3) rotations rejection-sampled into equal quotas per bin of their angle from the canonical orientation (head axes = scanner axes), head at the case's rest position",
+    ),
+];
+
+/// Progress after each navigator.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress<'a> {
+    pub done: usize,
+    pub total: usize,
+    pub point: &'a Point,
+    pub record: &'a NavigatorRecord,
+}
+
+/// What a case shares across the points of a study.
+struct Case {
+    n: usize,
+    seed: u64,
+    ga: f64,
+    rest: Pose,
+    /// Rotation since the motion-blind reference, and its TR count.
+    blind_deg: f64,
+    blind_trs: usize,
+}
+
+fn case(config: &SensitivityConfig, n: usize) -> Result<Case, SensitivityError> {
+    let seed = config.base_seed + n as u64;
+    let ga = config.ga_of(n);
+    let rest = Phantom::sample(ga, seed)?.rest_pose();
+    let mut rng = rng_from_seed(derive_seed(config.base_seed, n as u64, 0x424c_494e));
+    let k = (1 + uniform(&mut rng, 0.0, (STACK_SLICES - 1) as f64) as usize).min(STACK_SLICES - 1);
+    let traj = config.motion.simulate(
+        &Pose::identity(),
+        k + 1,
+        derive_seed(config.base_seed, n as u64, 0x4d4f_5449),
+    )?;
+    let blind = traj
+        .samples
+        .last()
+        .map_or(0.0, |s| s.pose.rotation.angle().to_degrees());
+    Ok(Case {
+        n,
+        seed,
+        ga,
+        rest,
+        blind_deg: blind,
+        blind_trs: k,
+    })
+}
+
+/// Renders case `c`'s navigator of `point` with the head at `pose`.
+fn navigator(
+    config: &SensitivityConfig,
+    c: &Case,
+    phantom: &Phantom,
+    pose: &Pose,
+    point: &Point,
+) -> Result<Acquisition, SensitivityError> {
+    // Every random choice is drawn before anything depends on the point.
+    let mut rng = rng_from_seed(derive_seed(config.base_seed, c.n as u64, 0x4e41_5601));
+    let jitter = Vector3::new(normal(&mut rng), normal(&mut rng), normal(&mut rng)) * FOV_JITTER_MM;
+    let orientation = [
+        Orientation::Sagittal,
+        Orientation::Coronal,
+        Orientation::Axial,
+    ][c.n % 3];
+    let offset = uniform(&mut rng, -0.4, 0.4) * phantom.biometry.bpd_mm / 2.0;
+    let spec =
+        NavigatorSpec::new(Point3::from(pose.translation + jitter)).with_voxel_mm(point.voxel_mm);
+    let grid = spec.grid()?;
+    let bias = BiasField::random_for_grid(&mut rng, &grid, BIAS_MAX_COEFFICIENT)?;
+    let r = pose.rotation * orientation.rotation();
+    let normal_w: Vector3<f64> = r.matrix().column(2).into_owned();
+    let plane = Plane::new(Pose::new(r, pose.translation + normal_w * offset));
+    let spin = SpinHistory::new(plane, PREVIOUS_SLICE_MM, SPIN_HISTORY_DT_S, T1_S)?;
+    let artifacts = ArtifactSpec {
+        snr: Some(SNR),
+        bias: Some(bias),
+        spin_history: point.spin_history.then_some(spin),
+        ..ArtifactSpec::none()
+    };
+    Ok(acquire(
+        phantom,
+        pose,
+        &grid,
+        &artifacts,
+        &RenderOptions::default(),
+        derive_seed(config.base_seed, c.n as u64, 0x4e4f_4953),
+    )?)
+}
+
+fn deg(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
+    rotation_error(a, b).to_degrees()
+}
+
+/// Runs every point on every case; `progress` is called after each navigator.
+pub fn run(
+    model: &Model,
+    config: &SensitivityConfig,
+    progress: &mut dyn FnMut(Progress<'_>),
+) -> Result<SensitivityReport, SensitivityError> {
+    config.validate()?;
+    let t0 = Instant::now();
+    let mut backend = (model.factory)()?;
+    let points = config.points();
+    let cases: Vec<Case> = (0..config.per_point)
+        .map(|n| case(config, n))
+        .collect::<Result<_, _>>()?;
+    let rotations =
+        orientation_samples(config.orientation_bins, config.per_point, config.base_seed)?;
+    let total = points.len() * cases.len();
+    let mut navigators = Vec::with_capacity(total);
+    for (pi, point) in points.iter().enumerate() {
+        for c in &cases {
+            let options = PhantomOptions {
+                lesion: (point.lesion_mm > 0.0).then_some(LesionSpec {
+                    diameter_mm: point.lesion_mm,
+                    kind: if c.n % 2 == 0 {
+                        LesionKind::Cyst
+                    } else {
+                        LesionKind::Hemorrhage
+                    },
+                    side: None,
+                    beyond_hemisphere: true,
+                }),
+                ..PhantomOptions::default()
+            };
+            let phantom = Phantom::sample_with(c.ga, c.seed, &options)?;
+            let pose = match point.orientation_bin {
+                Some(_) => {
+                    let b = orientation_bin_index(point, config.orientation_bins);
+                    Pose::new(rotations[b][c.n], c.rest.translation)
+                }
+                None => c.rest,
+            };
+            let acq = navigator(config, c, &phantom, &pose, point)?;
+            let truth = acq.pose.rotation;
+            let t = Instant::now();
+            let est = estimate_pose(backend.as_mut(), &model.preprocess, &acq.volume);
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let (e3, unet) = match &est {
+                Ok(e) => (
+                    Ok(deg(&e.pose.rotation, &truth)),
+                    landmark::landmark_pose(&e.brain_mask, &e.eye_mask, &e.unet_grid)
+                        .map(|f| deg(&f.pose.rotation, &truth))
+                        .map_err(|x| x.to_string()),
+                ),
+                Err(x) => (
+                    Err(x.to_string()),
+                    Err(format!("pipeline gave no masks: {x}")),
+                ),
+            };
+            let oracle = landmark::landmark_pose(
+                &Mask::from_labels(&acq.labels, LABEL_BRAIN),
+                &Mask::from_labels(&acq.labels, LABEL_EYES),
+                acq.volume.grid(),
+            )
+            .map(|f| deg(&f.pose.rotation, &truth))
+            .map_err(|x| x.to_string());
+            let record = NavigatorRecord {
+                point: pi,
+                study: point.study,
+                case: c.n,
+                phantom_seed: c.seed,
+                ga_weeks: c.ga,
+                voxel_mm: point.voxel_mm,
+                spin_history: point.spin_history,
+                true_angle_deg: truth.angle().to_degrees(),
+                lesion_mm: point.lesion_mm,
+                effective_lesion_mm: phantom.lesion().map_or(0.0, |(_, r)| 2.0 * r),
+                motion_blind_trs: c.blind_trs,
+                e3pose_ms: est.is_ok().then_some(ms),
+                outcomes: vec![
+                    Outcome::of(METHODS[0], e3),
+                    Outcome::of(METHODS[1], Ok(c.blind_deg)),
+                    Outcome::of(METHODS[2], unet),
+                    Outcome::of(METHODS[3], oracle),
+                ],
+            };
+            navigators.push(record);
+            if let Some(record) = navigators.last() {
+                progress(Progress {
+                    done: navigators.len(),
+                    total,
+                    point,
+                    record,
+                });
+            }
+        }
+    }
+    let results = summarise(&points, &navigators);
+    Ok(SensitivityReport {
+        generator: concat!("e3pose sensitivity ", env!("CARGO_PKG_VERSION")).into(),
+        model_id: model.id.clone(),
+        per_point: config.per_point,
+        base_seed: config.base_seed,
+        ga_range_weeks: [GA_RANGE_WEEKS.0, GA_RANGE_WEEKS.1],
+        methods: METHODS.to_vec(),
+        definitions: DEFINITIONS.into_iter().collect(),
+        elapsed_s: t0.elapsed().as_secs_f64(),
+        points: results,
+        navigators,
+    })
+}
+
+fn orientation_bin_index(point: &Point, bins: usize) -> usize {
+    let lo = point.orientation_bin.map_or(0.0, |b| b[0]);
+    orientation_bin((lo + 0.5 * 180.0 / bins as f64).to_radians(), bins).unwrap_or(0)
+}
+
+/// Per-point, per-method summaries of the navigator records.
+pub fn summarise(points: &[Point], navigators: &[NavigatorRecord]) -> Vec<PointResult> {
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let recs: Vec<&NavigatorRecord> = navigators.iter().filter(|r| r.point == i).collect();
+            let lesions: Vec<f64> = recs.iter().map(|r| r.effective_lesion_mm).collect();
+            PointResult {
+                index: i,
+                point: *p,
+                label: p.label(),
+                effective_lesion_mm_mean: (p.study == Study::Lesion)
+                    .then(|| mean_sd(&lesions).map(|m| m.0))
+                    .flatten(),
+                methods: METHODS
+                    .iter()
+                    .map(|m| {
+                        let o: Vec<&Outcome> = recs
+                            .iter()
+                            .flat_map(|r| r.outcomes.iter().filter(|o| o.method == *m))
+                            .collect();
+                        MethodSummary::of(m, &o)
+                    })
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+fn cell(m: &MethodSummary) -> String {
+    match (m.mean_deg, m.sd_deg, m.median_deg) {
+        (Some(a), Some(s), Some(md)) => format!(
+            "{a:.1} ± {s:.1} ({md:.1}) n={} f={}",
+            m.n - m.failures,
+            m.failures
+        ),
+        _ => format!("— n=0 f={}", m.failures),
+    }
+}
+
+/// The report as markdown: one table per study.
+pub fn markdown(report: &SensitivityReport) -> String {
+    let mut s = String::from("## Sensitivity\n\n");
+    s.push_str(&format!(
+        "Model `{}`; {} navigators per point (test phantoms, seeds {}..{}, GA {}–{} weeks); {:.0} s. \
+         Rotation error in degrees: mean ± sd (median), n = navigators that gave a rotation, \
+         f = failures (no rotation: counted, not dropped).\n\n",
+        report.model_id,
+        report.per_point,
+        report.base_seed,
+        report.base_seed + report.per_point as u64 - 1,
+        report.ga_range_weeks[0],
+        report.ga_range_weeks[1],
+        report.elapsed_s
+    ));
+    let header = "| E(3)-Pose | motion-blind | landmark (U-Net masks) | landmark (true labels) |";
+    for (study, title, first) in [
+        (Study::VoxelSize, "Voxel size", "| voxel | spin history "),
+        (
+            Study::Orientation,
+            "Initial orientation (6 mm, spin history)",
+            "| angle from canonical ",
+        ),
+        (
+            Study::Lesion,
+            "Asymmetric lesion (6 mm, spin history)",
+            "| lesion (drawn) ",
+        ),
+    ] {
+        s.push_str(&format!("### {title}\n\n{first}{header}\n"));
+        let cols = first.matches('|').count() + 4;
+        s.push_str(&"|---".repeat(cols));
+        s.push_str("|\n");
+        for p in report.points.iter().filter(|p| p.point.study == study) {
+            let lead = match study {
+                Study::VoxelSize => format!(
+                    "| {} mm | {} ",
+                    p.point.voxel_mm,
+                    if p.point.spin_history { "yes" } else { "no" }
+                ),
+                Study::Orientation => format!("| {} ", p.label),
+                Study::Lesion => format!(
+                    "| {} mm ({:.0} mm) ",
+                    p.point.lesion_mm,
+                    p.effective_lesion_mm_mean.unwrap_or(0.0)
+                ),
+            };
+            s.push_str(&lead);
+            for m in &p.methods {
+                s.push_str(&format!("| {} ", cell(m)));
+            }
+            s.push_str("|\n");
+        }
+        s.push('\n');
+    }
+    s.push_str("Definitions:\n\n");
+    for (k, v) in &report.definitions {
+        s.push_str(&format!("- **{k}**: {v}\n"));
+    }
+    s
+}
+
+const COLOURS: [[u8; 3]; 4] = [chart::BLUE, chart::GREY, chart::ORANGE, chart::GREEN];
+const NAMES: [&str; 4] = [
+    "E(3)-POSE",
+    "MOTION-BLIND",
+    "LANDMARK (U-NET MASKS)",
+    "LANDMARK (TRUE LABELS)",
+];
+
+fn lines_for(
+    report: &SensitivityReport,
+    study: Study,
+    filter: impl Fn(&PointResult) -> bool,
+    x: impl Fn(&PointResult) -> f64,
+    dashed: bool,
+    suffix: &str,
+) -> Vec<Line> {
+    let pts: Vec<&PointResult> = report
+        .points
+        .iter()
+        .filter(|p| p.point.study == study && filter(p))
+        .collect();
+    (0..METHODS.len())
+        .map(|m| {
+            let (n, f) = pts.iter().fold((0, 0), |(n, f), p| {
+                (n + p.methods[m].n, f + p.methods[m].failures)
+            });
+            Line {
+                name: format!("{}{suffix} (FAILED {f}/{n})", NAMES[m]),
+                color: COLOURS[m],
+                dashed,
+                points: pts
+                    .iter()
+                    .map(|p| (x(p), p.methods[m].mean_deg, p.methods[m].sd_deg))
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+/// The three figures.
+pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
+    let caption = format!(
+        "MEAN ± SD OVER THE NAVIGATORS THAT GAVE A ROTATION, {} PER POINT. MODEL {}",
+        report.per_point, report.model_id
+    );
+    let mut voxel = lines_for(
+        report,
+        Study::VoxelSize,
+        |p| p.point.spin_history,
+        |p| p.point.voxel_mm,
+        false,
+        "",
+    );
+    voxel.extend(lines_for(
+        report,
+        Study::VoxelSize,
+        |p| !p.point.spin_history,
+        |p| p.point.voxel_mm,
+        true,
+        ", NO SPIN HIST.",
+    ));
+    let orient = lines_for(
+        report,
+        Study::Orientation,
+        |_| true,
+        |p| p.point.orientation_bin.map_or(0.0, |b| 0.5 * (b[0] + b[1])),
+        false,
+        "",
+    );
+    let bins: Vec<(f64, String)> = report
+        .points
+        .iter()
+        .filter_map(|p| p.point.orientation_bin)
+        .map(|b| (0.5 * (b[0] + b[1]), format!("{:.0}-{:.0}", b[0], b[1])))
+        .collect();
+    let lesion = lines_for(
+        report,
+        Study::Lesion,
+        |_| true,
+        |p| p.point.lesion_mm,
+        false,
+        "",
+    );
+    let chart =
+        |title: &str, x_label: &str, lines: Vec<Line>, x_ticks: Vec<(f64, String)>| LineChart {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: "ROTATION ERROR (°)".into(),
+            caption: caption.clone(),
+            x_ticks,
+            y_range: Some((0.0, 180.0)),
+            lines,
+        };
+    vec![
+        (
+            "error_vs_voxel_size.png",
+            chart(
+                "ROTATION ERROR VS NAVIGATOR VOXEL SIZE (SOLID: WITH SPIN-HISTORY BAND, DASHED: WITHOUT)",
+                "NAVIGATOR VOXEL SIZE (MM, ISOTROPIC)",
+                voxel,
+                Vec::new(),
+            ),
+        ),
+        (
+            "error_vs_orientation.png",
+            chart(
+                "ROTATION ERROR VS INITIAL HEAD ORIENTATION (6 MM, SPIN-HISTORY BAND)",
+                "ROTATION ANGLE FROM THE CANONICAL ORIENTATION (°, BIN)",
+                orient,
+                bins,
+            ),
+        ),
+        (
+            "error_vs_lesion_size.png",
+            chart(
+                "ROTATION ERROR VS ASYMMETRIC LESION DIAMETER (6 MM, SPIN-HISTORY BAND)",
+                "LESION DIAMETER REQUESTED (MM)",
+                lesion,
+                Vec::new(),
+            ),
+        ),
+    ]
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<(), SensitivityError> {
+    std::fs::write(path, bytes).map_err(|source| SensitivityError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// Writes `sensitivity.json`, `sensitivity.md` and the figures under `out`.
+pub fn write_outputs(
+    report: &SensitivityReport,
+    out: &Path,
+) -> Result<Vec<PathBuf>, SensitivityError> {
+    std::fs::create_dir_all(out).map_err(|source| SensitivityError::Io {
+        path: out.display().to_string(),
+        source,
+    })?;
+    let mut written = Vec::new();
+    let json = out.join("sensitivity.json");
+    write(&json, serde_json::to_string_pretty(report)?.as_bytes())?;
+    written.push(json);
+    let md = out.join("sensitivity.md");
+    write(&md, markdown(report).as_bytes())?;
+    written.push(md);
+    for (name, c) in charts(report) {
+        let p = out.join(name);
+        chart::line_chart(&c).write_png(&p)?;
+        written.push(p);
+    }
+    Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn angles_fall_in_their_bins() {
+        let d = |x: f64| x.to_radians();
+        assert_eq!(orientation_bin(0.0, 6), Some(0));
+        assert_eq!(orientation_bin(d(29.9), 6), Some(0));
+        assert_eq!(orientation_bin(d(30.0), 6), Some(1));
+        assert_eq!(orientation_bin(d(179.9), 6), Some(5));
+        assert_eq!(orientation_bin(std::f64::consts::PI, 6), Some(5));
+        assert_eq!(orientation_bin(d(90.0), 1), Some(0));
+        assert_eq!(orientation_bin(-0.1, 6), None);
+        assert_eq!(orientation_bin(d(181.0), 6), None);
+        assert_eq!(orientation_bin(f64::NAN, 6), None);
+        assert_eq!(orientation_bin(1.0, 0), None);
+        assert_eq!(bin_range_deg(2, 6), [60.0, 90.0]);
+    }
+
+    #[test]
+    fn orientation_samples_fill_every_bin_with_angles_inside_it() {
+        let s = orientation_samples(6, 5, 9).expect("quotas");
+        assert_eq!(s.len(), 6);
+        for (b, rs) in s.iter().enumerate() {
+            assert_eq!(rs.len(), 5);
+            let [lo, hi] = bin_range_deg(b, 6);
+            for r in rs {
+                let a = r.angle().to_degrees();
+                assert!(a >= lo && a < hi + 1e-9, "bin {b}: {a}°");
+            }
+        }
+        assert_eq!(
+            orientation_samples(6, 5, 9).expect("quotas")[0][0],
+            s[0][0],
+            "reproducible"
+        );
+        assert!(orientation_samples(0, 5, 9).is_err());
+    }
+
+    #[test]
+    fn malformed_parameters_are_refused_with_their_name() {
+        let ok = SensitivityConfig::default();
+        assert!(ok.validate().is_ok());
+        let bad = [
+            SensitivityConfig {
+                per_point: 0,
+                ..ok.clone()
+            },
+            SensitivityConfig {
+                base_seed: u64::MAX,
+                ..ok.clone()
+            },
+            SensitivityConfig {
+                voxel_sizes_mm: vec![6.0, f64::NAN],
+                ..ok.clone()
+            },
+            SensitivityConfig {
+                voxel_sizes_mm: vec![],
+                ..ok.clone()
+            },
+            SensitivityConfig {
+                orientation_bins: 0,
+                ..ok.clone()
+            },
+            SensitivityConfig {
+                lesion_sizes_mm: vec![-10.0],
+                ..ok.clone()
+            },
+            SensitivityConfig {
+                lesion_sizes_mm: vec![100.0],
+                ..ok.clone()
+            },
+        ];
+        for c in bad {
+            match c.validate() {
+                Err(SensitivityError::Param { name, reason }) => {
+                    assert!(!name.is_empty() && !reason.is_empty())
+                }
+                other => panic!("{c:?} gave {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn default_cases_never_reuse_a_training_or_test_phantom_seed() {
+        let c = SensitivityConfig::default();
+        let ours = c.base_seed..c.base_seed + 1000;
+        // the default model's training set and its held-out set (MODEL_CARD.md)
+        for s in training_phantom_seeds(1, 2400).chain(training_phantom_seeds(424242, 240)) {
+            assert!(!ours.contains(&s), "seed {s}");
+        }
+        // and the study's stacks (700000 + n)
+        assert!(ours.start >= 700_000 + 10_000);
+    }
+
+    #[test]
+    fn points_cover_the_three_studies() {
+        let p = SensitivityConfig::default().points();
+        assert_eq!(p.len(), 12 + 6 + 8);
+        assert_eq!(
+            p.iter()
+                .filter(|p| p.study == Study::VoxelSize && p.spin_history)
+                .count(),
+            6
+        );
+        assert!(
+            p.iter()
+                .filter(|p| p.study != Study::VoxelSize)
+                .all(|p| p.spin_history && p.voxel_mm == 6.0)
+        );
+        assert_eq!(p[12].orientation_bin, Some([0.0, 30.0]));
+        assert_eq!(orientation_bin_index(&p[17], 6), 5);
+    }
+}

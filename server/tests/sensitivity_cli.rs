@@ -1,0 +1,145 @@
+//! `e3pose sensitivity` end to end on a handful of navigators with the
+//! shipped model: the JSON has every point, method and navigator, failures
+//! add up, and the figures are PNGs. Bad parameters fail with a message.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+#[test]
+fn a_small_run_writes_the_report_with_the_expected_structure() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        .args(["sensitivity", "--backend", "cpu", "--model"])
+        .arg(root().join("models/default"))
+        .arg("--out")
+        .arg(dir.path())
+        .args([
+            "--per-point",
+            "2",
+            "--voxel-mm",
+            "6",
+            "--orientation-bins",
+            "1",
+            "--lesion-mm",
+            "0,30",
+        ])
+        .output()
+        .expect("run e3pose");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sensitivity failed: {stderr}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("### Voxel size"), "{stdout}");
+
+    let text = std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json");
+    let r: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
+    assert_eq!(r["per_point"], 2);
+    let methods: Vec<&str> = r["methods"]
+        .as_array()
+        .expect("methods")
+        .iter()
+        .map(|m| m.as_str().expect("name"))
+        .collect();
+    assert_eq!(
+        methods,
+        ["e3pose", "motion_blind", "landmark_unet", "landmark_oracle"]
+    );
+    // 6 mm with and without the band, one orientation bin, lesions 0 and 30 mm
+    let points = r["points"].as_array().expect("points");
+    let studies: Vec<&str> = points
+        .iter()
+        .map(|p| p["study"].as_str().expect("study"))
+        .collect();
+    assert_eq!(
+        studies,
+        [
+            "voxel_size",
+            "voxel_size",
+            "orientation",
+            "lesion",
+            "lesion"
+        ]
+    );
+    assert_eq!(
+        points[2]["orientation_bin"],
+        serde_json::json!([0.0, 180.0])
+    );
+    for p in points {
+        let ms = p["methods"].as_array().expect("methods");
+        assert_eq!(ms.len(), 4);
+        for m in ms {
+            assert_eq!(m["n"], 2, "{m}");
+            let failures = m["failures"].as_u64().expect("failures");
+            assert!(failures <= 2);
+            // statistics exactly when something succeeded
+            assert_eq!(m["mean_deg"].is_null(), failures == 2, "{m}");
+            if let Some(mean) = m["mean_deg"].as_f64() {
+                assert!((0.0..=180.0).contains(&mean), "{m}");
+                assert!(m["sd_deg"].as_f64().is_some() && m["median_deg"].as_f64().is_some());
+            }
+        }
+        // motion-blind never fails: it does not look at the image
+        assert_eq!(ms[1]["failures"], 0);
+    }
+    assert!(
+        points[4]["effective_lesion_mm_mean"]
+            .as_f64()
+            .expect("lesion")
+            > 0.0
+    );
+    let navs = r["navigators"].as_array().expect("navigators");
+    assert_eq!(navs.len(), 5 * 2);
+    for n in navs {
+        let outcomes = n["outcomes"].as_array().expect("outcomes");
+        assert_eq!(outcomes.len(), 4);
+        for o in outcomes {
+            // an error or a reason, never both, never neither
+            assert_ne!(o["error_deg"].is_null(), o["failure"].is_null(), "{o}");
+        }
+        let seed = n["phantom_seed"].as_u64().expect("seed");
+        assert!((800_000..800_002).contains(&seed));
+    }
+    for png in [
+        "error_vs_voxel_size.png",
+        "error_vs_orientation.png",
+        "error_vs_lesion_size.png",
+    ] {
+        let bytes = std::fs::read(dir.path().join(png)).expect("figure");
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
+    }
+    assert!(dir.path().join("sensitivity.md").exists());
+}
+
+#[test]
+fn malformed_parameters_fail_with_a_message_not_a_panic() {
+    for args in [
+        &["--per-point", "0"][..],
+        &["--voxel-mm", "6,nan"],
+        &["--voxel-mm", "40"],
+        &["--orientation-bins", "0"],
+        &["--lesion-mm=-5"],
+        &["--per-point", "many"],
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+            .args([
+                "sensitivity",
+                "--backend",
+                "cpu",
+                "--out",
+                "/nonexistent/never-written",
+            ])
+            .args(args)
+            .output()
+            .expect("run e3pose");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("error"),
+            "{args:?} gave no error message: {stderr}"
+        );
+    }
+}
