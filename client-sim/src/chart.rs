@@ -510,7 +510,7 @@ fn segment(img: &mut RgbImage, a: (i64, i64), b: (i64, i64), c: [u8; 3], dashed:
     let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
     let mut step = 0usize;
     loop {
-        if !dashed || (step / 6) % 2 == 0 {
+        if !dashed || (step / 6).is_multiple_of(2) {
             for (ox, oy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
                 if x + ox >= 0 && y + oy >= 0 {
                     img.put((x + ox) as usize, (y + oy) as usize, c);
@@ -614,7 +614,8 @@ pub fn line_chart(chart: &LineChart) -> RgbImage {
         let mut v = Vec::new();
         let mut t = (xlo / step).ceil() * step;
         while t <= xhi {
-            v.push((t, label(t, step)));
+            // + 0.0 turns a -0 (from ceil of a small negative) into 0
+            v.push((t, label(t + 0.0, step)));
             t += step;
         }
         v
