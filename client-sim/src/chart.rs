@@ -143,22 +143,7 @@ fn draw_panel(img: &mut RgbImage, p: &Panel, y_off: usize) {
     };
     let py =
         |v: f64| -> i64 { (y1 as f64 - (v - lo) / (hi - lo) * (y1 - y0) as f64).round() as i64 };
-    let mut t = lo;
-    while t <= hi + step * 1e-6 {
-        let y = py(t).max(0) as usize;
-        for x in x0..x1 {
-            img.put(x, y, GRID);
-        }
-        let s = label(t, step);
-        text(
-            img,
-            &s,
-            LEFT.saturating_sub(6 + text_width(&s, 1)),
-            y.saturating_sub(3),
-            INK,
-        );
-        t += step;
-    }
+    y_grid(img, (x0, x1), (lo, hi, step), py);
     for y in y0..=y1 {
         img.put(x0, y, INK);
     }
@@ -385,6 +370,32 @@ fn axis_range(values: impl Iterator<Item = f64>, from_zero: bool) -> (f64, f64, 
     ((lo / step).floor() * step, (hi / step).ceil() * step, step)
 }
 
+/// Horizontal grid lines with their value labels left of the plot, at every
+/// `step` from `lo` to `hi`; `py` maps a value to its pixel row.
+fn y_grid(
+    img: &mut RgbImage,
+    (x0, x1): (usize, usize),
+    (lo, hi, step): (f64, f64, f64),
+    py: impl Fn(f64) -> i64,
+) {
+    let mut t = lo;
+    while t <= hi + step * 1e-6 {
+        let y = py(t).max(0) as usize;
+        for x in x0..x1 {
+            img.put(x, y, GRID);
+        }
+        let s = label(t, step);
+        text(
+            img,
+            &s,
+            x0.saturating_sub(6 + text_width(&s, 1)),
+            y.saturating_sub(3),
+            INK,
+        );
+        t += step;
+    }
+}
+
 /// A scatter plot with labelled axes (the y axis starts at 0) and a legend.
 pub fn scatter(sets: &[PointSet], title: &str, x_label: &str, y_label: &str) -> RgbImage {
     let (w, h) = (W, 420);
@@ -399,22 +410,7 @@ pub fn scatter(sets: &[PointSet], title: &str, x_label: &str, y_label: &str) -> 
         axis_range(sets.iter().flat_map(|s| s.points.iter().map(|p| p.1)), true);
     let px = |x: f64| (x0 as f64 + (x - xlo) / (xhi - xlo) * (x1 - x0) as f64).round() as i64;
     let py = |y: f64| (y1 as f64 - (y - ylo) / (yhi - ylo) * (y1 - y0) as f64).round() as i64;
-    let mut t = ylo;
-    while t <= yhi + ystep * 1e-6 {
-        let y = py(t).max(0) as usize;
-        for x in x0..x1 {
-            img.put(x, y, GRID);
-        }
-        let s = label(t, ystep);
-        text(
-            &mut img,
-            &s,
-            x0.saturating_sub(6 + text_width(&s, 1)),
-            y.saturating_sub(3),
-            INK,
-        );
-        t += ystep;
-    }
+    y_grid(&mut img, (x0, x1), (ylo, yhi, ystep), py);
     let mut t = xlo;
     while t <= xhi + xstep * 1e-6 {
         let x = px(t).max(0) as usize;
@@ -593,22 +589,7 @@ pub fn line_chart(chart: &LineChart) -> RgbImage {
         let y = y.clamp(ylo, yhi);
         (y1 as f64 - (y - ylo) / (yhi - ylo) * (y1 - y0) as f64).round() as i64
     };
-    let mut t = ylo;
-    while t <= yhi + ystep * 1e-6 {
-        let y = py(t).max(0) as usize;
-        for x in x0..x1 {
-            img.put(x, y, GRID);
-        }
-        let s = label(t, ystep);
-        text(
-            &mut img,
-            &s,
-            x0.saturating_sub(6 + text_width(&s, 1)),
-            y.saturating_sub(3),
-            INK,
-        );
-        t += ystep;
-    }
+    y_grid(&mut img, (x0, x1), (ylo, yhi, ystep), py);
     let ticks: Vec<(f64, String)> = if chart.x_ticks.is_empty() {
         let step = nice_step(xhi - xlo, 8.0);
         let mut v = Vec::new();

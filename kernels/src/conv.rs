@@ -179,6 +179,38 @@ pub struct ConvScratch {
     koff: Vec<usize>,
 }
 
+/// Panics unless `parts` hold `c_in` whole channels of `n` voxels and `out`
+/// holds `c_out` (a network wiring bug, never input data: shapes are checked
+/// at bundle load).
+pub(crate) fn check_io(parts: &[&[f32]], out: &[f32], n: usize, c_in: usize, c_out: usize) {
+    let x_len: usize = parts.iter().map(|x| x.len()).sum();
+    assert_eq!(x_len, c_in * n, "conv input size");
+    assert!(
+        n == 0 || parts.iter().all(|x| x.len() % n == 0),
+        "conv input parts must hold whole channels"
+    );
+    assert_eq!(out.len(), c_out * n, "conv output size");
+}
+
+/// `W[o, i, t]` of a `[c_out, c_in, k³]` kernel with `centre` (`[c_out, c_in]`,
+/// e.g. a self-connection) added to the centre tap.
+pub(crate) fn weight_at<'a>(
+    weight: &'a [f32],
+    centre: Option<&'a [f32]>,
+    c_in: usize,
+    k: usize,
+) -> impl Fn(usize, usize, usize) -> f32 + 'a {
+    let all_taps = k * k * k;
+    let centre_tap = (k / 2) * k * k + (k / 2) * k + k / 2;
+    move |o, i, t| {
+        let v = weight[(o * c_in + i) * all_taps + t];
+        match centre {
+            Some(c) if t == centre_tap => v + c[o * c_in + i],
+            _ => v,
+        }
+    }
+}
+
 /// Stable order of indices `0..keys.len()` by key.
 fn order_by(keys: &[u8]) -> Vec<usize> {
     let mut idx: Vec<usize> = (0..keys.len()).collect();
@@ -204,15 +236,7 @@ impl PackedConv {
         let all_taps = k * k * k;
         assert_eq!(weight.len(), c_out * c_in * all_taps, "weight size");
         let centre_tap = (k / 2) * k * k + (k / 2) * k + k / 2;
-        let w = |o: usize, i: usize, t: usize| {
-            let mut v = weight[(o * c_in + i) * all_taps + t];
-            if t == centre_tap
-                && let Some(c) = centre
-            {
-                v += c[o * c_in + i];
-            }
-            v
-        };
+        let w = weight_at(weight, centre, c_in, k);
         let mut live_taps: Vec<usize> = (0..all_taps)
             .filter(|&t| (0..c_out).any(|o| (0..c_in).any(|i| w(o, i, t) != 0.0)))
             .collect();
@@ -398,13 +422,7 @@ impl PackedConv {
         epi: Epilogue<'_>,
     ) {
         let n: usize = dims.iter().product();
-        let x_len: usize = parts.iter().map(|x| x.len()).sum();
-        assert_eq!(x_len, self.c_in * n, "conv input size");
-        assert!(
-            n == 0 || parts.iter().all(|x| x.len() % n == 0),
-            "conv input parts must hold whole channels"
-        );
-        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        check_io(parts, out, n, self.c_in, self.c_out);
         if n == 0 {
             return;
         }

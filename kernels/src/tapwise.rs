@@ -17,7 +17,9 @@
 
 use rayon::prelude::*;
 
-use crate::conv::{Epilogue, Isa, NR, microkernel_packed, microkernel8_pub, tile_heights};
+use crate::conv::{
+    Epilogue, Isa, NR, check_io, microkernel_packed, microkernel8_pub, tile_heights, weight_at,
+};
 
 /// Up to `NR` output channels of one parity class, computed together.
 #[derive(Debug, Clone)]
@@ -96,16 +98,7 @@ impl TapConv {
         let all_taps = k * k * k;
         assert_eq!(weight.len(), c_out * c_in * all_taps, "weight size");
         assert_eq!(in_order.len(), c_in, "input order size");
-        let centre_tap = (k / 2) * k * k + (k / 2) * k + k / 2;
-        let w = |o: usize, i: usize, t: usize| {
-            let mut v = weight[(o * c_in + i) * all_taps + t];
-            if t == centre_tap
-                && let Some(c) = centre
-            {
-                v += c[o * c_in + i];
-            }
-            v
-        };
+        let w = weight_at(weight, centre, c_in, k);
         // Taps that reach at least one position, with a non-zero weight
         // (one pass in storage order: a scan per tap strides through memory).
         let mut nonzero_tap = vec![false; all_taps];
@@ -233,13 +226,7 @@ impl TapConv {
         epi: Epilogue<'_>,
     ) {
         let n: usize = self.dims.iter().product();
-        let x_len: usize = parts.iter().map(|x| x.len()).sum();
-        assert_eq!(x_len, self.c_in * n, "conv input size");
-        assert!(
-            n == 0 || parts.iter().all(|x| x.len() % n == 0),
-            "conv input parts must hold whole channels"
-        );
-        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        check_io(parts, out, n, self.c_in, self.c_out);
         if n == 0 {
             return;
         }

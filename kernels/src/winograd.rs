@@ -284,9 +284,7 @@ impl WinogradConv {
         scratch: &mut WinogradScratch,
     ) {
         let n: usize = dims.iter().product();
-        let x_len: usize = parts.iter().map(|x| x.len()).sum();
-        assert_eq!(x_len, self.c_in * n, "conv input size");
-        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        crate::conv::check_io(parts, out, n, self.c_in, self.c_out);
         assert!(Self::supports(dims), "winograd needs even sizes");
         let p = self.r / 2;
         crate::conv::pad_into(parts, dims, p, &mut scratch.xpad);
@@ -1080,9 +1078,7 @@ impl Winograd2d {
         scratch: &mut Winograd2dScratch,
     ) {
         let n: usize = dims.iter().product();
-        let x_len: usize = parts.iter().map(|x| x.len()).sum();
-        assert_eq!(x_len, self.c_in * n, "conv input size");
-        assert_eq!(out.len(), self.c_out * n, "conv output size");
+        crate::conv::check_io(parts, out, n, self.c_in, self.c_out);
         assert!(
             Self::supports(dims),
             "winograd-2d needs even X, Y and Z a multiple of {NR}"
