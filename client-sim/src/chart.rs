@@ -113,6 +113,31 @@ pub(crate) fn label(v: f64, step: f64) -> String {
     }
 }
 
+/// The left and bottom axes of a plot area.
+fn frame(img: &mut RgbImage, (x0, x1, y0, y1): (usize, usize, usize, usize)) {
+    for y in y0..=y1 {
+        img.put(x0, y, INK);
+    }
+    for x in x0..=x1 {
+        img.put(x, y1, INK);
+    }
+}
+
+/// A 4-pixel tick down from row `y` at column `x`, its label centred
+/// `label_gap` pixels below the row.
+pub(crate) fn x_tick(img: &mut RgbImage, x: usize, y: usize, s: &str, label_gap: usize) {
+    for yy in y..y + 4 {
+        img.put(x, yy, INK);
+    }
+    text(
+        img,
+        s,
+        x.saturating_sub(text_width(s, 1) / 2),
+        y + label_gap,
+        INK,
+    );
+}
+
 fn draw_panel(img: &mut RgbImage, p: &Panel, y_off: usize) {
     let n = p.series.iter().map(|s| s.values.len()).max().unwrap_or(0);
     let values = p
@@ -144,12 +169,7 @@ fn draw_panel(img: &mut RgbImage, p: &Panel, y_off: usize) {
     let py =
         |v: f64| -> i64 { (y1 as f64 - (v - lo) / (hi - lo) * (y1 - y0) as f64).round() as i64 };
     y_grid(img, (x0, x1), (lo, hi, step), py);
-    for y in y0..=y1 {
-        img.put(x0, y, INK);
-    }
-    for x in x0..=x1 {
-        img.put(x, y1, INK);
-    }
+    frame(img, (x0, x1, y0, y1));
     let xstep = nice_step(n.max(2) as f64 - 1.0, 8.0).max(1.0) as usize;
     for i in (0..n).step_by(xstep) {
         let s = i.to_string();
@@ -254,27 +274,12 @@ pub fn histogram(
             }
         }
     }
-    for y in y0..=y1 {
-        img.put(x0, y, INK);
-    }
-    for x in x0..=x1 {
-        img.put(x, y1, INK);
-    }
+    frame(&mut img, (x0, x1, y0, y1));
     let step = nice_step(top, 8.0);
     let mut t = 0.0;
     while t <= top {
         let x = x0 + (t / top * (x1 - x0) as f64).round() as usize;
-        let s = label(t, step);
-        text(
-            &mut img,
-            &s,
-            x.saturating_sub(text_width(&s, 1) / 2),
-            y1 + 6,
-            INK,
-        );
-        for y in y1..y1 + 4 {
-            img.put(x, y, INK);
-        }
+        x_tick(&mut img, x, y1, &label(t, step), 6);
         t += step;
     }
     let peak_s = peak.to_string();
@@ -413,26 +418,10 @@ pub fn scatter(sets: &[PointSet], title: &str, x_label: &str, y_label: &str) -> 
     y_grid(&mut img, (x0, x1), (ylo, yhi, ystep), py);
     let mut t = xlo;
     while t <= xhi + xstep * 1e-6 {
-        let x = px(t).max(0) as usize;
-        for y in y1..y1 + 4 {
-            img.put(x, y, INK);
-        }
-        let s = label(t, xstep);
-        text(
-            &mut img,
-            &s,
-            x.saturating_sub(text_width(&s, 1) / 2),
-            y1 + 7,
-            INK,
-        );
+        x_tick(&mut img, px(t).max(0) as usize, y1, &label(t, xstep), 7);
         t += xstep;
     }
-    for y in y0..=y1 {
-        img.put(x0, y, INK);
-    }
-    for x in x0..=x1 {
-        img.put(x, y1, INK);
-    }
+    frame(&mut img, (x0, x1, y0, y1));
     text(
         &mut img,
         x_label,
@@ -604,24 +593,9 @@ pub fn line_chart(chart: &LineChart) -> RgbImage {
         chart.x_ticks.clone()
     };
     for (t, s) in &ticks {
-        let x = px(*t).max(0) as usize;
-        for y in y1..y1 + 4 {
-            img.put(x, y, INK);
-        }
-        text(
-            &mut img,
-            s,
-            x.saturating_sub(text_width(s, 1) / 2),
-            y1 + 7,
-            INK,
-        );
+        x_tick(&mut img, px(*t).max(0) as usize, y1, s, 7);
     }
-    for y in y0..=y1 {
-        img.put(x0, y, INK);
-    }
-    for x in x0..=x1 {
-        img.put(x, y1, INK);
-    }
+    frame(&mut img, (x0, x1, y0, y1));
     text(
         &mut img,
         &chart.x_label,

@@ -1,7 +1,9 @@
 //! Pictures of the slice-prescription study: coverage maps (E(3)-Pose beside
 //! motion-blind) and obliqueness against gestational age.
 
-use crate::chart::{BLUE, INK, ORANGE, PAPER, PointSet, fill, label, nice_step, scatter, text};
+use crate::chart::{
+    BLUE, INK, ORANGE, PAPER, PointSet, fill, label, nice_step, scatter, text, x_tick,
+};
 use crate::font::text_width;
 use crate::preview::RgbImage;
 use crate::study::{BRAIN_GRID_MM, CoverageMap, StackResult};
@@ -143,18 +145,7 @@ pub fn coverage_map_png(map: &CoverageMap, result: &StackResult) -> RgbImage {
             out
         };
         for (mm, u, step) in ticks(g.origin[ha], nw) {
-            let x = xb + u * ZOOM + ZOOM / 2;
-            for y in yb..yb + 4 {
-                img.put(x, y, INK);
-            }
-            let s = label(mm, step);
-            text(
-                &mut img,
-                &s,
-                x.saturating_sub(text_width(&s, 1) / 2),
-                yb + 7,
-                INK,
-            );
+            x_tick(&mut img, xb + u * ZOOM + ZOOM / 2, yb, &label(mm, step), 7);
         }
         for (mm, v, step) in ticks(g.origin[va], nh) {
             let y = top + (nh - 1 - v) * ZOOM + ZOOM / 2;
@@ -193,17 +184,7 @@ pub fn coverage_map_png(map: &CoverageMap, result: &StackResult) -> RgbImage {
     let mut t = 0.0;
     while t <= peak + 1e-9 {
         let x = bx + ((t / peak) * (bw - 1) as f64).round() as usize;
-        for y in by + bh..by + bh + 4 {
-            img.put(x, y, INK);
-        }
-        let s = label(t, step);
-        text(
-            &mut img,
-            &s,
-            x.saturating_sub(text_width(&s, 1) / 2),
-            by + bh + 6,
-            INK,
-        );
+        x_tick(&mut img, x, by + bh, &label(t, step), 6);
         t += step;
     }
     text(

@@ -813,12 +813,18 @@ const NAMES: [&str; 4] = [
     "LANDMARK (U-NET MASKS)",
     "LANDMARK (TRUE LABELS)",
 ];
+/// Whether a method's answer depends on the navigator's intensities. Those
+/// that do not (motion-blind reads the motion model, the true-label landmark
+/// reads the labels) score the same with and without the spin-history band
+/// on paired cases, so the voxel-size figure draws them once.
+const READS_IMAGE: [bool; 4] = [true, false, true, false];
 
 fn lines_for(
     report: &SensitivityReport,
     study: Study,
     filter: impl Fn(&PointResult) -> bool,
     x: impl Fn(&PointResult) -> f64,
+    methods: impl Fn(usize) -> bool,
     dashed: bool,
     suffix: &str,
 ) -> Vec<Line> {
@@ -828,6 +834,7 @@ fn lines_for(
         .filter(|p| p.point.study == study && filter(p))
         .collect();
     (0..METHODS.len())
+        .filter(|&m| methods(m))
         .map(|m| {
             let (n, f) = pts.iter().fold((0, 0), |(n, f), p| {
                 (n + p.methods[m].n, f + p.methods[m].failures)
@@ -856,6 +863,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         Study::VoxelSize,
         |p| p.point.spin_history,
         |p| p.point.voxel_mm,
+        |_| true,
         false,
         "",
     );
@@ -864,6 +872,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         Study::VoxelSize,
         |p| !p.point.spin_history,
         |p| p.point.voxel_mm,
+        |m| READS_IMAGE[m],
         true,
         ", NO SPIN HIST.",
     ));
@@ -872,6 +881,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         Study::Orientation,
         |_| true,
         |p| p.point.orientation_bin.map_or(0.0, |b| 0.5 * (b[0] + b[1])),
+        |_| true,
         false,
         "",
     );
@@ -886,6 +896,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         Study::Lesion,
         |_| true,
         |p| p.point.lesion_mm,
+        |_| true,
         false,
         "",
     );
@@ -1074,5 +1085,65 @@ mod tests {
         );
         assert_eq!(p[12].orientation_bin, Some([0.0, 30.0]));
         assert_eq!(orientation_bin_index(&p[17], 6), 5);
+    }
+
+    #[test]
+    fn voxel_figure_draws_image_blind_methods_once() {
+        let summary = |m: usize| MethodSummary {
+            method: METHODS[m],
+            n: 2,
+            failures: 0,
+            mean_deg: Some(10.0 * m as f64),
+            sd_deg: Some(1.0),
+            median_deg: Some(10.0 * m as f64),
+        };
+        let points = SensitivityConfig::default()
+            .points()
+            .into_iter()
+            .enumerate()
+            .map(|(index, point)| PointResult {
+                index,
+                label: point.label(),
+                point,
+                effective_lesion_mm_mean: None,
+                methods: (0..METHODS.len()).map(summary).collect(),
+            })
+            .collect();
+        let report = SensitivityReport {
+            generator: "test".into(),
+            model_id: "test".into(),
+            per_point: 2,
+            base_seed: 0,
+            ga_range_weeks: [20.0, 38.0],
+            methods: METHODS.to_vec(),
+            definitions: Default::default(),
+            elapsed_s: 0.0,
+            points,
+            navigators: Vec::new(),
+        };
+        let figures = charts(&report);
+        let voxel = &figures[0].1;
+        let solid: Vec<&str> = voxel
+            .lines
+            .iter()
+            .filter(|l| !l.dashed)
+            .map(|l| l.name.as_str())
+            .collect();
+        let dashed: Vec<&str> = voxel
+            .lines
+            .iter()
+            .filter(|l| l.dashed)
+            .map(|l| l.name.as_str())
+            .collect();
+        assert_eq!(solid.len(), METHODS.len(), "{solid:?}");
+        assert_eq!(dashed.len(), 2, "{dashed:?}");
+        assert!(
+            dashed[0].starts_with("E(3)-POSE") && dashed[1].starts_with("LANDMARK (U-NET"),
+            "{dashed:?}"
+        );
+        assert!(voxel.lines.iter().all(|l| l.points.len() == 6));
+        for (_, c) in &figures[1..] {
+            assert!(c.lines.iter().all(|l| !l.dashed) && c.lines.len() == METHODS.len());
+        }
     }
 }
