@@ -54,17 +54,17 @@ def rust_round(bundles: list[str], rounds: int) -> dict[str, tuple[float, float,
     return series
 
 
-def torch_round(bundle: str, reps: int, python: str) -> dict[str, tuple[float, float]]:
+def torch_round(bundle: str, reps: int, python: str, variants: tuple[str, ...]) -> dict[str, tuple[float, float]]:
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         subprocess.run(
-            [python, "bench_torch.py", "--bundle", bundle, "--variants", "unet,e3_cached", "--reps", str(reps),
+            [python, "bench_torch.py", "--bundle", bundle, "--variants", ",".join(variants), "--reps", str(reps),
              "--json", f.name],
             cwd=ROOT / "train", check=True, capture_output=True, text=True,
         )
         res = json.loads(Path(f.name).read_text())
     timings = res["results"]
     series = {}
-    for name in ("unet", "e3_cached"):
+    for name in variants:
         t = timings.get(name)
         if isinstance(t, dict) and "times_s" in t:
             ts = t["times_s"]
@@ -95,7 +95,10 @@ def main() -> int:
     ap.add_argument("--pipeline-reps", type=int, default=10)
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--json", help="write every sample here")
+    ap.add_argument("--eager", action="store_true",
+                    help="also time eager e3nn (kernels rebuilt every call), the unfair second baseline")
     args = ap.parse_args()
+    variants = ("unet", "e3_cached", "e3_eager") if args.eager else ("unet", "e3_cached")
 
     names = {b: Path(b).name for b in args.bundles}
     rust: dict[str, list] = {}
@@ -109,7 +112,7 @@ def main() -> int:
             rust.setdefault(k, []).append(v)
         for b in args.bundles:
             progress(f"alternation {alt}/{args.alternations}: torch {names[b]}")
-            for k, v in torch_round(b, args.torch_reps, args.python).items():
+            for k, v in torch_round(b, args.torch_reps, args.python, variants).items():
                 torch.setdefault(f"{names[b]} {k}", []).append(v)
         if args.navigator:
             progress(f"alternation {alt}/{args.alternations}: pipeline")
@@ -131,7 +134,8 @@ def main() -> int:
     for b in args.bundles:
         n = names[b]
         model_id = json.loads((Path(b) / "manifest.json").read_text())["model_id"]
-        for rust_key, torch_key, label in (("E3CNN", "e3_cached", "E3CNN (cached kernels)"), ("U-Net", "unet", "U-Net")):
+        for rust_key, torch_key, label in (("E3CNN", "e3_cached", "E3CNN (cached kernels)"),
+                                           ("E3CNN", "e3_eager", "E3CNN (eager e3nn)"), ("U-Net", "unet", "U-Net")):
             rk = next((k for k in rust if k.startswith(model_id + " ") and rust_key in k and "+" not in k), None)
             tk = f"{n} {torch_key}"
             if rk is None or tk not in torch:
