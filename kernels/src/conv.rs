@@ -29,7 +29,21 @@ pub enum Isa {
 }
 
 impl Isa {
+    /// The widest instruction set this CPU runs, capped by the environment
+    /// variable `E3POSE_CPU_ISA` (`avx2` or `generic`), so that the paths
+    /// of a laptop without AVX-512 can be measured and tested on one with it.
+    /// A cap above what the CPU has, or any other value, changes nothing.
     pub fn detect() -> Self {
+        let best = Self::supported();
+        match std::env::var("E3POSE_CPU_ISA").as_deref() {
+            Ok("generic") => Isa::Generic,
+            Ok("avx2") if best == Isa::Avx512 => Isa::Avx2,
+            _ => best,
+        }
+    }
+
+    /// The widest instruction set this CPU runs.
+    pub fn supported() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
             if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
