@@ -163,9 +163,22 @@ def geodesic_deg(r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 
 # ---- training ----------------------------------------------------------------
 
+def axis_errors_deg(pred_rows: torch.Tensor, target_cols: torch.Tensor) -> torch.Tensor:
+    """[B, 3] angles (°) between each predicted axis and its target: e_x blind
+    to its sign (as the paper's loss is), e_y and e_z signed. Which axes a
+    network has learned shows here long before the rotation error moves: an
+    equivariant network cannot give an axis without its sign, so e_y stays at
+    chance (90°) until it has found a front/back cue."""
+    p = unit(pred_rows.double())
+    cos = (p * target_cols.transpose(-1, -2).double()).sum(-1).clamp(-1.0, 1.0)
+    ang = torch.rad2deg(torch.arccos(cos))
+    return torch.cat([torch.minimum(ang[:, :1], 180.0 - ang[:, :1]), ang[:, 1:]], dim=1)
+
+
 def evaluate_crops(model, val: list[tuple[torch.Tensor, torch.Tensor]], batch: int = 4) -> dict:
     model.eval()
     errs = {"svd": [], "cross": []}
+    axes = []
     with torch.no_grad():
         for i in range(0, len(val), batch):
             x = torch.stack([c for c, _ in val[i:i + batch]])[:, None]
@@ -173,6 +186,7 @@ def evaluate_crops(model, val: list[tuple[torch.Tensor, torch.Tensor]], batch: i
             pred = model(x)
             errs["svd"].append(geodesic_deg(rotation_svd(pred), t))
             errs["cross"].append(geodesic_deg(rotation_cross(pred), t))
+            axes.append(axis_errors_deg(pred, t))
     model.train()
     out = {}
     for k, v in errs.items():
@@ -180,6 +194,9 @@ def evaluate_crops(model, val: list[tuple[torch.Tensor, torch.Tensor]], batch: i
         out[f"{k}_mean"] = float(v.mean())
         out[f"{k}_median"] = float(v.median())
         out[f"{k}_over30"] = float((v > 30).double().mean())
+    a = torch.cat(axes)
+    for j, name in enumerate(("ex_unsigned", "ey", "ez")):
+        out[f"{name}_mean"] = float(a[:, j].mean())
     return out
 
 
@@ -260,7 +277,8 @@ def main(argv=None):
             rec["val"] = v = evaluate_crops(model, val)
             bar.write(f"step {run.step}: val rotation error svd {v['svd_mean']:.1f}° mean / "
                       f"{v['svd_median']:.1f}° median, cross {v['cross_mean']:.1f}° / "
-                      f"{v['cross_median']:.1f}° ({run.elapsed / 60:.1f} min)")
+                      f"{v['cross_median']:.1f}°; axes e_x (unsigned) {v['ex_unsigned_mean']:.1f}°, "
+                      f"e_y {v['ey_mean']:.1f}°, e_z {v['ez_mean']:.1f}° ({run.elapsed / 60:.1f} min)")
         run.record(rec)
         if args.snapshot_every and run.step % args.snapshot_every == 0:
             run.snapshot()

@@ -20,8 +20,8 @@ from scipy import ndimage
 
 from e3pose_train import data as D
 from e3pose_train.augment import IntensityAug, apply_intensity, band_factor, bias_field
-from e3pose_train.train_e3cnn import (CropAug, rotation_cross, rotation_crop, rotation_loss,
-                                      rotation_svd)
+from e3pose_train.train_e3cnn import (CropAug, axis_errors_deg, rotation_cross, rotation_crop,
+                                      rotation_loss, rotation_svd)
 from e3pose_train.train_unet import GridAug, segmentation_loss, unet_view
 
 REPO = Path(__file__).resolve().parents[2]
@@ -168,6 +168,19 @@ def test_crop_geometry_and_target_agree():
         expect = (q.T @ torch.tensor([7.5, 0.5, 0.5], dtype=torch.float64)) / step + 15.5
         got = torch.tensor(np.unravel_index(int(crop.argmax()), crop.shape), dtype=torch.float64)
         assert (got - expect).abs().max() <= 1.0, (seed, got, expect)
+
+
+def test_axis_errors_ignore_only_the_pseudovector_sign():
+    t = torch.from_numpy(np.stack([random_rotation_np(i) for i in range(4)]))  # columns e_x, e_y, e_z
+    rows = t.transpose(-1, -2).clone()
+    np.testing.assert_allclose(axis_errors_deg(rows * 2.5, t).numpy(), 0.0, atol=1e-5)
+    flipped = rows.clone()
+    flipped[:, 0] *= -1  # the pseudovector's sign is not an error
+    np.testing.assert_allclose(axis_errors_deg(flipped, t).numpy(), 0.0, atol=1e-5)
+    flipped[:, 1] *= -1  # a vector's is: 180°
+    np.testing.assert_allclose(axis_errors_deg(flipped, t)[:, 1].numpy(), 180.0, atol=1e-3)
+    swapped = rows[:, [0, 2, 1]]  # e_y and e_z exchanged: both off by 90°
+    np.testing.assert_allclose(axis_errors_deg(swapped, t)[:, 1:].numpy(), 90.0, atol=1e-5)
 
 
 def test_losses_vanish_at_the_truth_and_ignore_the_pseudovector_sign():
