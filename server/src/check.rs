@@ -1,6 +1,7 @@
 //! `e3pose check`: the pre-exam preflight. Each item prints one line,
-//! `PASS`, `FAIL` or `SKIP` (could not run because an earlier item failed),
-//! as soon as it is known; any FAIL makes the command exit non-zero.
+//! `PASS`, `WARN` (ready, but open wider than the runbook allows), `FAIL` or
+//! `SKIP` (could not run because an earlier item failed), as soon as it is
+//! known; any FAIL or SKIP makes the command exit non-zero.
 
 use std::io::Write;
 use std::net::SocketAddr;
@@ -11,7 +12,7 @@ use crate::config::Config;
 use crate::model::{BackendRequest, Model, load_model};
 use crate::pipeline::estimate_pose;
 use crate::safety::implausibilities;
-use crate::security::{Security, TokenOrigin};
+use crate::security::{Security, TokenOrigin, wildcard_exposure};
 
 /// Least free space on the recording file system by default, MiB. An hour
 /// of navigators every 3 s records well under 1 GiB; this leaves margin.
@@ -38,6 +39,8 @@ pub struct CheckOptions {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Verdict {
     Pass,
+    /// Usable, but a person should look: it does not fail the check.
+    Warn,
     Fail,
     Skip,
 }
@@ -47,6 +50,7 @@ struct Report<'a> {
     failed: usize,
     skipped: usize,
     passed: usize,
+    warned: usize,
 }
 
 impl Report<'_> {
@@ -60,6 +64,10 @@ impl Report<'_> {
             Verdict::Pass => {
                 self.passed += 1;
                 "PASS"
+            }
+            Verdict::Warn => {
+                self.warned += 1;
+                "WARN"
             }
             Verdict::Fail => {
                 self.failed += 1;
@@ -107,6 +115,7 @@ pub fn run(options: &CheckOptions, out: &mut dyn Write) -> std::io::Result<bool>
         failed: 0,
         skipped: 0,
         passed: 0,
+        warned: 0,
     };
     let config = match &options.config {
         Ok(c) => {
@@ -128,7 +137,7 @@ pub fn run(options: &CheckOptions, out: &mut dyn Write) -> std::io::Result<bool>
         }
     };
 
-    security(&mut r, config, options.env_token.clone())?;
+    let token_required = security(&mut r, config, options.env_token.clone())?;
 
     let bundle = r.result(
         "model bundle",
@@ -153,45 +162,63 @@ pub fn run(options: &CheckOptions, out: &mut dyn Write) -> std::io::Result<bool>
         None => r.item(Verdict::Skip, "warm-up", "no backend to run it on")?,
     }
 
-    ports(&mut r, config)?;
+    ports(&mut r, config, token_required)?;
     recordings(&mut r, config, options.min_free_mib)?;
     finish(r)
 }
 
 fn finish(r: Report<'_>) -> std::io::Result<bool> {
     let ok = r.failed == 0 && r.skipped == 0;
-    if ok {
+    if ok && r.warned == 0 {
         writeln!(r.out, "check: all {} items passed", r.passed)?;
+    } else if ok {
+        writeln!(
+            r.out,
+            "check: ready, with {} warning(s) to read ({} passed)",
+            r.warned, r.passed
+        )?;
     } else {
         writeln!(
             r.out,
-            "check: NOT READY ({} failed, {} skipped, {} passed)",
-            r.failed, r.skipped, r.passed
+            "check: NOT READY ({} failed, {} skipped, {} warned, {} passed)",
+            r.failed, r.skipped, r.warned, r.passed
         )?;
     }
     Ok(ok)
 }
 
-fn security(r: &mut Report<'_>, config: &Config, env_token: Option<String>) -> std::io::Result<()> {
+/// The token and TLS lines; returns whether a token will be required.
+fn security(
+    r: &mut Report<'_>,
+    config: &Config,
+    env_token: Option<String>,
+) -> std::io::Result<bool> {
     // The token and TLS are loaded apart, so each gets its own line.
     let mut token_only = config.clone();
     token_only.tls = Default::default();
     let mut tls_only = config.clone();
     tls_only.auth = Default::default();
-    let token = Security::load(&token_only, env_token).map(|s| match &s.token_origin {
-        Some(o) => {
-            let mode = match o {
-                TokenOrigin::File(p) => file_mode(p)
-                    .map(|m| format!(", file mode {m:04o}"))
-                    .unwrap_or_default(),
-                TokenOrigin::Env => String::new(),
-            };
-            let n = s.token.as_ref().map_or(0, |t| t.len());
-            format!("required on gRPC and HTTP (from {o}, {n} characters{mode})")
-        }
-        None => "none configured: any client that reaches the gRPC or HTTP port is served".into(),
+    let token = Security::load(&token_only, env_token).map(|s| {
+        let line = match &s.token_origin {
+            Some(o) => {
+                let mode = match o {
+                    TokenOrigin::File(p) => file_mode(p)
+                        .map(|m| format!(", file mode {m:04o}"))
+                        .unwrap_or_default(),
+                    TokenOrigin::Env => String::new(),
+                };
+                let n = s.token.as_ref().map_or(0, |t| t.len());
+                format!("required on gRPC and HTTP (from {o}, {n} characters{mode})")
+            }
+            None => {
+                "none configured: any client that reaches the gRPC or HTTP port is served".into()
+            }
+        };
+        (line, s.token.is_some())
     });
-    r.result("bearer token", token, |t| t.clone())?;
+    let token_required = r
+        .result("bearer token", token, |(line, _)| line.clone())?
+        .is_some_and(|(_, required)| required);
     let tls = Security::load(&tls_only, None).map(|s| match &s.tls {
         Some(t) => format!(
             "on: {} ({} certificate(s)) and its key read, parse and match; plaintext is refused",
@@ -201,7 +228,7 @@ fn security(r: &mut Report<'_>, config: &Config, env_token: Option<String>) -> s
         None => "off: gRPC and HTTP are plaintext (keep them on loopback or a trusted link)".into(),
     });
     r.result("tls", tls, |t| t.clone())?;
-    Ok(())
+    Ok(token_required)
 }
 
 fn file_mode(p: &Path) -> Option<u32> {
@@ -412,10 +439,17 @@ pub fn listeners(config: &Config) -> Vec<(&'static str, SocketAddr)> {
     v
 }
 
-fn ports(r: &mut Report<'_>, config: &Config) -> std::io::Result<()> {
+fn ports(r: &mut Report<'_>, config: &Config, token_required: bool) -> std::io::Result<()> {
     for (name, addr) in listeners(config) {
         match std::net::TcpListener::bind(addr) {
-            Ok(_) => r.item(Verdict::Pass, &format!("port {name}"), format!("{addr} can be bound"))?,
+            Ok(_) => match wildcard_exposure(name, addr, token_required) {
+                Some(why) => r.item(
+                    Verdict::Warn,
+                    &format!("port {name}"),
+                    format!("{addr} can be bound, but it {why} (deploy/RUNBOOK.md, network layout)"),
+                )?,
+                None => r.item(Verdict::Pass, &format!("port {name}"), format!("{addr} can be bound"))?,
+            },
             Err(e) => r.item(
                 Verdict::Fail,
                 &format!("port {name}"),

@@ -3,6 +3,7 @@
 //! gRPC and HTTP listeners present. The scanner bridges (ERTI, MRD) keep
 //! their plain wire formats; deploy/RUNBOOK.md says where they must bind.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -306,6 +307,39 @@ impl Security {
     }
 }
 
+/// Why a listener is open wider than the runbook allows, if it is (for
+/// `e3pose check`; `serve` already warns when gRPC or HTTP leave loopback
+/// without a token or TLS). A wildcard address (`0.0.0.0`, `::`) binds
+/// every interface, the hospital network's included. That is tolerable for gRPC and HTTP only when a token
+/// is required; the scanner bridges' wire formats (ERTI, MRD) cannot carry
+/// one, so for them it never is. In a container, where every interface is
+/// the container's own, the published ports decide instead.
+pub fn wildcard_exposure(listener: &str, addr: SocketAddr, token_required: bool) -> Option<String> {
+    if !addr.ip().is_unspecified() {
+        return None;
+    }
+    let bridge = !matches!(listener, "listen.grpc" | "listen.http");
+    if bridge {
+        Some(format!(
+            "binds every interface, and the scanner wire format of {listener} has no \
+             authentication: any host on any network this machine joins can send it images; bind the \
+             scanner-side address only"
+        ))
+    } else if !token_required {
+        let what = if listener == "listen.http" {
+            "read the dashboard (navigator images) and /metrics"
+        } else {
+            "open sessions and send navigators"
+        };
+        Some(format!(
+            "binds every interface with no bearer token: any host on any network this machine \
+             joins can {what}; bind one interface's address, or set auth.token_file"
+        ))
+    } else {
+        None
+    }
+}
+
 /// The gRPC side of the token check, as a tonic interceptor layered over
 /// every service (PoseFeedback, health, reflection).
 #[derive(Debug, Clone)]
@@ -438,5 +472,45 @@ mod tests {
         ));
         let none = Security::load(&Config::default(), None).expect("no token");
         assert!(none.token.is_none() && none.tls.is_none());
+    }
+
+    #[test]
+    fn only_wildcard_binds_without_a_way_to_refuse_strangers_are_exposed() {
+        let any4: SocketAddr = "0.0.0.0:9090".parse().expect("addr");
+        let any6: SocketAddr = "[::]:50051".parse().expect("addr");
+        let one: SocketAddr = "192.0.2.10:15000".parse().expect("addr");
+        for (name, addr) in [("listen.http", any4), ("listen.grpc", any6)] {
+            let why = wildcard_exposure(name, addr, false).expect("exposed without a token");
+            assert!(
+                why.contains("every interface") && why.contains("no bearer token"),
+                "{why}"
+            );
+            assert_eq!(
+                wildcard_exposure(name, addr, true),
+                None,
+                "{name} with a token"
+            );
+            assert_eq!(
+                wildcard_exposure(name, one, false),
+                None,
+                "{name} on one address"
+            );
+        }
+        for name in ["erti.images", "erti.transforms", "mrd.listen"] {
+            let why = wildcard_exposure(name, any4, true).expect("a bridge has no token");
+            assert!(
+                why.contains(name) && why.contains("no authentication"),
+                "{why}"
+            );
+            assert_eq!(wildcard_exposure(name, one, false), None);
+        }
+        assert_eq!(
+            wildcard_exposure(
+                "listen.http",
+                "127.0.0.1:9090".parse().expect("addr"),
+                false
+            ),
+            None
+        );
     }
 }

@@ -186,6 +186,63 @@ fn a_taken_port_and_an_overrun_budget_fail() {
     drop(taken);
 }
 
+/// A listener on every interface still works, but the check says so: WARN
+/// without a token (any host on the hospital network could read the
+/// dashboard), PASS with one. Warnings do not fail the check; its last line
+/// says there is something to read.
+#[test]
+fn a_wildcard_listener_without_a_token_is_a_warning() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let model = default_model();
+    let args = [
+        "--model",
+        &model,
+        "--backend",
+        "cpu",
+        "--budget-ms",
+        "600000",
+        "--min-free-mib",
+        "1",
+        "--http-listen",
+        "0.0.0.0:0",
+    ];
+    let open = check(tmp.path(), &args, &[]);
+    assert!(open.ok, "a warning failed the check:\n{}", open.stdout);
+    assert_eq!(open.verdict("port listen.http"), "WARN", "{}", open.stdout);
+    let line = open.line("port listen.http");
+    assert!(
+        line.contains("0.0.0.0:0")
+            && line.contains("no bearer token")
+            && line.contains("dashboard"),
+        "{line}"
+    );
+    assert_eq!(open.verdict("port listen.grpc"), "PASS");
+    assert!(
+        open.stdout
+            .contains("check: ready, with 1 warning(s) to read (8 passed)"),
+        "{}",
+        open.stdout
+    );
+
+    let guarded = check(
+        tmp.path(),
+        &args,
+        &[("E3POSE_TOKEN", "wildcard-test-token-7d3e1f")],
+    );
+    assert!(guarded.ok, "{}", guarded.stdout);
+    assert_eq!(
+        guarded.verdict("port listen.http"),
+        "PASS",
+        "{}",
+        guarded.stdout
+    );
+    assert!(
+        guarded.stdout.contains("check: all 9 items passed"),
+        "{}",
+        guarded.stdout
+    );
+}
+
 /// `--backend gpu` asks for a hardware GPU, with the same rule as `auto`:
 /// a software rasteriser (lavapipe, present on CI) is not one. With every
 /// Vulkan driver hidden from the loader there is certainly none.
