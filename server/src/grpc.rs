@@ -158,7 +158,7 @@ impl AppState {
             return Err(OpenError::TooMany);
         }
         self.metrics.sessions_open.set(self.sessions.len() as i64);
-        tracing::info!(session = %id, slices = planned.len(), client = %req.client_name, "session started");
+        tracing::info!(session = %id, slices = planned.len(), client = %crate::untrusted::loggable(&req.client_name), "session started");
         Ok(session)
     }
 

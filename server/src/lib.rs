@@ -24,4 +24,5 @@ pub mod sensitivity;
 pub mod serve;
 pub mod session;
 pub mod tls;
+pub mod untrusted;
 pub mod worker;

@@ -388,7 +388,7 @@ pub async fn require_http_token(
         Some(_) => "bearer token not accepted\n",
         None => "this server requires a bearer token: send 'Authorization: Bearer <token>'\n",
     };
-    tracing::warn!(path = %req.uri().path(), "HTTP request refused: {}", why.trim_end());
+    tracing::warn!(path = %crate::untrusted::loggable(req.uri().path()), "HTTP request refused: {}", why.trim_end());
     let mut response = (StatusCode::UNAUTHORIZED, why).into_response();
     response.headers_mut().insert(
         header::WWW_AUTHENTICATE,

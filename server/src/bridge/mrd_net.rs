@@ -214,7 +214,7 @@ async fn connection(mrd: Arc<Mrd>, stream: TcpStream, peer: SocketAddr) {
                 break;
             }
             MrdMessage::ConfigFile(name) => {
-                tracing::info!(session = %session.id, config = %name, "MRD CONFIG_FILE");
+                tracing::info!(session = %session.id, config = %crate::untrusted::loggable(&name), "MRD CONFIG_FILE");
                 record_exchange(&session, PROTOCOL, &format!("CONFIG_FILE {name}"), "", None);
             }
             MrdMessage::ConfigText(t) => {
