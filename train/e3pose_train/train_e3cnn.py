@@ -215,7 +215,12 @@ def main(argv=None):
     ap.add_argument("--p-low-res", type=float, default=0.9, help="probability of the low-resolution blur")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=1e-3)
+    # Every conv is followed by an instance norm, so the loss does not see the
+    # scale of a conv's weights, and Adam moves each weight by about lr
+    # whatever its gradient: with weights of unit size (randn) lr is the
+    # relative change per step. At 1e-3 the net fitted 8 volumes several
+    # times slower than at 1e-2..3e-2 (fit_probe; train/README.md).
+    ap.add_argument("--lr", type=float, default=2e-2)
     ap.add_argument("--clip", type=float, default=5.0)
     ap.add_argument("--val-every", type=int, default=200)
     ap.add_argument("--val-n", type=int, default=60)

@@ -286,3 +286,15 @@ def test_fast_kernel_assembly_equals_e3nn_and_its_gradient():
     assert torch.equal(conv.kernel(), conv.fast_kernel())
     model.eval()
     assert torch.equal(conv.kernel(), conv.e3nn_kernel())
+
+
+def test_fit_probe_reports_the_fit_and_validation(heads, tmp_path):
+    from e3pose_train import fit_probe
+
+    out = tmp_path / "probe.json"
+    lines = fit_probe.main(["--data", str(heads), "--config", "tiny", "--limit", "2", "--steps", "3", "--every", "2",
+                            "--val-every", "3", "--out", str(out)])
+    assert [r["step"] for r in lines] == [2, 3]
+    assert "val_cross_mean" not in lines[0] and "val_cross_mean" in lines[1]
+    assert all(math.isfinite(r["running_loss"]) and 0 <= r["fit_cross_mean"] <= 180 for r in lines)
+    assert json.loads(out.read_text())["lines"] == lines
