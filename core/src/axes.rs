@@ -31,6 +31,70 @@ pub struct AxisEstimate {
     pub orthogonality_residual: f64,
 }
 
+/// How the three predicted axes become a rotation. The bundle names it
+/// (`e3cnn.output_convention.rotation`, BUNDLE.md 5.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RotationRule {
+    /// The method's rule: all three axes, the sign of e_x chosen for det = +1.
+    #[default]
+    SvdPseudovectorSign,
+    /// e_x replaced by e_y × e_z before the same orthonormalisation. For a
+    /// network whose pseudovector is its weakest output; the vectors then
+    /// decide the whole frame.
+    SvdCrossVectors,
+}
+
+impl RotationRule {
+    /// The rule's name in a bundle manifest.
+    pub fn manifest_name(self) -> &'static str {
+        match self {
+            Self::SvdPseudovectorSign => "svd_pseudovector_sign",
+            Self::SvdCrossVectors => "svd_cross_vectors",
+        }
+    }
+
+    pub fn from_manifest_name(name: &str) -> Option<Self> {
+        [Self::SvdPseudovectorSign, Self::SvdCrossVectors]
+            .into_iter()
+            .find(|r| r.manifest_name() == name)
+    }
+}
+
+/// [`rotation_from_axes`] under `rule`. The norms reported are always the raw
+/// network outputs, e_x's included, so confidence cues do not change meaning
+/// with the rule.
+pub fn rotation_by_rule(
+    rule: RotationRule,
+    ex: Vector3<f64>,
+    ey: Vector3<f64>,
+    ez: Vector3<f64>,
+) -> Result<AxisEstimate, AxisError> {
+    match rule {
+        RotationRule::SvdPseudovectorSign => rotation_from_axes(ex, ey, ez),
+        RotationRule::SvdCrossVectors => {
+            let uy = checked_unit("e_y", ey)?.0;
+            let uz = checked_unit("e_z", ez)?.0;
+            let ex_norm = checked_unit("e_x", ex).map_or(0.0, |(_, n)| n);
+            // Parallel e_y and e_z leave no cross product: that is the
+            // degenerate case of this rule, named after the axis it makes.
+            let mut est = rotation_from_axes(uy.cross(&uz), ey, ez)?;
+            est.norms[0] = ex_norm;
+            Ok(est)
+        }
+    }
+}
+
+fn checked_unit(axis: &'static str, v: Vector3<f64>) -> Result<(Vector3<f64>, f64), AxisError> {
+    if v.iter().any(|c| !c.is_finite()) {
+        return Err(AxisError::NonFinite { axis });
+    }
+    let norm = v.norm();
+    if norm < MIN_AXIS_NORM {
+        return Err(AxisError::Degenerate { axis, norm });
+    }
+    Ok((v / norm, norm))
+}
+
 /// Normalise each axis, stack them as columns, take the closest rotation
 /// (U Vᵀ of the SVD), and choose the sign of e_x that gives det = +1.
 pub fn rotation_from_axes(
@@ -44,18 +108,7 @@ pub fn rotation_from_axes(
         .into_iter()
         .enumerate()
     {
-        if v.iter().any(|c| !c.is_finite()) {
-            return Err(AxisError::NonFinite { axis: name });
-        }
-        let n = v.norm();
-        if n < MIN_AXIS_NORM {
-            return Err(AxisError::Degenerate {
-                axis: name,
-                norm: n,
-            });
-        }
-        norms[a] = n;
-        unit[a] = v / n;
+        (unit[a], norms[a]) = checked_unit(name, v)?;
     }
     let m = Matrix3::from_columns(&unit);
     let flipped = m.determinant() < 0.0;
@@ -144,6 +197,57 @@ mod tests {
                 prop_assert!((m.transpose() * m - Matrix3::identity()).norm() < 1e-9);
             }
         }
+    }
+
+    #[test]
+    fn the_cross_rule_ignores_the_pseudovector() {
+        let r = Rotation3::from_euler_angles(0.3, -1.1, 2.0);
+        let col = |c: usize| -> Vector3<f64> { r.matrix().column(c).into() };
+        let garbage = Vector3::new(0.2, -0.9, 0.4);
+        let est = rotation_by_rule(RotationRule::SvdCrossVectors, garbage, col(1) * 3.0, col(2))
+            .expect("well-posed vectors");
+        assert!(crate::metrics::rotation_error(&est.rotation, &r) < 1e-9);
+        assert!(!est.flipped_pseudovector);
+        assert!((est.norms[0] - garbage.norm()).abs() < 1e-12);
+        assert!((est.norms[1] - 3.0).abs() < 1e-12);
+        // The same garbage through the method's rule gives another frame.
+        let svd = rotation_by_rule(RotationRule::SvdPseudovectorSign, garbage, col(1), col(2))
+            .expect("finite axes");
+        assert!(crate::metrics::rotation_error(&svd.rotation, &r) > 0.1);
+        // A missing e_x does not matter to it; parallel vectors do.
+        assert!(
+            rotation_by_rule(
+                RotationRule::SvdCrossVectors,
+                Vector3::zeros(),
+                col(1),
+                col(2)
+            )
+            .is_ok()
+        );
+        assert!(matches!(
+            rotation_by_rule(RotationRule::SvdCrossVectors, garbage, col(2), col(2)),
+            Err(AxisError::Degenerate { axis: "e_x", .. })
+        ));
+        assert!(matches!(
+            rotation_by_rule(
+                RotationRule::SvdCrossVectors,
+                garbage,
+                Vector3::zeros(),
+                col(2)
+            ),
+            Err(AxisError::Degenerate { axis: "e_y", .. })
+        ));
+    }
+
+    #[test]
+    fn rule_names_round_trip() {
+        for r in [
+            RotationRule::SvdPseudovectorSign,
+            RotationRule::SvdCrossVectors,
+        ] {
+            assert_eq!(RotationRule::from_manifest_name(r.manifest_name()), Some(r));
+        }
+        assert_eq!(RotationRule::from_manifest_name("svd"), None);
     }
 
     #[test]

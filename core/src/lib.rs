@@ -21,7 +21,7 @@ pub mod nifti;
 pub mod resample;
 pub mod volume;
 
-pub use axes::{AxisError, AxisEstimate, rotation_from_axes};
+pub use axes::{AxisError, AxisEstimate, RotationRule, rotation_by_rule, rotation_from_axes};
 pub use geometry::{Orientation, Plane, Pose, PoseError, StackPlan, StackPlanError};
 pub use mask::{BoundingBox, Connectivity, Mask};
 pub use volume::{Grid, Volume, VolumeError};

@@ -28,7 +28,7 @@ impl std::fmt::Debug for Model {
 
 use std::path::Path;
 
-use e3pose_core::Connectivity;
+use e3pose_core::{Connectivity, RotationRule};
 use e3pose_kernels::{BackendKind, Bundle, Engine};
 use thiserror::Error;
 
@@ -105,6 +105,14 @@ impl Model {
                 p.crop_fraction, p.unet_spacing_mm
             )));
         }
+        let rotation_rule = match m.e3cnn.output_convention.get("rotation") {
+            None => RotationRule::default(),
+            Some(serde_json::Value::String(name)) => RotationRule::from_manifest_name(name)
+                .ok_or_else(|| unsupported(format!("rotation rule {name:?}")))?,
+            Some(other) => {
+                return Err(unsupported(format!("rotation rule {other} (not a name)")));
+            }
+        };
         let preprocess = PreprocessConfig {
             unet_dims: p.unet_grid,
             unet_spacing_mm: p.unet_spacing_mm,
@@ -113,6 +121,7 @@ impl Model {
             connectivity,
             crop_fraction: p.crop_fraction,
             e3cnn_size: a,
+            rotation_rule,
         };
         let id = m.model_id.clone();
         let bundle = Arc::new(bundle);

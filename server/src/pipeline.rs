@@ -4,7 +4,7 @@
 
 use std::time::{Duration, Instant};
 
-use e3pose_core::axes::{AxisError, AxisEstimate, rotation_from_axes};
+use e3pose_core::axes::{AxisError, AxisEstimate, RotationRule, rotation_by_rule};
 use e3pose_core::mask::Mask;
 use e3pose_core::nalgebra::{Matrix4, Vector3};
 use e3pose_core::{Connectivity, Grid, Pose, Volume, VolumeError};
@@ -29,6 +29,8 @@ pub struct PreprocessConfig {
     pub crop_fraction: f64,
     /// Side of the cubic E3CNN input (64 for the paper model).
     pub e3cnn_size: usize,
+    /// How the network's three axes become a rotation.
+    pub rotation_rule: RotationRule,
 }
 
 /// Sanity limits on what the pipeline accepts as input.
@@ -195,7 +197,12 @@ fn run_stages(
     let to_world = |v: [f32; 3]| -> Vector3<f64> {
         crop_direction * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
     };
-    let axes = rotation_from_axes(to_world(raw.e_x), to_world(raw.e_y), to_world(raw.e_z));
+    let axes = rotation_by_rule(
+        config.rotation_rule,
+        to_world(raw.e_x),
+        to_world(raw.e_y),
+        to_world(raw.e_z),
+    );
     let t4 = Instant::now();
     timings.rotate = t4 - t3;
     let axes = axes?;

@@ -73,3 +73,56 @@ fn default_model_estimates_the_example_navigator() {
         + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
     assert!((det - 1.0).abs() < 1e-6, "det {det}");
 }
+
+/// `e3cnn.output_convention.rotation` picks the rule that turns the three
+/// axes into a rotation; a name the server does not know refuses the bundle.
+#[test]
+fn the_rotation_rule_comes_from_the_manifest() {
+    use e3pose_core::RotationRule;
+    use e3pose_kernels::BackendKind;
+    use e3pose_server::model::{Model, ModelError};
+
+    let src = root().join("models/default");
+    let with_rule = |rule: Option<&str>| {
+        let dir = tempfile::tempdir().expect("temp dir");
+        std::fs::copy(
+            src.join("weights.safetensors"),
+            dir.path().join("weights.safetensors"),
+        )
+        .expect("copy weights");
+        let text = std::fs::read_to_string(src.join("manifest.json")).expect("manifest");
+        let mut m: serde_json::Value = serde_json::from_str(&text).expect("manifest JSON");
+        let conv = m["e3cnn"]["output_convention"]
+            .as_object_mut()
+            .expect("output_convention object");
+        match rule {
+            Some(r) => conv.insert("rotation".into(), r.into()),
+            None => conv.remove("rotation"),
+        };
+        std::fs::write(dir.path().join("manifest.json"), m.to_string()).expect("write manifest");
+        let loaded = Model::load(dir.path(), BackendKind::Cpu);
+        (dir, loaded)
+    };
+    let rule = |r: Option<&str>| {
+        with_rule(r)
+            .1
+            .expect("bundle loads")
+            .preprocess
+            .rotation_rule
+    };
+    assert_eq!(rule(None), RotationRule::SvdPseudovectorSign);
+    assert_eq!(
+        rule(Some("svd_pseudovector_sign")),
+        RotationRule::SvdPseudovectorSign
+    );
+    assert_eq!(
+        rule(Some("svd_cross_vectors")),
+        RotationRule::SvdCrossVectors
+    );
+    match with_rule(Some("svd")).1 {
+        Err(ModelError::Unsupported { what, .. }) => {
+            assert!(what.contains("rotation rule \"svd\""), "{what}")
+        }
+        other => panic!("an unknown rule must refuse the bundle, got {other:?}"),
+    }
+}

@@ -366,7 +366,8 @@ def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str
                   metrics: dict | None = None, training: dict | None = None,
                   preprocessing: dict | None = None, include_torch_state: bool = True,
                   date: str | None = None, git: tuple[str, bool] | None = None,
-                  unet_grid=None, unet_spacing_mm: float = 3.0, format_version: int = VERSION) -> Path:
+                  unet_grid=None, unet_spacing_mm: float = 3.0, format_version: int = VERSION,
+                  rotation_rule: str = "svd_pseudovector_sign") -> Path:
     """Write a bundle directory; returns its path.
 
     ``unet_grid`` (default: ``unet.config.input_grid``) is the grid the U-Net
@@ -386,7 +387,10 @@ def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str
         raise ValueError(f"unet_spacing_mm must be positive, got {unet_spacing_mm}")
     usec, uw = _unet_ops_and_weights(unet)
     usec["input_grid"] = grid
+    if rotation_rule not in ROTATION_RULES:
+        raise ValueError(f"rotation_rule must be one of {sorted(ROTATION_RULES)}, got {rotation_rule!r}")
     esec, ew = _e3cnn_ops_and_weights(e3cnn, compact=format_version >= 2)
+    esec["output_convention"]["rotation"] = rotation_rule
     weights = OrderedDict(list(uw.items()) + list(ew.items()))
     commit, dirty = git if git is not None else git_info()
     prep = default_preprocessing(unet.config, e3cnn.config, unet_grid=grid, unet_spacing_mm=unet_spacing_mm)
@@ -587,6 +591,20 @@ def _e3cnn_check(manifest: dict, W: dict) -> None:
             raise BundleError(f"{name}: shape {tuple(W[name].shape)}, expected {shape}")
 
 
+# How the three output rows become a rotation (BUNDLE.md 5.4); the names of
+# e3pose_core::RotationRule, and the rule of evaluate.py / train_e3cnn.py
+# each stands for.
+ROTATION_RULES = {"svd_pseudovector_sign": "svd", "svd_cross_vectors": "cross"}
+
+
+def rotation_rule_of(manifest: dict) -> str:
+    """The bundle's rotation rule as evaluate.py names it ("svd" or "cross")."""
+    name = manifest["e3cnn"].get("output_convention", {}).get("rotation", "svd_pseudovector_sign")
+    if name not in ROTATION_RULES:
+        raise BundleError(f"unknown rotation rule {name!r} (known: {', '.join(sorted(ROTATION_RULES))})")
+    return ROTATION_RULES[name]
+
+
 def load_bundle(path) -> tuple[dict, dict[str, torch.Tensor]]:
     """Read and validate a bundle; returns (manifest, weights). Raises BundleError."""
     path = Path(path)
@@ -617,6 +635,7 @@ def load_bundle(path) -> tuple[dict, dict[str, torch.Tensor]]:
             W[k] = t
     _unet_check(manifest, W)
     _e3cnn_check(manifest, W)
+    rotation_rule_of(manifest)
     return manifest, W
 
 

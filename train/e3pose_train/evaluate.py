@@ -134,10 +134,10 @@ def fmt(s: dict, unit: str = "") -> str:
 
 def load_models(args):
     if args.bundle:
-        from .bundle import load_bundle, load_torch_models
+        from .bundle import load_bundle, load_torch_models, rotation_rule_of
         manifest, _ = load_bundle(args.bundle)
         unet, e3 = load_torch_models(args.bundle)
-        return unet, e3, manifest["preprocessing"]
+        return unet, e3, {**manifest["preprocessing"], "rotation_rule": rotation_rule_of(manifest)}
     ck = load_model_state(args.unet)
     ucfg = UNetConfig(**ck["meta"]["config"])
     unet = UNet(ucfg)
@@ -170,6 +170,9 @@ def main(argv=None):
     ap.add_argument("--e3cnn", type=Path)
     ap.add_argument("--ablation", action="append", default=[], help="NAME=E3CNN_CKPT_DIR (same U-Net and crops)")
     ap.add_argument("--rust-json", type=Path, help="e3pose estimate --format json output on the same files")
+    ap.add_argument("--rule", choices=["svd", "cross"],
+                    help="the model's rotation rule (default: the bundle's, else svd); "
+                         "the other rule is reported beside it as default_<rule>")
     ap.add_argument("--limit", type=int)
     ap.add_argument("--threads", type=int)
     ap.add_argument("--out", required=True, type=Path)
@@ -189,6 +192,8 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     unet, e3, prep = load_models(args)
+    if args.rule is None:
+        args.rule = prep.get("rotation_rule", "svd")
     pipe = Pipeline(unet, e3, prep)
     ablations = {}
     for a in args.ablation:
@@ -217,11 +222,13 @@ def main(argv=None):
         models = {"default": e3, **ablations}
         for name, m in models.items():
             raw = pipe.rows(crop, m)
-            rules = ["svd", "cross"] if name == "default" else [
-                "cross" if getattr(m, "e3_axes", "xyz") == "yz" else "svd"]
+            if name == "default":
+                rules = [args.rule, "cross" if args.rule == "svd" else "svd"]
+            else:
+                rules = ["cross" if getattr(m, "e3_axes", "xyz") == "yz" else "svd"]
             for rule in rules:
                 r = right_handed(raw, hand, rule)
-                key = name if rule in ("svd",) or name != "default" else f"{name}_{rule}"
+                key = name if rule == rules[0] else f"{name}_{rule}"
                 row[f"rot_err_deg[{key}]"] = geodesic_deg(r, truth)
                 if key == "default":
                     row["aad_mm"] = aad_mm(surf, s.spacing_mm, truth, s.brain_com, r, com)
@@ -246,7 +253,7 @@ def report(rows, args, ablations):
               f"| translation error mm | {fmt(summary([r['trans_err_mm'] for r in ok]))} |",
               f"| AAD mm | {fmt(summary([r['aad_mm'] for r in ok]))} |",
               f"| brain Dice | {fmt(summary([r['dice_brain'] for r in rows]))} |".replace("± 0.0", "± 0.0"), ""]
-    lines += ["## Per GA bin (default model, SVD rule)", "", "| GA weeks | n | rotation ° | translation mm | AAD mm |",
+    lines += [f"## Per GA bin (default model, {args.rule} rule)", "", "| GA weeks | n | rotation ° | translation mm | AAD mm |",
               "|---|---|---|---|---|"]
     for lo, hi in GA_BINS:
         b = [r for r in ok if lo <= r["ga_weeks"] < hi]

@@ -131,6 +131,7 @@ def _edit_manifest(d, fn):
      "unknown e3cnn op type"),
     (lambda m: m["unet"]["ops"].__setitem__(0, {**m["unet"]["ops"][0], "kernel_size": 5}), "does not fit"),
     (lambda m: m["e3cnn"]["ops"][0].update(irreps_out="1x0e"), "irreps"),
+    (lambda m: m["e3cnn"]["output_convention"].update(rotation="svd"), "unknown rotation rule 'svd'"),
 ])
 def test_loader_refuses_bad_manifest(tmp_path, tiny_bundle, mutation, message):
     d = _copy(tmp_path, tiny_bundle[0])
@@ -164,3 +165,14 @@ def test_torch_state_round_trip(tiny_bundle, tiny_models):
     with torch.no_grad():
         assert torch.equal(u2(x), unet(x))
         assert torch.equal(e2(xe), e3(xe))
+
+
+def test_the_rotation_rule_travels_in_the_manifest(tmp_path, tiny_models):
+    from e3pose_train.bundle import export_bundle, rotation_rule_of
+    unet, e3 = tiny_models
+    d = export_bundle(tmp_path / "cross", unet, e3, "test-cross", rotation_rule="svd_cross_vectors")
+    manifest, _ = load_bundle(d)
+    assert manifest["e3cnn"]["output_convention"]["rotation"] == "svd_cross_vectors"
+    assert rotation_rule_of(manifest) == "cross"
+    with pytest.raises(ValueError, match="rotation_rule"):
+        export_bundle(tmp_path / "bad", unet, e3, "test-bad", rotation_rule="cross")

@@ -117,5 +117,6 @@ pub fn config() -> PreprocessConfig {
         connectivity: e3pose_core::Connectivity::Six,
         crop_fraction: 0.6,
         e3cnn_size: 32,
+        rotation_rule: e3pose_core::RotationRule::SvdPseudovectorSign,
     }
 }
