@@ -105,7 +105,13 @@ impl Model {
                 p.crop_fraction, p.unet_spacing_mm
             )));
         }
-        let rotation_rule = match m.e3cnn.output_convention.get("rotation") {
+        let convention = &m.e3cnn.output_convention;
+        if !(convention.is_null() || convention.is_object()) {
+            return Err(unsupported(format!(
+                "e3cnn output convention {convention} (not an object)"
+            )));
+        }
+        let rotation_rule = match convention.get("rotation") {
             None => RotationRule::default(),
             Some(serde_json::Value::String(name)) => RotationRule::from_manifest_name(name)
                 .ok_or_else(|| unsupported(format!("rotation rule {name:?}")))?,

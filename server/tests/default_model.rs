@@ -83,7 +83,7 @@ fn the_rotation_rule_comes_from_the_manifest() {
     use e3pose_server::model::{Model, ModelError};
 
     let src = root().join("models/default");
-    let with_rule = |rule: Option<&str>| {
+    let with_manifest = |edit: &dyn Fn(&mut serde_json::Value)| {
         let dir = tempfile::tempdir().expect("temp dir");
         std::fs::copy(
             src.join("weights.safetensors"),
@@ -92,16 +92,21 @@ fn the_rotation_rule_comes_from_the_manifest() {
         .expect("copy weights");
         let text = std::fs::read_to_string(src.join("manifest.json")).expect("manifest");
         let mut m: serde_json::Value = serde_json::from_str(&text).expect("manifest JSON");
-        let conv = m["e3cnn"]["output_convention"]
-            .as_object_mut()
-            .expect("output_convention object");
-        match rule {
-            Some(r) => conv.insert("rotation".into(), r.into()),
-            None => conv.remove("rotation"),
-        };
+        edit(&mut m);
         std::fs::write(dir.path().join("manifest.json"), m.to_string()).expect("write manifest");
         let loaded = Model::load(dir.path(), BackendKind::Cpu);
         (dir, loaded)
+    };
+    let with_rule = |rule: Option<&str>| {
+        with_manifest(&|m| {
+            let conv = m["e3cnn"]["output_convention"]
+                .as_object_mut()
+                .expect("output_convention object");
+            match rule {
+                Some(r) => conv.insert("rotation".into(), r.into()),
+                None => conv.remove("rotation"),
+            };
+        })
     };
     let rule = |r: Option<&str>| {
         with_rule(r)
@@ -124,5 +129,12 @@ fn the_rotation_rule_comes_from_the_manifest() {
             assert!(what.contains("rotation rule \"svd\""), "{what}")
         }
         other => panic!("an unknown rule must refuse the bundle, got {other:?}"),
+    }
+    // A convention that is not an object cannot name a rule: refused, not defaulted.
+    match with_manifest(&|m| m["e3cnn"]["output_convention"] = "svd_cross_vectors".into()).1 {
+        Err(ModelError::Unsupported { what, .. }) => {
+            assert!(what.contains("not an object"), "{what}")
+        }
+        other => panic!("a non-object convention must refuse the bundle, got {other:?}"),
     }
 }

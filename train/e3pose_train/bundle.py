@@ -599,8 +599,11 @@ ROTATION_RULES = {"svd_pseudovector_sign": "svd", "svd_cross_vectors": "cross"}
 
 def rotation_rule_of(manifest: dict) -> str:
     """The bundle's rotation rule as evaluate.py names it ("svd" or "cross")."""
-    name = manifest["e3cnn"].get("output_convention", {}).get("rotation", "svd_pseudovector_sign")
-    if name not in ROTATION_RULES:
+    conv = manifest["e3cnn"].get("output_convention", {})
+    if not isinstance(conv, dict):
+        raise BundleError(f"e3cnn.output_convention must be an object, got {conv!r}")
+    name = conv.get("rotation", "svd_pseudovector_sign")
+    if not isinstance(name, str) or name not in ROTATION_RULES:
         raise BundleError(f"unknown rotation rule {name!r} (known: {', '.join(sorted(ROTATION_RULES))})")
     return ROTATION_RULES[name]
 

@@ -132,6 +132,8 @@ def _edit_manifest(d, fn):
     (lambda m: m["unet"]["ops"].__setitem__(0, {**m["unet"]["ops"][0], "kernel_size": 5}), "does not fit"),
     (lambda m: m["e3cnn"]["ops"][0].update(irreps_out="1x0e"), "irreps"),
     (lambda m: m["e3cnn"]["output_convention"].update(rotation="svd"), "unknown rotation rule 'svd'"),
+    (lambda m: m["e3cnn"]["output_convention"].update(rotation=["svd_cross_vectors"]), "unknown rotation rule"),
+    (lambda m: m["e3cnn"].update(output_convention="svd_cross_vectors"), "output_convention must be an object"),
 ])
 def test_loader_refuses_bad_manifest(tmp_path, tiny_bundle, mutation, message):
     d = _copy(tmp_path, tiny_bundle[0])
