@@ -10,25 +10,41 @@ use crate::volume::{Grid, Volume, VolumeError};
 /// resampling onto a permuted or shifted copy of a grid reproduces voxels exactly.
 const SNAP: f64 = 1e-7;
 
+/// How far (in voxels) outside the hull of the voxel centres a sample may lie
+/// and still take the edge value. NIfTI stores its affine in float32, so a
+/// 6 mm voxel's spacing reads back as 5.9999998 mm: stepping an exact 6 mm
+/// grid across it lands the outermost slices a few 1e-7 voxel outside, and
+/// without this slack whole edge slices of a navigator read as `fill`.
+pub const EDGE_TOLERANCE: f64 = 1e-3;
+
 fn snap(x: f64) -> f64 {
     let r = x.round();
     if (x - r).abs() < SNAP { r } else { x }
 }
 
+/// `x` moved onto `[0, n - 1]` when it lies within [`EDGE_TOLERANCE`] of it;
+/// `None` outside (and for NaN).
+fn inside_axis(x: f64, n: usize) -> Option<f64> {
+    let hi = (n - 1) as f64;
+    if x >= -EDGE_TOLERANCE && x <= hi + EDGE_TOLERANCE {
+        Some(snap(x).clamp(0.0, hi))
+    } else {
+        None
+    }
+}
+
 /// Trilinear interpolation at continuous voxel coordinates; `fill` outside.
-/// A point is inside when it lies within the convex hull of the voxel centres.
+/// A point is inside when it lies within the convex hull of the voxel centres
+/// (give or take [`EDGE_TOLERANCE`]).
 pub fn trilinear(data: &Array3<f32>, p: [f64; 3], fill: f32) -> f32 {
     let (nx, ny, nz) = data.dim();
-    let x = snap(p[0]);
-    let y = snap(p[1]);
-    let z = snap(p[2]);
-    if !(x >= 0.0 && y >= 0.0 && z >= 0.0)
-        || x > (nx - 1) as f64
-        || y > (ny - 1) as f64
-        || z > (nz - 1) as f64
-    {
+    let (Some(x), Some(y), Some(z)) = (
+        inside_axis(p[0], nx),
+        inside_axis(p[1], ny),
+        inside_axis(p[2], nz),
+    ) else {
         return fill;
-    }
+    };
     let (x0, y0, z0) = (x.floor() as usize, y.floor() as usize, z.floor() as usize);
     let (fx, fy, fz) = (
         (x - x0 as f64) as f32,
@@ -242,6 +258,30 @@ mod tests {
         assert_eq!(trilinear(&data, [3.0, 4.0, 5.0], 0.0), 6.0 + 12.0 - 5.0);
         assert_eq!(trilinear(&data, [3.01, 0.0, 0.0], -9.0), -9.0);
         assert_eq!(trilinear(&data, [-0.01, 0.0, 0.0], -9.0), -9.0);
+        assert_eq!(trilinear(&data, [f64::NAN, 0.0, 0.0], -9.0), -9.0);
+        // float32-affine slack: a hair outside reads the edge voxel
+        assert_eq!(trilinear(&data, [3.0 + 4e-7, 0.0, 5.0], -9.0), 6.0 - 5.0);
+        assert_eq!(trilinear(&data, [-4e-7, 4.0, -2e-4], -9.0), 12.0);
+    }
+
+    /// A navigator whose stored spacing is 6 mm rounded through float32
+    /// (5.9999998 mm), resampled onto an exact 6 mm grid about its centre,
+    /// keeps its first and last slices (they were lost to `fill` once).
+    #[test]
+    fn float32_rounded_spacing_keeps_edge_slices() {
+        let spacing = [6.0, 6.0, 6.0 * (1.0 - 3.5e-8)];
+        let src = Grid::centred([6, 6, 20], &Matrix3::identity(), spacing, Point3::origin())
+            .expect("grid");
+        let data = Array3::from_elem((6, 6, 20), 1.0f32);
+        let v = Volume::new(data, *src.affine()).expect("volume");
+        let target = Grid::centred([8, 8, 32], &Matrix3::identity(), [6.0; 3], Point3::origin())
+            .expect("grid");
+        let r = v.resample_to(&target, 0.0);
+        // target k ↔ source k − 6: slices 6 and 25 are the source's 0 and 19
+        assert_eq!(r.data()[[3, 3, 6]], 1.0);
+        assert_eq!(r.data()[[3, 3, 25]], 1.0);
+        assert_eq!(r.data()[[3, 3, 5]], 0.0);
+        assert_eq!(r.data()[[3, 3, 26]], 0.0);
     }
 
     #[test]

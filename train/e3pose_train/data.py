@@ -164,12 +164,21 @@ def antialias_sigma(target_mm: float, source_mm: float) -> float:
     return math.sqrt(max(target_mm**2 - source_mm**2, 0.0)) / FWHM / source_mm
 
 
+# Points this far (voxels) outside the hull of voxel centres still read the
+# edge: NIfTI affines are float32, so an exact grid stepped across a stored
+# 5.9999998 mm spacing lands its outermost slices a hair outside.
+EDGE_TOLERANCE = 1e-3
+
+
 def sample_trilinear(vol: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Trilinear at fractional index ``points`` ``[..., 3]``, 0 outside ``[0, n-1]``."""
+    """Trilinear at fractional index ``points`` ``[..., 3]``, 0 outside ``[0, n-1]``
+    (give or take ``EDGE_TOLERANCE``, where a point takes the edge value, as
+    ``e3pose_core::resample::trilinear`` does)."""
     nx, ny, nz = vol.shape
-    p = points.to(torch.float64)
-    inside = (p >= -1e-9).all(-1) & (p[..., 0] <= nx - 1 + 1e-9) & (p[..., 1] <= ny - 1 + 1e-9) & (p[..., 2] <= nz - 1 + 1e-9)
     size = torch.tensor([nx, ny, nz], dtype=torch.float64)
+    p = points.to(torch.float64)
+    inside = ((p >= -EDGE_TOLERANCE) & (p <= size - 1 + EDGE_TOLERANCE)).all(-1)
+    p = torch.minimum(p.clamp_min(0.0), size - 1)
     norm = 2.0 * p / (size - 1).clamp_min(1) - 1.0
     grid = norm.flip(-1).to(vol.dtype)  # grid_sample wants (z, y, x) ↔ (W, H, D)
     shape = points.shape[:-1]

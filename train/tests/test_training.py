@@ -146,6 +146,9 @@ def test_smoothing_and_trilinear_follow_the_rust_rules():
     inside = ((pts.numpy() >= 0) & (pts.numpy() <= np.array([8, 10, 6]))).all(1)
     np.testing.assert_allclose(got[inside], want[inside], atol=1e-5)
     assert (got[~inside] == 0).all() and (~inside).any()
+    # a hair outside the hull (float32-rounded affines) reads the edge voxel
+    edge = torch.tensor([[8 + 4e-7, 0.0, 6.0], [-4e-7, 10.0, -2e-4], [8.01, 0.0, 0.0]], dtype=torch.float64)
+    np.testing.assert_allclose(D.sample_trilinear(v, edge).numpy(), [v[8, 0, 6], v[0, 10, 0], 0.0], atol=1e-6)
 
 
 def test_crop_geometry_and_target_agree():
