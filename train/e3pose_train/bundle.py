@@ -595,6 +595,7 @@ def _e3cnn_check(manifest: dict, W: dict) -> None:
 # e3pose_core::RotationRule, and the rule of evaluate.py / train_e3cnn.py
 # each stands for.
 ROTATION_RULES = {"svd_pseudovector_sign": "svd", "svd_cross_vectors": "cross"}
+MANIFEST_RULE_NAMES = {short: name for name, short in ROTATION_RULES.items()}
 
 
 def rotation_rule_of(manifest: dict) -> str:

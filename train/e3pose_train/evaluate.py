@@ -27,6 +27,7 @@ import torch
 from scipy import ndimage
 from tqdm import tqdm
 
+from .bundle import MANIFEST_RULE_NAMES
 from .data import (BRAIN, Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
                    sample_trilinear)
 from .e3cnn import rotation_from_vectors
@@ -170,7 +171,7 @@ def main(argv=None):
     ap.add_argument("--e3cnn", type=Path)
     ap.add_argument("--ablation", action="append", default=[], help="NAME=E3CNN_CKPT_DIR (same U-Net and crops)")
     ap.add_argument("--rust-json", type=Path, help="e3pose estimate --format json output on the same files")
-    ap.add_argument("--rule", choices=["svd", "cross"],
+    ap.add_argument("--rule", choices=sorted(MANIFEST_RULE_NAMES),
                     help="the model's rotation rule (default: the bundle's, else svd); "
                          "the other rule is reported beside it as default_<rule>")
     ap.add_argument("--limit", type=int)

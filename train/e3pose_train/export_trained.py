@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bundle import ROTATION_RULES, export_bundle, load_bundle
+from .bundle import MANIFEST_RULE_NAMES, export_bundle, load_bundle
 from .evaluate import load_e3cnn
 from .loop import load_model_state
 from .unet import UNet, UNetConfig
@@ -45,7 +45,7 @@ def main(argv=None):
     ap.add_argument("--model-id", required=True)
     ap.add_argument("--metrics", type=Path, help="per_volume.json from evaluate, summarised into the manifest")
     ap.add_argument("--data-note", default="simulated fetal MRI (e3pose-sim dataset)")
-    ap.add_argument("--rotation-rule", default="svd", choices=["svd", "cross"],
+    ap.add_argument("--rotation-rule", default="svd", choices=sorted(MANIFEST_RULE_NAMES),
                     help="svd: the method's (all three axes); cross: e_x := e_y × e_z (BUNDLE.md 5.4). "
                          "Choose on validation data, where evaluate reports both")
     ap.add_argument("--no-torch-state", action="store_true", help="omit torch_state.safetensors (smaller bundle)")
@@ -68,7 +68,7 @@ def main(argv=None):
                         training=json.loads(json.dumps(training, default=str)),
                         preprocessing={"unet_spacing_mm": float(uck["meta"]["spacing_mm"])},
                         include_torch_state=not args.no_torch_state,
-                        rotation_rule={v: k for k, v in ROTATION_RULES.items()}[args.rotation_rule])
+                        rotation_rule=MANIFEST_RULE_NAMES[args.rotation_rule])
     load_bundle(out)  # the exporter's own validation
     size = sum(p.stat().st_size for p in out.iterdir() if p.is_file())
     print(f"wrote {out} ({size / 2**20:.1f} MiB)")
