@@ -238,6 +238,7 @@ def main(argv=None):
         rows.append(row)
 
     report(rows, args, ablations)
+    segmentation_figure(pipe, samples, rows, args.out)
 
 
 def report(rows, args, ablations):
@@ -254,6 +255,11 @@ def report(rows, args, ablations):
               f"| translation error mm | {fmt(summary([r['trans_err_mm'] for r in ok]))} |",
               f"| AAD mm | {fmt(summary([r['aad_mm'] for r in ok]))} |",
               f"| brain Dice | {fmt(summary([r['dice_brain'] for r in rows]))} |".replace("± 0.0", "± 0.0"), ""]
+    failed = [r for r in ok if r["rot_err_deg[default]"] > 30]
+    lines += [f"Of the {len(failed)} rotation failures (> 30°), {sum(r['dice_brain'] < 0.5 for r in failed)} have a "
+              f"brain Dice below 0.5 (the U-Net's mask is off, so the crop is too); "
+              f"{sum(r['dice_brain'] < 0.5 for r in ok)} of the {len(ok)} volumes do. "
+              "`segmentation.png` shows the lowest-Dice volumes.", ""]
     lines += [f"## Per GA bin (default model, {args.rule} rule)", "", "| GA weeks | n | rotation ° | translation mm | AAD mm |",
               "|---|---|---|---|---|"]
     for lo, hi in GA_BINS:
@@ -306,6 +312,48 @@ def compare_rust(rows, args) -> list[str]:
     return out
 
 
+def segmentation_figure(pipe: Pipeline, samples, rows, out: Path, k: int = 6):
+    """The ``k`` lowest-Dice volumes: the U-Net input through the true brain
+    centre on its three axes, the true brain in green, the pipeline's mask
+    (largest component over the threshold) in red."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    by_id = {s.frame_id: s for s in samples}
+    worst = sorted(rows, key=lambda r: r["dice_brain"])[:k]
+    if not worst:
+        return
+    fig, ax = plt.subplots(len(worst), 3, figsize=(8.4, 2.9 * len(worst)), squeeze=False)
+    for i, row in enumerate(worst):
+        sample = by_id[row["frame_id"]]
+        brain, labels, _ = pipe.segment(sample)
+        image, _ = unet_view(sample, pipe.grid, pipe.spacing, GridAug.none(), torch.Generator())
+        truth = (labels == BRAIN).numpy()
+        centre = np.argwhere(truth).mean(0).round().astype(int) if truth.any() else np.full(3, pipe.grid // 2)
+        rot = row.get("rot_err_deg[default]")
+        for a in range(3):
+            sl = [slice(None)] * 3
+            sl[a] = int(centre[a])
+            sl = tuple(sl)
+            ax[i, a].imshow(image.numpy()[sl].T, cmap="gray", origin="lower", vmin=0, vmax=1)
+            for m, colour in ((truth, "lime"), (brain, "red")):
+                if m[sl].any():
+                    ax[i, a].contour(m[sl].T.astype(float), levels=[0.5], colors=colour, linewidths=1)
+            ax[i, a].set_xticks([])
+            ax[i, a].set_yticks([])
+            shown = [b for b in range(3) if b != a]
+            ax[i, a].set_xlabel(f"grid axis {shown[0]}", fontsize=7)
+            ax[i, a].set_ylabel(f"grid axis {shown[1]}", fontsize=7)
+        err = "no brain found" if rot is None else f"rotation error {rot:.0f}°"
+        ax[i, 0].set_title(f"{row['frame_id']}, GA {row['ga_weeks']:.1f} wk: Dice {row['dice_brain']:.2f}, {err}",
+                           fontsize=8, loc="left")
+    fig.suptitle(f"Lowest brain Dice, on the U-Net's {pipe.grid}³ grid at {pipe.spacing:g} mm: true brain (green),\n"
+                 "the pipeline's mask, threshold then largest component (red)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "segmentation.png", dpi=90)
+    plt.close(fig)
+
+
 def plots(ok, keys, out: Path):
     import matplotlib
     matplotlib.use("Agg")
@@ -318,7 +366,8 @@ def plots(ok, keys, out: Path):
     ax[0].set_ylabel("fraction of volumes ≤ error")
     ax[0].set_title("Cumulative rotation error")
     ax[0].axvline(10, color="grey", ls=":", lw=1)
-    ax[0].legend(fontsize=8)
+    if keys:
+        ax[0].legend(fontsize=8)
     ga = [r["ga_weeks"] for r in ok]
     ax[1].scatter(ga, [r["rot_err_deg[default]"] for r in ok], s=8)
     ax[1].set_xlabel("gestational age (weeks)")

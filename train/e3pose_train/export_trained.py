@@ -60,7 +60,8 @@ def main(argv=None):
     if eck["meta"]["model"] != "e3cnn":
         raise SystemExit(f"{args.e3cnn} is a {eck['meta']['model']!r} ablation; only the E3CNN exports to a bundle")
     training = {
-        "unet": {"steps": uck["step"], "wall_minutes": round(uck["elapsed_s"] / 60, 1), "args": uck["meta"]["args"]},
+        "unet": {"steps": uck["step"], "wall_minutes": round(uck["elapsed_s"] / 60, 1), "args": uck["meta"]["args"],
+                 **({"bn_calibration": uck["meta"]["bn_calibration"]} if "bn_calibration" in uck["meta"] else {})},
         "e3cnn": {"steps": eck["step"], "wall_minutes": round(eck["elapsed_s"] / 60, 1), "args": eck["meta"]["args"]},
     }
     metrics = summary_metrics(args.metrics) if args.metrics else None

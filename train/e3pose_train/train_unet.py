@@ -10,11 +10,19 @@ a scaling of the spacing, axis flips, low resolution, and intensity
 augmentations (bias, gamma, noise), and trains on a random ``--patch`` cube of
 it (the network is fully convolutional; a smaller patch is cheaper per step).
 Loss: class-weighted cross-entropy (background 1, brain 8, eyes 2) + 0.5·Dice.
+
+BatchNorm's running statistics, which inference uses, are an exponential
+average over the last few small patch batches; validation therefore runs on a
+copy whose statistics are recalibrated on ``--calibration-views`` full
+pipeline views (``unet.recalibrate_batchnorm``), and the checkpoint written at
+the end of the planned steps carries those statistics. ``val_ema`` in the
+metrics log is the same validation with the running averages.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +35,7 @@ from .augment import IntensityAug, apply_intensity
 from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax, random_rotation,
                    sample_nearest, sample_trilinear, uniform)
 from .loop import Run, lr_schedule
-from .unet import UNet, UNetConfig
+from .unet import UNet, UNetConfig, recalibrate_batchnorm
 
 CLASS_WEIGHTS = (1.0, 8.0, 2.0)
 DICE_WEIGHT = 0.5
@@ -142,6 +150,9 @@ def main(argv=None):
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--calibration-views", type=int, default=32,
+                    help="training volumes whose pipeline views set the BatchNorm statistics for validation "
+                         "and for the final checkpoint (0: keep the running averages)")
     ap.add_argument("--snapshot-every", type=int, default=500, help="keep a copy of the checkpoint every N steps")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--max-minutes", type=float, default=None)
@@ -164,6 +175,14 @@ def main(argv=None):
         val_samples = load_split(args.data, "val", args.val_n, bar.update)
     vgen = torch.Generator().manual_seed(54321)
     val = [unet_view(s, args.grid, args.spacing_mm, GridAug.none(), vgen) for s in val_samples]
+    calibration = [unet_view(s, args.grid, args.spacing_mm, GridAug.none(), vgen)[0]
+                   for s in train[:args.calibration_views]]
+
+    def calibrated(net: UNet) -> UNet:
+        net = copy.deepcopy(net)
+        if calibration:
+            recalibrate_batchnorm(net, calibration)
+        return net
     aug = GridAug(intensity=IntensityAug.unet())
 
     model.train()
@@ -192,7 +211,9 @@ def main(argv=None):
         bar.set_postfix(loss=f"{running:.3f}", lr=f"{lr:.1e}")
         rec = {"loss": loss.item(), "lr": lr}
         if run.step % args.val_every == 0 or run.step == args.steps:
-            rec["val"] = v = evaluate_views(model, val)
+            rec["val"] = v = evaluate_views(calibrated(model), val)
+            if calibration:
+                rec["val_ema"] = evaluate_views(model, val)
             bar.write(f"step {run.step}: val Dice brain {v['dice_brain_mean']:.3f} (min {v['dice_brain_min']:.3f}), "
                       f"eyes {v['dice_eyes_mean']:.3f} ({run.elapsed / 60:.1f} min)")
         run.record(rec)
@@ -204,6 +225,11 @@ def main(argv=None):
             bar.write(f"stopping after {args.max_minutes} min at step {run.step}")
             break
     bar.close()
+    if run.step >= args.steps and calibration:
+        # training from here (a resume) goes on normalising by batch statistics, so this is safe to keep
+        recalibrate_batchnorm(model, calibration)
+        model.train()
+        run.meta["bn_calibration"] = {"views": len(calibration), "source": "pipeline", "at_step": run.step}
     run.save()
 
 

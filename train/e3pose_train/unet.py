@@ -154,3 +154,68 @@ def randomize_batchnorm(model: nn.Module, generator: torch.Generator) -> None:
             m.bias.copy_(0.1 * torch.randn(c, generator=generator))
             m.running_mean.copy_(0.2 * torch.randn(c, generator=generator))
             m.running_var.copy_(0.5 + 1.5 * torch.rand(c, generator=generator))
+
+
+class _StopForward(Exception):
+    """Raised by a calibration hook once the layer it measures has its input:
+    the rest of the forward pass would be wasted work."""
+
+
+def batchnorm_layers_in_forward_order(model: UNet) -> list[nn.BatchNorm3d]:
+    """The BatchNorm layers in the order a forward pass reaches them (the
+    decoder runs from the deepest level up, which ``modules()`` does not)."""
+    order: list[nn.BatchNorm3d] = []
+    hooks = [m.register_forward_pre_hook(lambda m, _inp: order.append(m))
+             for m in model.modules() if isinstance(m, nn.BatchNorm3d)]
+    try:
+        with torch.no_grad():
+            g = model.config.input_grid
+            model.eval()(torch.zeros(1, model.config.in_channels, *[2 ** (model.config.levels - 1)] * len(g)))
+    finally:
+        for h in hooks:
+            h.remove()
+    return order
+
+
+@torch.no_grad()
+def recalibrate_batchnorm(model: UNet, views: list[torch.Tensor]) -> None:
+    """Set each BatchNorm's running mean and variance to the exact per-channel
+    statistics of its input over ``views`` (``[X, Y, Z]`` inputs in [0, 1]).
+
+    Training normalises each batch (two patches) by its own statistics, and
+    the running averages kept on the way are an exponential mean of the last
+    few dozen small batches, not of the full views the pipeline segments.
+    Layers are calibrated one at a time in forward order, with those before
+    already calibrated and in eval mode, so every layer's statistics are of
+    the activations it receives at inference. The model is left in eval mode.
+    """
+    if not views:
+        raise ValueError("BatchNorm calibration needs at least one view")
+    model.eval()
+    for bn in batchnorm_layers_in_forward_order(model):
+        acc = {"n": 0, "sum": None, "sumsq": None}
+
+        def measure(_m, inp, acc=acc):
+            x = inp[0].double()
+            dims = [0] + list(range(2, x.dim()))
+            s, ss = x.sum(dims), (x * x).sum(dims)
+            acc["n"] += x.numel() // x.shape[1]
+            acc["sum"] = s if acc["sum"] is None else acc["sum"] + s
+            acc["sumsq"] = ss if acc["sumsq"] is None else acc["sumsq"] + ss
+            raise _StopForward
+
+        hook = bn.register_forward_pre_hook(measure)
+        try:
+            for v in views:
+                try:
+                    model(v[None, None].float())
+                except _StopForward:
+                    pass
+        finally:
+            hook.remove()
+        n = acc["n"]
+        mean = acc["sum"] / n
+        var = (acc["sumsq"] / n - mean * mean).clamp_min(0.0) * (n / max(n - 1, 1))
+        bn.running_mean.copy_(mean.to(bn.running_mean.dtype))
+        bn.running_var.copy_(var.to(bn.running_var.dtype))
+        bn.num_batches_tracked.fill_(len(views))

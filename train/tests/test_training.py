@@ -241,6 +241,16 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
     train_unet.main(["--data", str(heads), "--out", str(tmp_path / "unet"), "--config", "tiny", "--grid", "16",
                      "--spacing-mm", "12", "--patch", "16", "--steps", "3", "--val-every", "3", "--val-n", "1",
                      "--batch", "1"])
+    unet_ck = torch.load(tmp_path / "unet" / "checkpoint.pt", weights_only=False)
+    assert unet_ck["meta"]["bn_calibration"]["at_step"] == 3
+    # recalibrating a checkpoint changes BatchNorm's statistics and nothing else
+    from e3pose_train import calibrate_unet
+    calibrate_unet.main(["--data", str(heads), "--unet", str(tmp_path / "unet"), "--out", str(tmp_path / "unet-cal"),
+                         "--views", "2", "--val-n", "1", "--source", "augmented"])
+    cal_ck = torch.load(tmp_path / "unet-cal" / "checkpoint.pt", weights_only=False)
+    changed = {k for k, v in unet_ck["model"].items() if not torch.equal(v, cal_ck["model"][k])}
+    assert changed and all(k.endswith(("running_mean", "running_var", "num_batches_tracked")) for k in changed)
+    assert cal_ck["optimizer"]["param_groups"] == unet_ck["optimizer"]["param_groups"] and cal_ck["step"] == 3
     train_e3cnn.main(["--data", str(heads), "--out", str(tmp_path / "e3"), "--config", "tiny", "--steps", "3",
                       "--val-every", "2", "--val-n", "1"])
     # resuming continues from the checkpoint, not from zero
@@ -252,12 +262,21 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
 
     from e3pose_train import export_trained
     bundle = tmp_path / "bundle"
-    export_trained.main(["--unet", str(tmp_path / "unet"), "--e3cnn", str(tmp_path / "e3"), "--out", str(bundle),
+    export_trained.main(["--unet", str(tmp_path / "unet-cal"), "--e3cnn", str(tmp_path / "e3"), "--out", str(bundle),
                          "--model-id", "tiny-trained", "--data-note", "test heads"])
     manifest, _ = load_bundle(bundle)
     assert manifest["preprocessing"]["unet_spacing_mm"] == 12.0
     assert manifest["preprocessing"]["unet_grid"] == [16, 16, 16]
     assert manifest["provenance"]["training"]["e3cnn"]["steps"] == 4
+    assert manifest["provenance"]["training"]["unet"]["bn_calibration"]["views"] == 2
+
+    # the evaluation runs end to end on the exported bundle and writes every report file
+    from e3pose_train import evaluate
+    evaluate.main(["--data", str(heads), "--split", "all", "--bundle", str(bundle), "--out", str(tmp_path / "eval")])
+    per_volume = json.loads((tmp_path / "eval" / "per_volume.json").read_text())
+    assert len(per_volume) == 6 and {r["status"] for r in per_volume} <= {"ok", "no_brain"}
+    for name in ("metrics.md", "per_volume.csv", "errors.png", "segmentation.png"):
+        assert (tmp_path / "eval" / name).stat().st_size > 0, name
 
     out = subprocess.run([str(e3pose_binary()), "estimate", "--model", str(bundle), "--backend", "cpu",
                           str(heads / "images" / "h000.nii.gz")], capture_output=True, text=True, timeout=300)

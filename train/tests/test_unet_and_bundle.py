@@ -11,7 +11,8 @@ from safetensors.torch import load_file, save_file
 from conftest import rel_err
 from e3pose_train import reference as ref
 from e3pose_train.bundle import BundleError, expected_shapes, load_bundle, load_torch_models, FORMAT, VERSION
-from e3pose_train.unet import UNet, UNetConfig
+from e3pose_train.unet import (UNet, UNetConfig, batchnorm_layers_in_forward_order, randomize_batchnorm,
+                               recalibrate_batchnorm)
 
 
 def test_unet_shapes_and_softmax():
@@ -26,6 +27,42 @@ def test_unet_shapes_and_softmax():
         assert (p >= 0).all()
     with pytest.raises(ValueError):
         UNetConfig(levels=4, features=[16, 32, 64, 128], input_grid=[60, 64, 64])  # not divisible by 8
+
+
+def test_batchnorm_calibration_gives_each_layer_the_statistics_of_its_inference_input():
+    torch.manual_seed(3)
+    cfg = UNetConfig(levels=3, features=[3, 4, 5], input_grid=[16, 16, 16])
+    net = UNet(cfg)
+    randomize_batchnorm(net, torch.Generator().manual_seed(4))
+    views = [torch.rand(16, 16, 16) ** (1 + k) for k in range(3)]
+    prefixes = [f"enc{n}" for n in range(3)] + [f"dec{n}" for n in (1, 0)]
+    assert [m for m in batchnorm_layers_in_forward_order(net)] == \
+        [(net.enc if p.startswith("enc") else net.dec)[int(p[3])].bn for p in prefixes]
+
+    def input_stats(model):
+        with torch.no_grad():
+            vals = [model.eval().forward_values(v[None, None]) for v in views]
+        out = {}
+        for p in prefixes:
+            x = torch.cat([v[p + ".elu2"].double().transpose(0, 1).reshape(v[p + ".elu2"].shape[1], -1)
+                           for v in vals], dim=1)
+            out[p] = (x.mean(1), x.var(1))
+        return out
+
+    def bn_of(model, p):
+        return (model.enc if p.startswith("enc") else model.dec)[int(p[3])].bn
+
+    stale = input_stats(net)
+    assert not torch.allclose(bn_of(net, "enc0").running_mean.double(), stale["enc0"][0], atol=1e-3)
+    recalibrate_batchnorm(net, views)
+    assert not net.training
+    # measured in eval mode afterwards: every layer normalises what it now receives
+    for p, (mean, var) in input_stats(net).items():
+        bn = bn_of(net, p)
+        assert torch.allclose(bn.running_mean.double(), mean, rtol=1e-4, atol=1e-6), p
+        assert torch.allclose(bn.running_var.double(), var, rtol=1e-4, atol=1e-7), p
+    with pytest.raises(ValueError, match="at least one view"):
+        recalibrate_batchnorm(net, [])
 
 
 def test_unet_presets():
