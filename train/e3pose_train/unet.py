@@ -167,13 +167,15 @@ def batchnorm_layers_in_forward_order(model: UNet) -> list[nn.BatchNorm3d]:
     order: list[nn.BatchNorm3d] = []
     hooks = [m.register_forward_pre_hook(lambda m, _inp: order.append(m))
              for m in model.modules() if isinstance(m, nn.BatchNorm3d)]
+    was_training = model.training
+    smallest = [2 ** (model.config.levels - 1)] * len(model.config.input_grid)  # one voxel at the deepest level
     try:
         with torch.no_grad():
-            g = model.config.input_grid
-            model.eval()(torch.zeros(1, model.config.in_channels, *[2 ** (model.config.levels - 1)] * len(g)))
+            model.eval()(torch.zeros(1, model.config.in_channels, *smallest))
     finally:
         for h in hooks:
             h.remove()
+        model.train(was_training)
     return order
 
 
