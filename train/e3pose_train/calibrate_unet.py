@@ -20,24 +20,10 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from .augment import IntensityAug
 from .data import load_split
 from .loop import load_model_state
-from .train_unet import GridAug, evaluate_views, unet_view
+from .train_unet import CALIBRATION_SOURCES, GridAug, calibration_views, evaluate_views, unet_view
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
-
-VIEW_SOURCES = ("pipeline", "augmented")
-
-
-def calibration_views(samples, grid: int, spacing_mm: float, source: str, seed: int) -> list[torch.Tensor]:
-    """Full-grid U-Net inputs: as the pipeline builds them (``pipeline``), or
-    under the training augmentations (``augmented``)."""
-    if source not in VIEW_SOURCES:
-        raise ValueError(f"view source {source!r} is not one of {VIEW_SOURCES}")
-    gen = torch.Generator().manual_seed(seed)
-    aug = GridAug.none() if source == "pipeline" else GridAug(intensity=IntensityAug.unet())
-    return [unet_view(s, grid, spacing_mm, aug, gen)[0] for s in samples]
-
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -45,7 +31,7 @@ def main(argv=None):
     ap.add_argument("--unet", required=True, type=Path, help="checkpoint directory or file")
     ap.add_argument("--out", type=Path, help="write the calibrated checkpoint here (a directory) instead")
     ap.add_argument("--views", type=int, default=96, help="training volumes to calibrate on")
-    ap.add_argument("--source", default="pipeline", choices=VIEW_SOURCES)
+    ap.add_argument("--source", default="pipeline", choices=CALIBRATION_SOURCES)
     ap.add_argument("--val-n", type=int, default=60)
     ap.add_argument("--seed", type=int, default=2718)
     ap.add_argument("--threads", type=int, default=None)

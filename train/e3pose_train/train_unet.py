@@ -95,6 +95,20 @@ def unet_view(sample: Sample, grid: int, spacing_mm: float, aug: GridAug, gen: t
     return image.float().contiguous(), labels.contiguous()
 
 
+CALIBRATION_SOURCES = ("pipeline", "augmented")
+
+
+def calibration_views(samples, grid: int, spacing_mm: float, source: str = "pipeline",
+                      seed: int = 0) -> list[torch.Tensor]:
+    """Full-grid U-Net inputs for BatchNorm calibration: as the pipeline builds
+    them (``pipeline``), or under the training augmentations (``augmented``)."""
+    if source not in CALIBRATION_SOURCES:
+        raise ValueError(f"view source {source!r} is not one of {CALIBRATION_SOURCES}")
+    gen = torch.Generator().manual_seed(seed)
+    aug = GridAug.none() if source == "pipeline" else GridAug(intensity=IntensityAug.unet())
+    return [unet_view(s, grid, spacing_mm, aug, gen)[0] for s in samples]
+
+
 def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     w = torch.tensor(CLASS_WEIGHTS, dtype=logits.dtype)
     ce = F.cross_entropy(logits, labels, weight=w)
@@ -175,8 +189,7 @@ def main(argv=None):
         val_samples = load_split(args.data, "val", args.val_n, bar.update)
     vgen = torch.Generator().manual_seed(54321)
     val = [unet_view(s, args.grid, args.spacing_mm, GridAug.none(), vgen) for s in val_samples]
-    calibration = [unet_view(s, args.grid, args.spacing_mm, GridAug.none(), vgen)[0]
-                   for s in train[:args.calibration_views]]
+    calibration = calibration_views(train[:args.calibration_views], args.grid, args.spacing_mm)
 
     def calibrated(net: UNet) -> UNet:
         net = copy.deepcopy(net)
