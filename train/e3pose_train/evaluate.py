@@ -106,6 +106,13 @@ def geodesic_deg(a: torch.Tensor, b: torch.Tensor) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
+def axis_errors_deg(a: torch.Tensor, b: torch.Tensor) -> list[float]:
+    """Angle between each pair of columns (e_x, e_y, e_z): which axis a model
+    gets wrong, e.g. e_x for a network that cannot output a pseudovector."""
+    cos = (a * b).sum(dim=0) / (a.norm(dim=0) * b.norm(dim=0))
+    return [math.degrees(math.acos(max(-1.0, min(1.0, float(c))))) for c in cos]
+
+
 def surface_points(labels: torch.Tensor) -> torch.Tensor:
     brain = (labels == BRAIN).numpy()
     surf = brain & ~ndimage.binary_erosion(brain)
@@ -231,6 +238,8 @@ def main(argv=None):
                 r = right_handed(raw, hand, rule)
                 key = name if rule == rules[0] else f"{name}_{rule}"
                 row[f"rot_err_deg[{key}]"] = geodesic_deg(r, truth)
+                if rule == rules[0]:
+                    row[f"axis_err_deg[{key}]"] = axis_errors_deg(r, truth)
                 if key == "default":
                     row["aad_mm"] = aad_mm(surf, s.spacing_mm, truth, s.brain_com, r, com)
                     row["rotation_index"] = r.flatten().tolist()
@@ -251,6 +260,13 @@ def report(rows, args, ablations):
     for k in keys:
         v = [r[k] for r in ok]
         lines.append(f"| {k[12:-1]} | {fmt(summary(v))} | {100 * np.mean(np.asarray(v) > 30):.0f}% |")
+    lines += ["", "Per axis (the model's own rule; mean, median in brackets):", "",
+              "| model | e_x ° | e_y ° | e_z ° |", "|---|---|---|---|"]
+    for name in ["default", *ablations]:
+        per_axis = np.asarray([r[f"axis_err_deg[{name}]"] for r in ok]).reshape(-1, 3)
+        if len(per_axis):
+            lines.append(f"| {name} | " + " | ".join(
+                f"{per_axis[:, i].mean():.1f} ({np.median(per_axis[:, i]):.1f})" for i in range(3)) + " |")
     lines += ["", "| metric | value |", "|---|---|",
               f"| translation error mm | {fmt(summary([r['trans_err_mm'] for r in ok]))} |",
               f"| AAD mm | {fmt(summary([r['aad_mm'] for r in ok]))} |",
@@ -275,7 +291,8 @@ def report(rows, args, ablations):
         lines += ["", "## Rust `e3pose estimate` against this evaluation", ""] + compare_rust(rows, args)
     (args.out / "metrics.md").write_text("\n".join(lines) + "\n")
     with open(args.out / "per_volume.csv", "w", newline="") as f:
-        cols = sorted({k for r in rows for k in r if k not in ("rotation_index", "com_index")})
+        cols = sorted({k for r in rows for k in r if k not in ("rotation_index", "com_index")
+                       and not k.startswith("axis_err_deg[")})
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)

@@ -85,8 +85,12 @@ def rotation_crop(sample: Sample, n: int, aug: CropAug, gen: torch.Generator):
 # ---- models ----------------------------------------------------------------
 
 class PlainCNN(nn.Module):
-    """The "standard CNN" ablation: conv-BN-ReLU blocks, global average pool,
-    a linear map to three 3-vectors (no symmetry built in)."""
+    """The "standard CNN" ablation: conv-norm-ReLU blocks, global average pool,
+    a linear map to three 3-vectors (no symmetry built in).
+
+    Instance norm, as in the E3CNN, so that the ablation changes the symmetry
+    and nothing else that matters: with the batch of 2 the E3CNN trains at,
+    batch norm's running statistics would be estimated from two volumes."""
 
     def __init__(self, levels: int = 4, base: int = 12):
         super().__init__()
@@ -95,8 +99,8 @@ class PlainCNN(nn.Module):
             f = base * 2**n
             if n > 0:
                 layers.append(nn.MaxPool3d(2))
-            layers += [nn.Conv3d(c, f, 3, padding=1), nn.BatchNorm3d(f), nn.ReLU(inplace=True),
-                       nn.Conv3d(f, f, 3, padding=1), nn.BatchNorm3d(f), nn.ReLU(inplace=True)]
+            layers += [nn.Conv3d(c, f, 3, padding=1), nn.InstanceNorm3d(f, affine=True), nn.ReLU(inplace=True),
+                       nn.Conv3d(f, f, 3, padding=1), nn.InstanceNorm3d(f, affine=True), nn.ReLU(inplace=True)]
             c = f
         self.features = nn.Sequential(*layers)
         self.head = nn.Linear(c, 9)

@@ -234,7 +234,7 @@ def e3pose_binary() -> Path:
     return exe
 
 
-def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
+def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path, monkeypatch):
     from e3pose_train import train_e3cnn, train_unet
     from e3pose_train.bundle import load_bundle
 
@@ -270,13 +270,37 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path):
     assert manifest["provenance"]["training"]["e3cnn"]["steps"] == 4
     assert manifest["provenance"]["training"]["unet"]["bn_calibration"]["views"] == 2
 
-    # the evaluation runs end to end on the exported bundle and writes every report file
+    # the evaluation runs end to end on the exported bundle, with an ablation
+    # beside it on the same crops, and writes every report file
+    train_e3cnn.main(["--data", str(heads), "--out", str(tmp_path / "cnn"), "--model", "cnn", "--config", "tiny",
+                      "--steps", "2", "--val-every", "2", "--val-n", "1"])
     from e3pose_train import evaluate
     evaluate.main(["--data", str(heads), "--split", "all", "--bundle", str(bundle), "--out", str(tmp_path / "eval")])
     per_volume = json.loads((tmp_path / "eval" / "per_volume.json").read_text())
     assert len(per_volume) == 6 and {r["status"] for r in per_volume} <= {"ok", "no_brain"}
     for name in ("metrics.md", "per_volume.csv", "errors.png", "segmentation.png"):
         assert (tmp_path / "eval" / name).stat().st_size > 0, name
+
+    # a 3-step U-Net finds no brain, so the rotation half of the evaluation runs
+    # here on the true brain mask (as a perfect U-Net would give it)
+    def true_brain(self, sample):
+        brain, labels, probs = real_segment(self, sample)
+        return (labels == D.BRAIN).numpy(), labels, probs
+    real_segment = evaluate.Pipeline.segment
+    monkeypatch.setattr(evaluate.Pipeline, "segment", true_brain)
+    evaluate.main(["--data", str(heads), "--split", "all", "--bundle", str(bundle), "--out", str(tmp_path / "oracle"),
+                   "--ablation", f"cnn={tmp_path / 'cnn'}"])
+    per_volume = json.loads((tmp_path / "oracle" / "per_volume.json").read_text())
+    assert [r["status"] for r in per_volume] == ["ok"] * 6
+    assert all(r["dice_brain"] == 1.0 for r in per_volume)
+    for row in per_volume:
+        for model in ("default", "cnn"):
+            assert 0 <= row[f"rot_err_deg[{model}]"] <= 180
+            assert all(0 <= a <= 180 for a in row[f"axis_err_deg[{model}]"])
+        # two models on the same crop give different poses
+        assert row["rot_err_deg[default]"] != row["rot_err_deg[cnn]"]
+    metrics = (tmp_path / "oracle" / "metrics.md").read_text()
+    assert "| cnn |" in metrics and "| e_x ° | e_y ° | e_z ° |" in metrics
 
     out = subprocess.run([str(e3pose_binary()), "estimate", "--model", str(bundle), "--backend", "cpu",
                           str(heads / "images" / "h000.nii.gz")], capture_output=True, text=True, timeout=300)
@@ -320,3 +344,15 @@ def test_fit_probe_reports_the_fit_and_validation(heads, tmp_path):
     assert "val_cross_mean" not in lines[0] and "val_cross_mean" in lines[1]
     assert all(math.isfinite(r["running_loss"]) and 0 <= r["fit_cross_mean"] <= 180 for r in lines)
     assert json.loads(out.read_text())["lines"] == lines
+
+
+def test_axis_errors_name_the_axis_that_moved():
+    from e3pose_train.evaluate import axis_errors_deg, geodesic_deg
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    about_z = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    assert np.allclose(axis_errors_deg(about_z, eye), [30.0, 30.0, 0.0], atol=1e-6)
+    assert math.isclose(geodesic_deg(about_z, eye), 30.0, abs_tol=1e-6)
+    # e_x reversed (what a model that cannot give e_x its sign gets wrong): 180° on e_x only
+    flipped = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    assert np.allclose(axis_errors_deg(flipped, eye), [180.0, 0.0, 0.0], atol=1e-6)
