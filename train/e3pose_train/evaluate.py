@@ -101,16 +101,20 @@ class Pipeline:
         return (model or self.e3cnn)(crop[None, None])[0].double()
 
 
-def geodesic_deg(a: torch.Tensor, b: torch.Tensor) -> float:
-    c = (float(torch.trace(a.T @ b)) - 1.0) / 2.0
+def acos_deg(c: float) -> float:
+    """arccos in degrees, with the cosine clamped (rounding can take it past ±1)."""
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def geodesic_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    return acos_deg((float(torch.trace(a.T @ b)) - 1.0) / 2.0)
 
 
 def axis_errors_deg(a: torch.Tensor, b: torch.Tensor) -> list[float]:
     """Angle between each pair of columns (e_x, e_y, e_z): which axis a model
     gets wrong, e.g. e_x for a network that cannot output a pseudovector."""
     cos = (a * b).sum(dim=0) / (a.norm(dim=0) * b.norm(dim=0))
-    return [math.degrees(math.acos(max(-1.0, min(1.0, float(c))))) for c in cos]
+    return [acos_deg(float(c)) for c in cos]
 
 
 def surface_points(labels: torch.Tensor) -> torch.Tensor:
