@@ -227,6 +227,10 @@ enum Command {
         model: PathBuf,
         #[arg(long, default_value = "out/sensitivity")]
         out: PathBuf,
+        /// A second bundle whose U-Net masks the landmark baseline uses
+        /// (default: --model's own).
+        #[arg(long)]
+        landmark_model: Option<PathBuf>,
         /// Navigators (test phantoms) per point.
         #[arg(long, default_value_t = 20)]
         per_point: usize,
@@ -438,6 +442,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sensitivity {
             model,
             out,
+            landmark_model,
             per_point,
             seed,
             backend,
@@ -457,7 +462,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             // Refuse bad parameters before the model loads.
             config.validate()?;
             let model = load_model(&model, backend)?;
-            sensitivity(&model, &config, &out)
+            let landmark_model = landmark_model
+                .map(|dir| load_model(&dir, backend).context("loading --landmark-model"))
+                .transpose()?;
+            sensitivity(&model, landmark_model.as_ref(), &config, &out)
         }
         Command::Estimate {
             model,
@@ -511,6 +519,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 
 fn sensitivity(
     model: &e3pose_server::model::Model,
+    landmark_model: Option<&e3pose_server::model::Model>,
     config: &e3pose_server::sensitivity::SensitivityConfig,
     out: &std::path::Path,
 ) -> anyhow::Result<ExitCode> {
@@ -541,7 +550,7 @@ fn sensitivity(
             show("landmark_oracle")
         ));
     };
-    let report = sensitivity::run(model, config, &mut on_navigator)?;
+    let report = sensitivity::run(model, landmark_model, config, &mut on_navigator)?;
     bar.finish_and_clear();
     let written = sensitivity::write_outputs(&report, out)?;
     let mut text = sensitivity::markdown(&report);

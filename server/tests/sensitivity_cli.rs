@@ -37,6 +37,7 @@ fn a_small_run_writes_the_report_with_the_expected_structure() {
     let text = std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json");
     let r: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
     assert_eq!(r["per_point"], 2);
+    assert_eq!(r["landmark_model_id"], r["model_id"]);
     let methods: Vec<&str> = r["methods"]
         .as_array()
         .expect("methods")
@@ -111,6 +112,95 @@ fn a_small_run_writes_the_report_with_the_expected_structure() {
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
     }
     assert!(dir.path().join("sensitivity.md").exists());
+}
+
+/// With `--landmark-model` the baseline's masks come from the second bundle
+/// (here the untrained golden fixture, whose U-Net finds no brain), while
+/// E(3)-Pose still runs on `--model`.
+#[test]
+fn a_landmark_model_supplies_the_baseline_masks_only() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let tiny = root().join("train/fixtures/golden/tiny");
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        .args(["sensitivity", "--backend", "cpu", "--model"])
+        .arg(root().join("models/default"))
+        .arg("--landmark-model")
+        .arg(&tiny)
+        .arg("--out")
+        .arg(dir.path())
+        .args([
+            "--per-point",
+            "1",
+            "--voxel-mm",
+            "6",
+            "--orientation-bins",
+            "1",
+            "--lesion-mm",
+            "0",
+        ])
+        .output()
+        .expect("run e3pose");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sensitivity failed: {stderr}");
+    let text = std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json");
+    let r: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tiny.join("manifest.json")).expect("manifest"),
+    )
+    .expect("manifest JSON");
+    assert_eq!(r["landmark_model_id"], manifest["model_id"]);
+    assert_ne!(r["landmark_model_id"], r["model_id"]);
+    let markdown = std::fs::read_to_string(dir.path().join("sensitivity.md")).expect("md");
+    assert!(
+        markdown.contains("uses the brain and eye masks of"),
+        "{markdown}"
+    );
+    let navigators = r["navigators"].as_array().expect("navigators");
+    assert_eq!(navigators.len(), 4);
+    for n in navigators {
+        let outcome = |m: &str| {
+            n["outcomes"]
+                .as_array()
+                .expect("outcomes")
+                .iter()
+                .find(|o| o["method"] == m)
+                .cloned()
+                .expect("method present")
+        };
+        assert!(outcome("e3pose")["error_deg"].is_number(), "{n}");
+        // the shipped model's own masks would fail on the eyes instead
+        let failure = outcome("landmark_unet")["failure"]
+            .as_str()
+            .map(str::to_owned);
+        assert!(
+            failure
+                .as_deref()
+                .is_some_and(|f| f.contains("no brain found")),
+            "{n}"
+        );
+    }
+}
+
+#[test]
+fn a_missing_landmark_model_is_named_in_the_error() {
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        .args([
+            "sensitivity",
+            "--backend",
+            "cpu",
+            "--per-point",
+            "1",
+            "--model",
+        ])
+        .arg(root().join("models/default"))
+        .args(["--landmark-model", "/nonexistent/bundle"])
+        .args(["--out", "/nonexistent/never-written"])
+        .output()
+        .expect("run e3pose");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.contains("--landmark-model"), "{stderr}");
 }
 
 #[test]

@@ -9,7 +9,9 @@ draws that grid under a uniformly random rotation, a translation of ±30 mm,
 a scaling of the spacing, axis flips, low resolution, and intensity
 augmentations (bias, gamma, noise), and trains on a random ``--patch`` cube of
 it (the network is fully convolutional; a smaller patch is cheaper per step).
-Loss: class-weighted cross-entropy (background 1, brain 8, eyes 2) + 0.5·Dice.
+Loss: class-weighted cross-entropy (background 1, brain 8, eyes 2 by default;
+``--class-weights``) + 0.5·Dice. ``--init`` starts from another U-Net
+checkpoint's weights (a fine-tune, with a fresh optimiser and schedule).
 
 BatchNorm's running statistics, which inference uses, are an exponential
 average over the last few small patch batches; validation therefore runs on a
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +37,7 @@ from tqdm import tqdm
 from .augment import IntensityAug, apply_intensity
 from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax, random_rotation,
                    sample_nearest, sample_trilinear, uniform)
-from .loop import Run, lr_schedule
+from .loop import Run, load_model_state, lr_schedule
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
 
 CLASS_WEIGHTS = (1.0, 8.0, 2.0)
@@ -109,8 +112,9 @@ def calibration_views(samples, grid: int, spacing_mm: float, source: str = "pipe
     return [unet_view(s, grid, spacing_mm, aug, gen)[0] for s in samples]
 
 
-def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    w = torch.tensor(CLASS_WEIGHTS, dtype=logits.dtype)
+def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor,
+                      class_weights: tuple[float, float, float] = CLASS_WEIGHTS) -> torch.Tensor:
+    w = torch.tensor(class_weights, dtype=logits.dtype)
     ce = F.cross_entropy(logits, labels, weight=w)
     probs = torch.softmax(logits, dim=1)
     onehot = F.one_hot(labels, logits.shape[1]).permute(0, 4, 1, 2, 3).to(probs.dtype)
@@ -168,9 +172,15 @@ def main(argv=None):
                     help="training volumes whose pipeline views set the BatchNorm statistics for validation "
                          "and for the final checkpoint (0: keep the running averages)")
     ap.add_argument("--snapshot-every", type=int, default=500, help="keep a copy of the checkpoint every N steps")
+    ap.add_argument("--class-weights", type=float, nargs=3, default=list(CLASS_WEIGHTS),
+                    metavar=("BACKGROUND", "BRAIN", "EYES"), help="cross-entropy weight of each class")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="start from this U-Net checkpoint's weights (file or directory; same config)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--max-minutes", type=float, default=None)
     args = ap.parse_args(argv)
+    if not all(math.isfinite(w) and w > 0 for w in args.class_weights):
+        raise SystemExit(f"--class-weights must be three positive numbers, got {args.class_weights}")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -179,6 +189,12 @@ def main(argv=None):
     if args.patch % 2 ** (cfg.levels - 1):
         raise SystemExit(f"--patch {args.patch} must be divisible by {2 ** (cfg.levels - 1)}")
     model = UNet(cfg)
+    if args.init is not None:
+        init = load_model_state(args.init)
+        init_cfg = init.get("meta", {}).get("config")
+        if init_cfg is not None and init_cfg != cfg.to_dict():
+            raise SystemExit(f"--init {args.init}: its U-Net config {init_cfg} is not this run's {cfg.to_dict()}")
+        model.load_state_dict(init["model"])
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     meta = {"args": vars(args), "config": cfg.to_dict(), "spacing_mm": args.spacing_mm}
     run = Run(args.out, model, opt, meta, args.resume)
@@ -214,7 +230,7 @@ def main(argv=None):
         lr = lr_schedule(args.lr, run.step, args.steps)
         for g in opt.param_groups:
             g["lr"] = lr
-        loss = segmentation_loss(model(torch.stack(xs)[:, None]), torch.stack(ys))
+        loss = segmentation_loss(model(torch.stack(xs)[:, None]), torch.stack(ys), tuple(args.class_weights))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

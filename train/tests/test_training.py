@@ -226,6 +226,38 @@ def test_unet_view_is_the_pipeline_grid(heads):
     assert torch.isfinite(loss) and logits.grad.abs().sum() > 0
 
 
+def test_a_heavier_eye_weight_pulls_harder_on_eye_voxels():
+    labels = torch.zeros((1, 8, 8, 8), dtype=torch.long)
+    labels[0, 2, 2, 2] = 2
+    labels[0, 4:6, 4:6, 4:6] = 1
+    grads = []
+    for eye_weight in (2.0, 200.0):
+        logits = torch.zeros((1, 3, 8, 8, 8), requires_grad=True)
+        segmentation_loss(logits, labels, (1.0, 8.0, eye_weight)).backward()
+        grads.append(-float(logits.grad[0, 2, 2, 2, 2]))
+    assert 0 < grads[0] < grads[1]
+
+
+def test_unet_fine_tune_starts_from_init_and_refuses_a_mismatch(heads, tmp_path):
+    from e3pose_train import train_unet
+    common = ["--data", str(heads), "--config", "tiny", "--grid", "16", "--spacing-mm", "12", "--patch", "16",
+              "--val-n", "1", "--batch", "1", "--calibration-views", "1"]
+    train_unet.main(common + ["--out", str(tmp_path / "base"), "--steps", "2", "--val-every", "2"])
+    # zero steps from --init: the learned weights are the init's (BatchNorm statistics are recalibrated)
+    train_unet.main(common + ["--out", str(tmp_path / "tuned"), "--steps", "0", "--init", str(tmp_path / "base"),
+                              "--class-weights", "1", "8", "100"])
+    base = torch.load(tmp_path / "base" / "checkpoint.pt", weights_only=False)
+    tuned = torch.load(tmp_path / "tuned" / "checkpoint.pt", weights_only=False)
+    learned = [k for k in base["model"] if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert learned and all(torch.equal(base["model"][k], tuned["model"][k]) for k in learned)
+    assert tuned["meta"]["args"]["class_weights"] == [1.0, 8.0, 100.0]
+    with pytest.raises(SystemExit, match="config"):
+        train_unet.main(["--data", str(heads), "--config", "tiny", "--grid", "32", "--spacing-mm", "12",
+                         "--out", str(tmp_path / "bad"), "--steps", "0", "--init", str(tmp_path / "base")])
+    with pytest.raises(SystemExit, match="class-weights"):
+        train_unet.main(common + ["--out", str(tmp_path / "bad"), "--steps", "0", "--class-weights", "1", "0", "2"])
+
+
 def e3pose_binary() -> Path:
     target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
     exe = target / "debug" / "e3pose"

@@ -45,7 +45,10 @@
 //!   the angle of that motion, which the model (rotations compose as
 //!   ΔR·R) makes independent of the absolute pose and of the image;
 //! - `landmark_unet`: [`landmark::landmark_pose`] on the pipeline's own brain
-//!   mask and eye mask (U-Net grid, thresholds of the bundle);
+//!   mask and eye mask (U-Net grid, thresholds of the bundle). A second
+//!   bundle (`--landmark-model`) may supply these masks instead: the shipped
+//!   U-Net's eye class is empty at 6 mm, so the baseline is given a U-Net
+//!   fine-tuned for eyes; E(3)-Pose still runs on `model`;
 //! - `landmark_oracle`: the same on the simulator's true labels on the
 //!   navigator grid (the method's best case).
 //!
@@ -453,6 +456,9 @@ pub struct PointResult {
 pub struct SensitivityReport {
     pub generator: String,
     pub model_id: String,
+    /// The bundle whose U-Net masks `landmark_unet` used (`model_id` unless
+    /// a separate landmark model was given).
+    pub landmark_model_id: String,
     pub per_point: usize,
     pub base_seed: u64,
     pub ga_range_weeks: [f64; 2],
@@ -589,14 +595,22 @@ fn deg(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
 }
 
 /// Runs every point on every case; `progress` is called after each navigator.
+/// `landmark_model`, when given, supplies the brain and eye masks of
+/// `landmark_unet` (its pipeline runs on the same navigator); otherwise they
+/// are `model`'s own.
 pub fn run(
     model: &Model,
+    landmark_model: Option<&Model>,
     config: &SensitivityConfig,
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<SensitivityReport, SensitivityError> {
     config.validate()?;
     let t0 = Instant::now();
     let mut backend = (model.factory)()?;
+    let mut landmark_backend = match landmark_model {
+        Some(m) => Some((m.factory)()?),
+        None => None,
+    };
     let points = config.points();
     let cases: Vec<Case> = (0..config.per_point)
         .map(|n| case(config, n))
@@ -633,17 +647,19 @@ pub fn run(
             let t = Instant::now();
             let est = estimate_pose(backend.as_mut(), &model.preprocess, &acq.volume);
             let ms = t.elapsed().as_secs_f64() * 1e3;
-            let (e3, unet) = match &est {
-                Ok(e) => (
-                    Ok(deg(&e.pose.rotation, &truth)),
-                    landmark::landmark_pose(&e.brain_mask, &e.eye_mask, &e.unet_grid)
-                        .map(|f| deg(&f.pose.rotation, &truth))
-                        .map_err(|x| x.to_string()),
-                ),
-                Err(x) => (
-                    Err(x.to_string()),
-                    Err(format!("pipeline gave no masks: {x}")),
-                ),
+            let e3 = est
+                .as_ref()
+                .map(|e| deg(&e.pose.rotation, &truth))
+                .map_err(|x| x.to_string());
+            let landmark_est = match (landmark_model, landmark_backend.as_mut()) {
+                (Some(m), Some(b)) => Some(estimate_pose(b.as_mut(), &m.preprocess, &acq.volume)),
+                _ => None,
+            };
+            let unet = match landmark_est.as_ref().unwrap_or(&est) {
+                Ok(e) => landmark::landmark_pose(&e.brain_mask, &e.eye_mask, &e.unet_grid)
+                    .map(|f| deg(&f.pose.rotation, &truth))
+                    .map_err(|x| x.to_string()),
+                Err(x) => Err(format!("pipeline gave no masks: {x}")),
             };
             let oracle = landmark::landmark_pose(
                 &Mask::from_labels(&acq.labels, LABEL_BRAIN),
@@ -687,6 +703,7 @@ pub fn run(
     Ok(SensitivityReport {
         generator: concat!("e3pose sensitivity ", env!("CARGO_PKG_VERSION")).into(),
         model_id: model.id.clone(),
+        landmark_model_id: landmark_model.unwrap_or(model).id.clone(),
         per_point: config.per_point,
         base_seed: config.base_seed,
         ga_range_weeks: [GA_RANGE_WEEKS.0, GA_RANGE_WEEKS.1],
@@ -759,6 +776,12 @@ pub fn markdown(report: &SensitivityReport) -> String {
         report.ga_range_weeks[1],
         report.elapsed_s
     ));
+    if report.landmark_model_id != report.model_id {
+        s.push_str(&format!(
+            "Landmark (U-Net masks) uses the brain and eye masks of `{}`; E(3)-Pose runs on `{}`.\n\n",
+            report.landmark_model_id, report.model_id
+        ));
+    }
     let header = "| E(3)-Pose | motion-blind | landmark (U-Net masks) | landmark (true labels) |";
     for (study, title, first) in [
         (Study::VoxelSize, "Voxel size", "| voxel | spin history "),
@@ -1112,6 +1135,7 @@ mod tests {
         let report = SensitivityReport {
             generator: "test".into(),
             model_id: "test".into(),
+            landmark_model_id: "test".into(),
             per_point: 2,
             base_seed: 0,
             ga_range_weeks: [20.0, 38.0],
