@@ -607,8 +607,8 @@ pub fn run(
     config.validate()?;
     let t0 = Instant::now();
     let mut backend = (model.factory)()?;
-    let mut landmark_backend = match landmark_model {
-        Some(m) => Some((m.factory)()?),
+    let mut landmark = match landmark_model {
+        Some(m) => Some((m, (m.factory)()?)),
         None => None,
     };
     let points = config.points();
@@ -651,10 +651,9 @@ pub fn run(
                 .as_ref()
                 .map(|e| deg(&e.pose.rotation, &truth))
                 .map_err(|x| x.to_string());
-            let landmark_est = match (landmark_model, landmark_backend.as_mut()) {
-                (Some(m), Some(b)) => Some(estimate_pose(b.as_mut(), &m.preprocess, &acq.volume)),
-                _ => None,
-            };
+            let landmark_est = landmark
+                .as_mut()
+                .map(|(m, b)| estimate_pose(b.as_mut(), &m.preprocess, &acq.volume));
             let unet = match landmark_est.as_ref().unwrap_or(&est) {
                 Ok(e) => landmark::landmark_pose(&e.brain_mask, &e.eye_mask, &e.unet_grid)
                     .map(|f| deg(&f.pose.rotation, &truth))
