@@ -190,11 +190,17 @@ def main(argv=None):
         raise SystemExit(f"--patch {args.patch} must be divisible by {2 ** (cfg.levels - 1)}")
     model = UNet(cfg)
     if args.init is not None:
-        init = load_model_state(args.init)
+        try:
+            init = load_model_state(args.init)
+        except (OSError, RuntimeError) as e:
+            raise SystemExit(f"--init {args.init}: cannot read the checkpoint ({e})") from e
         init_cfg = init.get("meta", {}).get("config")
         if init_cfg is not None and init_cfg != cfg.to_dict():
             raise SystemExit(f"--init {args.init}: its U-Net config {init_cfg} is not this run's {cfg.to_dict()}")
-        model.load_state_dict(init["model"])
+        try:
+            model.load_state_dict(init["model"])
+        except (KeyError, RuntimeError) as e:
+            raise SystemExit(f"--init {args.init}: its weights do not fit this U-Net ({e})") from e
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     meta = {"args": vars(args), "config": cfg.to_dict(), "spacing_mm": args.spacing_mm}
     run = Run(args.out, model, opt, meta, args.resume)

@@ -254,6 +254,8 @@ def test_unet_fine_tune_starts_from_init_and_refuses_a_mismatch(heads, tmp_path)
     with pytest.raises(SystemExit, match="config"):
         train_unet.main(["--data", str(heads), "--config", "tiny", "--grid", "32", "--spacing-mm", "12",
                          "--out", str(tmp_path / "bad"), "--steps", "0", "--init", str(tmp_path / "base")])
+    with pytest.raises(SystemExit, match="cannot read"):
+        train_unet.main(common + ["--out", str(tmp_path / "bad"), "--steps", "0", "--init", str(tmp_path / "none")])
     with pytest.raises(SystemExit, match="class-weights"):
         train_unet.main(common + ["--out", str(tmp_path / "bad"), "--steps", "0", "--class-weights", "1", "0", "2"])
 

@@ -46,9 +46,9 @@
 //!   ΔR·R) makes independent of the absolute pose and of the image;
 //! - `landmark_unet`: [`landmark::landmark_pose`] on the pipeline's own brain
 //!   mask and eye mask (U-Net grid, thresholds of the bundle). A second
-//!   bundle (`--landmark-model`) may supply these masks instead: the shipped
-//!   U-Net's eye class is empty at 6 mm, so the baseline is given a U-Net
-//!   fine-tuned for eyes; E(3)-Pose still runs on `model`;
+//!   bundle (`--landmark-model`) may supply these masks instead, for a U-Net
+//!   that finds eyes (the shipped one's eye class is empty at 6 mm, and no
+//!   such bundle exists yet); E(3)-Pose still runs on `model`;
 //! - `landmark_oracle`: the same on the simulator's true labels on the
 //!   navigator grid (the method's best case).
 //!
