@@ -34,8 +34,11 @@ pub enum BundleError {
         #[source]
         source: serde_json::Error,
     },
-    #[error("format is {found:?}, expected {:?}", manifest::FORMAT)]
-    Format { found: String },
+    #[error("format is {found:?}, expected {expected:?}")]
+    Format {
+        found: String,
+        expected: &'static str,
+    },
     #[error(
         "bundle version {found} is not supported (this engine reads versions {} to {})",
         manifest::OLDEST_VERSION,
@@ -199,6 +202,115 @@ fn read(path: &Path) -> Result<Vec<u8>, BundleError> {
     })
 }
 
+/// The weights file named by a manifest: a plain file name inside `dir`.
+pub(crate) fn read_weights(dir: &Path, weights: &str) -> Result<Vec<u8>, BundleError> {
+    let wname = Path::new(weights);
+    let mut comps = wname.components();
+    if !matches!(
+        (comps.next(), comps.next()),
+        (Some(Component::Normal(_)), None)
+    ) {
+        return Err(BundleError::WeightsPath {
+            path: weights.to_owned(),
+        });
+    }
+    read(&dir.join(wname))
+}
+
+pub(crate) fn parse_safetensors<'a>(
+    bytes: &'a [u8],
+    path: &Path,
+) -> Result<safetensors::SafeTensors<'a>, BundleError> {
+    safetensors::SafeTensors::deserialize(bytes).map_err(|e| BundleError::Safetensors {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })
+}
+
+/// Every tensor the graphs asked for, checked (present, the dtype and shape
+/// asked, finite, one shape per name): the f32 tensors by name, and the f64
+/// kernel-basis tensors apart (they only serve to assemble kernels).
+#[allow(clippy::type_complexity)]
+pub(crate) fn load_tensors(
+    st: &safetensors::SafeTensors<'_>,
+    reqs: &[TensorReq],
+) -> Result<(HashMap<String, Tensor>, HashMap<String, Vec<f64>>), BundleError> {
+    let mut tensors = HashMap::with_capacity(reqs.len());
+    // The version-2 kernel basis: needed only to assemble kernels below.
+    let mut basis: HashMap<String, Vec<f64>> = HashMap::new();
+    let mut seen: HashMap<&str, &TensorReq> = HashMap::with_capacity(reqs.len());
+    for req in reqs {
+        if let Some(prev) = seen.get(req.name.as_str()) {
+            if prev.shape != req.shape || prev.dtype != req.dtype {
+                return Err(BundleError::TensorShape {
+                    name: req.name.clone(),
+                    expected: req.shape.clone(),
+                    found: prev.shape.clone(),
+                });
+            }
+            continue;
+        }
+        seen.insert(&req.name, req);
+        let view = st
+            .tensor(&req.name)
+            .map_err(|_| BundleError::MissingTensor {
+                name: req.name.clone(),
+            })?;
+        let (want, expected) = match req.dtype {
+            StoredDtype::F32 => (safetensors::Dtype::F32, "F32"),
+            StoredDtype::F64 => (safetensors::Dtype::F64, "F64"),
+        };
+        if view.dtype() != want {
+            return Err(BundleError::TensorDtype {
+                name: req.name.clone(),
+                dtype: format!("{:?}", view.dtype()),
+                expected,
+            });
+        }
+        if view.shape() != req.shape.as_slice() {
+            return Err(BundleError::TensorShape {
+                name: req.name.clone(),
+                expected: req.shape.clone(),
+                found: view.shape().to_vec(),
+            });
+        }
+        if req.dtype == StoredDtype::F64 {
+            let data: Vec<f64> = view
+                .data()
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                .collect();
+            if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+                return Err(BundleError::NonFinite {
+                    name: req.name.clone(),
+                    index,
+                });
+            }
+            basis.insert(req.name.clone(), data);
+            continue;
+        }
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+            return Err(BundleError::NonFinite {
+                name: req.name.clone(),
+                index,
+            });
+        }
+        tensors.insert(
+            req.name.clone(),
+            Tensor {
+                shape: req.shape.clone(),
+                data,
+            },
+        );
+    }
+    Ok((tensors, basis))
+}
+
 impl Bundle {
     /// Loads the bundle in directory `dir`, refusing it whole on any problem.
     pub fn load(dir: impl AsRef<Path>) -> Result<Self, BundleError> {
@@ -219,6 +331,7 @@ impl Bundle {
         if format != manifest::FORMAT {
             return Err(BundleError::Format {
                 found: format.to_owned(),
+                expected: manifest::FORMAT,
             });
         }
         match head.get("version").and_then(serde_json::Value::as_u64) {
@@ -261,24 +374,9 @@ impl Bundle {
                 ),
             });
         }
-        let wname = Path::new(&manifest.weights);
-        let mut comps = wname.components();
-        if !matches!(
-            (comps.next(), comps.next()),
-            (Some(Component::Normal(_)), None)
-        ) {
-            return Err(BundleError::WeightsPath {
-                path: manifest.weights.clone(),
-            });
-        }
-        let wpath = dir.join(wname);
-        let bytes = read(&wpath)?;
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
-            BundleError::Safetensors {
-                path: wpath.clone(),
-                reason: e.to_string(),
-            }
-        })?;
+        let bytes = read_weights(&dir, &manifest.weights)?;
+        let wpath = dir.join(&manifest.weights);
+        let st = parse_safetensors(&bytes, &wpath)?;
         let shapes = |name: &str| st.tensor(name).ok().map(|t| t.shape().to_vec());
 
         let mut reqs: Vec<TensorReq> = Vec::new();
@@ -286,80 +384,7 @@ impl Bundle {
             graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
         let (e3cnn, e3cnn_output) =
             graph::build_e3cnn(&manifest.e3cnn, manifest.version, &mut reqs, &shapes)?;
-
-        let mut tensors = HashMap::with_capacity(reqs.len());
-        // The version-2 kernel basis: needed only to assemble kernels below.
-        let mut basis: HashMap<String, Vec<f64>> = HashMap::new();
-        let mut seen: HashMap<&str, &TensorReq> = HashMap::with_capacity(reqs.len());
-        for req in &reqs {
-            if let Some(prev) = seen.get(req.name.as_str()) {
-                if prev.shape != req.shape || prev.dtype != req.dtype {
-                    return Err(BundleError::TensorShape {
-                        name: req.name.clone(),
-                        expected: req.shape.clone(),
-                        found: prev.shape.clone(),
-                    });
-                }
-                continue;
-            }
-            seen.insert(&req.name, req);
-            let view = st
-                .tensor(&req.name)
-                .map_err(|_| BundleError::MissingTensor {
-                    name: req.name.clone(),
-                })?;
-            let (want, expected) = match req.dtype {
-                StoredDtype::F32 => (safetensors::Dtype::F32, "F32"),
-                StoredDtype::F64 => (safetensors::Dtype::F64, "F64"),
-            };
-            if view.dtype() != want {
-                return Err(BundleError::TensorDtype {
-                    name: req.name.clone(),
-                    dtype: format!("{:?}", view.dtype()),
-                    expected,
-                });
-            }
-            if view.shape() != req.shape.as_slice() {
-                return Err(BundleError::TensorShape {
-                    name: req.name.clone(),
-                    expected: req.shape.clone(),
-                    found: view.shape().to_vec(),
-                });
-            }
-            if req.dtype == StoredDtype::F64 {
-                let data: Vec<f64> = view
-                    .data()
-                    .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-                    .collect();
-                if let Some(index) = data.iter().position(|v| !v.is_finite()) {
-                    return Err(BundleError::NonFinite {
-                        name: req.name.clone(),
-                        index,
-                    });
-                }
-                basis.insert(req.name.clone(), data);
-                continue;
-            }
-            let data: Vec<f32> = view
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            if let Some(index) = data.iter().position(|v| !v.is_finite()) {
-                return Err(BundleError::NonFinite {
-                    name: req.name.clone(),
-                    index,
-                });
-            }
-            tensors.insert(
-                req.name.clone(),
-                Tensor {
-                    shape: req.shape.clone(),
-                    data,
-                },
-            );
-        }
+        let (mut tensors, basis) = load_tensors(&st, &reqs)?;
         assemble_compact_kernels(&e3cnn, &basis, &mut tensors)?;
         let bundle = Self {
             dir,

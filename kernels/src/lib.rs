@@ -45,6 +45,7 @@ pub mod irreps;
 pub mod manifest;
 pub mod net;
 pub mod ops;
+pub mod stage;
 pub mod tapwise;
 pub mod winograd;
 
@@ -53,3 +54,4 @@ pub use bundle::{Bundle, BundleError, InstructionFault, Tensor};
 pub use cpu::{CpuBackend, Engine};
 pub use gpu::{AdapterPolicy, AdapterSummary, GpuBackend};
 pub use net::{E3Cnn, UNet};
+pub use stage::{EyeCrop, EyeStage, EyeStageManifest};

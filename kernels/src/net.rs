@@ -250,7 +250,33 @@ impl UNet {
 
     /// As [`Self::new`], with every convolution's algorithm forced (tests).
     pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
-        let graph = bundle.unet.clone();
+        Self::build(
+            bundle.unet.clone(),
+            bundle.unet_logits,
+            bundle.unet_probs,
+            &|name| tensor(bundle, name),
+            algorithm,
+        )
+    }
+
+    /// The U-Net of a second-stage eye model ([`crate::EyeStage`]).
+    pub fn for_eye_stage(stage: &crate::EyeStage) -> Self {
+        Self::build(
+            stage.unet.clone(),
+            stage.unet_logits,
+            stage.unet_probs,
+            &|name| stage.tensor(name).map_or(&[], |t| &t.data[..]),
+            None,
+        )
+    }
+
+    fn build<'a>(
+        graph: Graph<UnetNode>,
+        logits: usize,
+        probs: usize,
+        tensor: &dyn Fn(&str) -> &'a [f32],
+        algorithm: Option<Algorithm>,
+    ) -> Self {
         let mut macs = 0.0;
         let ops = graph
             .nodes
@@ -264,9 +290,9 @@ impl UNet {
                     c_out,
                 } => {
                     let conv = ConvOp::new(
-                        tensor(bundle, weight),
+                        tensor(weight),
                         None,
-                        bias.as_deref().map(|b| tensor(bundle, b)),
+                        bias.as_deref().map(tensor),
                         *c_out,
                         *c_in,
                         *k,
@@ -278,17 +304,16 @@ impl UNet {
                     UnetOpC::Conv(Box::new(conv))
                 }
                 UnetNode::Elu { alpha } => UnetOpC::Elu(*alpha),
-                UnetNode::Affine { scale, shift } => UnetOpC::Affine(
-                    tensor(bundle, scale).to_vec(),
-                    tensor(bundle, shift).to_vec(),
-                ),
+                UnetNode::Affine { scale, shift } => {
+                    UnetOpC::Affine(tensor(scale).to_vec(), tensor(shift).to_vec())
+                }
                 UnetNode::MaxPool => UnetOpC::MaxPool,
                 UnetNode::Upsample => UnetOpC::Upsample,
                 UnetNode::Concat => UnetOpC::Concat,
                 UnetNode::Softmax => UnetOpC::Softmax,
             })
             .collect();
-        let keep = [bundle.unet_logits, bundle.unet_probs];
+        let keep = [logits, probs];
         let (steps, reads_until) = unet_schedule(&graph, &keep);
         let slots = Slots::plan(&graph, &keep, &reads_until);
         Self {
@@ -298,7 +323,7 @@ impl UNet {
             slots,
             scratch: ConvOpScratch::default(),
             upsample_scratch: Vec::new(),
-            probs: bundle.unet_probs,
+            probs,
             macs,
         }
     }

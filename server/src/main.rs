@@ -231,6 +231,11 @@ enum Command {
         /// (default: --model's own).
         #[arg(long)]
         landmark_model: Option<PathBuf>,
+        /// A second-stage eye U-Net (an `e3pose-eye-stage` directory, e.g.
+        /// models/eye-stage) whose eye mask, on its fine crop about the
+        /// brain centre, the landmark baseline uses.
+        #[arg(long)]
+        eye_stage: Option<PathBuf>,
         /// Navigators (test phantoms) per point.
         #[arg(long, default_value_t = 20)]
         per_point: usize,
@@ -443,6 +448,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             model,
             out,
             landmark_model,
+            eye_stage,
             per_point,
             seed,
             backend,
@@ -465,7 +471,19 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let landmark_model = landmark_model
                 .map(|dir| load_model(&dir, backend).context("loading --landmark-model"))
                 .transpose()?;
-            sensitivity(&model, landmark_model.as_ref(), &config, &out)
+            let eye_stage = eye_stage
+                .map(|dir| {
+                    e3pose_kernels::EyeStage::load(&dir)
+                        .with_context(|| format!("loading --eye-stage {}", dir.display()))
+                })
+                .transpose()?;
+            sensitivity(
+                &model,
+                landmark_model.as_ref(),
+                eye_stage.as_ref(),
+                &config,
+                &out,
+            )
         }
         Command::Estimate {
             model,
@@ -520,6 +538,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 fn sensitivity(
     model: &e3pose_server::model::Model,
     landmark_model: Option<&e3pose_server::model::Model>,
+    eye_stage: Option<&e3pose_kernels::EyeStage>,
     config: &e3pose_server::sensitivity::SensitivityConfig,
     out: &std::path::Path,
 ) -> anyhow::Result<ExitCode> {
@@ -550,7 +569,7 @@ fn sensitivity(
             show("landmark_oracle")
         ));
     };
-    let report = sensitivity::run(model, landmark_model, config, &mut on_navigator)?;
+    let report = sensitivity::run(model, landmark_model, eye_stage, config, &mut on_navigator)?;
     bar.finish_and_clear();
     let written = sensitivity::write_outputs(&report, out)?;
     let mut text = sensitivity::markdown(&report);

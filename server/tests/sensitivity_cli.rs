@@ -233,3 +233,99 @@ fn malformed_parameters_fail_with_a_message_not_a_panic() {
         );
     }
 }
+
+/// With `--eye-stage` the landmark baseline's eyes come from the shipped
+/// second-stage U-Net on its 3 mm crop; the shipped pose U-Net alone finds
+/// no eyes, so every landmark (U-Net) success here is the stage's.
+#[test]
+fn an_eye_stage_supplies_the_landmark_eyes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let stage = root().join("models/eye-stage");
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        .args(["sensitivity", "--backend", "cpu", "--model"])
+        .arg(root().join("models/default"))
+        .arg("--eye-stage")
+        .arg(&stage)
+        .arg("--out")
+        .arg(dir.path())
+        .args([
+            "--per-point",
+            "3",
+            "--voxel-mm",
+            "3",
+            "--orientation-bins",
+            "1",
+            "--lesion-mm",
+            "0",
+        ])
+        .output()
+        .expect("run e3pose");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sensitivity failed: {stderr}");
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json"),
+    )
+    .expect("valid JSON");
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(stage.join("manifest.json")).expect("manifest"),
+    )
+    .expect("manifest JSON");
+    assert_eq!(r["eye_stage_id"], manifest["model_id"]);
+    assert_eq!(r["landmark_model_id"], r["model_id"]);
+    let markdown = std::fs::read_to_string(dir.path().join("sensitivity.md")).expect("md");
+    assert!(
+        markdown.contains("takes its eye mask from the eye stage"),
+        "{markdown}"
+    );
+    let navigators = r["navigators"].as_array().expect("navigators");
+    let mut found = 0;
+    for n in navigators {
+        let landmark = n["outcomes"]
+            .as_array()
+            .expect("outcomes")
+            .iter()
+            .find(|o| o["method"] == "landmark_unet")
+            .cloned()
+            .expect("landmark_unet");
+        if let Some(peak) = n["eye_stage_peak_posterior"].as_f64() {
+            assert!((0.0..=1.0).contains(&peak), "{n}");
+        } else {
+            // no peak: the first stage gave no brain to centre the crop on
+            assert!(
+                landmark["failure"]
+                    .as_str()
+                    .is_some_and(|f| f.contains("no masks")),
+                "{n}"
+            );
+        }
+        found += usize::from(landmark["error_deg"].is_number());
+    }
+    assert!(
+        found > 0,
+        "the eye stage found two eyes on none of the 3 mm navigators: {navigators:?}"
+    );
+}
+
+#[test]
+fn a_pose_bundle_given_as_the_eye_stage_is_refused_by_name() {
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        .args([
+            "sensitivity",
+            "--backend",
+            "cpu",
+            "--per-point",
+            "1",
+            "--model",
+        ])
+        .arg(root().join("models/default"))
+        .arg("--eye-stage")
+        .arg(root().join("models/default"))
+        .args(["--out", "/nonexistent/never-written"])
+        .output()
+        .expect("run e3pose");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.contains("--eye-stage"), "{stderr}");
+    assert!(stderr.contains("e3pose-eye-stage"), "{stderr}");
+}

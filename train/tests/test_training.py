@@ -390,3 +390,62 @@ def test_axis_errors_name_the_axis_that_moved():
     # e_x reversed (what a model that cannot give e_x its sign gets wrong): 180° on e_x only
     flipped = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
     assert np.allclose(axis_errors_deg(flipped, eye), [180.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_eye_stage_trains_exports_with_its_golden_and_refuses_bad_input(heads, tmp_path):
+    from safetensors.torch import load_file
+
+    from e3pose_train import eye_stage, train_eye_unet, train_unet
+    from e3pose_train.bundle import BundleError
+    from e3pose_train.unet import UNet, UNetConfig
+
+    train_unet.main(["--data", str(heads), "--out", str(tmp_path / "first"), "--config", "tiny", "--grid", "16",
+                     "--spacing-mm", "12", "--patch", "16", "--steps", "1", "--val-n", "1", "--batch", "1",
+                     "--calibration-views", "1"])
+    common = ["--data", str(heads), "--config", "tiny", "--grid", "16", "--spacing-mm", "4", "--val-n", "1",
+              "--batch", "1", "--calibration-views", "1", "--val-every", "2"]
+    # the eye stage may start from the first stage's weights although its grid differs
+    train_eye_unet.main(common + ["--out", str(tmp_path / "eyes"), "--steps", "2", "--init", str(tmp_path / "first"),
+                                  "--eye-threshold", "0.4"])
+    ck = torch.load(tmp_path / "eyes" / "checkpoint.pt", weights_only=False)
+    assert ck["meta"]["stage"] == "eyes" and ck["meta"]["config"]["input_grid"] == [16, 16, 16]
+    log = [json.loads(line) for line in (tmp_path / "eyes" / "metrics.jsonl").read_text().splitlines()]
+    v = log[1]["val"]["all"]
+    assert v["n"] == 1 and 0.0 <= v["peak_median"] <= 1.0 and 0.0 <= v["dice_eyes_mean"] <= 1.0
+
+    out = tmp_path / "stage"
+    eye_stage.main(["--checkpoint", str(tmp_path / "eyes"), "--out", str(out), "--model-id", "tiny-eyes",
+                    "--golden-data", str(heads)])
+    manifest, W = eye_stage.load_eye_stage(out)
+    assert manifest["crop"] == {"centre": "brain_centre_of_mass", "grid": [16, 16, 16], "spacing_mm": 4.0,
+                                "intensity_rescale": {"method": "minmax", "out_min": 0.0, "out_max": 1.0},
+                                "rescale_before_resample": True, "rescale_after_resample": True, "eye_class": 2,
+                                "eye_threshold": 0.4}
+    assert manifest["provenance"]["training"]["steps"] == 2
+    # the golden's softmax is the trained network's on the golden's crop
+    g = load_file(str(out / eye_stage.GOLDEN))
+    net = UNet(UNetConfig(**ck["meta"]["config"]))
+    net.load_state_dict(ck["model"])
+    with torch.no_grad():
+        probs = net.eval().predict(g["crop"][None, None])[0]
+    torch.testing.assert_close(probs, g["probs"], atol=1e-5, rtol=0)
+    assert g["crop"].min() == 0.0 and g["crop"].max() == 1.0 and g["navigator"].ndim == 3
+
+    # refusals name the problem
+    bad = json.loads((out / "manifest.json").read_text())
+    for key, value, match in [("format", "e3pose-bundle", "not an e3pose eye stage"), ("version", 2, "version"),
+                              ("crop", {**manifest["crop"], "grid": [32, 32, 32]}, "differs")]:
+        d = tmp_path / f"bad-{key}"
+        d.mkdir()
+        (d / "weights.safetensors").write_bytes((out / "weights.safetensors").read_bytes())
+        (d / "manifest.json").write_text(json.dumps({**bad, key: value}))
+        with pytest.raises(BundleError, match=match):
+            eye_stage.load_eye_stage(d)
+    with pytest.raises(SystemExit, match="not an eye-stage checkpoint"):
+        eye_stage.main(["--checkpoint", str(tmp_path / "first"), "--out", str(tmp_path / "x"), "--model-id", "x",
+                        "--golden-data", str(heads)])
+    with pytest.raises(SystemExit, match="config"):
+        train_eye_unet.main(["--data", str(heads), "--config", "light", "--grid", "16", "--out", str(tmp_path / "y"),
+                             "--steps", "0", "--init", str(tmp_path / "first")])
+    with pytest.raises(SystemExit, match="eye-threshold"):
+        train_eye_unet.main(common + ["--out", str(tmp_path / "z"), "--steps", "0", "--eye-threshold", "1"])

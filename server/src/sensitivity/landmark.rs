@@ -172,9 +172,20 @@ pub fn landmark_pose(
     eyes: &Mask,
     grid: &Grid,
 ) -> Result<LandmarkFrame, LandmarkError> {
-    let brain_pts = world_points(brain, grid)?;
+    landmark_pose_on_grids(brain, grid, eyes, grid)
+}
+
+/// The baseline with the brain and the eyes segmented on different grids
+/// (the eyes by a finer second stage, [`super::eye_stage`]).
+pub fn landmark_pose_on_grids(
+    brain: &Mask,
+    brain_grid: &Grid,
+    eyes: &Mask,
+    eye_grid: &Grid,
+) -> Result<LandmarkFrame, LandmarkError> {
+    let brain_pts = world_points(brain, brain_grid)?;
     let (com, cov) = mean_and_covariance(&brain_pts).ok_or(LandmarkError::NoBrain)?;
-    let eye_pts: Vec<Point3<f64>> = world_points(eyes, grid)?
+    let eye_pts: Vec<Point3<f64>> = world_points(eyes, eye_grid)?
         .into_iter()
         .filter(|p| (p - com).norm() <= MAX_EYE_DISTANCE_MM)
         .collect();

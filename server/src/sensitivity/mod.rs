@@ -46,9 +46,10 @@
 //!   ΔR·R) makes independent of the absolute pose and of the image;
 //! - `landmark_unet`: [`landmark::landmark_pose`] on the pipeline's own brain
 //!   mask and eye mask (U-Net grid, thresholds of the bundle). A second
-//!   bundle (`--landmark-model`) may supply these masks instead, for a U-Net
-//!   that finds eyes (the shipped one's eye class is empty at 6 mm, and no
-//!   such bundle exists yet); E(3)-Pose still runs on `model`;
+//!   bundle (`--landmark-model`) may supply these masks instead; E(3)-Pose
+//!   still runs on `model`. The shipped U-Net's eye class is empty at 6 mm,
+//!   so an eye stage (`--eye-stage`, [`eye_stage`]) may supply the eye mask:
+//!   a second U-Net on a fine crop about that brain mask's centre of mass;
 //! - `landmark_oracle`: the same on the simulator's true labels on the
 //!   navigator grid (the method's best case).
 //!
@@ -57,6 +58,7 @@
 //! clusters) is counted per point, never dropped silently; mean ± sd and
 //! median are over the navigators that gave a rotation.
 
+pub mod eye_stage;
 pub mod landmark;
 
 use std::path::{Path, PathBuf};
@@ -73,7 +75,7 @@ use e3pose_client_sim::{
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Mask, Orientation, Plane, Pose};
-use e3pose_kernels::KernelError;
+use e3pose_kernels::{EyeStage, KernelError};
 use serde::Serialize;
 use thiserror::Error;
 
@@ -411,7 +413,36 @@ pub struct NavigatorRecord {
     /// TRs since the motion-blind reference navigator.
     pub motion_blind_trs: usize,
     pub e3pose_ms: Option<f64>,
+    /// With an eye stage: the highest eye posterior in its crop (a miss
+    /// that came close reads near the threshold).
+    pub eye_stage_peak_posterior: Option<f64>,
+    /// Where `landmark_unet` put the eyes, against the phantom's true eye
+    /// centres (when it gave a frame): why the baseline erred.
+    pub landmark_unet_eyes: Option<EyeCheck>,
     pub outcomes: Vec<Outcome>,
+}
+
+/// The landmark baseline's eyes against the truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EyeCheck {
+    /// Mean distance (mm) from the two estimated eye centroids to the true
+    /// eye centres, each to the nearer one's pairing (side-blind).
+    pub eye_error_mm: f64,
+    /// The brain-shape cue named the eyes the wrong way round (the frame is
+    /// then turned by ~180° about the brain → eye-midpoint axis).
+    pub sides_swapped: bool,
+}
+
+impl EyeCheck {
+    fn of(frame: &landmark::LandmarkFrame, truth: &[Point3<f64>; 2]) -> Self {
+        let [l, r] = truth;
+        let kept = (frame.left_eye - l).norm() + (frame.right_eye - r).norm();
+        let swapped = (frame.left_eye - r).norm() + (frame.right_eye - l).norm();
+        EyeCheck {
+            eye_error_mm: kept.min(swapped) / 2.0,
+            sides_swapped: swapped < kept,
+        }
+    }
 }
 
 /// One method at one point.
@@ -459,6 +490,8 @@ pub struct SensitivityReport {
     /// The bundle whose U-Net masks `landmark_unet` used (`model_id` unless
     /// a separate landmark model was given).
     pub landmark_model_id: String,
+    /// The eye stage whose eye mask `landmark_unet` used, if any.
+    pub eye_stage_id: Option<String>,
     pub per_point: usize,
     pub base_seed: u64,
     pub ga_range_weeks: [f64; 2],
@@ -469,7 +502,7 @@ pub struct SensitivityReport {
     pub navigators: Vec<NavigatorRecord>,
 }
 
-const DEFINITIONS: [(&str, &str); 8] = [
+const DEFINITIONS: [(&str, &str); 9] = [
     (
         "error",
         "geodesic angle between estimated and true head rotation, degrees: arccos((trace(R_est R_true^T) - 1) / 2)",
@@ -493,6 +526,10 @@ const DEFINITIONS: [(&str, &str); 8] = [
     (
         "landmark_unet",
         "brain centre of mass + two eye centroids (2-means on the eye voxels within 90 mm of the brain centre) from the pipeline's own U-Net masks, head frame by the ground truth's rule; left/right from the brain shape (e_y along the brain's long A-P axis, not e_z)",
+    ),
+    (
+        "eye_stage",
+        "when eye_stage_id is set, landmark_unet's eye mask comes from that second-stage U-Net instead: its crop (its grid and spacing, the navigator's axes) centred on the brain mask's centre of mass, eye posterior above its threshold, the largest 26-connected component kept and the second largest when it has at least a quarter of the largest's voxels; the brain mask is still the first stage's",
     ),
     (
         "landmark_oracle",
@@ -597,10 +634,12 @@ fn deg(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
 /// Runs every point on every case; `progress` is called after each navigator.
 /// `landmark_model`, when given, supplies the brain and eye masks of
 /// `landmark_unet` (its pipeline runs on the same navigator); otherwise they
-/// are `model`'s own.
+/// are `model`'s own. `eye_stage`, when given, supplies the eye mask instead,
+/// about that brain mask's centre.
 pub fn run(
     model: &Model,
     landmark_model: Option<&Model>,
+    eye_stage: Option<&EyeStage>,
     config: &SensitivityConfig,
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<SensitivityReport, SensitivityError> {
@@ -611,6 +650,7 @@ pub fn run(
         Some(m) => Some((m, (m.factory)()?)),
         None => None,
     };
+    let mut eye_segmenter = eye_stage.map(eye_stage::EyeSegmenter::new);
     let points = config.points();
     let cases: Vec<Case> = (0..config.per_point)
         .map(|n| case(config, n))
@@ -654,12 +694,21 @@ pub fn run(
             let landmark_est = landmark
                 .as_mut()
                 .map(|(m, b)| estimate_pose(b.as_mut(), &m.preprocess, &acq.volume));
-            let unet = match landmark_est.as_ref().unwrap_or(&est) {
-                Ok(e) => landmark::landmark_pose(&e.brain_mask, &e.eye_mask, &e.unet_grid)
-                    .map(|f| deg(&f.pose.rotation, &truth))
-                    .map_err(|x| x.to_string()),
+            let mut eye_peak = None;
+            let unet_frame = match landmark_est.as_ref().unwrap_or(&est) {
+                Ok(e) => match eye_segmenter.as_mut() {
+                    None => landmark::landmark_pose(&e.brain_mask, &e.eye_mask, &e.unet_grid)
+                        .map_err(|x| x.to_string()),
+                    Some(seg) => second_stage_landmarks(seg, e, &acq.volume, &mut eye_peak),
+                },
                 Err(x) => Err(format!("pipeline gave no masks: {x}")),
             };
+            let true_eyes = phantom.eye_centres().map(|p| acq.pose.apply_point(&p));
+            let eye_check = unet_frame
+                .as_ref()
+                .ok()
+                .map(|f| EyeCheck::of(f, &true_eyes));
+            let unet = unet_frame.map(|f| deg(&f.pose.rotation, &truth));
             let oracle = landmark::landmark_pose(
                 &Mask::from_labels(&acq.labels, LABEL_BRAIN),
                 &Mask::from_labels(&acq.labels, LABEL_EYES),
@@ -680,6 +729,8 @@ pub fn run(
                 effective_lesion_mm: phantom.lesion().map_or(0.0, |(_, r)| 2.0 * r),
                 motion_blind_trs: c.blind_trs,
                 e3pose_ms: est.is_ok().then_some(ms),
+                eye_stage_peak_posterior: eye_peak,
+                landmark_unet_eyes: eye_check,
                 outcomes: vec![
                     Outcome::of(METHODS[0], e3),
                     Outcome::of(METHODS[1], Ok(c.blind_deg)),
@@ -703,6 +754,7 @@ pub fn run(
         generator: concat!("e3pose sensitivity ", env!("CARGO_PKG_VERSION")).into(),
         model_id: model.id.clone(),
         landmark_model_id: landmark_model.unwrap_or(model).id.clone(),
+        eye_stage_id: eye_segmenter.as_ref().map(|s| s.model_id().to_owned()),
         per_point: config.per_point,
         base_seed: config.base_seed,
         ga_range_weeks: [GA_RANGE_WEEKS.0, GA_RANGE_WEEKS.1],
@@ -712,6 +764,26 @@ pub fn run(
         points: results,
         navigators,
     })
+}
+
+/// The landmark frame from the first stage's brain mask and the eye stage's
+/// eyes about its centre; `peak` gets the stage's highest eye posterior.
+fn second_stage_landmarks(
+    stage: &mut eye_stage::EyeSegmenter,
+    first: &crate::pipeline::PoseEstimate,
+    navigator: &e3pose_core::Volume,
+    peak: &mut Option<f64>,
+) -> Result<landmark::LandmarkFrame, String> {
+    let centre = first
+        .brain_mask
+        .centre_of_mass_world(&first.unet_grid)
+        .ok_or_else(|| landmark::LandmarkError::NoBrain.to_string())?;
+    let out = stage
+        .segment(navigator, centre)
+        .map_err(|x| x.to_string())?;
+    *peak = Some(f64::from(out.peak_posterior));
+    landmark::landmark_pose_on_grids(&first.brain_mask, &first.unet_grid, &out.eyes, &out.grid)
+        .map_err(|x| format!("eye stage: {x}"))
 }
 
 fn orientation_bin_index(point: &Point, bins: usize) -> usize {
@@ -760,6 +832,42 @@ fn cell(m: &MethodSummary) -> String {
     }
 }
 
+/// Where `landmark_unet` put the eyes, per voxel-size point: why the
+/// baseline erred (localisation, or the left/right cue).
+fn eye_diagnostics(report: &SensitivityReport) -> String {
+    let mut s = String::from(
+        "### Landmark (U-Net masks): where the eyes went (voxel-size study)\n\n\
+         Over the navigators where it gave a frame: the eye centroids' mean distance from the \
+         phantom's true eye centres (side-blind), and how often the brain-shape cue swapped the sides.\n\n\
+         | voxel | spin history | frames | eye error, median (90th pct) | sides swapped |\n|---|---|---|---|---|\n",
+    );
+    for (pi, p) in report.points.iter().enumerate() {
+        if p.point.study != Study::VoxelSize {
+            continue;
+        }
+        let checks: Vec<EyeCheck> = report
+            .navigators
+            .iter()
+            .filter(|n| n.point == pi)
+            .filter_map(|n| n.landmark_unet_eyes)
+            .collect();
+        let errors: Vec<f64> = checks.iter().map(|c| c.eye_error_mm).collect();
+        let err = match (percentile(&errors, 50.0), percentile(&errors, 90.0)) {
+            (Some(m), Some(q)) => format!("{m:.1} mm ({q:.1} mm)"),
+            _ => "—".to_owned(),
+        };
+        s.push_str(&format!(
+            "| {} mm | {} | {} | {err} | {} |\n",
+            p.point.voxel_mm,
+            if p.point.spin_history { "yes" } else { "no" },
+            checks.len(),
+            checks.iter().filter(|c| c.sides_swapped).count()
+        ));
+    }
+    s.push('\n');
+    s
+}
+
 /// The report as markdown: one table per study.
 pub fn markdown(report: &SensitivityReport) -> String {
     let mut s = String::from("## Sensitivity\n\n");
@@ -779,6 +887,13 @@ pub fn markdown(report: &SensitivityReport) -> String {
         s.push_str(&format!(
             "Landmark (U-Net masks) uses the brain and eye masks of `{}`; E(3)-Pose runs on `{}`.\n\n",
             report.landmark_model_id, report.model_id
+        ));
+    }
+    if let Some(stage) = &report.eye_stage_id {
+        s.push_str(&format!(
+            "Landmark (U-Net masks) takes its eye mask from the eye stage `{stage}` (a second U-Net on a \
+             fine crop about the brain mask's centre of mass); the brain mask is `{}`'s.\n\n",
+            report.landmark_model_id
         ));
     }
     let header = "| E(3)-Pose | motion-blind | landmark (U-Net masks) | landmark (true labels) |";
@@ -821,6 +936,7 @@ pub fn markdown(report: &SensitivityReport) -> String {
         }
         s.push('\n');
     }
+    s.push_str(&eye_diagnostics(report));
     s.push_str("Definitions:\n\n");
     for (k, v) in &report.definitions {
         s.push_str(&format!("- **{k}**: {v}\n"));
@@ -1135,6 +1251,7 @@ mod tests {
             generator: "test".into(),
             model_id: "test".into(),
             landmark_model_id: "test".into(),
+            eye_stage_id: None,
             per_point: 2,
             base_seed: 0,
             ga_range_weeks: [20.0, 38.0],
