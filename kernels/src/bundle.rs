@@ -202,6 +202,42 @@ fn read(path: &Path) -> Result<Vec<u8>, BundleError> {
     })
 }
 
+/// `dir/manifest.json` as JSON, its format and version checked before the
+/// full schema, so an old or foreign file gets the message that explains it.
+pub(crate) fn read_manifest_head(
+    dir: &Path,
+    format: &'static str,
+    versions: std::ops::RangeInclusive<u32>,
+) -> Result<(PathBuf, serde_json::Value), BundleError> {
+    let mpath = dir.join("manifest.json");
+    let text = read(&mpath)?;
+    let head: serde_json::Value =
+        serde_json::from_slice(&text).map_err(|source| BundleError::Json {
+            path: mpath.clone(),
+            source,
+        })?;
+    let found = head
+        .get("format")
+        .and_then(|v| v.as_str())
+        .unwrap_or_default();
+    if found != format {
+        return Err(BundleError::Format {
+            found: found.to_owned(),
+            expected: format,
+        });
+    }
+    let version = head
+        .get("version")
+        .and_then(serde_json::Value::as_u64)
+        .and_then(|v| u32::try_from(v).ok());
+    match version {
+        Some(v) if versions.contains(&v) => Ok((mpath, head)),
+        other => Err(BundleError::Version {
+            found: other.unwrap_or(0),
+        }),
+    }
+}
+
 /// The weights file named by a manifest: a plain file name inside `dir`.
 pub(crate) fn read_weights(dir: &Path, weights: &str) -> Result<Vec<u8>, BundleError> {
     let wname = Path::new(weights);
@@ -315,35 +351,11 @@ impl Bundle {
     /// Loads the bundle in directory `dir`, refusing it whole on any problem.
     pub fn load(dir: impl AsRef<Path>) -> Result<Self, BundleError> {
         let dir = dir.as_ref().to_owned();
-        let mpath = dir.join("manifest.json");
-        let text = read(&mpath)?;
-        // Check format and version before the full schema, so an old or
-        // foreign file gets the message that explains it.
-        let head: serde_json::Value =
-            serde_json::from_slice(&text).map_err(|source| BundleError::Json {
-                path: mpath.clone(),
-                source,
-            })?;
-        let format = head
-            .get("format")
-            .and_then(|v| v.as_str())
-            .unwrap_or_default();
-        if format != manifest::FORMAT {
-            return Err(BundleError::Format {
-                found: format.to_owned(),
-                expected: manifest::FORMAT,
-            });
-        }
-        match head.get("version").and_then(serde_json::Value::as_u64) {
-            Some(v)
-                if (u64::from(manifest::OLDEST_VERSION)..=u64::from(manifest::VERSION))
-                    .contains(&v) => {}
-            other => {
-                return Err(BundleError::Version {
-                    found: other.and_then(|v| u32::try_from(v).ok()).unwrap_or(0),
-                });
-            }
-        }
+        let (mpath, head) = read_manifest_head(
+            &dir,
+            manifest::FORMAT,
+            manifest::OLDEST_VERSION..=manifest::VERSION,
+        )?;
         let manifest: Manifest =
             serde_json::from_value(head).map_err(|source| BundleError::Json {
                 path: mpath.clone(),

@@ -18,7 +18,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::bundle::{BundleError, Tensor, load_tensors, parse_safetensors, read_weights};
+use crate::bundle::{
+    BundleError, Tensor, load_tensors, parse_safetensors, read_manifest_head, read_weights,
+};
 use crate::graph::{self, Graph, TensorReq, UnetNode};
 use crate::manifest::{IntensityRescale, UnetSpec};
 
@@ -81,32 +83,7 @@ impl EyeStage {
     /// Loads the eye stage in directory `dir`, refusing it whole on any problem.
     pub fn load(dir: impl AsRef<Path>) -> Result<Self, BundleError> {
         let dir = dir.as_ref().to_owned();
-        let mpath = dir.join("manifest.json");
-        let text = std::fs::read(&mpath).map_err(|source| BundleError::Io {
-            path: mpath.clone(),
-            source,
-        })?;
-        let head: serde_json::Value =
-            serde_json::from_slice(&text).map_err(|source| BundleError::Json {
-                path: mpath.clone(),
-                source,
-            })?;
-        let format = head
-            .get("format")
-            .and_then(|v| v.as_str())
-            .unwrap_or_default();
-        if format != FORMAT {
-            return Err(BundleError::Format {
-                found: format.to_owned(),
-                expected: FORMAT,
-            });
-        }
-        let version = head.get("version").and_then(serde_json::Value::as_u64);
-        if version != Some(u64::from(VERSION)) {
-            return Err(BundleError::Version {
-                found: version.and_then(|v| u32::try_from(v).ok()).unwrap_or(0),
-            });
-        }
+        let (mpath, head) = read_manifest_head(&dir, FORMAT, VERSION..=VERSION)?;
         let manifest: EyeStageManifest =
             serde_json::from_value(head).map_err(|source| BundleError::Json {
                 path: mpath.clone(),

@@ -58,6 +58,21 @@ class Run:
                     "elapsed_s": self.elapsed, "meta": self.meta}, tmp)
         os.replace(tmp, self.path)
 
+    def end_step(self, rec: dict, args, started: float, write) -> bool:
+        """The bookkeeping after one optimiser step: the metrics record, a
+        snapshot or a checkpoint on their cadence (``args.snapshot_every``,
+        ``args.ckpt_every``); True when ``args.max_minutes`` since
+        ``started`` (``time.monotonic()``) say stop."""
+        self.record(rec)
+        if args.snapshot_every and self.step % args.snapshot_every == 0:
+            self.snapshot()
+        elif self.step % args.ckpt_every == 0:
+            self.save()
+        if args.max_minutes is not None and (time.monotonic() - started) / 60 > args.max_minutes:
+            write(f"stopping after {args.max_minutes} min at step {self.step}")
+            return True
+        return False
+
     def snapshot(self) -> None:
         """A copy of the current checkpoint kept as ``checkpoint-step<N>.pt``
         (for comparisons at equal training budget)."""

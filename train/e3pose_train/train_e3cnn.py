@@ -288,13 +288,7 @@ def main(argv=None):
                       f"{v['svd_median']:.1f}° median, cross {v['cross_mean']:.1f}° / "
                       f"{v['cross_median']:.1f}°; axes e_x (unsigned) {v['ex_unsigned_mean']:.1f}°, "
                       f"e_y {v['ey_mean']:.1f}°, e_z {v['ez_mean']:.1f}° ({run.elapsed / 60:.1f} min)")
-        run.record(rec)
-        if args.snapshot_every and run.step % args.snapshot_every == 0:
-            run.snapshot()
-        elif run.step % args.ckpt_every == 0:
-            run.save()
-        if args.max_minutes is not None and (time.monotonic() - start) / 60 > args.max_minutes:
-            bar.write(f"stopping after {args.max_minutes} min at step {run.step}")
+        if run.end_step(rec, args, start, bar.write):
             break
     bar.close()
     run.save()

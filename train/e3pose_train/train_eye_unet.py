@@ -44,8 +44,8 @@ from tqdm import tqdm
 from .augment import IntensityAug, apply_intensity
 from .data import (EYES, Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
                    random_rotation, sample_nearest, sample_trilinear, uniform)
-from .loop import Run, load_model_state, lr_schedule
-from .train_unet import segmentation_loss
+from .loop import Run, lr_schedule
+from .train_unet import load_init, segmentation_step
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
 
 EYE_CLASS_WEIGHTS = (1.0, 2.0, 30.0)
@@ -194,20 +194,7 @@ def main(argv=None):
     cfg = {"light": UNetConfig.light, "paper": UNetConfig.paper, "tiny": UNetConfig.tiny}[args.config](args.grid)
     model = UNet(cfg)
     if args.init is not None:
-        try:
-            init = load_model_state(args.init)
-        except (OSError, RuntimeError) as e:
-            raise SystemExit(f"--init {args.init}: cannot read the checkpoint ({e})") from e
-        init_cfg = dict(init.get("meta", {}).get("config") or cfg.to_dict())
-        mine = cfg.to_dict()
-        init_cfg.pop("input_grid", None)
-        mine.pop("input_grid")
-        if init_cfg != mine:
-            raise SystemExit(f"--init {args.init}: its U-Net config {init_cfg} is not this run's {mine}")
-        try:
-            model.load_state_dict(init["model"])
-        except (KeyError, RuntimeError) as e:
-            raise SystemExit(f"--init {args.init}: its weights do not fit this U-Net ({e})") from e
+        load_init(model, args.init, same_grid=False)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     meta = {"args": vars(args), "config": cfg.to_dict(), "spacing_mm": args.spacing_mm, "stage": "eyes",
             "eye_threshold": args.eye_threshold}
@@ -251,28 +238,17 @@ def main(argv=None):
             xs.append(x)
             ys.append(y)
         lr = lr_schedule(args.lr, run.step, args.steps)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        loss = segmentation_loss(model(torch.stack(xs)[:, None]), torch.stack(ys), tuple(args.class_weights))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        loss = segmentation_step(model, opt, xs, ys, lr, args.class_weights)
         run.tick()
-        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+        running = loss if running is None else 0.98 * running + 0.02 * loss
         bar.update(1)
         bar.set_postfix(loss=f"{running:.3f}", lr=f"{lr:.1e}")
-        rec = {"loss": loss.item(), "lr": lr}
+        rec = {"loss": loss, "lr": lr}
         if run.step % args.val_every == 0 or run.step == args.steps:
             rec["val"] = v = evaluate_eye_views(calibrated(model), val, args.spacing_mm, args.eye_threshold)
             bar.write(f"step {run.step} ({run.elapsed / 60:.1f} min): ≤4 mm {_fmt(v['fine'])}; "
                       f">4 mm {_fmt(v['coarse'])}")
-        run.record(rec)
-        if args.snapshot_every and run.step % args.snapshot_every == 0:
-            run.snapshot()
-        elif run.step % args.ckpt_every == 0:
-            run.save()
-        if args.max_minutes is not None and (time.monotonic() - start) / 60 > args.max_minutes:
-            bar.write(f"stopping after {args.max_minutes} min at step {run.step}")
+        if run.end_step(rec, args, start, bar.write):
             break
     bar.close()
     if run.step >= args.steps and calibration:

@@ -124,6 +124,40 @@ def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor,
     return ce + DICE_WEIGHT * (1.0 - dice[1:].mean())
 
 
+def load_init(model: UNet, path: Path, *, same_grid: bool = True) -> None:
+    """Loads ``--init``'s weights into ``model``, refusing (SystemExit, naming
+    the flag) an unreadable checkpoint or one of another config; with
+    ``same_grid=False`` the input grid may differ (the convolutions do not
+    depend on it)."""
+    try:
+        init = load_model_state(path)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"--init {path}: cannot read the checkpoint ({e})") from e
+    mine = model.config.to_dict()
+    theirs = init.get("meta", {}).get("config")
+    if theirs is not None and not same_grid:
+        theirs, mine = dict(theirs), dict(mine)
+        theirs.pop("input_grid", None)
+        mine.pop("input_grid")
+    if theirs is not None and theirs != mine:
+        raise SystemExit(f"--init {path}: its U-Net config {theirs} is not this run's {mine}")
+    try:
+        model.load_state_dict(init["model"])
+    except (KeyError, RuntimeError) as e:
+        raise SystemExit(f"--init {path}: its weights do not fit this U-Net ({e})") from e
+
+
+def segmentation_step(model: UNet, opt: torch.optim.Optimizer, xs, ys, lr: float, class_weights) -> float:
+    """One optimiser step on a batch of views at learning rate ``lr``; returns the loss."""
+    for g in opt.param_groups:
+        g["lr"] = lr
+    loss = segmentation_loss(model(torch.stack(xs)[:, None]), torch.stack(ys), tuple(class_weights))
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss.item()
+
+
 def dice_scores(pred: torch.Tensor, labels: torch.Tensor, classes=(1, 2)) -> list[float]:
     out = []
     for c in classes:
@@ -190,17 +224,7 @@ def main(argv=None):
         raise SystemExit(f"--patch {args.patch} must be divisible by {2 ** (cfg.levels - 1)}")
     model = UNet(cfg)
     if args.init is not None:
-        try:
-            init = load_model_state(args.init)
-        except (OSError, RuntimeError) as e:
-            raise SystemExit(f"--init {args.init}: cannot read the checkpoint ({e})") from e
-        init_cfg = init.get("meta", {}).get("config")
-        if init_cfg is not None and init_cfg != cfg.to_dict():
-            raise SystemExit(f"--init {args.init}: its U-Net config {init_cfg} is not this run's {cfg.to_dict()}")
-        try:
-            model.load_state_dict(init["model"])
-        except (KeyError, RuntimeError) as e:
-            raise SystemExit(f"--init {args.init}: its weights do not fit this U-Net ({e})") from e
+        load_init(model, args.init)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     meta = {"args": vars(args), "config": cfg.to_dict(), "spacing_mm": args.spacing_mm}
     run = Run(args.out, model, opt, meta, args.resume)
@@ -234,30 +258,19 @@ def main(argv=None):
             xs.append(x)
             ys.append(y)
         lr = lr_schedule(args.lr, run.step, args.steps)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        loss = segmentation_loss(model(torch.stack(xs)[:, None]), torch.stack(ys), tuple(args.class_weights))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        loss = segmentation_step(model, opt, xs, ys, lr, args.class_weights)
         run.tick()
-        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+        running = loss if running is None else 0.98 * running + 0.02 * loss
         bar.update(1)
         bar.set_postfix(loss=f"{running:.3f}", lr=f"{lr:.1e}")
-        rec = {"loss": loss.item(), "lr": lr}
+        rec = {"loss": loss, "lr": lr}
         if run.step % args.val_every == 0 or run.step == args.steps:
             rec["val"] = v = evaluate_views(calibrated(model), val)
             if calibration:
                 rec["val_ema"] = evaluate_views(model, val)
             bar.write(f"step {run.step}: val Dice brain {v['dice_brain_mean']:.3f} (min {v['dice_brain_min']:.3f}), "
                       f"eyes {v['dice_eyes_mean']:.3f} ({run.elapsed / 60:.1f} min)")
-        run.record(rec)
-        if args.snapshot_every and run.step % args.snapshot_every == 0:
-            run.snapshot()
-        elif run.step % args.ckpt_every == 0:
-            run.save()
-        if args.max_minutes is not None and (time.monotonic() - start) / 60 > args.max_minutes:
-            bar.write(f"stopping after {args.max_minutes} min at step {run.step}")
+        if run.end_step(rec, args, start, bar.write):
             break
     bar.close()
     if run.step >= args.steps and calibration:
