@@ -139,16 +139,14 @@ fn run_stages(
 
     // 1. Intensities to [0, 1], resample onto the U-Net grid about the FOV
     //    centre (this is the method's resample + crop/pad), rescale again.
-    let mut normalised = volume.clone();
-    normalised.rescale_unit();
+    let normalised = normalised(volume);
     let unet_grid = Grid::centred(
         config.unet_dims,
         &direction,
         [config.unet_spacing_mm; 3],
         volume.grid().centre(),
     )?;
-    let mut unet_input = normalised.resample_antialiased(&unet_grid, 0.0);
-    unet_input.rescale_unit();
+    let unet_input = unit_resample(&normalised, &unet_grid);
     let t1 = Instant::now();
     timings.preprocess = t1 - t0;
 
@@ -183,8 +181,7 @@ fn run_stages(
     let side_mm = extent_mm / config.crop_fraction;
     let n = config.e3cnn_size;
     let crop_grid = Grid::centred([n; 3], &direction, [side_mm / n as f64; 3], com)?;
-    let mut crop = normalised.resample_antialiased(&crop_grid, 0.0);
-    crop.rescale_unit();
+    let crop = unit_resample(&normalised, &crop_grid);
     let t3 = Instant::now();
     timings.crop = t3 - t2;
 
@@ -222,6 +219,21 @@ fn run_stages(
             ..*timings
         },
     })
+}
+
+/// The volume min-max scaled to [0, 1]: what every network input is cut from.
+pub fn normalised(volume: &Volume) -> Volume {
+    let mut v = volume.clone();
+    v.rescale_unit();
+    v
+}
+
+/// A network input: the normalised volume resampled onto `grid` (antialiased,
+/// 0 outside) and scaled to [0, 1] again (`train/BUNDLE.md` §3).
+pub fn unit_resample(normalised: &Volume, grid: &Grid) -> Volume {
+    let mut out = normalised.resample_antialiased(grid, 0.0);
+    out.rescale_unit();
+    out
 }
 
 /// The pose in voxel terms: head frame (mm) → the input volume's voxel indices.

@@ -9,33 +9,46 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-#[test]
-fn a_small_run_writes_the_report_with_the_expected_structure() {
+/// One successful small run on the shipped model: `extra` flags (another
+/// model, an eye stage), then `--per-point`, `--voxel-mm`, one orientation
+/// bin and `--lesion-mm`. Returns the output folder, stdout and the JSON.
+fn small_run(
+    extra: &[&std::ffi::OsStr],
+    per_point: &str,
+    voxel_mm: &str,
+    lesion_mm: &str,
+) -> (tempfile::TempDir, String, serde_json::Value) {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
         .args(["sensitivity", "--backend", "cpu", "--model"])
         .arg(root().join("models/default"))
+        .args(extra)
         .arg("--out")
         .arg(dir.path())
-        .args([
-            "--per-point",
-            "2",
-            "--voxel-mm",
-            "6",
-            "--orientation-bins",
-            "1",
-            "--lesion-mm",
-            "0,30",
-        ])
+        .args(["--per-point", per_point, "--voxel-mm", voxel_mm])
+        .args(["--orientation-bins", "1", "--lesion-mm", lesion_mm])
         .output()
         .expect("run e3pose");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "sensitivity failed: {stderr}");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("### Voxel size"), "{stdout}");
-
     let text = std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json");
-    let r: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
+    let report = serde_json::from_str(&text).expect("valid JSON");
+    (
+        dir,
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        report,
+    )
+}
+
+fn manifest_of(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).expect("manifest"))
+        .expect("manifest JSON")
+}
+
+#[test]
+fn a_small_run_writes_the_report_with_the_expected_structure() {
+    let (dir, stdout, r) = small_run(&[], "2", "6", "0,30");
+    assert!(stdout.contains("### Voxel size"), "{stdout}");
     assert_eq!(r["per_point"], 2);
     assert_eq!(r["landmark_model_id"], r["model_id"]);
     let methods: Vec<&str> = r["methods"]
@@ -119,35 +132,14 @@ fn a_small_run_writes_the_report_with_the_expected_structure() {
 /// E(3)-Pose still runs on `--model`.
 #[test]
 fn a_landmark_model_supplies_the_baseline_masks_only() {
-    let dir = tempfile::tempdir().expect("tempdir");
     let tiny = root().join("train/fixtures/golden/tiny");
-    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
-        .args(["sensitivity", "--backend", "cpu", "--model"])
-        .arg(root().join("models/default"))
-        .arg("--landmark-model")
-        .arg(&tiny)
-        .arg("--out")
-        .arg(dir.path())
-        .args([
-            "--per-point",
-            "1",
-            "--voxel-mm",
-            "6",
-            "--orientation-bins",
-            "1",
-            "--lesion-mm",
-            "0",
-        ])
-        .output()
-        .expect("run e3pose");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "sensitivity failed: {stderr}");
-    let text = std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json");
-    let r: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
-    let manifest: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(tiny.join("manifest.json")).expect("manifest"),
-    )
-    .expect("manifest JSON");
+    let (dir, _, r) = small_run(
+        &["--landmark-model".as_ref(), tiny.as_os_str()],
+        "1",
+        "6",
+        "0",
+    );
+    let manifest = manifest_of(&tiny);
     assert_eq!(r["landmark_model_id"], manifest["model_id"]);
     assert_ne!(r["landmark_model_id"], r["model_id"]);
     let markdown = std::fs::read_to_string(dir.path().join("sensitivity.md")).expect("md");
@@ -239,37 +231,9 @@ fn malformed_parameters_fail_with_a_message_not_a_panic() {
 /// no eyes, so every landmark (U-Net) success here is the stage's.
 #[test]
 fn an_eye_stage_supplies_the_landmark_eyes() {
-    let dir = tempfile::tempdir().expect("tempdir");
     let stage = root().join("models/eye-stage");
-    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
-        .args(["sensitivity", "--backend", "cpu", "--model"])
-        .arg(root().join("models/default"))
-        .arg("--eye-stage")
-        .arg(&stage)
-        .arg("--out")
-        .arg(dir.path())
-        .args([
-            "--per-point",
-            "3",
-            "--voxel-mm",
-            "3",
-            "--orientation-bins",
-            "1",
-            "--lesion-mm",
-            "0",
-        ])
-        .output()
-        .expect("run e3pose");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "sensitivity failed: {stderr}");
-    let r: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json"),
-    )
-    .expect("valid JSON");
-    let manifest: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(stage.join("manifest.json")).expect("manifest"),
-    )
-    .expect("manifest JSON");
+    let (dir, _, r) = small_run(&["--eye-stage".as_ref(), stage.as_os_str()], "3", "3", "0");
+    let manifest = manifest_of(&stage);
     assert_eq!(r["eye_stage_id"], manifest["model_id"]);
     assert_eq!(r["landmark_model_id"], r["model_id"]);
     let markdown = std::fs::read_to_string(dir.path().join("sensitivity.md")).expect("md");

@@ -609,18 +609,26 @@ def rotation_rule_of(manifest: dict) -> str:
     return ROTATION_RULES[name]
 
 
-def load_bundle(path) -> tuple[dict, dict[str, torch.Tensor]]:
-    """Read and validate a bundle; returns (manifest, weights). Raises BundleError."""
-    path = Path(path)
+def read_manifest(path: Path, fmt: str, versions, noun: str) -> dict:
+    """``path/manifest.json``, its format and version checked before anything
+    else (``noun`` names the kind of directory in the messages)."""
     try:
         manifest = json.loads((path / MANIFEST).read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise BundleError(f"{path / MANIFEST}: {err}") from err
-    if manifest.get("format") != FORMAT:
-        raise BundleError(f"not an e3pose bundle (format={manifest.get('format')!r})")
-    version = manifest.get("version")
-    if version not in READABLE_VERSIONS:
-        raise BundleError(f"bundle version {version!r} unsupported (this reader: {', '.join(map(str, READABLE_VERSIONS))})")
+    if manifest.get("format") != fmt:
+        raise BundleError(f"not an e3pose {noun} (format={manifest.get('format')!r})")
+    if manifest.get("version") not in versions:
+        raise BundleError(f"{noun} version {manifest.get('version')!r} unsupported "
+                          f"(this reader: {', '.join(map(str, versions))})")
+    return manifest
+
+
+def load_bundle(path) -> tuple[dict, dict[str, torch.Tensor]]:
+    """Read and validate a bundle; returns (manifest, weights). Raises BundleError."""
+    path = Path(path)
+    manifest = read_manifest(path, FORMAT, READABLE_VERSIONS, "bundle")
+    version = manifest["version"]
     try:
         expected_shapes(manifest)  # structure (e3conv encodings, instructions) before reading tensors
     except (KeyError, TypeError, ValueError) as err:

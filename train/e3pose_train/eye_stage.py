@@ -27,7 +27,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from . import __version__
-from .bundle import BundleError, MANIFEST, WEIGHTS, _unet_check, _unet_ops_and_weights, git_info
+from .bundle import BundleError, MANIFEST, WEIGHTS, _unet_check, _unet_ops_and_weights, git_info, read_manifest
 from .data import EYES, Sample, load_split
 from .loop import load_model_state
 from .train_eye_unet import eye_crop
@@ -89,14 +89,7 @@ def export_eye_stage(out_dir, unet: UNet, model_id: str, *, spacing_mm: float, e
 def load_eye_stage(path) -> tuple[dict, dict[str, torch.Tensor]]:
     """Read and validate an eye stage; returns (manifest, weights). Raises BundleError."""
     path = Path(path)
-    try:
-        manifest = json.loads((path / MANIFEST).read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise BundleError(f"{path / MANIFEST}: {err}") from err
-    if manifest.get("format") != FORMAT:
-        raise BundleError(f"not an e3pose eye stage (format={manifest.get('format')!r})")
-    if manifest.get("version") != VERSION:
-        raise BundleError(f"eye stage version {manifest.get('version')!r} unsupported (this reader: {VERSION})")
+    manifest = read_manifest(path, FORMAT, (VERSION,), "eye stage")
     crop = manifest.get("crop")
     if not isinstance(crop, dict) or crop.get("centre") != CENTRE_BRAIN_COM:
         raise BundleError(f"eye stage crop {crop!r}: centre must be {CENTRE_BRAIN_COM!r}")

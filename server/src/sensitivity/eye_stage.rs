@@ -96,13 +96,9 @@ impl EyeSegmenter {
     }
 
     /// The stage's input: `navigator` min-max scaled, resampled onto
-    /// `grid`, scaled again.
+    /// `grid`, scaled again (the pipeline's rule for every network input).
     pub fn crop(navigator: &Volume, grid: &Grid) -> Volume {
-        let mut normalised = navigator.clone();
-        normalised.rescale_unit();
-        let mut crop = normalised.resample_antialiased(grid, 0.0);
-        crop.rescale_unit();
-        crop
+        crate::pipeline::unit_resample(&crate::pipeline::normalised(navigator), grid)
     }
 
     /// The softmax `[classes, X, Y, Z]` on a crop already on the stage's grid.

@@ -774,10 +774,8 @@ fn second_stage_landmarks(
     navigator: &e3pose_core::Volume,
     peak: &mut Option<f64>,
 ) -> Result<landmark::LandmarkFrame, String> {
-    let centre = first
-        .brain_mask
-        .centre_of_mass_world(&first.unet_grid)
-        .ok_or_else(|| landmark::LandmarkError::NoBrain.to_string())?;
+    // The pose's origin is the kept brain component's centre of mass.
+    let centre = Point3::from(first.pose.translation);
     let out = stage
         .segment(navigator, centre)
         .map_err(|x| x.to_string())?;
