@@ -110,6 +110,18 @@ def geodesic_deg(a: torch.Tensor, b: torch.Tensor) -> float:
     return acos_deg((float(torch.trace(a.T @ b)) - 1.0) / 2.0)
 
 
+# The head turned 180° about its own e_z: front and back (and left and right) swapped.
+HALF_TURN_Z = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+FLIP_WITHIN_DEG = 30.0
+
+
+def is_front_back_flip(r_est: torch.Tensor, truth: torch.Tensor) -> bool:
+    """Whether an estimate is the true head turned 180° about e_z (within
+    ``FLIP_WITHIN_DEG``): the failure a network makes when it has found the
+    head's long axis but takes its face for its back."""
+    return geodesic_deg(r_est.double(), truth.double() @ HALF_TURN_Z) < FLIP_WITHIN_DEG
+
+
 def axis_errors_deg(a: torch.Tensor, b: torch.Tensor) -> list[float]:
     """Angle between each pair of columns (e_x, e_y, e_z): which axis a model
     gets wrong, e.g. e_x for a network that cannot output a pseudovector."""
@@ -245,6 +257,7 @@ def main(argv=None):
                 if rule == rules[0]:
                     row[f"axis_err_deg[{key}]"] = axis_errors_deg(r, truth)
                 if key == "default":
+                    row["flip"] = is_front_back_flip(r, truth)
                     row["aad_mm"] = aad_mm(surf, s.spacing_mm, truth, s.brain_com, r, com)
                     row["rotation_index"] = r.flatten().tolist()
                     row["com_index"] = com.tolist()
@@ -252,6 +265,7 @@ def main(argv=None):
 
     report(rows, args, ablations)
     segmentation_figure(pipe, samples, rows, args.out)
+    worst_cases_figure(pipe, samples, rows, args.out)
 
 
 def report(rows, args, ablations):
@@ -276,6 +290,10 @@ def report(rows, args, ablations):
               f"| AAD mm | {fmt(summary([r['aad_mm'] for r in ok]))} |",
               f"| brain Dice | {fmt(summary([r['dice_brain'] for r in rows]))} |".replace("± 0.0", "± 0.0"), ""]
     failed = [r for r in ok if r["rot_err_deg[default]"] > 30]
+    flips = sum(bool(r.get("flip")) for r in ok)
+    lines += [f"Front/back flips (the estimate within {FLIP_WITHIN_DEG:.0f}° of the true head turned 180° about "
+              f"e_z): {flips} of {len(ok)} ({100 * flips / max(len(ok), 1):.1f}%); the other "
+              f"{len(failed) - flips} failures over 30° are not flips.", ""]
     lines += [f"Of the {len(failed)} rotation failures (> 30°), {sum(r['dice_brain'] < 0.5 for r in failed)} have a "
               f"brain Dice below 0.5 (the U-Net's mask is off, so the crop is too); "
               f"{sum(r['dice_brain'] < 0.5 for r in ok)} of the {len(ok)} volumes do. "
@@ -372,6 +390,69 @@ def segmentation_figure(pipe: Pipeline, samples, rows, out: Path, k: int = 6):
                  "the pipeline's mask, threshold then largest component (red)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "segmentation.png", dpi=90)
+    plt.close(fig)
+
+
+def worst_cases_figure(pipe: Pipeline, samples, rows, out: Path, k: int = 6):
+    """The ``k`` largest rotation errors: the E3CNN's crop through its centre
+    on its three axes, the pipeline's brain mask (red contour, resampled into
+    the crop), and the head axes projected on each slice: true (solid) and
+    estimated (dashed), e_x red, e_y green, e_z blue."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    by_id = {s.frame_id: s for s in samples}
+    ranked = sorted((r for r in rows if r["status"] == "ok"), key=lambda r: -r["rot_err_deg[default]"])[:k]
+    if not ranked:
+        return
+    fig, ax = plt.subplots(len(ranked), 3, figsize=(8.4, 2.9 * len(ranked)), squeeze=False)
+    colours = ("red", "lime", "deepskyblue")
+    for i, row in enumerate(ranked):
+        sample = by_id[row["frame_id"]]
+        brain, _, _ = pipe.segment(sample)
+        crop, com = pipe.crop_for(sample, brain)
+        # The mask, mapped into the crop: crop voxel -> source index -> U-Net grid index.
+        idx = np.argwhere(brain)
+        extent_mm = float((idx.max(0) - idx.min(0) + 1).mean()) * pipe.spacing
+        crop_mm = extent_mm / pipe.fraction / pipe.n
+        pts = centred_points(pipe.n, com, crop_mm / sample.spacing_mm).reshape(-1, 3)
+        centre_src = (torch.tensor(sample.image.shape, dtype=torch.float64) - 1) / 2
+        grid_idx = ((pts - centre_src) * (sample.spacing_mm / pipe.spacing) + (pipe.grid - 1) / 2).round().long()
+        inside = ((grid_idx >= 0) & (grid_idx < pipe.grid)).all(1)
+        mask = np.zeros(len(pts), dtype=bool)
+        gi = grid_idx[inside].numpy()
+        mask[inside.numpy()] = brain[gi[:, 0], gi[:, 1], gi[:, 2]]
+        mask = mask.reshape(pipe.n, pipe.n, pipe.n)
+        truth = sample.axes.double()
+        est = torch.tensor(row["rotation_index"], dtype=torch.float64).reshape(3, 3)
+        c = pipe.n // 2
+        for a in range(3):
+            sl = [slice(None)] * 3
+            sl[a] = c
+            sl = tuple(sl)
+            shown = [b for b in range(3) if b != a]
+            ax[i, a].imshow(crop.numpy()[sl].T, cmap="gray", origin="lower", vmin=0, vmax=1)
+            if mask[sl].any():
+                ax[i, a].contour(mask[sl].T.astype(float), levels=[0.5], colors="red", linewidths=0.8)
+            for axes, style in ((truth, "-"), (est, "--")):
+                for j in range(3):
+                    v = axes[:, j].numpy()
+                    ax[i, a].plot([c, c + 0.4 * pipe.n * v[shown[0]]], [c, c + 0.4 * pipe.n * v[shown[1]]],
+                                  style, color=colours[j], lw=1.5)
+            ax[i, a].set_xlim(0, pipe.n - 1)
+            ax[i, a].set_ylim(0, pipe.n - 1)
+            ax[i, a].set_xticks([])
+            ax[i, a].set_yticks([])
+            ax[i, a].set_xlabel(f"crop axis {shown[0]}", fontsize=7)
+            ax[i, a].set_ylabel(f"crop axis {shown[1]}", fontsize=7)
+        flip = ", front/back flip" if row.get("flip") else ""
+        ax[i, 0].set_title(f"{row['frame_id']}, GA {row['ga_weeks']:.1f} wk: rotation error "
+                           f"{row['rot_err_deg[default]']:.0f}°{flip}, Dice {row['dice_brain']:.2f}",
+                           fontsize=8, loc="left")
+    fig.suptitle("Largest rotation errors: the E3CNN crop, the brain mask (red contour), head axes true (solid)\n"
+                 "and estimated (dashed): e_x red, e_y green, e_z blue, projected on each central slice", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "worst_cases.png", dpi=90)
     plt.close(fig)
 
 

@@ -88,3 +88,24 @@ def load_model_state(path: Path) -> dict:
     if path.is_dir():
         path = path / "checkpoint.pt"
     return torch.load(path, weights_only=False)
+
+
+def load_init(model: torch.nn.Module, path: Path, mine: dict, what: str, ignore: tuple[str, ...] = ()) -> None:
+    """Loads ``--init``'s weights into ``model``, refusing (SystemExit, naming
+    the flag) an unreadable checkpoint, one whose config is not ``mine`` (less
+    the keys in ``ignore``) or weights that do not fit. ``what`` names the
+    network in the message."""
+    try:
+        init = load_model_state(path)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"--init {path}: cannot read the checkpoint ({e})") from e
+    theirs = init.get("meta", {}).get("config")
+    if theirs is not None:
+        theirs = {k: v for k, v in theirs.items() if k not in ignore}
+        mine = {k: v for k, v in mine.items() if k not in ignore}
+        if theirs != mine:
+            raise SystemExit(f"--init {path}: its {what} config {theirs} is not this run's {mine}")
+    try:
+        model.load_state_dict(init["model"])
+    except (KeyError, RuntimeError) as e:
+        raise SystemExit(f"--init {path}: its weights do not fit this {what} ({e})") from e

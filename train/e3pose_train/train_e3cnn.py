@@ -28,7 +28,7 @@ from tqdm import tqdm
 from .augment import IntensityAug, apply_intensity, band_factor, random_unit_vector
 from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
                    random_rotation, sample_trilinear, uniform)
-from .loop import Run, lr_schedule
+from .loop import Run, load_init, lr_schedule
 from .e3cnn import ABLATION_VECTOR_IRREPS, E3CNN, E3CNNConfig, rotation_from_vectors
 
 CROP_FRACTION = 0.6
@@ -234,6 +234,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--snapshot-every", type=int, default=500, help="keep a copy of the checkpoint every N steps")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="start from this checkpoint's weights (same config) with a fresh optimiser and schedule")
     ap.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this wall time")
     args = ap.parse_args(argv)
     if args.threads:
@@ -241,6 +243,8 @@ def main(argv=None):
     torch.manual_seed(args.seed)
 
     model, cfg = build_model(args.model, args.config)
+    if args.init is not None:
+        load_init(model, args.init, cfg.to_dict(), "E3CNN")
     n = cfg.input_grid[0]
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     meta = {"args": vars(args), "config": cfg.to_dict(), "model": args.model}

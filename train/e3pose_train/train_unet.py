@@ -37,7 +37,8 @@ from tqdm import tqdm
 from .augment import IntensityAug, apply_intensity
 from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax, random_rotation,
                    sample_nearest, sample_trilinear, uniform)
-from .loop import Run, load_model_state, lr_schedule
+from . import loop
+from .loop import Run, lr_schedule
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
 
 CLASS_WEIGHTS = (1.0, 8.0, 2.0)
@@ -125,26 +126,10 @@ def segmentation_loss(logits: torch.Tensor, labels: torch.Tensor,
 
 
 def load_init(model: UNet, path: Path, *, same_grid: bool = True) -> None:
-    """Loads ``--init``'s weights into ``model``, refusing (SystemExit, naming
-    the flag) an unreadable checkpoint or one of another config; with
+    """Loads ``--init``'s weights into ``model`` (see ``loop.load_init``); with
     ``same_grid=False`` the input grid may differ (the convolutions do not
     depend on it)."""
-    try:
-        init = load_model_state(path)
-    except (OSError, RuntimeError) as e:
-        raise SystemExit(f"--init {path}: cannot read the checkpoint ({e})") from e
-    mine = model.config.to_dict()
-    theirs = init.get("meta", {}).get("config")
-    if theirs is not None and not same_grid:
-        theirs, mine = dict(theirs), dict(mine)
-        theirs.pop("input_grid", None)
-        mine.pop("input_grid")
-    if theirs is not None and theirs != mine:
-        raise SystemExit(f"--init {path}: its U-Net config {theirs} is not this run's {mine}")
-    try:
-        model.load_state_dict(init["model"])
-    except (KeyError, RuntimeError) as e:
-        raise SystemExit(f"--init {path}: its weights do not fit this U-Net ({e})") from e
+    loop.load_init(model, path, model.config.to_dict(), "U-Net", () if same_grid else ("input_grid",))
 
 
 def segmentation_step(model: UNet, opt: torch.optim.Optimizer, xs, ys, lr: float, class_weights) -> float:

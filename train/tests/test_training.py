@@ -260,6 +260,37 @@ def test_unet_fine_tune_starts_from_init_and_refuses_a_mismatch(heads, tmp_path)
         train_unet.main(common + ["--out", str(tmp_path / "bad"), "--steps", "0", "--class-weights", "1", "0", "2"])
 
 
+def test_e3cnn_fine_tune_starts_from_init_and_refuses_a_mismatch(heads, tmp_path):
+    from e3pose_train import train_e3cnn
+    common = ["--data", str(heads), "--val-n", "1", "--batch", "1", "--val-every", "2"]
+    train_e3cnn.main(common + ["--config", "tiny", "--out", str(tmp_path / "base"), "--steps", "2"])
+    train_e3cnn.main(common + ["--config", "tiny", "--out", str(tmp_path / "tuned"), "--steps", "0",
+                               "--init", str(tmp_path / "base")])
+    base = torch.load(tmp_path / "base" / "checkpoint.pt", weights_only=False)
+    tuned = torch.load(tmp_path / "tuned" / "checkpoint.pt", weights_only=False)
+    assert base["model"].keys() == tuned["model"].keys()
+    assert all(torch.equal(base["model"][k], tuned["model"][k]) for k in base["model"])
+    assert tuned["step"] == 0
+    with pytest.raises(SystemExit, match="config"):
+        train_e3cnn.main(common + ["--config", "light", "--out", str(tmp_path / "bad"), "--steps", "0",
+                                   "--init", str(tmp_path / "base")])
+    with pytest.raises(SystemExit, match="cannot read"):
+        train_e3cnn.main(common + ["--config", "tiny", "--out", str(tmp_path / "bad"), "--steps", "0",
+                                   "--init", str(tmp_path / "none")])
+
+
+def test_a_front_back_flip_is_the_true_head_turned_about_e_z():
+    from e3pose_train.evaluate import HALF_TURN_Z, is_front_back_flip
+    from e3pose_train.data import random_rotation
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(8):
+        truth = random_rotation(gen).double()
+        assert is_front_back_flip(truth @ HALF_TURN_Z, truth)
+        assert not is_front_back_flip(truth, truth)
+        # turned about e_x or e_y instead: a gross error, but not this one
+        assert not is_front_back_flip(truth @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)), truth)
+
+
 def e3pose_binary() -> Path:
     target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
     exe = target / "debug" / "e3pose"
@@ -327,6 +358,9 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path, monkeypatch)
     per_volume = json.loads((tmp_path / "oracle" / "per_volume.json").read_text())
     assert [r["status"] for r in per_volume] == ["ok"] * 6
     assert all(r["dice_brain"] == 1.0 for r in per_volume)
+    assert all(isinstance(r["flip"], bool) for r in per_volume)
+    assert (tmp_path / "oracle" / "worst_cases.png").stat().st_size > 0
+    assert "Front/back flips" in (tmp_path / "oracle" / "metrics.md").read_text()
     for row in per_volume:
         for model in ("default", "cnn"):
             assert 0 <= row[f"rot_err_deg[{model}]"] <= 180
