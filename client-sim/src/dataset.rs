@@ -42,7 +42,7 @@ use crate::SimError;
 use crate::acquisition::{Acquisition, NavigatorSpec, RenderOptions, acquire};
 use crate::artifacts::{ArtifactSpec, BiasField, SpinHistory};
 use crate::phantom::{
-    ContrastMode, GA_MAX, GA_MIN, LesionKind, LesionSpec, Phantom, PhantomOptions,
+    AnatomyRange, ContrastMode, GA_MAX, GA_MIN, LesionKind, LesionSpec, Phantom, PhantomOptions,
 };
 use crate::rng::{SimRng, derive_seed, mix64, normal, random_tilt, rng_from_seed, uniform};
 
@@ -64,6 +64,9 @@ pub struct DatasetSpec {
     pub random_contrast_fraction: f64,
     /// Fraction of phantoms with an asymmetric lesion (5–20 mm).
     pub lesion_fraction: f64,
+    /// How widely anatomy varies. [`AnatomyRange::Randomised`] also widens
+    /// every navigator artefact's range (SNR, bias, spin-history band).
+    pub anatomy: AnatomyRange,
 }
 
 impl Default for DatasetSpec {
@@ -79,6 +82,7 @@ impl Default for DatasetSpec {
             research_voxel_mm: 3.0,
             random_contrast_fraction: 0.1,
             lesion_fraction: 0.0,
+            anatomy: AnatomyRange::Typical,
         }
     }
 }
@@ -286,6 +290,7 @@ pub fn generate_sample(
             beyond_hemisphere: false,
         }),
         sulci: true,
+        anatomy: spec.anatomy,
     };
     let phantom_seed = derive_seed(spec.seed, index as u64, 1);
     let phantom = Phantom::sample_with(ga, phantom_seed, &options)?;
@@ -335,14 +340,24 @@ pub fn generate_sample(
                 .with_voxel_mm(voxel)
                 .with_orientation(random_tilt(&mut rng, 20.0));
             let grid = spec_fov.grid()?;
-            let snr = uniform(&mut rng, 6.0, 30.0);
-            let magnitude = uniform(&mut rng, 0.0, 0.5);
+            // Randomised anatomy comes with every artefact drawn over a wider range.
+            let wide = spec.anatomy == AnatomyRange::Randomised;
+            let pick = |typical: (f64, f64), randomised: (f64, f64)| {
+                if wide { randomised } else { typical }
+            };
+            let (lo, hi) = pick((6.0, 30.0), (4.0, 40.0));
+            let snr = uniform(&mut rng, lo, hi);
+            let (lo, hi) = pick((0.0, 0.5), (0.0, 0.8));
+            let magnitude = uniform(&mut rng, lo, hi);
             let bias = BiasField::random_for_grid(&mut rng, &grid, magnitude)?;
             let spin = if uniform(&mut rng, 0.0, 1.0) < 0.8 {
                 let plane = random_previous_slice(&phantom, &pose, &mut rng);
-                let thickness = uniform(&mut rng, 2.5, 4.5);
-                let dt = uniform(&mut rng, 0.3, 3.0);
-                let t1 = uniform(&mut rng, 3.0, 5.0);
+                let (lo, hi) = pick((2.5, 4.5), (2.0, 6.0));
+                let thickness = uniform(&mut rng, lo, hi);
+                let (lo, hi) = pick((0.3, 3.0), (0.15, 4.0));
+                let dt = uniform(&mut rng, lo, hi);
+                let (lo, hi) = pick((3.0, 5.0), (2.0, 5.0));
+                let t1 = uniform(&mut rng, lo, hi);
                 Some(SpinHistory::new(plane, thickness, dt, t1)?)
             } else {
                 None
@@ -448,6 +463,10 @@ pub fn write_dataset(
         "research_voxel_mm": spec.research_voxel_mm,
         "random_contrast_fraction": spec.random_contrast_fraction,
         "lesion_fraction": spec.lesion_fraction,
+        "anatomy": match spec.anatomy {
+            AnatomyRange::Typical => "typical",
+            AnatomyRange::Randomised => "randomised",
+        },
         "labels": {"0": "background", "1": "brain", "2": "eyes"},
         "csv_columns": CSV_HEADER,
         "rotation": "rot_x, rot_y, rot_z: degrees, M = Rz(rot_z) Ry(rot_y) Rx(rot_x) (extrinsic xyz, scipy Rotation.from_euler('xyz', ..., degrees=True)); M = D^T R: columns = head axes e_x (L->R), e_y (P->A), e_z (I->S) along the stored array's voxel axes i, j, k",

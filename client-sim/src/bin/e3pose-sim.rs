@@ -12,13 +12,29 @@ use e3pose_client_sim::{
     ArtifactSpec, BiasField, MotionModel, NavigatorSpec, Phantom, PhantomOptions, RenderOptions,
     SpinHistory, acquire, acquire_navigator,
     dataset::{DatasetSpec, write_dataset},
-    phantom::{LesionKind, LesionSpec},
+    phantom::{AnatomyRange, ContrastMode, LesionKind, LesionSpec},
     preview::{MontageOptions, montage},
     rng::{derive_seed, rng_from_seed},
 };
 use e3pose_core::{Plane, Pose};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Point3;
+
+/// How widely phantom anatomy varies in a dataset.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum AnatomyArg {
+    Typical,
+    Randomised,
+}
+
+impl From<AnatomyArg> for AnatomyRange {
+    fn from(a: AnatomyArg) -> Self {
+        match a {
+            AnatomyArg::Typical => AnatomyRange::Typical,
+            AnatomyArg::Randomised => AnatomyRange::Randomised,
+        }
+    }
+}
 
 #[derive(Parser, Debug)]
 #[command(
@@ -53,6 +69,12 @@ enum Command {
         /// Also write a false-colour tissue map of the head next to OUT.
         #[arg(long)]
         tissues: bool,
+        /// `randomised`: a domain-randomised phantom (see `dataset --anatomy`).
+        #[arg(long, value_enum, default_value_t = AnatomyArg::Typical)]
+        anatomy: AnatomyArg,
+        /// Draw tissue intensities at random (per label), not from the T2* table.
+        #[arg(long)]
+        random_contrast: bool,
     },
     /// Export a training dataset: images/, labels/ (NIfTI), poses.csv, split CSVs.
     Dataset {
@@ -79,6 +101,10 @@ enum Command {
         /// Fraction of phantoms with an asymmetric lesion.
         #[arg(long, default_value_t = 0.0)]
         lesion_fraction: f64,
+        /// `randomised`: domain randomisation of anatomy (shape, face, neck, limbs,
+        /// cord, deformation) and of every navigator artefact's range.
+        #[arg(long, value_enum, default_value_t = AnatomyArg::Typical)]
+        anatomy: AnatomyArg,
         /// Smallest navigator voxel size (mm); navigators draw uniformly in [min, max].
         #[arg(long, default_value_t = 4.0)]
         navigator_voxel_min: f64,
@@ -720,8 +746,16 @@ fn main() -> Result<()> {
             snr,
             lesion_mm,
             tissues,
+            anatomy,
+            random_contrast,
         } => {
             let options = PhantomOptions {
+                anatomy: anatomy.into(),
+                contrast: if random_contrast {
+                    ContrastMode::Randomized
+                } else {
+                    ContrastMode::T2Star
+                },
                 lesion: lesion_mm.map(|d| LesionSpec {
                     diameter_mm: d,
                     kind: LesionKind::Cyst,
@@ -761,6 +795,7 @@ fn main() -> Result<()> {
             ga_max,
             random_contrast_fraction,
             lesion_fraction,
+            anatomy,
             navigator_voxel_min,
             navigator_voxel_max,
             threads,
@@ -780,6 +815,7 @@ fn main() -> Result<()> {
                 ga_range: (ga_min, ga_max),
                 random_contrast_fraction,
                 lesion_fraction,
+                anatomy: anatomy.into(),
                 navigator_voxel_mm: (navigator_voxel_min, navigator_voxel_max),
                 ..DatasetSpec::default()
             };

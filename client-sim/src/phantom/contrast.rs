@@ -34,10 +34,12 @@ pub enum Tissue {
     OrbitFat,
     Vitreous,
     Lens,
+    /// Umbilical cord (Wharton's jelly about the vessels).
+    Cord,
 }
 
 /// Number of tissue classes.
-pub const N_TISSUES: usize = Tissue::Lens as usize + 1;
+pub const N_TISSUES: usize = Tissue::Cord as usize + 1;
 
 /// All tissues in discriminant order.
 pub const ALL_TISSUES: [Tissue; N_TISSUES] = [
@@ -69,6 +71,7 @@ pub const ALL_TISSUES: [Tissue; N_TISSUES] = [
     Tissue::OrbitFat,
     Tissue::Vitreous,
     Tissue::Lens,
+    Tissue::Cord,
 ];
 
 /// Label values of the label maps.
@@ -132,6 +135,7 @@ impl Tissue {
             Tissue::OrbitFat => 0.16,
             Tissue::Vitreous => 0.92,
             Tissue::Lens => 0.12,
+            Tissue::Cord => 0.5,
         }
     }
 
@@ -179,6 +183,14 @@ impl Contrast {
         let mut intensity = [0.0; N_TISSUES];
         let mut texture = [0.0; N_TISSUES];
         for t in ALL_TISSUES {
+            if t == Tissue::Cord {
+                // Only randomised anatomy has a cord, and it draws the cord's
+                // signal from its own stream (`set_cord`): drawing it here would
+                // shift every later draw of a typical phantom.
+                intensity[t as usize] = t.nominal_intensity();
+                texture[t as usize] = t.texture_amplitude();
+                continue;
+            }
             intensity[t as usize] = match (t, mode) {
                 (Tissue::Air, _) => 0.0,
                 (_, ContrastMode::T2Star) => {
@@ -226,6 +238,16 @@ impl Contrast {
 
     pub(crate) fn set(&mut self, t: Tissue, v: f64) {
         self.intensity[t as usize] = v;
+    }
+
+    /// The cord's signal from a uniform draw `u` in [0, 1): the contrast
+    /// mode's own rule (near nominal under T2*, anything when randomised).
+    pub(crate) fn set_cord(&mut self, u: f64) {
+        let v = match self.mode {
+            ContrastMode::T2Star => Tissue::Cord.nominal_intensity() * (0.7 + 0.6 * u),
+            ContrastMode::Randomized => 0.05 + 0.95 * u,
+        };
+        self.set(Tissue::Cord, v);
     }
 
     /// Signal of tissue `t` given texture noise values in [-1, 1].

@@ -12,7 +12,7 @@
 //! domain warp (random low-order shape variation); everything else is not
 //! warped. Every shape except an optional lesion is mirror symmetric about x = 0.
 
-use nalgebra::{Rotation3, Vector3};
+use nalgebra::{Rotation3, Unit, Vector3};
 
 use super::biometry::Biometry;
 use super::contrast::Tissue;
@@ -75,6 +75,8 @@ struct Body {
     vertebra_t: f64,
     limbs: Vec<Limb>,
     hands: Vec<(V3, f64)>,
+    /// The umbilical cord (points, radii), where it passes near the head.
+    cord: Option<(Vec<V3>, Vec<f64>)>,
     bound_c: V3,
     bound_r: f64,
 }
@@ -149,6 +151,10 @@ pub(crate) struct Fetus {
     lid: f64,
     skull_base_c: V3,
     skull_base_r: V3,
+    /// Angle of the eye midpoint below e_y, degrees.
+    eye_depression_deg: f64,
+    /// `false`: no mid-face, nose, mouth or jaw (the eyes keep their lids).
+    has_face: bool,
     head_bound_r: f64,
     body: Body,
     /// Brain centre of mass in construction coordinates: the head-frame origin.
@@ -159,23 +165,108 @@ fn jitter(rng: &mut SimRng, rel: f64) -> f64 {
     uniform(rng, 1.0 - rel, 1.0 + rel)
 }
 
+/// Anatomy drawn well beyond the typical ranges, for domain randomisation:
+/// a network trained on it cannot lean on any one shape, on the face or on
+/// the body's direction, only on what every fetal head carries (the brain's
+/// shape, the cerebellum behind and below, the eyes in front).
+///
+/// It is drawn from its own stream, so a typical phantom of the same seed
+/// keeps every one of its draws.
+#[derive(Debug, Clone)]
+pub(crate) struct Variation {
+    /// Per-axis scale of the cranial cavity (x, y, z).
+    aspect: V3,
+    /// Factors on the skull, scalp and extra-axial CSF thicknesses.
+    skull: f64,
+    scalp: f64,
+    csf: f64,
+    /// Standard deviation and limit of the cranial shape warp (typical: 0.025, 0.06).
+    warp_sd: f64,
+    /// Frontal (> 0) or occipital (< 0) narrowing.
+    egg: f64,
+    /// Cerebellum size factor and its shift (relative y, z).
+    cerebellum_scale: f64,
+    cerebellum_shift: (f64, f64),
+    /// Angle of the eye midpoint below e_y (typical: 25°).
+    eye_depression_deg: f64,
+    eye_separation: f64,
+    /// Distance of the eye midpoint in front of the brain centre, in OFD/2.
+    eye_forward: f64,
+    /// Whether the mid-face, nose, mouth and jaw exist.
+    face: bool,
+    /// Neck flexion (+) / extension (−), rotation and lateral bend, degrees.
+    neck_flexion_deg: f64,
+    neck_rotation_deg: f64,
+    neck_bend_deg: f64,
+    /// A hand brought to the head: the head-frame direction it touches.
+    hand_to_head: Option<V3>,
+    /// The umbilical cord looped past the head: the direction it passes.
+    cord_past_head: Option<V3>,
+    /// Whether the cerebral cortex is folded.
+    sulci: bool,
+    /// A uniform draw for the cord's signal ([`super::Contrast::set_cord`]).
+    pub cord_signal: f64,
+}
+
+impl Variation {
+    pub(crate) fn draw(rng: &mut SimRng) -> Variation {
+        use crate::rng::{normal, unit_vector};
+        let coin = |rng: &mut SimRng, p: f64| uniform(rng, 0.0, 1.0) < p;
+        Variation {
+            aspect: v3(
+                uniform(rng, 0.88, 1.12),
+                uniform(rng, 0.9, 1.1),
+                uniform(rng, 0.85, 1.15),
+            ),
+            skull: uniform(rng, 0.5, 1.8),
+            scalp: uniform(rng, 0.4, 2.2),
+            csf: uniform(rng, 0.5, 1.9),
+            warp_sd: 0.05,
+            egg: uniform(rng, -0.06, 0.16),
+            cerebellum_scale: uniform(rng, 0.8, 1.25),
+            cerebellum_shift: (uniform(rng, -0.1, 0.1), uniform(rng, -0.12, 0.12)),
+            eye_depression_deg: (EYE_DEPRESSION_DEG + 8.0 * normal(rng)).clamp(5.0, 45.0),
+            eye_separation: uniform(rng, 0.82, 1.18),
+            eye_forward: uniform(rng, 0.68, 0.86),
+            face: coin(rng, 0.6),
+            neck_flexion_deg: uniform(rng, -60.0, 60.0),
+            neck_rotation_deg: uniform(rng, -45.0, 45.0),
+            neck_bend_deg: uniform(rng, -30.0, 30.0),
+            hand_to_head: coin(rng, 0.4).then(|| unit_vector(rng)),
+            cord_past_head: coin(rng, 0.4).then(|| unit_vector(rng)),
+            sulci: coin(rng, 0.8),
+            cord_signal: uniform(rng, 0.0, 1.0),
+        }
+    }
+}
+
 impl Fetus {
+    /// `variation`: anatomy beyond the typical ranges (see [`Variation`]);
+    /// `None` draws the typical fetus, with exactly the draws it always had.
     pub fn build(
         bio: Biometry,
         lesion: Option<&LesionSpec>,
         sulci: bool,
+        variation: Option<&Variation>,
         rng: &mut SimRng,
     ) -> Fetus {
+        let mut bio = bio;
+        if let Some(v) = variation {
+            bio.eye_separation_mm *= v.eye_separation;
+        }
+        let sulci = sulci && variation.is_none_or(|v| v.sulci);
+        let factor = |f: fn(&Variation) -> f64| variation.map_or(1.0, f);
         let g = ((bio.ga_weeks - 18.0) / 20.0).clamp(0.0, 1.0);
-        let t_skull = (1.0 + 1.5 * g) * jitter(rng, 0.15);
-        let t_scalp = (1.5 + 2.0 * g) * jitter(rng, 0.2);
-        let t_csf = (3.2 - 1.2 * g) * jitter(rng, 0.2);
+        let t_skull = (1.0 + 1.5 * g) * jitter(rng, 0.15) * factor(|v| v.skull);
+        let t_scalp = (1.5 + 2.0 * g) * jitter(rng, 0.2) * factor(|v| v.scalp);
+        let t_csf = (3.2 - 1.2 * g) * jitter(rng, 0.2) * factor(|v| v.csf);
         let t_cortex = (1.2 + 0.8 * g) * jitter(rng, 0.1);
         let half_h = 0.8 * bio.ofd_mm / 2.0 * jitter(rng, 0.05);
+        let aspect = variation.map_or(v3(1.0, 1.0, 1.0), |v| v.aspect);
         let cav = v3(
-            bio.bpd_mm / 2.0 - t_skull,
-            bio.ofd_mm / 2.0 - t_skull,
-            half_h - t_skull,
+            bio.bpd_mm / 2.0 * aspect.x - t_skull,
+            bio.ofd_mm / 2.0 * aspect.y - t_skull,
+            half_h * aspect.z - t_skull,
         );
         let cer = cav - v3(t_csf, t_csf, t_csf);
         let base = [
@@ -183,18 +274,21 @@ impl Fetus {
             uniform(rng, 0.12, 0.22),
             uniform(rng, 0.06, 0.14),
         ];
+        let (warp_sd, warp_max) = variation.map_or((0.025, 0.06), |v| (v.warp_sd, 0.12));
         let mut warp = [0.0; 5];
         for w in &mut warp {
-            *w = (0.025 * crate::rng::normal(rng)).clamp(-0.06, 0.06);
+            *w = (warp_sd * crate::rng::normal(rng)).clamp(-warp_max, warp_max);
         }
         let egg = uniform(rng, 0.02, 0.1);
+        let egg = variation.map_or(egg, |v| v.egg);
 
         // Cerebellum: transverse diameter from biometry, in the posterior fossa.
-        let tcd2 = bio.tcd_mm / 2.0;
+        let tcd2 = bio.tcd_mm / 2.0 * factor(|v| v.cerebellum_scale);
+        let (shift_y, shift_z) = variation.map_or((0.0, 0.0), |v| v.cerebellum_shift);
         let cbl_c = v3(
             0.0,
-            -0.6 * cer.y * jitter(rng, 0.04),
-            -0.58 * cer.z * jitter(rng, 0.05),
+            -0.6 * cer.y * jitter(rng, 0.04) * (1.0 + shift_y),
+            -0.58 * cer.z * jitter(rng, 0.05) * (1.0 + shift_z),
         );
         let cbl_r = v3(0.3 * tcd2, 0.2 * cer.y, 0.26 * cer.z * jitter(rng, 0.08));
         let cbl_hemi_dx = 0.45 * tcd2;
@@ -318,6 +412,7 @@ impl Fetus {
         // Eyes and face: sizes from biometry; positions fixed after the CoM.
         let eye_r = bio.ocular_diameter_mm / 2.0;
         let eye_fwd = uniform(rng, 0.74, 0.82) * bio.ofd_mm / 2.0;
+        let eye_fwd = variation.map_or(eye_fwd, |v| v.eye_forward * bio.ofd_mm / 2.0);
         let orbit_fat = 1.0 + 0.02 * bio.bpd_mm;
 
         let mut f = Fetus {
@@ -394,6 +489,8 @@ impl Fetus {
             lid: 0.0,
             skull_base_c: V3::zeros(),
             skull_base_r: V3::zeros(),
+            eye_depression_deg: variation.map_or(EYE_DEPRESSION_DEG, |v| v.eye_depression_deg),
+            has_face: variation.is_none_or(|v| v.face),
             head_bound_r: 0.0,
             body: Body::placeholder(),
             com: V3::zeros(),
@@ -409,14 +506,14 @@ impl Fetus {
         f.com = com;
         f.place_eyes(com, eye_fwd);
         f.place_face(rng);
-        f.body = Body::build(&f, rng);
+        f.body = Body::build(&f, variation, rng);
         f
     }
 
     /// Eyes from the centre of mass: the midpoint at distance `fwd` anterior
     /// and fwd·tan 25° inferior, on x = 0; the two globes at ± half the separation.
     fn place_eyes(&mut self, com: V3, fwd: f64) {
-        let drop = fwd * EYE_DEPRESSION_DEG.to_radians().tan();
+        let drop = fwd * self.eye_depression_deg.to_radians().tan();
         let mid = com + v3(-com.x, fwd, -drop);
         let half = self.bio.eye_separation_mm / 2.0;
         self.eyes = [mid - v3(half, 0.0, 0.0), mid + v3(half, 0.0, 0.0)];
@@ -469,11 +566,15 @@ impl Fetus {
         if b > 10.0 {
             return b;
         }
-        let mut d = smin(
-            ellipsoid_at(c, &self.face_c, &self.face_r),
-            ellipsoid_at(c, &self.jaw_c, &self.jaw_r),
-            6.0,
-        );
+        let mut d = if self.has_face {
+            smin(
+                ellipsoid_at(c, &self.face_c, &self.face_r),
+                ellipsoid_at(c, &self.jaw_c, &self.jaw_r),
+                6.0,
+            )
+        } else {
+            f64::INFINITY
+        };
         for e in &self.eyes {
             d = smin(
                 d,
@@ -485,7 +586,11 @@ impl Fetus {
                 4.0,
             );
         }
-        smin(d, ellipsoid_at(c, &self.nose_c, &self.nose_r), 2.0)
+        if self.has_face {
+            smin(d, ellipsoid_at(c, &self.nose_c, &self.nose_r), 2.0)
+        } else {
+            d
+        }
     }
 
     /// Symmetric smooth domain warp applied to the cranium and brain.
@@ -805,10 +910,12 @@ impl Fetus {
         if sb < 0.0 {
             return Some(Tissue::FetalBone);
         }
-        let mouth = ellipsoid_at(&c, &self.mouth_c, &self.mouth_r);
-        *margin = margin.min(mouth.abs());
-        if mouth < 0.0 {
-            return Some(Tissue::FetalFluid);
+        if self.has_face {
+            let mouth = ellipsoid_at(&c, &self.mouth_c, &self.mouth_r);
+            *margin = margin.min(mouth.abs());
+            if mouth < 0.0 {
+                return Some(Tissue::FetalFluid);
+            }
         }
         let outer = smin(cav - self.t_skull - self.t_scalp, self.face(&c), 8.0);
         *margin = margin.min(outer.abs());
@@ -827,6 +934,13 @@ impl Fetus {
         if r > b.bound_r {
             *margin = margin.min(r - b.bound_r);
             return None;
+        }
+        if let Some((pts, radii)) = &b.cord {
+            let d = tube(&c, pts, radii);
+            *margin = margin.min(d.abs());
+            if d < 0.0 {
+                return Some(Tissue::Cord);
+            }
         }
         // Spinal canal and vertebrae (inside the neck and torso)
         let sp = tube(&c, &b.spine, &b.spine_r);
@@ -947,21 +1061,29 @@ impl Body {
             vertebra_t: 0.0,
             limbs: Vec::new(),
             hands: Vec::new(),
+            cord: None,
             bound_c: V3::zeros(),
             bound_r: 0.0,
         }
     }
 
-    fn build(f: &Fetus, rng: &mut SimRng) -> Body {
+    fn build(f: &Fetus, variation: Option<&Variation>, rng: &mut SimRng) -> Body {
         let ofd = f.bio.ofd_mm;
         let bpd = f.bio.bpd_mm;
-        let flex = uniform(rng, -10.0, 35.0).to_radians();
-        let neck_dir =
-            Rotation3::from_axis_angle(&Vector3::x_axis(), flex) * v3(0.0, -0.3, -1.0).normalize();
+        let flex = uniform(rng, -10.0, 35.0);
+        let flex = variation.map_or(flex, |v| v.neck_flexion_deg).to_radians();
+        // Lateral bend tilts the neck towards a shoulder (about e_y), rotation
+        // turns the trunk about the neck; both are zero for a typical fetus.
+        let bend = variation.map_or(0.0, |v| v.neck_bend_deg).to_radians();
+        let twist = variation.map_or(0.0, |v| v.neck_rotation_deg).to_radians();
+        let neck_dir = Rotation3::from_axis_angle(&Vector3::y_axis(), bend)
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), flex)
+            * v3(0.0, -0.3, -1.0).normalize();
         let foramen = f.stem[2];
         let l_neck = 0.3 * ofd * jitter(rng, 0.1);
         let c7 = foramen + neck_dir * l_neck;
         let ant = (Vector3::y() - neck_dir * Vector3::y().dot(&neck_dir)).normalize();
+        let ant = Rotation3::from_axis_angle(&Unit::new_normalize(neck_dir), twist) * ant;
         let lat = ant.cross(&neck_dir); // completes (lat, ant, caudal) right-handed
         let torso_r = v3(0.42 * ofd, 0.36 * ofd, 0.72 * ofd) * jitter(rng, 0.08);
         let torso_c = c7 + neck_dir * (torso_r.z * 0.95) + ant * (0.62 * torso_r.y);
@@ -1048,6 +1170,40 @@ impl Body {
             });
             hands.push((ankle + d4 * arm_r, 1.0 * arm_r));
         }
+        if let Some(dir) = variation.and_then(|v| v.hand_to_head) {
+            // The left or right arm (by the side the hand goes to) reaches the head surface.
+            let s = if dir.x < 0.0 { -1.0 } else { 1.0 };
+            let shoulder =
+                c7 + neck_dir * (0.15 * tr.z) + ant * (0.35 * tr.y) + lat * (s * 0.85 * tr.x);
+            let touch = f.com + dir * (0.5 * ofd + f.t_scalp + arm_r);
+            let mid = (shoulder + touch) / 2.0;
+            let reach = (touch - shoulder).norm();
+            let out = (mid - f.com).normalize();
+            let elbow = mid + out * (0.25 * reach).min(0.3 * ofd);
+            let i = if s < 0.0 { 0 } else { 4 };
+            limbs[i] = Limb {
+                a: shoulder,
+                b: elbow,
+                ra: arm_r,
+                rb: 0.8 * arm_r,
+            };
+            limbs[i + 1] = Limb {
+                a: elbow,
+                b: touch,
+                ra: 0.8 * arm_r,
+                rb: 0.6 * arm_r,
+            };
+            hands[i / 2] = (touch, 1.1 * arm_r);
+        }
+        let cord = variation.and_then(|v| v.cord_past_head).map(|dir| {
+            // From the fetal abdomen, past the head surface, on towards the placenta.
+            let navel = torso_c + ant * (0.95 * tr.y) + neck_dir * (0.3 * tr.z);
+            let past = f.com + dir * (0.5 * ofd + f.t_scalp + 0.06 * bpd + 3.0);
+            let beyond = past + (past - navel).normalize() * (0.6 * ofd) + dir * (0.3 * ofd);
+            let mid = (navel + past) / 2.0 + dir * (0.3 * ofd);
+            let r = (0.03 + 0.05 * (f.bio.ga_weeks - 18.0) / 20.0) * bpd;
+            (vec![navel, mid, past, beyond], vec![r; 4])
+        });
         let mut bound_r: f64 = torso_r.max() + 4.0;
         let bound_c = torso_c;
         let mut grow = |p: &V3, r: f64| bound_r = bound_r.max((p - bound_c).norm() + r + 6.0);
@@ -1062,6 +1218,11 @@ impl Body {
         }
         for s in &spine {
             grow(s, canal_r + vertebra_t);
+        }
+        if let Some((pts, r)) = &cord {
+            for (p, r) in pts.iter().zip(r) {
+                grow(p, *r);
+            }
         }
         let spine_r = vec![canal_r; spine.len()];
         Body {
@@ -1082,6 +1243,7 @@ impl Body {
             vertebra_t,
             limbs,
             hands,
+            cord,
             bound_c,
             bound_r,
         }

@@ -23,6 +23,7 @@ pub use contrast::{
     Tissue,
 };
 pub use fetus::EYE_DEPRESSION_DEG;
+use fetus::Variation;
 
 use e3pose_core::Pose;
 use nalgebra::{Matrix3, Point3, Rotation3, Unit, Vector3};
@@ -72,6 +73,23 @@ pub struct PhantomOptions {
     pub lesion: Option<LesionSpec>,
     /// Cortical folding (sulci), which deepens from 22 weeks on.
     pub sulci: bool,
+    pub anatomy: AnatomyRange,
+}
+
+/// How widely a phantom's anatomy varies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AnatomyRange {
+    /// The typical fetus: biometry from gestational age, modest shape jitter,
+    /// a face, the body flexed forward within −10°…35°.
+    #[default]
+    Typical,
+    /// Domain randomisation: brain aspect and frontal/occipital shape,
+    /// cerebellum size and position, skull, scalp and CSF thickness, eye
+    /// separation, depression (25° ± 8°) and distance, face present or not,
+    /// cortex folded or smooth; an articulated neck (flexion/extension ±60°,
+    /// rotation ±45°, lateral bend ±30°); sometimes a hand on the head or the
+    /// cord looped past it; a random smooth deformation of the whole scene.
+    Randomised,
 }
 
 impl Default for PhantomOptions {
@@ -80,6 +98,7 @@ impl Default for PhantomOptions {
             contrast: ContrastMode::T2Star,
             lesion: None,
             sulci: true,
+            anatomy: AnatomyRange::Typical,
         }
     }
 }
@@ -123,6 +142,61 @@ pub struct Phantom {
     tex_seed: u32,
     /// Random orientation of the texture lattice (no axis-aligned pattern).
     tex_rot: Rotation3<f64>,
+    deformation: Option<Deformation>,
+}
+
+/// A smooth random deformation of the fetus (head frame), a few millimetres
+/// over several centimetres: a sum of plane waves, less its value and its
+/// rotation at the head origin, so the head frame (brain centre of mass and
+/// axes) stays where the pose says it is, to first order.
+#[derive(Debug, Clone)]
+struct Deformation {
+    waves: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
+    offset: Vector3<f64>,
+    rotation: Matrix3<f64>,
+    /// Upper bound of the displacement's Lipschitz constant.
+    lipschitz: f64,
+}
+
+impl Deformation {
+    fn draw(rng: &mut SimRng) -> Deformation {
+        let waves: Vec<_> = (0..3)
+            .map(|_| {
+                // Long waves: over the brain the field is nearly affine, so less
+                // its rotation it stretches the head without moving its axes.
+                let wavelength = uniform(rng, 100.0, 200.0);
+                let k = unit_vector(rng) * (std::f64::consts::TAU / wavelength);
+                let a = unit_vector(rng) * uniform(rng, 0.5, 2.0);
+                (a, k, uniform(rng, 0.0, std::f64::consts::TAU))
+            })
+            .collect();
+        let offset = waves.iter().map(|(a, _, ph)| a * ph.sin()).sum();
+        let jacobian: Matrix3<f64> = waves
+            .iter()
+            .map(|(a, k, ph)| a * k.transpose() * ph.cos())
+            .sum();
+        let rotation = (jacobian - jacobian.transpose()) / 2.0;
+        let lipschitz = waves
+            .iter()
+            .map(|(a, k, _)| a.norm() * k.norm())
+            .sum::<f64>()
+            + rotation.norm();
+        Deformation {
+            waves,
+            offset,
+            rotation,
+            lipschitz,
+        }
+    }
+
+    #[inline]
+    fn apply(&self, h: &Vector3<f64>) -> Vector3<f64> {
+        let mut d = -self.offset - self.rotation * h;
+        for (a, k, ph) in &self.waves {
+            d += a * (k.dot(h) + ph).sin();
+        }
+        h + d
+    }
 }
 
 impl Phantom {
@@ -142,14 +216,38 @@ impl Phantom {
         }
         let mut rng = rng_from_seed(derive_seed(seed, 0, 0x5048_414e));
         let biometry = Biometry::sample(ga_weeks, &mut rng)?;
-        let fetus = fetus::Fetus::build(biometry, options.lesion.as_ref(), options.sulci, &mut rng);
+        let variation = match options.anatomy {
+            AnatomyRange::Typical => None,
+            AnatomyRange::Randomised => Some(Variation::draw(&mut rng_from_seed(derive_seed(
+                seed,
+                0,
+                0x5641_5259,
+            )))),
+        };
+        let fetus = fetus::Fetus::build(
+            biometry,
+            options.lesion.as_ref(),
+            options.sulci,
+            variation.as_ref(),
+            &mut rng,
+        );
         let mother = mother::Mother::build(ga_weeks, &mut rng);
         let mut contrast = Contrast::sample(options.contrast, &mut rng);
         if let (Some(l), ContrastMode::T2Star) = (&options.lesion, options.contrast) {
             contrast.set(Tissue::Lesion, fetus::lesion_intensity(l.kind));
         }
+        if let Some(v) = &variation {
+            contrast.set_cord(v.cord_signal);
+        }
         let tex_seed = rand::RngExt::random(&mut rng);
         let tex_rot = crate::rng::uniform_rotation(&mut rng);
+        let deformation =
+            match options.anatomy {
+                AnatomyRange::Typical => None,
+                AnatomyRange::Randomised => Some(Deformation::draw(&mut rng_from_seed(
+                    derive_seed(seed, 0, 0x4445_464f),
+                ))),
+            };
         let mut p = Phantom {
             biometry,
             options: *options,
@@ -160,6 +258,7 @@ impl Phantom {
             rest_pose: Pose::identity(),
             tex_seed,
             tex_rot,
+            deformation,
         };
         p.rest_pose = p.random_pose(&mut rng);
         Ok(p)
@@ -206,13 +305,16 @@ impl Phantom {
     #[inline]
     pub fn classify(&self, world: &Point3<f64>, head_from_world: &Pose) -> PointSample {
         let mut margin = f64::INFINITY;
-        let h = head_from_world.apply_point(world).coords;
+        let h = self.deformed(&head_from_world.apply_point(world).coords);
+        // Distances in the undeformed fetus shrink by at most 1 + L in the world.
+        let shrink = self.deformation.as_ref().map_or(1.0, |d| 1.0 + d.lipschitz);
         if let Some(t) = self.fetus.head_tissue(&h, &mut margin) {
             return PointSample {
                 tissue: t,
-                margin_mm: margin,
+                margin_mm: margin / shrink,
             };
         }
+        margin /= shrink;
         let (cav, local) = self.mother.cavity_sdf(&world.coords);
         margin = margin.min(cav.abs());
         let tissue = if cav < 0.0 {
@@ -241,9 +343,19 @@ impl Phantom {
     /// `None` outside the fetus. For anatomy checks.
     pub fn fetal_tissue(&self, head: &Point3<f64>) -> Option<Tissue> {
         let mut m = f64::INFINITY;
+        let h = self.deformed(&head.coords);
         self.fetus
-            .head_tissue(&head.coords, &mut m)
-            .or_else(|| self.fetus.body_tissue(&head.coords, &mut m))
+            .head_tissue(&h, &mut m)
+            .or_else(|| self.fetus.body_tissue(&h, &mut m))
+    }
+
+    /// Where a head-frame point of the deformed fetus lies in the undeformed one.
+    #[inline]
+    fn deformed(&self, h: &Vector3<f64>) -> Vector3<f64> {
+        match &self.deformation {
+            Some(d) => d.apply(h),
+            None => *h,
+        }
     }
 
     /// Noise-free signal of `tissue` at a point (texture moves with the fetus
@@ -324,6 +436,11 @@ impl Phantom {
     pub fn eye_centres(&self) -> [Point3<f64>; 2] {
         let e = self.fetus.eye_centres_head();
         [Point3::from(e[0]), Point3::from(e[1])]
+    }
+
+    /// Unit direction from the head origin to the trunk, in the head frame.
+    pub fn body_direction(&self) -> Vector3<f64> {
+        self.fetus.body_direction_head()
     }
 
     pub fn eye_radius_mm(&self) -> f64 {
