@@ -2,7 +2,8 @@
 //! voxel cube (axis permutations and flips): the vectors `e_y, e_z` (`1o`)
 //! turn by `R`, the pseudovector `e_x` (`1e`) by `det(R)·R`. This pins the
 //! l = 1 component order: component `k` lies along input axis `k`.
-//! Uses the golden fixture bundle (e3nn-exported, equivariant kernels).
+//! Uses the golden fixture bundle (e3nn-exported, equivariant kernels), and
+//! the shipped model on a real navigator's crop.
 
 #![allow(clippy::needless_range_loop)]
 
@@ -66,12 +67,11 @@ fn rel(a: [f32; 3], b: [f32; 3]) -> f32 {
     num / den
 }
 
-#[test]
-fn e3cnn_is_equivariant_under_the_cube_group() {
-    let bundle = Bundle::load(bundle_dir()).expect("fixture bundle loads");
-    let mut engine = Engine::cpu(&bundle).expect("cpu engine");
-    let x = input(engine.e3cnn_input_size());
-    let base = engine.rotation_axes(&x).expect("runs");
+/// Runs `engine` on `x` moved by each of the 48 cube symmetries and checks
+/// every output against the base output turned by `R` (`det(R)·R` for the
+/// pseudovector); returns the worst relative error.
+fn worst_over_the_cube_group(engine: &mut Engine, x: &Array3<f32>, what: &str) -> f32 {
+    let base = engine.rotation_axes(x).expect("runs");
     let perms = [
         [0, 1, 2],
         [0, 2, 1],
@@ -85,7 +85,7 @@ fn e3cnn_is_equivariant_under_the_cube_group() {
     for perm in perms {
         for f in 0..8 {
             let flips = [f & 1 != 0, f & 2 != 0, f & 4 != 0];
-            let (y, r) = transform(&x, perm, flips);
+            let (y, r) = transform(x, perm, flips);
             let d = det(&r);
             let out = engine.rotation_axes(&y).expect("runs");
             let checks = [
@@ -98,14 +98,47 @@ fn e3cnn_is_equivariant_under_the_cube_group() {
                 worst = worst.max(e);
                 assert!(
                     e < 1e-4,
-                    "perm {perm:?} flips {flips:?}: {name} {got:?}, expected {want:?} (rel {e:.2e})"
+                    "{what}: perm {perm:?} flips {flips:?}: {name} {got:?}, expected {want:?} (rel {e:.2e})"
                 );
             }
             count += 1;
         }
     }
     assert_eq!(count, 48);
-    eprintln!("worst relative error over the 48 cube symmetries: {worst:.2e}");
+    eprintln!("{what}: worst relative error over the 48 cube symmetries: {worst:.2e}");
+    worst
+}
+
+#[test]
+fn e3cnn_is_equivariant_under_the_cube_group() {
+    let bundle = Bundle::load(bundle_dir()).expect("fixture bundle loads");
+    let mut engine = Engine::cpu(&bundle).expect("cpu engine");
+    let x = input(engine.e3cnn_input_size());
+    worst_over_the_cube_group(&mut engine, &x, "random-weight fixture");
+}
+
+/// The shipped, trained E3CNN (`models/default`) on a real navigator's crop:
+/// the E3CNN input kept in the model's golden
+/// (`models/default/golden.safetensors`, `e3cnn.input`). Trained weights
+/// and a real crop, not random ones: the pseudovector must still flip with
+/// every reflection and the vectors must not.
+#[test]
+fn the_shipped_e3cnn_is_equivariant_under_the_cube_group() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/default");
+    let bundle = Bundle::load(&dir).expect("the shipped model loads");
+    let mut engine = Engine::cpu(&bundle).expect("cpu engine");
+    let s = engine.e3cnn_input_size();
+    let bytes = std::fs::read(dir.join("golden.safetensors")).expect("the shipped model's golden");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden parses");
+    let t = st.tensor("e3cnn.input").expect("golden crop");
+    assert_eq!(t.shape(), [s, s, s]);
+    let crop: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    let x = Array3::from_shape_vec((s, s, s), crop).expect("cube");
+    worst_over_the_cube_group(&mut engine, &x, "models/default, golden crop");
 }
 
 #[test]

@@ -311,3 +311,92 @@ fn channels_left_out_as_structurally_zero_are_exactly_zero() {
         );
     }
 }
+
+/// The shipped model against its own golden (`models/default/golden.safetensors`,
+/// written by `python -m e3pose_train.reference_outputs --golden`): a real
+/// held-out navigator's U-Net input and the float64 PyTorch values on it (the
+/// brain probability on the whole grid, the first block on the up path,
+/// `dec2`, whose BatchNorm has channels of variance ~1e-10, and the
+/// bottleneck `enc3`), and its E3CNN crop with the float64 e3nn values (the
+/// deepest gate and the pooled vectors). Same metric and bound as the random
+/// fixtures; every value the golden keeps is compared.
+#[test]
+fn default_model_matches_its_golden() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default");
+    let bundle = Bundle::load(&dir).expect("the shipped model loads");
+    let golden = load_golden(&dir.join("golden.safetensors"));
+    let mut failures = Vec::new();
+    let mut check = |key: &str, have: &[f32]| {
+        let want = &golden
+            .get(key)
+            .unwrap_or_else(|| panic!("golden has no {key}"))
+            .1;
+        let e = rel_err(have, want);
+        eprintln!("{key:<24} rel err {e:.2e}");
+        if e.is_nan() || e > MAX_REL {
+            failures.push(format!("{key}: {e:.3e}"));
+        }
+    };
+    let mut keys: Vec<&String> = golden.keys().collect();
+    keys.sort();
+
+    let mut unet = UNet::new(&bundle);
+    let mut got = HashMap::new();
+    let mut obs = |v: &e3pose_kernels::graph::ValueInfo, d: &[f32]| {
+        got.insert(v.name.clone(), d.to_vec());
+    };
+    let input = &golden["unet.input"].1;
+    assert_eq!(input.len(), unet.input_dims().iter().product::<usize>());
+    unet.forward(input, Some(&mut obs));
+    let n = input.len();
+    // probs is [classes, X, Y, Z]: class 1 is the brain
+    let brain = |probs: &[f32]| probs[n..2 * n].to_vec();
+    let mut compared = 0;
+    for key in keys.iter().filter_map(|k| k.strip_prefix("unet.")) {
+        match key {
+            "input" => continue,
+            "probs_brain" => check("unet.probs_brain", &brain(&got["probs"])),
+            name => check(
+                &format!("unet.{name}"),
+                got.get(name)
+                    .unwrap_or_else(|| panic!("the Rust U-Net never produced {name}")),
+            ),
+        }
+        compared += 1;
+    }
+    assert!(compared >= 3, "only {compared} U-Net values compared");
+    // Without an observer conv+ELU pairs run fused: the same probabilities.
+    let fused = brain(unet.forward(input, None));
+    check("unet.probs_brain", &fused);
+
+    let mut e3 = E3Cnn::new(&bundle);
+    let mut got = HashMap::new();
+    let mut obs = |v: &e3pose_kernels::graph::ValueInfo, d: &[f32]| {
+        got.insert(v.name.clone(), d.to_vec());
+    };
+    let crop = &golden["e3cnn.input"].1;
+    assert_eq!(crop.len(), e3.input_size().pow(3));
+    let out = e3.forward(crop, Some(&mut obs));
+    let mut compared = 0;
+    for key in keys.iter().filter_map(|k| k.strip_prefix("e3cnn.")) {
+        if key == "input" {
+            continue;
+        }
+        check(
+            &format!("e3cnn.{key}"),
+            got.get(key)
+                .unwrap_or_else(|| panic!("the Rust E3CNN never produced {key}")),
+        );
+        compared += 1;
+    }
+    assert!(compared >= 2, "only {compared} E3CNN values compared");
+    let flat: Vec<f32> = out.iter().flatten().copied().collect();
+    check("e3cnn.vectors", &flat);
+    // Without an observer each norm is folded into its gate: the same vectors.
+    let fused: Vec<f32> = e3.forward(crop, None).iter().flatten().copied().collect();
+    check("e3cnn.vectors", &fused);
+    assert!(
+        failures.is_empty(),
+        "the shipped model is off its golden: {failures:?}"
+    );
+}
