@@ -2,27 +2,56 @@
 //!
 //! A prescription is only as good as its pose. Each estimate is checked for
 //! plausibility (brain volume, agreement of the network's outputs, frame
-//! consistency) and against the previous good pose (a physiological motion
-//! limit). The decision table:
+//! consistency) and against the session's *last confirmed pose* (a
+//! physiological motion limit between consecutive navigators). Only a pose
+//! that passes every check, or a jump that the next navigator confirms,
+//! becomes the reference: the pose later estimates are judged against and
+//! the one replies fall back to. Nothing else ever does, so one bad
+//! estimate (an implausible first one, a front/back flip) cannot latch.
 //!
-//! | situation                                         | status          | pose used        |
-//! |---------------------------------------------------|-----------------|------------------|
-//! | every check passes                                | OK              | new              |
-//! | jump beyond the motion limit, otherwise plausible | LOW_CONFIDENCE  | new              |
-//! | implausible estimate, a good pose exists          | FALLBACK        | last good        |
-//! | implausible estimate, no good pose yet            | LOW_CONFIDENCE  | new              |
-//! | pipeline failed, a good pose exists               | FALLBACK        | last good        |
-//! | pipeline failed, no good pose yet                 | ERROR           | none             |
+//! The decision table ("confirmed" is the last confirmed pose; "pending" an
+//! unconfirmed jump waiting for the next navigator):
 //!
-//! A jump is not a failure: fetuses do turn suddenly by tens of degrees, so
-//! the new pose is followed but flagged, and becomes the reference for the next.
+//! | situation | status | pose sent | reference afterwards |
+//! |---|---|---|---|
+//! | every check passes: plausible, and within the motion limit of the confirmed pose (or the session's first plausible estimate) | OK, no reason | new | new; a pending jump is dropped |
+//! | unconfirmed jump: plausible, beyond the motion limit of the confirmed pose, not confirming a pending jump | LOW_CONFIDENCE, "rotation jump 180° > 60° from the last confirmed pose (navigator 1); unconfirmed: keeping the last confirmed pose until the next navigator agrees" | confirmed | unchanged; the new pose becomes the pending jump (replacing an older one) |
+//! | jump confirmed: plausible, beyond the limit of the confirmed pose but within it of the pending jump, from a later navigator | OK, "confirms the jump at navigator 2 (rotation jump 90° > 60°); this pose is the new reference" | new (the confirming estimate) | new |
+//! | implausible estimate, a confirmed pose exists | FALLBACK, "brain volume 5 ml outside 15–900 ml; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; a pending jump is dropped |
+//! | implausible estimate, no confirmed pose yet | LOW_CONFIDENCE, "…; no confirmed pose yet: sent flagged, not kept as the reference" | new, flagged | still none |
+//! | pipeline failed, a confirmed pose exists | FALLBACK, "no brain found: …; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; a pending jump is dropped |
+//! | pipeline failed, no confirmed pose yet | ERROR, the failure | none | still none |
+//! | not estimated (superseded, server overloaded, deadline, shutting down, internal error), a confirmed pose exists | FALLBACK, "superseded by a newer navigator; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; a pending jump stays pending |
+//! | not estimated, no confirmed pose yet | ERROR, the cause | none | still none |
+//!
+//! The single flip follows from it: good, good, the head's estimate turned
+//! by 180° about e_z, good gives OK, OK, LOW_CONFIDENCE with the second
+//! good pose, OK; the flip is never sent and never the reference. A head
+//! that really turned is followed one navigator late: its second navigator
+//! confirms the jump. (Two flips in a row that agree with each other look
+//! exactly like a real turn and are confirmed; so is a flip that is the
+//! session's first plausible estimate, having nothing to be judged against.)
+//!
+//! A jump is confirmed only by the next navigator that reaches the pipeline:
+//! an implausible or failed estimate drops it, and a navigator answered
+//! without an estimate (superseded, overloaded, deadline) leaves it pending,
+//! since it says nothing about the head. The confirming navigator's index
+//! must be later than the jump's, so a re-sent navigator cannot confirm
+//! itself. An implausible first estimate is still sent (LOW_CONFIDENCE,
+//! flagged) because without a confirmed pose there is nothing safer to
+//! send; it never becomes the reference, so the next plausible estimate is
+//! judged on its own.
+//!
+//! When the GPU fails while estimating a navigator and the CPU answers it,
+//! the worker turns the reply's status into FALLBACK and puts the GPU's
+//! failure first in the reason; the pose and the reference are as the
+//! table decides for the CPU's estimate.
 
 use e3pose_core::Pose;
 use e3pose_core::metrics::rotation_error;
 use serde::Deserialize;
 
 use crate::pipeline::PoseEstimate;
-
 /// Thresholds; every one is configurable (`[safety]` in the config file).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -54,16 +83,6 @@ impl Default for SafetyLimits {
             max_translation_jump_mm: 30.0,
         }
     }
-}
-
-/// The verdict on one estimate.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Verdict {
-    Ok,
-    /// Use the new pose, but flag it.
-    LowConfidence(Vec<String>),
-    /// Reuse the last good pose.
-    Fallback(Vec<String>),
 }
 
 /// Why an estimate is implausible in itself (empty when it is plausible).
@@ -111,20 +130,409 @@ pub fn jumps(limits: &SafetyLimits, previous: &Pose, new: &Pose) -> Vec<String> 
     why
 }
 
-/// Applies the decision table for a successful pipeline run.
-pub fn judge(limits: &SafetyLimits, est: &PoseEstimate, last_good: Option<&Pose>) -> Verdict {
-    let bad = implausibilities(limits, est);
-    match (bad.is_empty(), last_good) {
-        (false, Some(_)) => Verdict::Fallback(bad),
-        (false, None) => Verdict::LowConfidence(bad),
-        (true, Some(prev)) => {
-            let j = jumps(limits, prev, &est.pose);
-            if j.is_empty() {
-                Verdict::Ok
-            } else {
-                Verdict::LowConfidence(j)
+/// A pose and the navigator that gave it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NavigatorPose {
+    pub index: u32,
+    pub pose: Pose,
+}
+
+/// What the safety rules remember of a session.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Reference {
+    /// The last confirmed pose: what estimates are judged against and what
+    /// replies fall back to.
+    pub confirmed: Option<NavigatorPose>,
+    /// A plausible estimate beyond the motion limit of the confirmed pose,
+    /// waiting for the next navigator to confirm it.
+    pub pending: Option<NavigatorPose>,
+}
+
+impl Reference {
+    /// Updates the reference after `judge` gave `verdict` on the estimate
+    /// `pose` of navigator `index`.
+    pub fn update(&mut self, index: u32, pose: Pose, verdict: &Verdict) {
+        let new = NavigatorPose { index, pose };
+        match verdict {
+            Verdict::Ok | Verdict::ConfirmsJump { .. } => {
+                self.confirmed = Some(new);
+                self.pending = None;
             }
+            Verdict::Jump { .. } => self.pending = Some(new),
+            Verdict::Implausible { .. } => self.pending = None,
         }
-        (true, None) => Verdict::Ok,
+    }
+
+    /// The pipeline failed on a navigator: it confirms nothing.
+    pub fn failed(&mut self) {
+        self.pending = None;
+    }
+}
+
+/// The verdict on one estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// Every check passes: send the new pose (OK); it becomes the reference.
+    Ok,
+    /// Beyond the motion limit of the confirmed pose (`why`), but within it
+    /// of the pending `jump`, which an earlier navigator made: the jump is
+    /// confirmed. Send the new pose (OK); it becomes the reference.
+    ConfirmsJump {
+        jump: NavigatorPose,
+        why: Vec<String>,
+    },
+    /// Plausible, but beyond the motion limit of the confirmed pose `keep`
+    /// (`why`) and confirming no pending jump: keep sending `keep`
+    /// (LOW_CONFIDENCE); the new pose becomes the pending jump.
+    Jump {
+        why: Vec<String>,
+        keep: NavigatorPose,
+    },
+    /// Implausible in itself (`why`): never OK, never the reference. Send
+    /// the confirmed pose `keep` (FALLBACK), or without one the new pose,
+    /// flagged (LOW_CONFIDENCE).
+    Implausible {
+        why: Vec<String>,
+        keep: Option<NavigatorPose>,
+    },
+}
+
+/// Applies the decision table to the estimate of navigator `index`, a
+/// successful pipeline run.
+pub fn judge(
+    limits: &SafetyLimits,
+    est: &PoseEstimate,
+    index: u32,
+    reference: &Reference,
+) -> Verdict {
+    let bad = implausibilities(limits, est);
+    if !bad.is_empty() {
+        return Verdict::Implausible {
+            why: bad,
+            keep: reference.confirmed,
+        };
+    }
+    let Some(confirmed) = reference.confirmed else {
+        return Verdict::Ok;
+    };
+    let why = jumps(limits, &confirmed.pose, &est.pose);
+    if why.is_empty() {
+        return Verdict::Ok;
+    }
+    match reference.pending {
+        Some(jump) if jump.index < index && jumps(limits, &jump.pose, &est.pose).is_empty() => {
+            Verdict::ConfirmsJump { jump, why }
+        }
+        _ => Verdict::Jump {
+            why,
+            keep: confirmed,
+        },
+    }
+}
+
+/// A stand-in estimate for tests: `pose`, with the diagnostics of a
+/// plausible one (200 ml, axis agreement 0.9, residual 0.01).
+#[cfg(test)]
+pub(crate) fn test_estimate(pose: Pose) -> PoseEstimate {
+    use e3pose_core::Grid;
+    use e3pose_core::axes::AxisEstimate;
+    use e3pose_core::mask::Mask;
+    use e3pose_core::nalgebra::Matrix4;
+    let grid = Grid::new([1, 1, 1], Matrix4::identity()).expect("grid");
+    let mask = Mask::new(ndarray::Array3::from_elem((1, 1, 1), true));
+    PoseEstimate {
+        pose,
+        brain_voxels: 1,
+        brain_volume_ml: 200.0,
+        eye_voxels: 0,
+        eye_mask: mask.clone(),
+        axes: AxisEstimate {
+            rotation: pose.rotation,
+            norms: [0.9; 3],
+            flipped_pseudovector: false,
+            orthogonality_residual: 0.01,
+        },
+        unet_grid: grid.clone(),
+        brain_mask: mask,
+        crop_grid: grid,
+        timings: Default::default(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use e3pose_core::nalgebra::{Rotation3, Vector3};
+
+    use super::*;
+
+    fn pose(rx_deg: f64, t: [f64; 3]) -> Pose {
+        Pose::new(
+            Rotation3::from_euler_angles(rx_deg.to_radians(), -0.2, 1.0),
+            Vector3::new(t[0], t[1], t[2]),
+        )
+    }
+
+    /// The head of `base` turned by `deg` about its own e_z (a front/back
+    /// flip at 180°).
+    fn turned_about_ez(base: &Pose, deg: f64) -> Pose {
+        Pose::new(
+            base.rotation * Rotation3::from_axis_angle(&Vector3::z_axis(), deg.to_radians()),
+            base.translation,
+        )
+    }
+
+    fn at(index: u32, pose: Pose) -> NavigatorPose {
+        NavigatorPose { index, pose }
+    }
+
+    fn limits() -> SafetyLimits {
+        SafetyLimits::default()
+    }
+
+    #[test]
+    fn a_plausible_estimate_has_no_implausibilities() {
+        assert!(implausibilities(&limits(), &test_estimate(pose(0.0, [0.0; 3]))).is_empty());
+        // The volume range is inclusive.
+        let mut e = test_estimate(pose(0.0, [0.0; 3]));
+        e.brain_volume_ml = 15.0;
+        assert!(implausibilities(&limits(), &e).is_empty());
+        e.brain_volume_ml = 900.0;
+        assert!(implausibilities(&limits(), &e).is_empty());
+    }
+
+    #[test]
+    fn each_implausibility_is_named() {
+        let base = test_estimate(pose(0.0, [0.0; 3]));
+        let mut small = base.clone();
+        small.brain_volume_ml = 5.0;
+        assert_eq!(
+            implausibilities(&limits(), &small),
+            vec!["brain volume 5 ml outside 15–900 ml"]
+        );
+        let mut large = base.clone();
+        large.brain_volume_ml = 1200.0;
+        assert_eq!(
+            implausibilities(&limits(), &large),
+            vec!["brain volume 1200 ml outside 15–900 ml"]
+        );
+        // The weaker of e_y and e_z decides; e_x (the pseudovector) does not.
+        let mut weak = base.clone();
+        weak.axes.norms = [0.001, 0.9, 0.01];
+        assert_eq!(
+            implausibilities(&limits(), &weak),
+            vec!["weak network output (axis agreement 0.010 < 0.05)"]
+        );
+        let mut skew = base.clone();
+        skew.axes.orthogonality_residual = 1.25;
+        assert_eq!(
+            implausibilities(&limits(), &skew),
+            vec!["inconsistent head axes (residual 1.25 > 0.8)"]
+        );
+        let mut all = base;
+        all.brain_volume_ml = 5.0;
+        all.axes.norms = [0.9, 0.01, 0.9];
+        all.axes.orthogonality_residual = 1.25;
+        assert_eq!(implausibilities(&limits(), &all).len(), 3);
+    }
+
+    #[test]
+    fn jumps_name_rotation_and_translation_beyond_the_limits() {
+        let a = pose(0.0, [10.0, -25.0, 40.0]);
+        assert!(jumps(&limits(), &a, &a).is_empty());
+        assert!(jumps(&limits(), &a, &turned_about_ez(&a, 55.0)).is_empty());
+        // Exactly at the translation limit is still within it.
+        let shifted = Pose::new(a.rotation, a.translation + Vector3::new(30.0, 0.0, 0.0));
+        assert!(jumps(&limits(), &a, &shifted).is_empty());
+        assert_eq!(
+            jumps(&limits(), &a, &turned_about_ez(&a, 75.0)),
+            vec!["rotation jump 75° > 60°"]
+        );
+        let far = Pose::new(a.rotation, a.translation + Vector3::new(0.0, 40.0, 0.0));
+        assert_eq!(
+            jumps(&limits(), &a, &far),
+            vec!["translation jump 40 mm > 30 mm"]
+        );
+        let both = Pose::new(turned_about_ez(&a, 180.0).rotation, far.translation);
+        assert_eq!(
+            jumps(&limits(), &a, &both),
+            vec!["rotation jump 180° > 60°", "translation jump 40 mm > 30 mm"]
+        );
+        // Configurable.
+        let strict = SafetyLimits {
+            max_rotation_jump_deg: 20.0,
+            ..limits()
+        };
+        assert_eq!(
+            jumps(&strict, &a, &turned_about_ez(&a, 30.0)),
+            vec!["rotation jump 30° > 20°"]
+        );
+    }
+
+    // judge: one test per row of the table.
+
+    #[test]
+    fn judge_every_check_passes() {
+        let good = pose(0.0, [0.0; 3]);
+        let r = Reference {
+            confirmed: Some(at(0, good)),
+            pending: None,
+        };
+        let next = test_estimate(turned_about_ez(&good, 10.0));
+        assert_eq!(judge(&limits(), &next, 1, &r), Verdict::Ok);
+    }
+
+    #[test]
+    fn judge_the_first_plausible_estimate_passes() {
+        let e = test_estimate(pose(0.0, [0.0; 3]));
+        assert_eq!(judge(&limits(), &e, 0, &Reference::default()), Verdict::Ok);
+    }
+
+    #[test]
+    fn judge_an_unconfirmed_jump_keeps_the_confirmed_pose() {
+        let good = pose(0.0, [0.0; 3]);
+        let r = Reference {
+            confirmed: Some(at(1, good)),
+            pending: None,
+        };
+        let e = test_estimate(turned_about_ez(&good, 90.0));
+        assert_eq!(
+            judge(&limits(), &e, 2, &r),
+            Verdict::Jump {
+                why: vec!["rotation jump 90° > 60°".into()],
+                keep: at(1, good),
+            }
+        );
+    }
+
+    #[test]
+    fn judge_a_jump_agreeing_with_the_pending_one_confirms_it() {
+        let good = pose(0.0, [0.0; 3]);
+        let jumped = turned_about_ez(&good, 90.0);
+        let r = Reference {
+            confirmed: Some(at(1, good)),
+            pending: Some(at(2, jumped)),
+        };
+        let e = test_estimate(turned_about_ez(&jumped, 5.0));
+        assert_eq!(
+            judge(&limits(), &e, 3, &r),
+            Verdict::ConfirmsJump {
+                jump: at(2, jumped),
+                why: vec!["rotation jump 95° > 60°".into()],
+            }
+        );
+    }
+
+    #[test]
+    fn judge_a_jump_disagreeing_with_the_pending_one_is_a_new_jump() {
+        let good = pose(0.0, [0.0; 3]);
+        let r = Reference {
+            confirmed: Some(at(1, good)),
+            pending: Some(at(2, turned_about_ez(&good, 90.0))),
+        };
+        let e = test_estimate(turned_about_ez(&good, -90.0));
+        assert!(matches!(
+            judge(&limits(), &e, 3, &r),
+            Verdict::Jump { keep, .. } if keep == at(1, good)
+        ));
+    }
+
+    #[test]
+    fn judge_a_navigator_cannot_confirm_its_own_jump() {
+        let good = pose(0.0, [0.0; 3]);
+        let jumped = turned_about_ez(&good, 90.0);
+        let r = Reference {
+            confirmed: Some(at(1, good)),
+            pending: Some(at(2, jumped)),
+        };
+        // The same navigator sent again, or an older one arriving late.
+        for index in [2, 1] {
+            assert!(matches!(
+                judge(&limits(), &test_estimate(jumped), index, &r),
+                Verdict::Jump { .. }
+            ));
+        }
+    }
+
+    #[test]
+    fn judge_a_pose_back_within_the_limit_passes_despite_a_pending_jump() {
+        let good = pose(0.0, [0.0; 3]);
+        let r = Reference {
+            confirmed: Some(at(1, good)),
+            pending: Some(at(2, turned_about_ez(&good, 180.0))),
+        };
+        let e = test_estimate(turned_about_ez(&good, 3.0));
+        assert_eq!(judge(&limits(), &e, 3, &r), Verdict::Ok);
+    }
+
+    #[test]
+    fn judge_an_implausible_estimate_with_a_confirmed_pose_keeps_it() {
+        let good = pose(0.0, [0.0; 3]);
+        let r = Reference {
+            confirmed: Some(at(0, good)),
+            pending: None,
+        };
+        let mut e = test_estimate(good);
+        e.brain_volume_ml = 5.0;
+        assert_eq!(
+            judge(&limits(), &e, 1, &r),
+            Verdict::Implausible {
+                why: vec!["brain volume 5 ml outside 15–900 ml".into()],
+                keep: Some(at(0, good)),
+            }
+        );
+        // Implausibility is checked first: an implausible jump is implausible.
+        let mut far = test_estimate(turned_about_ez(&good, 180.0));
+        far.axes.orthogonality_residual = 1.5;
+        assert!(matches!(
+            judge(&limits(), &far, 1, &r),
+            Verdict::Implausible { keep: Some(_), .. }
+        ));
+    }
+
+    #[test]
+    fn judge_an_implausible_first_estimate_has_nothing_to_keep() {
+        let mut e = test_estimate(pose(0.0, [0.0; 3]));
+        e.axes.norms = [0.9, 0.01, 0.9];
+        assert_eq!(
+            judge(&limits(), &e, 0, &Reference::default()),
+            Verdict::Implausible {
+                why: vec!["weak network output (axis agreement 0.010 < 0.05)".into()],
+                keep: None,
+            }
+        );
+    }
+
+    #[test]
+    fn update_moves_the_reference_only_on_ok_and_confirmed_jumps() {
+        let a = pose(0.0, [0.0; 3]);
+        let b = turned_about_ez(&a, 90.0);
+        let mut r = Reference::default();
+        r.update(0, a, &Verdict::Ok);
+        assert_eq!(r.confirmed, Some(at(0, a)));
+        let jump = Verdict::Jump {
+            why: vec![],
+            keep: at(0, a),
+        };
+        r.update(1, b, &jump);
+        assert_eq!((r.confirmed, r.pending), (Some(at(0, a)), Some(at(1, b))));
+        r.update(
+            2,
+            b,
+            &Verdict::ConfirmsJump {
+                jump: at(1, b),
+                why: vec![],
+            },
+        );
+        assert_eq!((r.confirmed, r.pending), (Some(at(2, b)), None));
+        r.update(3, a, &jump);
+        let implausible = Verdict::Implausible {
+            why: vec![],
+            keep: Some(at(2, b)),
+        };
+        r.update(4, a, &implausible);
+        assert_eq!((r.confirmed, r.pending), (Some(at(2, b)), None));
+        r.update(5, a, &jump);
+        r.failed();
+        assert_eq!((r.confirmed, r.pending), (Some(at(2, b)), None));
     }
 }

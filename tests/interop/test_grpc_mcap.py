@@ -104,7 +104,22 @@ def test_stream_session_matches_T_times_P(server, stubs):
         burst = list(stub.Stream(iter([navigator(pb2, sid, k) for k in range(K)])))
         assert sorted(r.index for r in burst) == list(range(K))
         superseded = [r for r in burst if "superseded" in r.reason]
-        assert all(r.status == pb2.STATUS_FALLBACK for r in superseded)
+        # The safety table: a superseded navigator keeps the session's last
+        # confirmed pose (FALLBACK); without one it is an ERROR without a pose.
+        # Only an OK reply confirms a pose, and this untrained model's
+        # estimates are implausible (LOW_CONFIDENCE, never the reference).
+        confirmed_before = any(r.status == pb2.STATUS_OK for r in replies)
+        never_confirmed = not any(r.status == pb2.STATUS_OK for r in replies + burst)
+        for r in superseded:
+            assert r.status in (pb2.STATUS_FALLBACK, pb2.STATUS_ERROR), r.reason
+            assert r.HasField("pose") == (r.status == pb2.STATUS_FALLBACK), r.reason
+            if confirmed_before:
+                assert r.status == pb2.STATUS_FALLBACK, r.reason
+                assert r.reason.startswith(
+                    "superseded by a newer navigator; keeping the last confirmed pose"), r.reason
+            if never_confirmed:
+                assert r.status == pb2.STATUS_ERROR, r.reason
+                assert r.reason == "superseded by a newer navigator", r.reason
         end = stub.EndSession(pb2.EndSessionRequest(session_id=sid))
         assert end.navigators == 2 * K + 1 and end.prescriptions == 2 * K
 

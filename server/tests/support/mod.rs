@@ -1,8 +1,13 @@
 //! Shared by the integration tests: a stand-in backend whose "networks"
 //! read the answer off a synthetic head (a brain ellipsoid with an anterior
 //! marker along +e_y and a superior one along +e_z), and that head rendered
-//! on any navigator grid.
+//! on any navigator grid; and the same backend under a script, for tests
+//! that need a given navigator to give an implausible estimate, to fail, or
+//! to hold its worker.
 #![allow(dead_code)]
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex};
 
 use e3pose_core::nalgebra::{Point3, Vector3};
 use e3pose_core::{Grid, Pose, Volume};
@@ -118,5 +123,126 @@ pub fn config() -> PreprocessConfig {
         crop_fraction: 0.6,
         e3cnn_size: 32,
         rotation_rule: e3pose_core::RotationRule::SvdPseudovectorSign,
+    }
+}
+
+/// What [`Scripted`] does with one navigator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    /// The oracle's answer.
+    Honest,
+    /// The oracle's axes scaled by 1e-4: the rotation is the oracle's, but
+    /// the estimate is implausible ("weak network output").
+    WeakAxes,
+    /// A segmentation without brain: the pipeline fails ("no brain found").
+    NoBrain,
+    /// Holds the worker at the segmentation until [`Script::release`], then
+    /// answers as the oracle.
+    Hold,
+}
+
+#[derive(Default)]
+struct ScriptState {
+    acts: VecDeque<Act>,
+    holding: u32,
+    released: u32,
+}
+
+/// The acts for the coming navigators, in the order their segmentations
+/// run ([`Act::Honest`] once it runs out), shared by every backend the
+/// model's factory builds.
+#[derive(Default)]
+pub struct Script {
+    state: Mutex<ScriptState>,
+    changed: Condvar,
+}
+
+impl Script {
+    pub fn new() -> Arc<Self> {
+        Arc::default()
+    }
+
+    /// Queues the act for the next navigator that reaches a backend.
+    pub fn push(&self, act: Act) {
+        self.state.lock().expect("script").acts.push_back(act);
+    }
+
+    /// How many navigators have reached an [`Act::Hold`] so far.
+    pub fn holding(&self) -> u32 {
+        self.state.lock().expect("script").holding
+    }
+
+    /// Lets the longest-held navigator go on.
+    pub fn release(&self) {
+        self.state.lock().expect("script").released += 1;
+        self.changed.notify_all();
+    }
+
+    fn next(&self) -> Act {
+        let mut s = self.state.lock().expect("script");
+        let act = s.acts.pop_front().unwrap_or(Act::Honest);
+        if act == Act::Hold {
+            s.holding += 1;
+            let ticket = s.holding;
+            self.changed.notify_all();
+            while s.released < ticket {
+                s = self.changed.wait(s).expect("script");
+            }
+        }
+        act
+    }
+}
+
+/// The oracle under a [`Script`].
+pub struct Scripted {
+    inner: Oracle,
+    script: Arc<Script>,
+    act: Act,
+}
+
+impl Scripted {
+    pub fn new(script: Arc<Script>) -> Self {
+        Self {
+            inner: Oracle::new(),
+            script,
+            act: Act::Honest,
+        }
+    }
+}
+
+impl Backend for Scripted {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Cpu
+    }
+    fn describe(&self) -> String {
+        "scripted oracle".into()
+    }
+    fn unet_input_dims(&self) -> [usize; 3] {
+        self.inner.unet_input_dims()
+    }
+    fn e3cnn_input_size(&self) -> usize {
+        self.inner.e3cnn_input_size()
+    }
+    fn segment(&mut self, input: &Array3<f32>) -> Result<Segmentation, KernelError> {
+        self.act = self.script.next();
+        let mut seg = self.inner.segment(input)?;
+        if self.act == Act::NoBrain {
+            seg.probabilities
+                .index_axis_mut(ndarray::Axis(0), 0)
+                .fill(1.0);
+            seg.probabilities
+                .index_axis_mut(ndarray::Axis(0), 1)
+                .fill(0.0);
+        }
+        Ok(seg)
+    }
+    fn rotation_axes(&mut self, input: &Array3<f32>) -> Result<RawAxes, KernelError> {
+        let mut raw = self.inner.rotation_axes(input)?;
+        if self.act == Act::WeakAxes {
+            for axis in [&mut raw.e_x, &mut raw.e_y, &mut raw.e_z] {
+                axis.iter_mut().for_each(|c| *c *= 1e-4);
+            }
+        }
+        Ok(raw)
     }
 }
