@@ -20,6 +20,61 @@ use crate::artifacts::{ArtifactSpec, FWHM_PER_SIGMA, SpinHistory, add_rician_noi
 use crate::phantom::{LABEL_BRAIN, Phantom, TextureCache};
 use crate::rng::derive_seed;
 
+/// What the renderer needs of a phantom family: the tissue at a world point
+/// (with a lower bound of the distance to the nearest interface), its label
+/// class, its signal, and a cheap distance to the fetal head. Both families
+/// ([`Phantom`] and [`crate::harmonic::HarmonicPhantom`]) implement it, so
+/// they share the PSF integration and every artefact.
+pub trait Scene: Sync {
+    type Tissue: Copy + PartialEq + Send;
+    /// Per-voxel state of [`Scene::signal_of`] (e.g. texture evaluated once).
+    type Cache: Default;
+    fn tissue_at(&self, world: &Point3<f64>, head_from_world: &Pose) -> (Self::Tissue, f64);
+    /// 0 background, 1 brain, 2 eyes.
+    fn label_of(&self, tissue: Self::Tissue) -> u8;
+    fn signal_of(
+        &self,
+        tissue: Self::Tissue,
+        centre: &Point3<f64>,
+        head_from_world: &Pose,
+        cache: &mut Self::Cache,
+    ) -> f64;
+    /// Signed distance (mm) to a sphere enclosing the fetal head.
+    fn head_distance(&self, world: &Point3<f64>, head_from_world: &Pose) -> f64;
+}
+
+impl Scene for Phantom {
+    type Tissue = crate::phantom::Tissue;
+    type Cache = TextureCache;
+
+    #[inline]
+    fn tissue_at(&self, world: &Point3<f64>, head_from_world: &Pose) -> (Self::Tissue, f64) {
+        let c = self.classify(world, head_from_world);
+        (c.tissue, c.margin_mm)
+    }
+
+    #[inline]
+    fn label_of(&self, tissue: Self::Tissue) -> u8 {
+        tissue.label()
+    }
+
+    #[inline]
+    fn signal_of(
+        &self,
+        tissue: Self::Tissue,
+        centre: &Point3<f64>,
+        head_from_world: &Pose,
+        cache: &mut TextureCache,
+    ) -> f64 {
+        self.signal_cached(tissue, centre, head_from_world, cache)
+    }
+
+    #[inline]
+    fn head_distance(&self, world: &Point3<f64>, head_from_world: &Pose) -> f64 {
+        self.head_sphere_distance(world, head_from_world)
+    }
+}
+
 /// Default navigator field of view (mm) along its voxel axes i, j, k.
 pub const NAVIGATOR_FOV_MM: [f64; 3] = [324.0, 324.0, 120.0];
 /// Default navigator voxel size (mm).
@@ -302,6 +357,17 @@ pub fn render(
     options: &RenderOptions,
     spin: Option<&SpinHistory>,
 ) -> Result<Rendered, SimError> {
+    render_scene(phantom, pose, grid, options, spin)
+}
+
+/// [`render`] for any phantom family.
+pub fn render_scene<S: Scene>(
+    phantom: &S,
+    pose: &Pose,
+    grid: &Grid,
+    options: &RenderOptions,
+    spin: Option<&SpinHistory>,
+) -> Result<Rendered, SimError> {
     crate::check_range("head margin (mm)", options.head_margin_mm, 0.0, 1e4)?;
     let near = Lattice::new(options.psf, grid, spin)?;
     let far = match options.far_psf {
@@ -322,27 +388,27 @@ pub fn render(
         .enumerate()
         .map(|(i, (drow, lrow))| {
             let mut count = 0usize;
-            let mut known: Vec<Option<crate::phantom::Tissue>> = Vec::new();
+            let mut known: Vec<Option<S::Tissue>> = Vec::new();
             for j in 0..d[1] {
                 for k in 0..d[2] {
                     let centre = affine.transform_point(&Point3::new(i as f64, j as f64, k as f64));
-                    let c = phantom.classify(&centre, &inv);
-                    let mut tex = TextureCache::default();
+                    let (c_tissue, c_margin) = phantom.tissue_at(&centre, &inv);
+                    let mut tex = S::Cache::default();
                     let idx = j * d[2] + k;
-                    let lat = if phantom.head_sphere_distance(&centre, &inv)
+                    let lat = if phantom.head_distance(&centre, &inv)
                         < near.threshold + options.head_margin_mm
                     {
                         &near
                     } else {
                         &far
                     };
-                    if single || (options.adaptive && c.margin_mm > lat.threshold) {
-                        let mut s = phantom.signal_cached(c.tissue, &centre, &inv, &mut tex);
+                    if single || (options.adaptive && c_margin > lat.threshold) {
+                        let mut s = phantom.signal_of(c_tissue, &centre, &inv, &mut tex);
                         if let Some(sh) = spin {
                             s *= sh.factor(&centre, lat.full_var);
                         }
                         drow[idx] = s as f32;
-                        lrow[idx] = c.tissue.label();
+                        lrow[idx] = phantom.label_of(c_tissue);
                         continue;
                     }
                     count += 1;
@@ -353,7 +419,7 @@ pub fn render(
                     known.extend(
                         lat.from_centre
                             .iter()
-                            .map(|&r| (options.adaptive && r < c.margin_mm).then_some(c.tissue)),
+                            .map(|&r| (options.adaptive && r < c_margin).then_some(c_tissue)),
                     );
                     let mut acc = 0.0;
                     let mut votes = [0.0f64; 3];
@@ -362,24 +428,24 @@ pub fn render(
                         let t = match known[a] {
                             Some(t) => t,
                             None => {
-                                let e = phantom.classify(&p, &inv);
-                                if options.adaptive && e.margin_mm > lat.min_pair {
+                                let (e_tissue, e_margin) = phantom.tissue_at(&p, &inv);
+                                if options.adaptive && e_margin > lat.min_pair {
                                     let row = &lat.pairwise[a * n..(a + 1) * n];
                                     for (k, d) in known.iter_mut().zip(row).skip(a + 1) {
-                                        if k.is_none() && *d < e.margin_mm {
-                                            *k = Some(e.tissue);
+                                        if k.is_none() && *d < e_margin {
+                                            *k = Some(e_tissue);
                                         }
                                     }
                                 }
-                                e.tissue
+                                e_tissue
                             }
                         };
-                        let mut s = phantom.signal_cached(t, &centre, &inv, &mut tex);
+                        let mut s = phantom.signal_of(t, &centre, &inv, &mut tex);
                         if let Some(sh) = spin {
                             s *= sh.factor(&p, lat.sub_var);
                         }
                         acc += lat.weights[a] * s;
-                        votes[t.label() as usize] += lat.weights[a];
+                        votes[phantom.label_of(t) as usize] += lat.weights[a];
                     }
                     drow[idx] = acc as f32;
                     let best = (0..3).fold(0, |b, l| if votes[l] > votes[b] { l } else { b });
@@ -424,8 +490,20 @@ pub fn acquire(
     options: &RenderOptions,
     seed: u64,
 ) -> Result<Acquisition, SimError> {
+    acquire_scene(phantom, pose, grid, artifacts, options, seed)
+}
+
+/// [`acquire`] for any phantom family.
+pub fn acquire_scene<S: Scene>(
+    phantom: &S,
+    pose: &Pose,
+    grid: &Grid,
+    artifacts: &ArtifactSpec,
+    options: &RenderOptions,
+    seed: u64,
+) -> Result<Acquisition, SimError> {
     artifacts.validate()?;
-    let rendered = render(
+    let rendered = render_scene(
         phantom,
         pose,
         grid,

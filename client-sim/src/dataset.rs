@@ -28,8 +28,14 @@
 //!     (fractional) voxel indices of the stored array;
 //!   - `ga_weeks`, `voxel_mm`, `kind` (`research`/`navigator`), `snr`,
 //!     `split` (`train`/`val`/`test`), `seed` (the phantom's seed),
-//!     `contrast` (`t2star` or `random`), `lesion_mm` (0: no lesion);
-//! - `dataset.json`: the generation parameters and these conventions.
+//!     `contrast` (`t2star` or `random`; `harmonic` for the harmonic
+//!     family's own contrast model), `lesion_mm` (0: no lesion);
+//! - `dataset.json`: the generation parameters (the phantom `family`
+//!   included) and these conventions.
+//!
+//! [`DatasetSpec::family`] picks the phantom family: [`Family::Procedural`]
+//! (the training family, [`crate::phantom`]) or [`Family::Harmonic`] (the
+//! independently built test family, [`crate::harmonic`]); the layout is the same.
 
 use std::io::Write;
 use std::path::Path;
@@ -45,6 +51,39 @@ use crate::phantom::{
     AnatomyRange, ContrastMode, GA_MAX, GA_MIN, LesionKind, LesionSpec, Phantom, PhantomOptions,
 };
 use crate::rng::{SimRng, derive_seed, mix64, normal, random_tilt, rng_from_seed, uniform};
+
+/// Which phantom family a dataset is drawn from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Family {
+    /// [`crate::phantom`]: the family the models are trained on.
+    #[default]
+    Procedural,
+    /// [`crate::harmonic`]: star-shaped spherical-harmonic anatomy, its own
+    /// contrast and mother; never used for training.
+    Harmonic,
+}
+
+impl Family {
+    pub const ALL: [Family; 2] = [Family::Procedural, Family::Harmonic];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Procedural => "procedural",
+            Family::Harmonic => crate::harmonic::FAMILY_NAME,
+        }
+    }
+}
+
+impl std::str::FromStr for Family {
+    type Err = SimError;
+
+    fn from_str(s: &str) -> Result<Family, SimError> {
+        Family::ALL
+            .into_iter()
+            .find(|f| f.name() == s)
+            .ok_or_else(|| SimError::param("family", format!("{s:?}: use procedural or harmonic")))
+    }
+}
 
 pub const CSV_HEADER: &str = "frame_id,rot_x,rot_y,rot_z,t_lps_x,t_lps_y,t_lps_z,t_vox_i,t_vox_j,t_vox_k,ga_weeks,voxel_mm,kind,snr,split,seed,contrast,lesion_mm";
 
@@ -67,6 +106,10 @@ pub struct DatasetSpec {
     /// How widely anatomy varies. [`AnatomyRange::Randomised`] also widens
     /// every navigator artefact's range (SNR, bias, spin-history band).
     pub anatomy: AnatomyRange,
+    /// The phantom family. [`Family::Harmonic`] has its own anatomy and
+    /// contrast models and no lesions: `random_contrast_fraction`,
+    /// `lesion_fraction` and `anatomy` do not apply to it.
+    pub family: Family,
 }
 
 impl Default for DatasetSpec {
@@ -83,6 +126,7 @@ impl Default for DatasetSpec {
             random_contrast_fraction: 0.1,
             lesion_fraction: 0.0,
             anatomy: AnatomyRange::Typical,
+            family: Family::Procedural,
         }
     }
 }
@@ -123,6 +167,12 @@ impl DatasetSpec {
             1.0,
         )?;
         r("lesion fraction", self.lesion_fraction, 0.0, 1.0)?;
+        if self.family == Family::Harmonic && self.lesion_fraction > 0.0 {
+            return Err(SimError::param(
+                "lesion fraction",
+                "the harmonic family has no lesions",
+            ));
+        }
         Ok(())
     }
 }
@@ -213,6 +263,7 @@ pub struct SampleRecord {
     pub t_voxel: Point3<f64>,
     pub contrast: ContrastMode,
     pub lesion_mm: f64,
+    pub family: Family,
 }
 
 impl SampleRecord {
@@ -237,9 +288,10 @@ impl SampleRecord {
             self.snr,
             self.split.name(),
             self.phantom_seed,
-            match self.contrast {
-                ContrastMode::T2Star => "t2star",
-                ContrastMode::Randomized => "random",
+            match (self.family, self.contrast) {
+                (Family::Harmonic, _) => crate::harmonic::FAMILY_NAME,
+                (_, ContrastMode::T2Star) => "t2star",
+                (_, ContrastMode::Randomized) => "random",
             },
             self.lesion_mm
         )
@@ -271,6 +323,9 @@ pub fn generate_sample(
     index: usize,
     split: Split,
 ) -> Result<(Acquisition, SampleRecord), SimError> {
+    if spec.family == Family::Harmonic {
+        return crate::harmonic::export::generate_sample(spec, index, split);
+    }
     let mut rng = rng_from_seed(derive_seed(spec.seed, index as u64, 0));
     let ga = uniform(&mut rng, spec.ga_range.0, spec.ga_range.1);
     let options = PhantomOptions {
@@ -397,6 +452,7 @@ pub fn generate_sample(
         t_voxel: grid.world_to_voxel(Point3::from(pose.translation)),
         contrast: options.contrast,
         lesion_mm: options.lesion.map_or(0.0, |l| l.diameter_mm),
+        family: Family::Procedural,
     };
     Ok((acq, record))
 }
@@ -451,8 +507,10 @@ pub fn write_dataset(
     for sp in [Split::Train, Split::Val, Split::Test] {
         write_text(&out.join(format!("{}.csv", sp.name())), &table(Some(sp)))?;
     }
+    let procedural = spec.family == Family::Procedural;
     let manifest = serde_json::json!({
         "generator": concat!("e3pose-sim ", env!("CARGO_PKG_VERSION")),
+        "family": spec.family.name(),
         "n": spec.n,
         "seed": spec.seed,
         "research_fraction": spec.research_fraction,
@@ -461,12 +519,12 @@ pub fn write_dataset(
         "ga_range_weeks": [spec.ga_range.0, spec.ga_range.1],
         "navigator_voxel_mm": [spec.navigator_voxel_mm.0, spec.navigator_voxel_mm.1],
         "research_voxel_mm": spec.research_voxel_mm,
-        "random_contrast_fraction": spec.random_contrast_fraction,
-        "lesion_fraction": spec.lesion_fraction,
-        "anatomy": match spec.anatomy {
+        "random_contrast_fraction": procedural.then_some(spec.random_contrast_fraction),
+        "lesion_fraction": procedural.then_some(spec.lesion_fraction),
+        "anatomy": procedural.then_some(match spec.anatomy {
             AnatomyRange::Typical => "typical",
             AnatomyRange::Randomised => "randomised",
-        },
+        }),
         "labels": {"0": "background", "1": "brain", "2": "eyes"},
         "csv_columns": CSV_HEADER,
         "rotation": "rot_x, rot_y, rot_z: degrees, M = Rz(rot_z) Ry(rot_y) Rx(rot_x) (extrinsic xyz, scipy Rotation.from_euler('xyz', ..., degrees=True)); M = D^T R: columns = head axes e_x (L->R), e_y (P->A), e_z (I->S) along the stored array's voxel axes i, j, k",

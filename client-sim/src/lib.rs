@@ -9,6 +9,9 @@
 //!
 //! - [`phantom`]: an analytic (implicit-surface) fetus, placenta, uterus and
 //!   mother, evaluated at any world point through the head pose.
+//! - [`harmonic`]: a second, independently built phantom family (star-shaped
+//!   spherical-harmonic surfaces, its own contrast and mother), never used
+//!   for training: the cross-family test set.
 //! - [`acquisition`]: field-of-view boxes and PSF-integrated rendering of a
 //!   phantom into a [`e3pose_core::Volume`] plus its label map.
 //! - [`artifacts`]: Rician noise, a smooth polynomial bias field and the
@@ -60,6 +63,7 @@ pub mod chart;
 pub mod cli_security;
 pub mod dataset;
 mod font;
+pub mod harmonic;
 pub mod link;
 pub mod motion;
 pub mod phantom;
@@ -67,6 +71,7 @@ pub mod preview;
 pub mod rng;
 pub mod scan;
 mod sdf;
+pub mod slices;
 pub mod soak;
 pub mod stats;
 pub mod study;
@@ -74,7 +79,8 @@ pub mod study_chart;
 pub mod wire;
 
 pub use acquisition::{
-    Acquisition, NavigatorSpec, Psf, RenderOptions, acquire, acquire_navigator, render,
+    Acquisition, NavigatorSpec, Psf, RenderOptions, Scene, acquire, acquire_navigator,
+    acquire_scene, render, render_scene,
 };
 pub use annotation::{
     AnnotationError, HeadAnnotation, annotate_labels, annotate_labels_with_hint,

@@ -7,10 +7,12 @@ use clap::{Parser, Subcommand};
 use std::time::Instant;
 
 use e3pose_client_sim::cli_security::ClientSecurityArgs;
+use e3pose_client_sim::dataset::Family;
+use e3pose_client_sim::harmonic::HarmonicPhantom;
 use e3pose_client_sim::link::GrpcTarget;
 use e3pose_client_sim::{
     ArtifactSpec, BiasField, MotionModel, NavigatorSpec, Phantom, PhantomOptions, RenderOptions,
-    SpinHistory, acquire, acquire_navigator,
+    SpinHistory, acquire, acquire_navigator, acquire_scene,
     dataset::{DatasetSpec, write_dataset},
     phantom::{AnatomyRange, ContrastMode, LesionKind, LesionSpec},
     preview::{MontageOptions, montage},
@@ -114,6 +116,11 @@ enum Command {
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// Phantom family: procedural (the training family, the default) or
+        /// harmonic (built independently, never trained on: the cross-family
+        /// test set). The layout is the same; dataset.json records the family.
+        #[arg(long, default_value = "procedural")]
+        family: Family,
     },
     /// Time phantom sampling, a 6 mm navigator and a 3 mm research volume (median of runs).
     Bench {
@@ -227,6 +234,40 @@ enum Command {
         /// Start pose from this phantom's rest pose (GA 30, this seed).
         #[arg(long, default_value_t = 1)]
         phantom_seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write a PNG montage of a harmonic-family phantom (fine head-frame
+    /// planes, with and without labels) and its navigator.
+    HarmonicPreview {
+        #[arg(long, default_value_t = 30.0)]
+        ga: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "docs/harmonic-preview.png")]
+        out: PathBuf,
+        /// Navigator voxel size (mm).
+        #[arg(long, default_value_t = 6.0)]
+        voxel: f64,
+        /// Navigator SNR (mean brain signal / noise σ).
+        #[arg(long, default_value_t = 15.0)]
+        snr: f64,
+    },
+    /// PNGs of a dataset's frames: the three voxel planes through the head
+    /// origin, brain (red) and eye (green) labels, e_y (yellow) and e_z (cyan).
+    Slices {
+        /// A dataset directory (images/, labels/, poses.csv).
+        #[arg(long)]
+        data: PathBuf,
+        /// Frame ids (comma separated); default: the first --count frames.
+        #[arg(long, value_delimiter = ',')]
+        frames: Vec<String>,
+        #[arg(long, default_value_t = 4)]
+        count: usize,
+        /// Pixels per voxel.
+        #[arg(long, default_value_t = 6)]
+        zoom: usize,
+        /// Output directory (one <frame_id>.png each).
         #[arg(long)]
         out: PathBuf,
     },
@@ -799,6 +840,7 @@ fn main() -> Result<()> {
             navigator_voxel_min,
             navigator_voxel_max,
             threads,
+            family,
         } => {
             if let Some(t) = threads {
                 rayon::ThreadPoolBuilder::new()
@@ -817,6 +859,7 @@ fn main() -> Result<()> {
                 lesion_fraction,
                 anatomy: anatomy.into(),
                 navigator_voxel_mm: (navigator_voxel_min, navigator_voxel_max),
+                family,
                 ..DatasetSpec::default()
             };
             spec.validate()?;
@@ -983,6 +1026,61 @@ fn main() -> Result<()> {
                 out.display(),
                 big
             );
+        }
+        Command::HarmonicPreview {
+            ga,
+            seed,
+            out,
+            voxel,
+            snr,
+        } => {
+            let phantom = HarmonicPhantom::sample(ga, seed)?;
+            let pose = phantom.rest_pose();
+            let spec = NavigatorSpec::new(Point3::from(pose.translation)).with_voxel_mm(voxel);
+            let grid = spec.grid()?;
+            let artifacts = navigator_artifacts(&grid, &pose, snr, seed)?;
+            let nav = acquire_scene(
+                &phantom,
+                &pose,
+                &grid,
+                &artifacts,
+                &RenderOptions::default(),
+                seed,
+            )?;
+            let img = e3pose_client_sim::harmonic::preview::montage(&phantom, &nav)?;
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            img.write_png(&out)?;
+            eprintln!("wrote {} ({}x{})", out.display(), img.width, img.height);
+        }
+        Command::Slices {
+            data,
+            frames,
+            count,
+            zoom,
+            out,
+        } => {
+            let frames = if frames.is_empty() {
+                let csv = data.join("poses.csv");
+                let text = std::fs::read_to_string(&csv)
+                    .with_context(|| format!("reading {}", csv.display()))?;
+                text.lines()
+                    .skip(1)
+                    .take(count)
+                    .filter_map(|l| l.split(',').next().map(str::to_string))
+                    .collect()
+            } else {
+                frames
+            };
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            for f in &frames {
+                let img = e3pose_client_sim::slices::dataset_frame_panels(&data, f, zoom)?;
+                let p = out.join(format!("{f}.png"));
+                img.write_png(&p)?;
+                eprintln!("wrote {} ({}x{})", p.display(), img.width, img.height);
+            }
         }
     }
     Ok(())
