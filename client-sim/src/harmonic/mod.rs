@@ -7,9 +7,10 @@
 //!
 //! - Shapes: every organ is a star-shaped surface, its radius
 //!   r(u) = r_ell(u)·(1 + Σ c·Y) plus offsets and smooth bumps, with Y the
-//!   real spherical harmonics of degrees 1–3 ([`shape`]), tested by the sign of |q|/r(u) − 1 with a rigorous
-//!   distance bound. No signed-distance primitives, no domain warp.
-//! - Anatomy ([`fetus`]): layered cranium (inner table, outer table, scalp)
+//!   real spherical harmonics of degrees 1–3 (`shape.rs`), tested by the
+//!   sign of |q|/r(u) − 1 with a rigorous distance bound. No signed-distance
+//!   primitives, no domain warp.
+//! - Anatomy (`fetus.rs`): layered cranium (inner table, outer table, scalp)
 //!   dented at the orbits; brain envelope inside a CSF layer of varying
 //!   thickness with Sylvian clefts; two mirror-image hemispheres split by the
 //!   interhemispheric fissure above and around the corpus callosum; lateral
@@ -19,11 +20,11 @@
 //!   neck, trunk (lungs, liver, stomach, spine) and limbs at a random neck
 //!   flexion (±35°) and lateral bend (±25°).
 //! - Sizes ([`growth`]): INTERGROWTH-21st head circumference and BPD.
-//! - Uterus and mother ([`womb`]): star-shaped cavity, myometrium and a cos²
+//! - Uterus and mother (`womb.rs`): star-shaped cavity, myometrium and a cos²
 //!   placental cap; an elliptic maternal trunk with fat and muscle layers,
 //!   spine and viscera thresholded from a random plane-wave field.
 //! - Contrast ([`contrast`]): per-tissue intensity ranges drawn per volume,
-//!   then one random gamma; multiplicative plane-wave texture ([`field`]).
+//!   then one random gamma; multiplicative plane-wave texture (`field.rs`).
 //!
 //! The head frame follows the project's conventions: origin at the brain
 //! centre of mass (measured numerically on the final labels), e_x left→right,
