@@ -84,6 +84,8 @@ pub struct ScanConfig {
     /// Ask the server to record (None: its configuration decides).
     pub record: Option<bool>,
     pub label: String,
+    /// How the server should follow the head (None: its configuration decides).
+    pub tracking: Option<v1::Tracking>,
 }
 
 impl Default for ScanConfig {
@@ -103,6 +105,7 @@ impl Default for ScanConfig {
             pace: Pace::Fast,
             record: None,
             label: "e3pose-sim scan".into(),
+            tracking: None,
         }
     }
 }
@@ -352,6 +355,7 @@ pub async fn run_scan<L: PoseLink>(
             options: Some(v1::SessionOptions {
                 record: config.record,
                 label: config.label.clone(),
+                tracking: config.tracking.map(|t| t as i32),
             }),
         })
         .await?;

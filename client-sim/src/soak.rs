@@ -202,6 +202,7 @@ async fn one_session<L: PoseLink>(
             options: Some(v1::SessionOptions {
                 record: config.record,
                 label: "soak".into(),
+                tracking: None,
             }),
         })
         .await;

@@ -36,6 +36,7 @@ pub struct Config {
     pub limits: LimitsConfig,
     pub recording: RecordingConfig,
     pub safety: SafetyLimits,
+    pub tracking: crate::tracking::TrackingConfig,
     pub logging: LoggingConfig,
     pub erti: ErtiConfig,
     pub mrd: MrdConfig,
@@ -452,6 +453,16 @@ impl Config {
             return Err(ConfigError::Invalid(
                 "safety.min_brain_ml must be below max_brain_ml".into(),
             ));
+        }
+        if let Some(why) = self.tracking.problems().into_iter().next() {
+            return Err(ConfigError::Invalid(why));
+        }
+        if let Some(p) = s.max_miss_probability
+            && !(0.0..=1.0).contains(&p)
+        {
+            return Err(ConfigError::Invalid(format!(
+                "safety.max_miss_probability {p} must lie in 0..1"
+            )));
         }
         Ok(())
     }

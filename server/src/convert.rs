@@ -262,6 +262,27 @@ pub fn stack_plan_from_wire(plan: &v1::StackPlan) -> Result<StackPlan, InputErro
     }
 }
 
+/// A session's tracking option from the wire (`None`: unspecified or
+/// unknown, so the server's configuration decides).
+pub fn tracking_mode_from_wire(value: i32) -> Option<crate::session::TrackingMode> {
+    use crate::session::TrackingMode;
+    match v1::Tracking::try_from(value).ok()? {
+        v1::Tracking::Unspecified => None,
+        v1::Tracking::Raw => Some(TrackingMode::Raw),
+        v1::Tracking::Tracked => Some(TrackingMode::Tracked),
+        v1::Tracking::Predicted => Some(TrackingMode::Predicted),
+    }
+}
+
+pub fn tracking_mode_to_wire(mode: crate::session::TrackingMode) -> v1::Tracking {
+    use crate::session::TrackingMode;
+    match mode {
+        TrackingMode::Raw => v1::Tracking::Raw,
+        TrackingMode::Tracked => v1::Tracking::Tracked,
+        TrackingMode::Predicted => v1::Tracking::Predicted,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

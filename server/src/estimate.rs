@@ -8,6 +8,7 @@ use e3pose_core::nifti;
 use e3pose_kernels::Backend;
 use serde::Serialize;
 
+use crate::confidence::Confidence;
 use crate::model::Model;
 use crate::pipeline::{PoseEstimate, StageTimings, estimate_pose_timed, pose_in_voxels};
 use crate::safety::{SafetyLimits, implausibilities};
@@ -29,6 +30,8 @@ pub struct EstimateRecord {
     pub brain_centre_lps_mm: Option<[f64; 3]>,
     pub brain_volume_ml: Option<f64>,
     pub axis_norms: Option<[f64; 3]>,
+    /// The confidence signals and, with a calibrated bundle, the miss probabilities.
+    pub confidence: Option<Confidence>,
     pub timings_ms: Option<Timings>,
 }
 
@@ -39,6 +42,7 @@ pub struct Timings {
     pub segment: f64,
     pub crop: f64,
     pub rotate: f64,
+    pub confidence: f64,
     pub total: f64,
 }
 
@@ -64,6 +68,7 @@ pub fn estimate_file(
         brain_centre_lps_mm: None,
         brain_volume_ml: None,
         axis_norms: None,
+        confidence: None,
         timings_ms: None,
     };
     let t0 = std::time::Instant::now();
@@ -93,6 +98,7 @@ fn timings_ms(tm: &StageTimings, read_ms: f64) -> Timings {
         segment: ms(tm.segment),
         crop: ms(tm.crop),
         rotate: ms(tm.rotate),
+        confidence: ms(tm.confidence),
         total: read_ms + ms(tm.total),
     }
 }
@@ -119,6 +125,7 @@ fn fill(
     rec.brain_centre_lps_mm = Some([t.x, t.y, t.z]);
     rec.brain_volume_ml = Some(est.brain_volume_ml);
     rec.axis_norms = Some(est.axes.norms);
+    rec.confidence = Some(est.confidence);
     rec.timings_ms = Some(timings_ms(&est.timings, read_ms));
 }
 

@@ -18,10 +18,13 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::convert::{InputError, plane_to_wire, stack_plan_from_wire};
+use crate::convert::{
+    InputError, plane_to_wire, stack_plan_from_wire, tracking_mode_from_wire, tracking_mode_to_wire,
+};
 use crate::metrics::Metrics;
 use crate::recorder::{Recorder, unix_now_ns};
-use crate::session::{Session, Sessions};
+use crate::session::{Session, Sessions, TrackingMode};
+use crate::tracking::TrackingConfig;
 use crate::worker::{Job, JobResult, SubmitError, WorkerPool, finish};
 
 /// Recording settings.
@@ -54,6 +57,8 @@ pub struct AppState {
     pub recording: RecordingSettings,
     /// The live dashboard's hub (what the workers publish to).
     pub dashboard: crate::dashboard::Dashboard,
+    /// How sessions follow the head unless they ask otherwise.
+    pub tracking: TrackingConfig,
 }
 
 impl AppState {
@@ -86,7 +91,9 @@ impl AppState {
                 SubmitError::Overloaded(j) => (j, "server overloaded"),
                 SubmitError::ShuttingDown(j) => (j, "server shutting down"),
             };
-            let reply = job.session.unprocessed(job.navigator.index, why);
+            let reply =
+                job.session
+                    .unprocessed(job.navigator.index, job.navigator.acquisition_time_s, why);
             finish(
                 &self.metrics,
                 &self.dashboard,
@@ -133,13 +140,22 @@ impl AppState {
             _ => None,
         };
         let planned: Vec<v1::Plane> = plan.slices.iter().map(plane_to_wire).collect();
-        let session = Arc::new(Session::new(
-            id.clone(),
-            plan,
-            self.model_id.clone(),
-            recorder,
-            fov_centre,
-        ));
+        let mode = req
+            .options
+            .as_ref()
+            .and_then(|o| o.tracking)
+            .and_then(tracking_mode_from_wire)
+            .unwrap_or_else(|| TrackingMode::configured(&self.tracking));
+        let session = Arc::new(
+            Session::new(
+                id.clone(),
+                plan,
+                self.model_id.clone(),
+                recorder,
+                fov_centre,
+            )
+            .with_tracking(mode, &self.tracking),
+        );
         if claimed {
             session.claim();
         }
@@ -151,6 +167,8 @@ impl AppState {
                 server_version: env!("CARGO_PKG_VERSION").into(),
                 started_unix_s: unix_now_ns() as f64 * 1e-9,
                 planned_slices: planned.clone(),
+                tracking: tracking_mode_to_wire(mode) as i32,
+                slice_delay_s: self.tracking.slice_delay_s,
             })
         });
         if let Err(s) = self.sessions.insert(session.clone()) {

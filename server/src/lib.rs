@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod bridge;
 pub mod check;
+pub mod confidence;
 pub mod config;
 pub mod convert;
 pub mod dashboard;
@@ -24,5 +25,6 @@ pub mod sensitivity;
 pub mod serve;
 pub mod session;
 pub mod tls;
+pub mod tracking;
 pub mod untrusted;
 pub mod worker;

@@ -262,6 +262,10 @@ enum Command {
         backend: BackendChoice,
         #[arg(long, value_enum, default_value = "json")]
         format: Format,
+        /// Rotated E3CNN views for the confidence signals, in place of the
+        /// bundle's count (for fitting a calibration; 0 runs none).
+        #[arg(long, value_parser = clap::value_parser!(u8).range(0..=e3pose_server::confidence::MAX_VIEWS as i64))]
+        views: Option<u8>,
         /// Write here instead of standard output.
         #[arg(long)]
         output: Option<PathBuf>,
@@ -489,11 +493,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             model,
             backend,
             format,
+            views,
             output,
             inputs,
         } => {
             init_logging("text", "warn");
-            let model = load_model(&model, backend)?;
+            let mut model = load_model(&model, backend)?;
+            if let Some(k) = views {
+                model.preprocess.views = usize::from(k);
+            }
             let mut engine = (model.factory)().context("building the backend")?;
             let limits = e3pose_server::safety::SafetyLimits::default();
             let files = expand_inputs(&inputs).context("listing inputs")?;

@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use e3pose_kernels::{Backend, KernelError};
 
+use crate::confidence::Calibration;
 use crate::pipeline::PreprocessConfig;
 
 /// Builds a fresh backend instance for one worker thread.
@@ -42,6 +43,12 @@ pub enum ModelError {
     },
     #[error("model bundle {dir}: preprocessing {what} is not supported by this server")]
     Unsupported { dir: String, what: String },
+    #[error("model bundle {dir}: {source}")]
+    Confidence {
+        dir: String,
+        #[source]
+        source: crate::confidence::CalibrationError,
+    },
     #[error("model bundle {dir}: backend cannot run it: {source}")]
     Backend {
         dir: String,
@@ -119,6 +126,11 @@ impl Model {
                 return Err(unsupported(format!("rotation rule {other} (not a name)")));
             }
         };
+        let calibration =
+            Calibration::load_from_bundle(dir).map_err(|source| ModelError::Confidence {
+                dir: d.clone(),
+                source,
+            })?;
         let preprocess = PreprocessConfig {
             unet_dims: p.unet_grid,
             unet_spacing_mm: p.unet_spacing_mm,
@@ -128,6 +140,8 @@ impl Model {
             crop_fraction: p.crop_fraction,
             e3cnn_size: a,
             rotation_rule,
+            views: calibration.as_ref().map_or(0, |c| c.views),
+            calibration,
         };
         let id = m.model_id.clone();
         let bundle = Arc::new(bundle);

@@ -6,12 +6,16 @@ use std::time::{Duration, Instant};
 
 use e3pose_core::axes::{AxisError, AxisEstimate, RotationRule, rotation_by_rule};
 use e3pose_core::mask::Mask;
-use e3pose_core::nalgebra::{Matrix4, Vector3};
+use e3pose_core::nalgebra::{Matrix3, Matrix4, Vector3};
 use e3pose_core::{Connectivity, Grid, Pose, Volume, VolumeError};
 use e3pose_kernels::{Backend, KernelError};
 use ndarray::Axis;
 use serde::Serialize;
 use thiserror::Error;
+
+use crate::confidence::{
+    Calibration, Confidence, EYE_SOFT_THRESHOLD, EyeEvidence, Signals, ViewEstimate, view_rotation,
+};
 
 /// Preprocessing parameters; they travel with the model bundle.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,6 +35,11 @@ pub struct PreprocessConfig {
     pub e3cnn_size: usize,
     /// How the network's three axes become a rotation.
     pub rotation_rule: RotationRule,
+    /// Rotated E3CNN views run for the confidence signals (the calibration's
+    /// count when the bundle has one; 0 runs none).
+    pub views: usize,
+    /// The bundle's confidence calibration, if it has one.
+    pub calibration: Option<Calibration>,
 }
 
 /// Sanity limits on what the pipeline accepts as input.
@@ -62,6 +71,8 @@ pub struct StageTimings {
     pub segment: Duration,
     pub crop: Duration,
     pub rotate: Duration,
+    /// The rotated views and the confidence model.
+    pub confidence: Duration,
     pub total: Duration,
 }
 
@@ -85,6 +96,8 @@ pub struct PoseEstimate {
     pub brain_mask: Mask,
     /// Grid of the E3CNN crop.
     pub crop_grid: Grid,
+    /// The confidence signals and, with a calibration, the miss probabilities.
+    pub confidence: Confidence,
     pub timings: StageTimings,
 }
 
@@ -163,6 +176,7 @@ fn run_stages(
             .mapv(|p| p > config.eye_threshold),
     );
     let eye_voxels = eye_mask.count();
+    let eyes = eye_evidence(&seg.probabilities.index_axis(Axis(0), 2), &unet_grid);
     let found = (
         brain_mask.centre_of_mass_world(&unet_grid),
         brain_mask.bounding_box(),
@@ -190,19 +204,52 @@ fn run_stages(
     let raw = backend.rotation_axes(crop.data());
     timings.rotate = t3.elapsed();
     let raw = raw?;
-    let crop_direction = crop_grid.direction();
-    let to_world = |v: [f32; 3]| -> Vector3<f64> {
-        crop_direction * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
-    };
-    let axes = rotation_by_rule(
-        config.rotation_rule,
-        to_world(raw.e_x),
-        to_world(raw.e_y),
-        to_world(raw.e_z),
-    );
+    let axes = world_axes(config.rotation_rule, &crop_grid.direction(), &raw);
     let t4 = Instant::now();
     timings.rotate = t4 - t3;
     let axes = axes?;
+
+    // 5. Confidence: the same crop seen under rotations between the cube's
+    //    symmetries, and where the eyes are against where the pose puts them.
+    let mut views = Vec::with_capacity(config.views);
+    for k in 0..config.views {
+        let direction = crop_grid.direction() * view_rotation(k).matrix();
+        let grid = Grid::centred([n; 3], &direction, [side_mm / n as f64; 3], com)?;
+        let input = unit_resample(&normalised, &grid);
+        let raw = backend.rotation_axes(input.data())?;
+        // A view whose axes cannot be recovered has found no head at all:
+        // it counts as a half-turn away, the widest disagreement.
+        let view = match world_axes(config.rotation_rule, &direction, &raw) {
+            Ok(a) => ViewEstimate {
+                rotation: a.rotation,
+                min_vector_norm: a.norms[1].min(a.norms[2]),
+            },
+            Err(_) => ViewEstimate {
+                rotation: axes.rotation
+                    * e3pose_core::nalgebra::Rotation3::from_axis_angle(
+                        &Vector3::z_axis(),
+                        std::f64::consts::PI,
+                    ),
+                min_vector_norm: 0.0,
+            },
+        };
+        views.push(view);
+    }
+    let signals = Signals::new(
+        &axes.rotation,
+        axes.norms,
+        axes.orthogonality_residual,
+        &views,
+        &com,
+        eyes,
+        brain_volume_ml,
+    );
+    let confidence = match &config.calibration {
+        Some(cal) => cal.assess(signals),
+        None => Confidence::uncalibrated(signals),
+    };
+    let t5 = Instant::now();
+    timings.confidence = t5 - t4;
 
     Ok(PoseEstimate {
         pose: Pose::new(axes.rotation, com.coords),
@@ -214,11 +261,47 @@ fn run_stages(
         unet_grid,
         brain_mask,
         crop_grid,
+        confidence,
         timings: StageTimings {
-            total: t4 - t0,
+            total: t5 - t0,
             ..*timings
         },
     })
+}
+
+/// The eyes' posterior-weighted centre over [`EYE_SOFT_THRESHOLD`] on the
+/// U-Net grid, in world coordinates, and the summed posterior.
+fn eye_evidence(p: &ndarray::ArrayView3<f32>, grid: &Grid) -> Option<EyeEvidence> {
+    let (mut mass, mut sum) = (0.0f64, Vector3::zeros());
+    for ((i, j, k), &v) in p.indexed_iter() {
+        if v > EYE_SOFT_THRESHOLD {
+            let w = f64::from(v);
+            mass += w;
+            sum += w * Vector3::new(i as f64, j as f64, k as f64);
+        }
+    }
+    (mass > 0.0).then(|| EyeEvidence {
+        centre: grid.voxel_to_world(e3pose_core::nalgebra::Point3::from(sum / mass)),
+        mass,
+    })
+}
+
+/// The network's axes, which live in a crop's tensor axes, taken to world by
+/// the crop's direction cosines and made a rotation by `rule`.
+fn world_axes(
+    rule: RotationRule,
+    crop_direction: &Matrix3<f64>,
+    raw: &e3pose_kernels::RawAxes,
+) -> Result<AxisEstimate, AxisError> {
+    let to_world = |v: [f32; 3]| -> Vector3<f64> {
+        crop_direction * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+    };
+    rotation_by_rule(
+        rule,
+        to_world(raw.e_x),
+        to_world(raw.e_y),
+        to_world(raw.e_z),
+    )
 }
 
 /// The volume min-max scaled to [0, 1]: what every network input is cut from.

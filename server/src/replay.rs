@@ -253,13 +253,20 @@ pub fn replay_offline(
         .as_ref()
         .and_then(|f| f.centre.as_ref())
         .map(|c| Point3::new(c.x, c.y, c.z));
+    let tracking = crate::tracking::TrackingConfig {
+        slice_delay_s: recording.started.slice_delay_s,
+        ..Default::default()
+    };
+    let mode = crate::convert::tracking_mode_from_wire(recorded_tracking(recording) as i32)
+        .unwrap_or_default();
     let session = Session::new(
         recording.started.session_id.clone(),
         plan,
         model.id.clone(),
         None,
         fov,
-    );
+    )
+    .with_tracking(mode, &tracking);
     let mut backend = (model.factory)().map_err(|e| ReplayError::Backend(e.to_string()))?;
     let total = recording.exchanges.len();
     let mut out = Vec::with_capacity(total);
@@ -277,6 +284,7 @@ pub fn replay_offline(
                         let est = estimate_pose(backend.as_mut(), &model.preprocess, &volume);
                         Outcome::Prescription(Box::new(session.prescribe(
                             x.navigator.index,
+                            x.navigator.acquisition_time_s,
                             &est,
                             limits,
                         )))
@@ -288,6 +296,15 @@ pub fn replay_offline(
         progress(n + 1, total);
     }
     Ok(out)
+}
+
+/// The tracking a recorded session ran with. Recordings made before the
+/// server tracked the head carry none: they ran raw.
+fn recorded_tracking(recording: &Recording) -> v1::Tracking {
+    match v1::Tracking::try_from(recording.started.tracking) {
+        Ok(v1::Tracking::Unspecified) | Err(_) => v1::Tracking::Raw,
+        Ok(t) => t,
+    }
 }
 
 /// Sends every recorded navigator to a live server at `addr` in a new
@@ -306,6 +323,7 @@ pub async fn replay_live(
     request.options = Some(v1::SessionOptions {
         record: Some(false),
         label: "replay".into(),
+        tracking: Some(recorded_tracking(recording) as i32),
     });
     let session = link.open(request).await?.session_id;
     let total = recording.exchanges.len();

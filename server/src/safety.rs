@@ -70,6 +70,10 @@ pub struct SafetyLimits {
     /// Largest plausible change between consecutive navigators.
     pub max_rotation_jump_deg: f64,
     pub max_translation_jump_mm: f64,
+    /// Largest calibrated P(rotation error > 30°) an OK estimate may have;
+    /// unset, the model bundle's own threshold (`confidence.json`). Without
+    /// a calibration in the bundle there is no such check.
+    pub max_miss_probability: Option<f64>,
 }
 
 impl Default for SafetyLimits {
@@ -81,6 +85,7 @@ impl Default for SafetyLimits {
             max_orthogonality_residual: 0.8,
             max_rotation_jump_deg: 60.0,
             max_translation_jump_mm: 30.0,
+            max_miss_probability: None,
         }
     }
 }
@@ -107,7 +112,41 @@ pub fn implausibilities(limits: &SafetyLimits, est: &PoseEstimate) -> Vec<String
             est.axes.orthogonality_residual, limits.max_orthogonality_residual
         ));
     }
+    let c = &est.confidence;
+    if c.is_calibrated() {
+        let limit = limits
+            .max_miss_probability
+            .unwrap_or(c.max_miss_probability);
+        if c.p_error_over_30 > limit {
+            why.push(format!(
+                "low confidence: P(error > 30°) = {:.2} > {limit:.2} ({})",
+                c.p_error_over_30,
+                describe_signals(&c.signals)
+            ));
+        }
+    }
     why
+}
+
+/// The signals behind a low confidence, in words for the operator.
+fn describe_signals(s: &crate::confidence::Signals) -> String {
+    let mut parts = Vec::new();
+    if s.views > 0 {
+        parts.push(format!(
+            "rotated views disagree by {:.0}° (median of {})",
+            s.view_spread_median_deg, s.views
+        ));
+    }
+    if s.eyes_found {
+        parts.push(format!(
+            "eyes {:.0}° from where the pose puts them",
+            s.eye_direction_error_deg
+        ));
+    } else {
+        parts.push("no eyes found".into());
+    }
+    parts.push(format!("weakest axis agreement {:.2}", s.min_vector_norm));
+    parts.join(", ")
 }
 
 /// Why the step from the previous good pose is beyond physiological motion.
@@ -255,6 +294,15 @@ pub(crate) fn test_estimate(pose: Pose) -> PoseEstimate {
         unet_grid: grid.clone(),
         brain_mask: mask,
         crop_grid: grid,
+        confidence: crate::confidence::Confidence::uncalibrated(crate::confidence::Signals::new(
+            &pose.rotation,
+            [0.9; 3],
+            0.01,
+            &[],
+            &e3pose_core::nalgebra::Point3::origin(),
+            None,
+            200.0,
+        )),
         timings: Default::default(),
     }
 }

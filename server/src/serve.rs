@@ -111,6 +111,7 @@ pub async fn start_secured(
             by_default: config.recording.enabled,
         },
         dashboard,
+        tracking: config.tracking.clone(),
     });
 
     // The bridges bind first: once the gRPC port accepts, every port does.

@@ -16,12 +16,77 @@ use crate::convert::{plane_to_wire, point3, pose_to_wire};
 use crate::pipeline::{PipelineError, PoseEstimate};
 use crate::recorder::Recorder;
 use crate::safety::{NavigatorPose, Reference, SafetyLimits, Verdict, judge};
+use crate::tracking::{Applied, Tracker, TrackingConfig};
 
 #[derive(Debug, Default)]
 pub struct SessionState {
     /// The last confirmed pose and the jump waiting to be confirmed.
     pub reference: Reference,
     pub fov_centre: Option<Point3<f64>>,
+    pub mode: TrackingMode,
+    /// The head's track (none for a `Raw` session).
+    pub tracker: Option<Tracker>,
+}
+
+/// How a session's replies follow the head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TrackingMode {
+    /// Each reply follows its own navigator's estimate (or the last
+    /// confirmed pose), as the safety table decides.
+    #[default]
+    Raw,
+    /// Replies follow the track at the navigator's time.
+    Tracked,
+    /// Replies follow the track, predicted to the slice's acquisition time.
+    Predicted,
+}
+
+impl TrackingMode {
+    /// The mode a server's `[tracking]` settings give a session by default.
+    pub fn configured(c: &TrackingConfig) -> Self {
+        match (c.enabled, c.predict) {
+            (false, _) => Self::Raw,
+            (true, false) => Self::Tracked,
+            (true, true) => Self::Predicted,
+        }
+    }
+}
+
+/// Where a reply's pose came from (the wire's `PoseSource`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Source {
+    Estimate = v1::PoseSource::Estimate as isize,
+    Confirmed = v1::PoseSource::Confirmed as isize,
+    Tracked = v1::PoseSource::Tracked as isize,
+    Predicted = v1::PoseSource::Predicted as isize,
+}
+
+/// How much less an estimate counts in the track: its measurement noise
+/// grows with the calibrated P(error > 15°), from 1× (sure) to 5× (a miss).
+fn measurement_noise_scale(est: &PoseEstimate) -> f64 {
+    let p = est.confidence.p_error_over_15;
+    if p.is_finite() { 1.0 + 4.0 * p } else { 1.0 }
+}
+
+/// The pose a reply sends: for a tracking session whose track has begun,
+/// the track at the navigator's time (or predicted to the slice's); else
+/// `pose` as the safety table chose it.
+fn tracked(
+    tracker: Option<&Tracker>,
+    mode: TrackingMode,
+    time_s: f64,
+    pose: Pose,
+    source: Source,
+) -> (Pose, Source, f64) {
+    let ahead = match mode {
+        TrackingMode::Predicted => tracker.map_or(0.0, |t| t.config().slice_delay_s),
+        _ => 0.0,
+    };
+    match tracker.and_then(|t| t.pose_at(time_s + ahead)) {
+        Some(p) if ahead > 0.0 => (p, Source::Predicted, ahead),
+        Some(p) => (p, Source::Tracked, 0.0),
+        None => (pose, source, 0.0),
+    }
 }
 
 #[derive(Debug)]
@@ -58,8 +123,8 @@ impl Session {
             plan,
             model_id,
             state: Mutex::new(SessionState {
-                reference: Reference::default(),
                 fov_centre,
+                ..SessionState::default()
             }),
             recorder: Mutex::new(recorder),
             navigators: AtomicU32::new(0),
@@ -85,11 +150,27 @@ impl Session {
         }
     }
 
-    /// Turns a pipeline outcome for navigator `index` into the prescription,
-    /// updating the session's reference by the safety rules.
+    /// Makes the session follow the head by `mode` (a new session is `Raw`).
+    pub fn with_tracking(self, mode: TrackingMode, config: &TrackingConfig) -> Self {
+        {
+            let mut state = self.state.lock();
+            state.mode = mode;
+            state.tracker = (mode != TrackingMode::Raw).then(|| Tracker::new(config.clone()));
+        }
+        self
+    }
+
+    pub fn tracking_mode(&self) -> TrackingMode {
+        self.state.lock().mode
+    }
+
+    /// Turns a pipeline outcome for navigator `index`, acquired at `time_s`,
+    /// into the prescription, updating the session's reference by the safety
+    /// rules and its track (if it has one).
     pub fn prescribe(
         &self,
         index: u32,
+        time_s: f64,
         outcome: &Result<PoseEstimate, PipelineError>,
         limits: &SafetyLimits,
     ) -> v1::Prescription {
@@ -108,26 +189,72 @@ impl Session {
             return reply;
         };
         let mut state = self.state.lock();
-        let reference = &mut state.reference;
+        let SessionState {
+            reference,
+            tracker,
+            mode,
+            fov_centre,
+        } = &mut *state;
         let dropped = reference.pending.map(|j| j.index);
-        let (status, reason, pose) = match outcome {
+        let (status, reason, sent) = match outcome {
             Ok(est) => {
                 reply.brain_volume_ml = est.brain_volume_ml;
                 reply.axis_norms = est.axes.norms.to_vec();
+                reply.estimated_pose = Some(pose_to_wire(&est.pose));
+                let c = &est.confidence;
+                if c.is_calibrated() {
+                    reply.p_error_over_30 = Some(c.p_error_over_30);
+                    reply.p_error_over_15 = Some(c.p_error_over_15);
+                }
                 let verdict = judge(limits, est, index, reference);
-                reference.update(index, est.pose, &verdict);
-                match verdict {
-                    Verdict::Ok => (v1::Status::Ok, String::new(), Some(est.pose)),
-                    Verdict::ConfirmsJump { jump, why } => (
+                // The track takes what the safety table accepts; an accepted
+                // estimate that the track's gate sets aside is not OK and
+                // does not become the reference.
+                let mut gated = None;
+                if let Some(t) = tracker.as_mut() {
+                    let noise = measurement_noise_scale(est);
+                    match &verdict {
+                        Verdict::Ok => {
+                            if let Applied::Gated { distance2 } =
+                                t.measure(time_s, &est.pose, noise)
+                            {
+                                gated = Some((distance2, t.config().gate_chi2));
+                            }
+                        }
+                        Verdict::ConfirmsJump { .. } => {
+                            t.reset();
+                            t.measure(time_s, &est.pose, noise);
+                        }
+                        _ => {}
+                    }
+                }
+                if gated.is_none() {
+                    reference.update(index, est.pose, &verdict);
+                }
+                match (verdict, gated) {
+                    (Verdict::Ok, Some((d2, gate))) => (
+                        v1::Status::LowConfidence,
+                        format!(
+                            "disagrees with the tracked head motion (Mahalanobis d² {d2:.0} > \
+                             {gate}); sending the tracked pose, not kept as the reference"
+                        ),
+                        reference.confirmed.map(|c| (c.pose, Source::Confirmed)),
+                    ),
+                    (Verdict::Ok, None) => (
+                        v1::Status::Ok,
+                        String::new(),
+                        Some((est.pose, Source::Estimate)),
+                    ),
+                    (Verdict::ConfirmsJump { jump, why }, _) => (
                         v1::Status::Ok,
                         format!(
                             "confirms the jump at navigator {} ({}); this pose is the new reference",
                             jump.index,
                             why.join("; ")
                         ),
-                        Some(est.pose),
+                        Some((est.pose, Source::Estimate)),
                     ),
-                    Verdict::Jump { why, keep } => (
+                    (Verdict::Jump { why, keep }, _) => (
                         v1::Status::LowConfidence,
                         format!(
                             "{} from the last confirmed pose (navigator {}); unconfirmed: \
@@ -135,23 +262,26 @@ impl Session {
                             why.join("; "),
                             keep.index
                         ),
-                        Some(keep.pose),
+                        Some((keep.pose, Source::Confirmed)),
                     ),
-                    Verdict::Implausible {
-                        why,
-                        keep: Some(keep),
-                    } => (
+                    (
+                        Verdict::Implausible {
+                            why,
+                            keep: Some(keep),
+                        },
+                        _,
+                    ) => (
                         v1::Status::Fallback,
                         format!("{}; {}", why.join("; "), keeping(&keep, dropped)),
-                        Some(keep.pose),
+                        Some((keep.pose, Source::Confirmed)),
                     ),
-                    Verdict::Implausible { why, keep: None } => (
+                    (Verdict::Implausible { why, keep: None }, _) => (
                         v1::Status::LowConfidence,
                         format!(
                             "{}; no confirmed pose yet: sent flagged, not kept as the reference",
                             why.join("; ")
                         ),
-                        Some(est.pose),
+                        Some((est.pose, Source::Estimate)),
                     ),
                 }
             }
@@ -161,7 +291,7 @@ impl Session {
                     Some(keep) => (
                         v1::Status::Fallback,
                         format!("{e}; {}", keeping(&keep, dropped)),
-                        Some(keep.pose),
+                        Some((keep.pose, Source::Confirmed)),
                     ),
                     None => (v1::Status::Error, e.to_string(), None),
                 }
@@ -169,18 +299,21 @@ impl Session {
         };
         reply.status = status as i32;
         reply.reason = reason;
-        if let Some(pose) = pose {
+        if let Some((pose, source)) = sent {
+            let (pose, source, ahead) = tracked(tracker.as_ref(), *mode, time_s, pose, source);
+            reply.pose_source = source as i32;
+            reply.predicted_ahead_s = ahead;
             follow(&mut reply, &pose, plane);
-            state.fov_centre = Some(Point3::from(pose.translation));
+            *fov_centre = Some(Point3::from(pose.translation));
         }
         reply
     }
 
     /// The answer to a navigator that was not processed (superseded,
     /// overload, deadline, shutdown, internal error): the last confirmed
-    /// pose if there is one. It says nothing about the head, so a pending
-    /// jump stays pending.
-    pub fn unprocessed(&self, index: u32, why: &str) -> v1::Prescription {
+    /// pose if there is one (or the track, for a tracking session). It says
+    /// nothing about the head, so a pending jump stays pending.
+    pub fn unprocessed(&self, index: u32, time_s: f64, why: &str) -> v1::Prescription {
         let state = self.state.lock();
         let mut reply = v1::Prescription {
             session_id: self.id.clone(),
@@ -196,7 +329,16 @@ impl Session {
             (Some(keep), Some(plane)) => {
                 reply.status = v1::Status::Fallback as i32;
                 reply.reason = format!("{why}; {}", keeping(&keep, None));
-                follow(&mut reply, &keep.pose, plane);
+                let (pose, source, ahead) = tracked(
+                    state.tracker.as_ref(),
+                    state.mode,
+                    time_s,
+                    keep.pose,
+                    Source::Confirmed,
+                );
+                reply.pose_source = source as i32;
+                reply.predicted_ahead_s = ahead;
+                follow(&mut reply, &pose, plane);
             }
             _ => reply.status = v1::Status::Error as i32,
         }
@@ -327,7 +469,7 @@ mod tests {
     }
 
     fn run(s: &Session, k: u32, outcome: Result<PoseEstimate, PipelineError>) -> v1::Prescription {
-        s.prescribe(k, &outcome, &SafetyLimits::default())
+        s.prescribe(k, 2.0 * k as f64, &outcome, &SafetyLimits::default())
     }
 
     /// The reply follows exactly `pose`: T, T·P for its slice, the FOV centre.
@@ -532,7 +674,7 @@ mod tests {
             "deadline: waited 900 ms for a worker; with ~300 ms of compute the reply would miss the 1000 ms budget",
         ];
         for (k, why) in (2..).zip(whys) {
-            let p = s.unprocessed(k, why);
+            let p = s.unprocessed(k, 2.0 * k as f64, why);
             assert_eq!(p.status, FALLBACK);
             assert_eq!(
                 p.reason,
@@ -551,12 +693,12 @@ mod tests {
     #[test]
     fn unprocessed_navigators_without_a_confirmed_pose_are_errors() {
         let s = session();
-        let p = s.unprocessed(0, "server overloaded");
+        let p = s.unprocessed(0, 0.0, "server overloaded");
         assert_eq!((p.status, p.reason.as_str()), (ERROR, "server overloaded"));
         assert_eq!(p.pose, None);
         // An implausible first estimate is not a pose to fall back to.
         run(&s, 1, implausible(head(1)));
-        let p = s.unprocessed(2, "superseded by a newer navigator");
+        let p = s.unprocessed(2, 4.0, "superseded by a newer navigator");
         assert_eq!(p.status, ERROR);
         assert_eq!(p.pose, None);
     }
@@ -612,5 +754,167 @@ mod tests {
         assert_eq!(p.status, ERROR);
         assert!(p.reason.contains("beyond the stack plan"), "{}", p.reason);
         assert_eq!(confirmed(&s), Some((0, head(0))));
+    }
+
+    // Tracking and confidence.
+
+    fn tracked_session(mode: TrackingMode, config: &TrackingConfig) -> Session {
+        let plan = StackPlan::parallel(Orientation::Axial, 24, 3.0, 3.0).expect("plan");
+        Session::new("t".into(), plan, "test".into(), None, None).with_tracking(mode, config)
+    }
+
+    /// A head turning at 1.5°/s about a fixed axis, drifting 0.5 mm/s; a
+    /// navigator every 2 s.
+    fn moving_head(time_s: f64) -> Pose {
+        Pose::new(
+            Rotation3::from_axis_angle(&Vector3::z_axis(), (1.5 * time_s).to_radians())
+                * Rotation3::from_euler_angles(0.3, -0.2, 1.0),
+            Vector3::new(10.0 + 0.5 * time_s, -25.0, 40.0),
+        )
+    }
+
+    fn sent(p: &v1::Prescription) -> Pose {
+        pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid")
+    }
+
+    fn degrees_between(a: &Pose, b: &Pose) -> f64 {
+        e3pose_core::metrics::rotation_error(&a.rotation, &b.rotation).to_degrees()
+    }
+
+    #[test]
+    fn a_raw_session_names_where_each_pose_came_from() {
+        let s = session();
+        assert_eq!(s.tracking_mode(), TrackingMode::Raw);
+        let p = run(&s, 0, good(head(0)));
+        assert_eq!(p.pose_source, v1::PoseSource::Estimate as i32);
+        assert_eq!(p.predicted_ahead_s, 0.0);
+        assert_eq!(p.estimated_pose, Some(pose_to_wire(&head(0))));
+        let p = run(&s, 1, implausible(head(1)));
+        assert_eq!(p.pose_source, v1::PoseSource::Confirmed as i32);
+        assert_eq!(p.estimated_pose, Some(pose_to_wire(&head(1))));
+        // An uncalibrated model reports no miss probability.
+        assert_eq!((p.p_error_over_30, p.p_error_over_15), (None, None));
+    }
+
+    #[test]
+    fn a_predicting_session_prescribes_for_the_slice_time() {
+        let config = TrackingConfig::default();
+        let predicted = tracked_session(TrackingMode::Predicted, &config);
+        let tracked = tracked_session(TrackingMode::Tracked, &config);
+        let (mut last_p, mut last_t) = (None, None);
+        for k in 0..12 {
+            let t = 2.0 * k as f64;
+            let est = good(moving_head(t));
+            last_p = Some(predicted.prescribe(k, t, &est, &SafetyLimits::default()));
+            last_t = Some(tracked.prescribe(k, t, &est, &SafetyLimits::default()));
+        }
+        let (p, t) = (last_p.expect("replies"), last_t.expect("replies"));
+        assert_eq!((p.status, t.status), (OK, OK));
+        assert_eq!(p.pose_source, v1::PoseSource::Predicted as i32);
+        assert_eq!(p.predicted_ahead_s, 1.0);
+        assert_eq!(t.pose_source, v1::PoseSource::Tracked as i32);
+        // Navigator 11 is at 22 s; its slice at 23 s.
+        let at_slice = moving_head(23.0);
+        assert!(
+            degrees_between(&sent(&p), &at_slice) < 0.3,
+            "{}",
+            degrees_between(&sent(&p), &at_slice)
+        );
+        assert!((sent(&p).translation - at_slice.translation).norm() < 0.2);
+        assert!(degrees_between(&sent(&t), &moving_head(22.0)) < 0.3);
+        // Raw lags by the delay's motion (1.5°).
+        assert!((degrees_between(&moving_head(22.0), &at_slice) - 1.5).abs() < 1e-6);
+        // The FOV centre follows the pose sent.
+        assert_eq!(
+            p.next_fov_centre,
+            Some(point3(&Point3::from(sent(&p).translation)))
+        );
+    }
+
+    #[test]
+    fn a_tracked_session_keeps_the_track_through_a_flip_and_a_failure() {
+        let s = tracked_session(TrackingMode::Tracked, &TrackingConfig::default());
+        for k in 0..5 {
+            run(&s, k, good(head(0)));
+        }
+        // The flip: the table holds it back as an unconfirmed jump; the track is untouched.
+        let p = run(&s, 5, good(turned_about_ez(&head(0), 180.0)));
+        assert_eq!(p.status, LOW);
+        assert_eq!(p.pose_source, v1::PoseSource::Tracked as i32);
+        assert!(degrees_between(&sent(&p), &head(0)) < 0.1);
+        let p = run(&s, 6, failed());
+        assert_eq!(p.status, FALLBACK);
+        assert!(degrees_between(&sent(&p), &head(0)) < 0.1);
+        let p = s.unprocessed(7, 14.0, "server overloaded");
+        assert_eq!(p.pose_source, v1::PoseSource::Tracked as i32);
+        assert!(degrees_between(&sent(&p), &head(0)) < 0.1);
+        let p = run(&s, 8, good(head(0)));
+        assert_eq!((p.status, p.reason.as_str()), (OK, ""));
+    }
+
+    #[test]
+    fn an_estimate_the_track_gates_is_not_ok_and_not_the_reference() {
+        // A calm head (little process noise): a 50° turn in 2 s is an outlier
+        // for the track, though within the table's 60° motion limit.
+        let calm = TrackingConfig {
+            process_rotation: 0.5,
+            ..TrackingConfig::default()
+        };
+        let s = tracked_session(TrackingMode::Tracked, &calm);
+        for k in 0..6 {
+            run(&s, k, good(head(0)));
+        }
+        let odd = turned_about_ez(&head(0), 50.0);
+        let p = run(&s, 6, good(odd));
+        assert_eq!(p.status, LOW);
+        assert!(
+            p.reason
+                .starts_with("disagrees with the tracked head motion"),
+            "{}",
+            p.reason
+        );
+        assert!(degrees_between(&sent(&p), &head(0)) < 0.1);
+        assert_eq!(confirmed(&s), Some((5, head(0))));
+        // Seen again, it is the head that moved: the track restarts on it.
+        let p = run(&s, 7, good(odd));
+        assert_eq!(p.status, OK);
+        assert!(degrees_between(&sent(&p), &odd) < 1e-6);
+        assert_eq!(confirmed(&s), Some((7, odd)));
+    }
+
+    #[test]
+    fn a_confident_miss_is_never_ok_and_never_the_reference() {
+        let s = session();
+        run(&s, 0, good(head(0)));
+        let mut miss = test_estimate(turned_about_ez(&head(0), 20.0));
+        miss.confidence.p_error_over_30 = 0.7;
+        miss.confidence.p_error_over_15 = 0.9;
+        miss.confidence.max_miss_probability = 0.25;
+        let p = run(&s, 1, Ok(miss.clone()));
+        assert_eq!(p.status, FALLBACK);
+        assert!(
+            p.reason
+                .starts_with("low confidence: P(error > 30°) = 0.70 > 0.25"),
+            "{}",
+            p.reason
+        );
+        assert_follows(&s, &p, &head(0));
+        assert_eq!(
+            (p.p_error_over_30, p.p_error_over_15),
+            (Some(0.7), Some(0.9))
+        );
+        assert_eq!(confirmed(&s), Some((0, head(0))));
+        // The configured limit overrides the bundle's.
+        let lenient = SafetyLimits {
+            max_miss_probability: Some(0.8),
+            ..SafetyLimits::default()
+        };
+        let p = s.prescribe(2, 4.0, &Ok(miss.clone()), &lenient);
+        assert_eq!(p.status, OK);
+        // As the first estimate of a session it is flagged, never OK.
+        let fresh = session();
+        let p = run(&fresh, 0, Ok(miss));
+        assert_eq!(p.status, LOW);
+        assert_eq!(confirmed(&fresh), None);
     }
 }

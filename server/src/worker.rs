@@ -165,9 +165,11 @@ impl WorkerPool {
         }
         let key = job.session.id.clone();
         if let Some(old) = q.pending.remove(&key) {
-            let reply = old
-                .session
-                .unprocessed(old.navigator.index, "superseded by a newer navigator");
+            let reply = old.session.unprocessed(
+                old.navigator.index,
+                old.navigator.acquisition_time_s,
+                "superseded by a newer navigator",
+            );
             finish(
                 &self.shared.metrics,
                 &self.shared.dashboard,
@@ -259,7 +261,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                 budget.as_millis()
             );
             tracing::warn!(session = %session.id, index = navigator.index, waited_ms = waited.as_millis() as u64, "navigator answered unestimated: it would miss the reply budget");
-            let p = session.unprocessed(navigator.index, &why);
+            let p = session.unprocessed(navigator.index, navigator.acquisition_time_s, &why);
             finish(&shared.metrics, &shared.dashboard, &session, &navigator, &p);
             let _ = reply.send(Ok(p));
             continue;
@@ -279,8 +281,11 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                 if let Ok(b) = (shared.model.factory)() {
                     backend = b;
                 }
-                let p = session
-                    .unprocessed(navigator.index, "internal error while estimating the pose");
+                let p = session.unprocessed(
+                    navigator.index,
+                    navigator.acquisition_time_s,
+                    "internal error while estimating the pose",
+                );
                 finish(&shared.metrics, &shared.dashboard, &session, &navigator, &p);
                 (Ok(p), None)
             }
@@ -313,7 +318,12 @@ fn process(
     let decode_s = t0.elapsed().as_secs_f64();
     let mut stages = StageTimings::default();
     let outcome = estimate_pose_timed(backend, &shared.model.preprocess, &volume, &mut stages);
-    let mut reply = session.prescribe(navigator.index, &outcome, &shared.settings.limits);
+    let mut reply = session.prescribe(
+        navigator.index,
+        navigator.acquisition_time_s,
+        &outcome,
+        &shared.settings.limits,
+    );
     let m = &shared.metrics;
     if let Some(why) = backend.take_fallback_notice() {
         flag_backend_fallback(m, session, &mut reply, why);
@@ -333,11 +343,13 @@ fn process(
     timings.segment_ms = t.segment.as_secs_f64() * 1e3;
     timings.crop_ms = t.crop.as_secs_f64() * 1e3;
     timings.rotate_ms = t.rotate.as_secs_f64() * 1e3;
+    timings.confidence_ms = t.confidence.as_secs_f64() * 1e3;
     for (stage, d) in [
         ("preprocess", t.preprocess),
         ("segment", t.segment),
         ("crop", t.crop),
         ("rotate", t.rotate),
+        ("confidence", t.confidence),
     ] {
         if !d.is_zero() {
             m.observe_stage(stage, d.as_secs_f64());

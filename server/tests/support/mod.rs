@@ -123,6 +123,8 @@ pub fn config() -> PreprocessConfig {
         crop_fraction: 0.6,
         e3cnn_size: 32,
         rotation_rule: e3pose_core::RotationRule::SvdPseudovectorSign,
+        views: 0,
+        calibration: None,
     }
 }
 
