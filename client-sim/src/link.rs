@@ -450,3 +450,223 @@ impl PoseLink for GrpcLink {
         })
     }
 }
+
+/// Injected outliers: with probability `probability` per navigator (decided
+/// from `seed` and the navigator's index alone, so every run of the same
+/// stack flips the same navigators), the navigator goes out with its affine
+/// turned by 180° about the axis through its FOV centre along its third
+/// voxel axis. The voxels are untouched: the server sees the real head
+/// turned half a turn, while the head did not move.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlipInjection {
+    /// Per-navigator flip probability, in [0, 1].
+    pub probability: f64,
+    pub seed: u64,
+}
+
+/// The stream of [`crate::rng::derive_seed`] the flip draws come from.
+const FLIP_STREAM: u64 = 0x464c_4950;
+
+impl FlipInjection {
+    /// Whether navigator `index` is flipped.
+    pub fn flips(&self, index: u32) -> bool {
+        if self.probability <= 0.0 {
+            return false;
+        }
+        let draw = crate::rng::derive_seed(self.seed, index as u64, FLIP_STREAM);
+        // 53 high bits: uniform in [0, 1).
+        let u = (draw >> 11) as f64 / (1u64 << 53) as f64;
+        u < self.probability
+    }
+}
+
+/// `affine` (voxel → world) turned by 180° about the axis through the
+/// centre of a `dims` grid ((dims − 1)/2 in voxels) along its third voxel
+/// axis: T(c)·R(k̂, π)·T(−c)·A.
+pub fn half_turned_affine(
+    affine: &nalgebra::Matrix4<f64>,
+    dims: [usize; 3],
+) -> nalgebra::Matrix4<f64> {
+    use nalgebra::{Point3, Rotation3, Translation3, Unit, Vector3};
+    let centre = affine.transform_point(&Point3::new(
+        (dims[0] as f64 - 1.0) / 2.0,
+        (dims[1] as f64 - 1.0) / 2.0,
+        (dims[2] as f64 - 1.0) / 2.0,
+    ));
+    let k: Vector3<f64> = affine.fixed_view::<3, 1>(0, 2).into_owned();
+    let axis = Unit::try_new(k, 1e-12).unwrap_or_else(Vector3::z_axis);
+    let turn = Translation3::from(centre.coords).to_homogeneous()
+        * Rotation3::from_axis_angle(&axis, std::f64::consts::PI).to_homogeneous()
+        * Translation3::from(-centre.coords).to_homogeneous();
+    turn * affine
+}
+
+/// The navigator with its affine half-turned (see [`half_turned_affine`]);
+/// unchanged when its dims or affine cannot be read (the server then
+/// rejects it as it would the original).
+pub fn half_turned_navigator(mut navigator: v1::Navigator) -> v1::Navigator {
+    if let (&[a, b, c], 16) = (&navigator.dims[..], navigator.affine.len()) {
+        let affine = nalgebra::Matrix4::from_row_slice(&navigator.affine);
+        let turned = half_turned_affine(&affine, [a as usize, b as usize, c as usize]);
+        navigator.affine = crate::wire::affine_to_wire(&turned);
+    }
+    navigator
+}
+
+/// A link that injects [`FlipInjection`] outliers into another link and
+/// remembers which navigators it flipped.
+#[derive(Debug)]
+pub struct FlipLink<L> {
+    inner: L,
+    injection: FlipInjection,
+    injected: Vec<u32>,
+}
+
+impl<L> FlipLink<L> {
+    pub fn new(inner: L, injection: FlipInjection) -> Self {
+        FlipLink {
+            inner,
+            injection,
+            injected: Vec::new(),
+        }
+    }
+
+    /// Indices of the navigators sent flipped, in sending order.
+    pub fn injected(&self) -> &[u32] {
+        &self.injected
+    }
+
+    pub fn into_inner(self) -> L {
+        self.inner
+    }
+}
+
+impl<L: PoseLink> PoseLink for FlipLink<L> {
+    async fn open(
+        &mut self,
+        request: v1::StartSessionRequest,
+    ) -> Result<v1::StartSessionResponse, LinkError> {
+        self.inner.open(request).await
+    }
+
+    async fn exchange(&mut self, navigator: v1::Navigator) -> Result<v1::Prescription, LinkError> {
+        let navigator = if self.injection.flips(navigator.index) {
+            self.injected.push(navigator.index);
+            half_turned_navigator(navigator)
+        } else {
+            navigator
+        };
+        self.inner.exchange(navigator).await
+    }
+
+    fn take_stray(&mut self) -> Vec<v1::Prescription> {
+        self.inner.take_stray()
+    }
+
+    fn carries_status(&self) -> bool {
+        self.inner.carries_status()
+    }
+
+    async fn close(&mut self) -> Result<Closed, LinkError> {
+        self.inner.close().await
+    }
+}
+
+#[cfg(test)]
+mod flip_tests {
+    use super::*;
+    use nalgebra::{Matrix4, Point3, Rotation3, Vector3};
+
+    fn affine() -> Matrix4<f64> {
+        // 3 mm voxels, a little rotated, off-centre.
+        let r = Rotation3::from_euler_angles(0.1, -0.2, 0.3).matrix() * 3.0;
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+        m[(0, 3)] = -70.0;
+        m[(1, 3)] = 20.0;
+        m[(2, 3)] = 5.0;
+        m
+    }
+
+    #[test]
+    fn the_turn_is_exactly_half_a_turn_about_the_fov_centre() {
+        let (a, dims) = (affine(), [54usize, 54, 20]);
+        let t = half_turned_affine(&a, dims);
+        let ijk = |i: f64, j: f64, k: f64| Point3::new(i, j, k);
+        let centre = ijk(26.5, 26.5, 9.5);
+        // The centre stays; the k axis stays; the i and j axes reverse.
+        let (c0, c1) = (a.transform_point(&centre), t.transform_point(&centre));
+        assert!((c0 - c1).norm() < 1e-9);
+        let col = |m: &Matrix4<f64>, c: usize| -> Vector3<f64> {
+            m.fixed_view::<3, 1>(0, c).into_owned()
+        };
+        assert!((col(&t, 0) + col(&a, 0)).norm() < 1e-9);
+        assert!((col(&t, 1) + col(&a, 1)).norm() < 1e-9);
+        assert!((col(&t, 2) - col(&a, 2)).norm() < 1e-9);
+        // The change of world frame is a proper rotation by exactly π.
+        let d = t * a.try_inverse().expect("invertible");
+        let r = d.fixed_view::<3, 3>(0, 0).into_owned();
+        assert!((r.determinant() - 1.0).abs() < 1e-9);
+        assert!(
+            (r.trace() - (-1.0)).abs() < 1e-9,
+            "angle π: trace = 1 + 2 cos π"
+        );
+        // Twice is the identity.
+        let twice = half_turned_affine(&t, dims);
+        assert!((twice - a).norm() < 1e-9);
+        // A corner goes to the mirror point through the axis.
+        let corner = ijk(0.0, 0.0, 9.5);
+        let opposite = ijk(53.0, 53.0, 9.5);
+        assert!((t.transform_point(&corner) - a.transform_point(&opposite)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn the_navigator_keeps_its_voxels_and_only_its_affine_turns() {
+        let nav = v1::Navigator {
+            index: 3,
+            dims: vec![54, 54, 20],
+            voxels: vec![7; 16],
+            affine: crate::wire::affine_to_wire(&affine()),
+            ..Default::default()
+        };
+        let turned = half_turned_navigator(nav.clone());
+        assert_eq!(turned.voxels, nav.voxels);
+        assert_eq!(turned.dims, nav.dims);
+        let expect = half_turned_affine(&affine(), [54, 54, 20]);
+        assert_eq!(turned.affine, crate::wire::affine_to_wire(&expect));
+        // Unreadable dims: sent as it was.
+        let odd = v1::Navigator {
+            dims: vec![54, 54],
+            ..nav.clone()
+        };
+        assert_eq!(half_turned_navigator(odd.clone()), odd);
+    }
+
+    #[test]
+    fn injection_is_deterministic_and_near_its_rate() {
+        let inj = FlipInjection {
+            probability: 0.1,
+            seed: 700_123,
+        };
+        let a: Vec<u32> = (0..10_000).filter(|&k| inj.flips(k)).collect();
+        let b: Vec<u32> = (0..10_000).filter(|&k| inj.flips(k)).collect();
+        assert_eq!(a, b);
+        assert!((900..1100).contains(&a.len()), "{}", a.len());
+        let other = FlipInjection {
+            seed: 700_124,
+            ..inj
+        };
+        let c: Vec<u32> = (0..10_000).filter(|&k| other.flips(k)).collect();
+        assert_ne!(a, c);
+        let never = FlipInjection {
+            probability: 0.0,
+            ..inj
+        };
+        assert!((0..1000).all(|k| !never.flips(k)));
+        let always = FlipInjection {
+            probability: 1.0,
+            ..inj
+        };
+        assert!((0..1000).all(|k| always.flips(k)));
+    }
+}

@@ -24,13 +24,14 @@ use nalgebra::{Point3, Vector3};
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::link::{LinkError, PoseLink};
+use crate::link::{FlipInjection, FlipLink, LinkError, PoseLink};
 use crate::phantom::LABEL_BRAIN;
 use crate::scan::{Pace, ScanConfig, ScanError, ScanReport, run_scan};
 use crate::stats::{StatsError, Wilcoxon, mean_sd, wilcoxon_signed_rank};
 use crate::{MotionModel, Phantom, SimError};
 use e3pose_core::Plane;
 use e3pose_core::geometry::Orientation;
+use e3pose_proto::v1;
 
 /// The PSF is cut where it falls below this fraction of its peak.
 pub const PSF_FLOOR: f64 = 1e-3;
@@ -61,6 +62,57 @@ fn param(name: &'static str, reason: impl Into<String>) -> StudyError {
     }
 }
 
+/// How the server follows the head in one arm of the study: each arm is one
+/// closed-loop run of every stack with `ScanConfig.tracking` set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arm {
+    /// No tracking option sent: the server's `[tracking]` configuration decides
+    /// (the study as it was before arms).
+    ServerDefault,
+    /// Each navigator's own estimate (the safety table's reference pose).
+    Raw,
+    /// The SE(3) constant-velocity filter at navigator time.
+    Tracked,
+    /// The filter extrapolated to navigator time + slice delay.
+    Predicted,
+}
+
+impl Arm {
+    pub fn name(self) -> &'static str {
+        match self {
+            Arm::ServerDefault => "server default",
+            Arm::Raw => "raw",
+            Arm::Tracked => "tracked",
+            Arm::Predicted => "tracked + predicted",
+        }
+    }
+
+    /// The `SessionOptions.tracking` this arm sends.
+    pub fn tracking(self) -> Option<v1::Tracking> {
+        match self {
+            Arm::ServerDefault => None,
+            Arm::Raw => Some(v1::Tracking::Raw),
+            Arm::Tracked => Some(v1::Tracking::Tracked),
+            Arm::Predicted => Some(v1::Tracking::Predicted),
+        }
+    }
+}
+
+impl std::str::FromStr for Arm {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "default" | "server" => Ok(Arm::ServerDefault),
+            "raw" => Ok(Arm::Raw),
+            "tracked" => Ok(Arm::Tracked),
+            "predicted" => Ok(Arm::Predicted),
+            other => Err(format!(
+                "unknown arm {other:?} (default, raw, tracked, predicted)"
+            )),
+        }
+    }
+}
+
 /// What the study runs.
 #[derive(Debug, Clone)]
 pub struct StudyConfig {
@@ -83,6 +135,12 @@ pub struct StudyConfig {
     pub slice_delay_s: f64,
     pub pace: Pace,
     pub record: Option<bool>,
+    /// The arms, each run on every stack (same seed: same phantom and
+    /// trajectory); the first is the one the single-arm table reports.
+    pub arms: Vec<Arm>,
+    /// Per-navigator probability of an injected half-turned affine
+    /// ([`FlipInjection`]); 0: none.
+    pub inject_flips: f64,
 }
 
 impl Default for StudyConfig {
@@ -101,6 +159,8 @@ impl Default for StudyConfig {
             slice_delay_s: 1.0,
             pace: Pace::Fast,
             record: None,
+            arms: vec![Arm::ServerDefault],
+            inject_flips: 0.0,
         }
     }
 }
@@ -144,8 +204,31 @@ impl StudyConfig {
                 ),
             ));
         }
+        if self.arms.is_empty() {
+            return Err(param("arms", "at least one arm is needed"));
+        }
+        for (i, a) in self.arms.iter().enumerate() {
+            if self.arms[..i].contains(a) {
+                return Err(param("arms", format!("{} is given twice", a.name())));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.inject_flips) {
+            return Err(param(
+                "inject flips",
+                format!("{} is not a probability in [0, 1]", self.inject_flips),
+            ));
+        }
         self.motion.validate()?;
         Ok(())
+    }
+
+    /// The flips injected into stack `n`'s navigators: decided from the
+    /// stack's seed and the navigator index, so every arm gets the same.
+    pub fn injection_of(&self, n: usize) -> FlipInjection {
+        FlipInjection {
+            probability: self.inject_flips,
+            seed: crate::rng::derive_seed(self.base_seed.wrapping_add(n as u64), 3, 0x464c_4950),
+        }
     }
 
     /// Gestational age of stack `n`.
@@ -431,15 +514,55 @@ pub struct StackResult {
     pub ga_weeks: f64,
     pub orientation: &'static str,
     pub slices: usize,
-    /// Slices scored both ways (the server had sent a pose by then).
+    /// Slices scored both ways (the server had sent a pose by then), first arm.
     pub scored_slices: usize,
     pub unprescribed: usize,
     pub brain_voxels: usize,
+    /// The first arm's numbers (the single-arm report).
     pub e3pose: MethodMetrics,
     pub motion_blind: MethodMetrics,
     pub session_id: String,
     pub model_id: String,
     pub extra_replies: usize,
+    /// Navigators sent with a half-turned affine (the same in every arm);
+    /// their slices are scored as acquired, with what the server prescribed.
+    pub injected_flips: Vec<u32>,
+    /// Every arm on this stack, in the configured order.
+    pub arms: Vec<ArmResult>,
+}
+
+/// One arm's run of one stack.
+#[derive(Debug, Clone, Serialize)]
+pub struct ArmResult {
+    pub arm: &'static str,
+    pub e3pose: MethodMetrics,
+    /// Motion-blind prescriptions from this run's first returned pose.
+    pub motion_blind: MethodMetrics,
+    pub scored_slices: usize,
+    pub unprescribed: usize,
+    pub status_counts: std::collections::BTreeMap<String, usize>,
+    /// Mean pose error of the replies against the true pose at navigator time.
+    pub pose_error_deg: Option<f64>,
+    pub pose_error_mm: Option<f64>,
+    /// The slices after injected flips, as acquired.
+    pub flipped_slices: Vec<FlippedSlice>,
+    /// Per slice, in order: the reply's status and the slice's obliqueness
+    /// (° against the true target; None while unprescribed).
+    pub slice_statuses: Vec<&'static str>,
+    pub slice_obliqueness_deg: Vec<Option<f64>>,
+    pub session_id: String,
+    pub extra_replies: usize,
+}
+
+/// What became of the slice after an injected flip.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FlippedSlice {
+    pub index: u32,
+    pub status: &'static str,
+    pub reason: String,
+    pub pose_error_deg: Option<f64>,
+    pub obliqueness_deg: Option<f64>,
+    pub offset_mm: Option<f64>,
 }
 
 /// One metric over the stacks, both ways, with the paired test.
@@ -456,11 +579,36 @@ pub struct MetricComparison {
     pub wilcoxon: Option<Wilcoxon>,
 }
 
+/// One metric, one arm against motion-blind or against another arm, paired
+/// over the stacks where both are defined.
+#[derive(Debug, Clone, Serialize)]
+pub struct ArmComparison {
+    pub metric: &'static str,
+    pub unit: &'static str,
+    /// "raw", "tracked", ...
+    pub a: &'static str,
+    /// "motion-blind" (a's own run) or another arm's name.
+    pub b: &'static str,
+    pub n: usize,
+    pub a_mean: Option<f64>,
+    pub a_sd: Option<f64>,
+    pub b_mean: Option<f64>,
+    pub b_sd: Option<f64>,
+    /// Mean of a − b over the pairs.
+    pub mean_difference: Option<f64>,
+    pub wilcoxon: Option<Wilcoxon>,
+}
+
 /// Everything study.json holds.
 #[derive(Debug, Clone, Serialize)]
 pub struct StudyReport {
     pub definitions: StudyDefinitions,
+    /// The first arm against motion-blind (the single-arm table).
     pub comparisons: Vec<MetricComparison>,
+    /// With more than one arm or injected flips: every arm against
+    /// motion-blind, then tracked and tracked + predicted against raw.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub arm_comparisons: Vec<ArmComparison>,
     pub stacks: Vec<StackResult>,
     #[serde(skip)]
     pub maps: Vec<CoverageMap>,
@@ -486,6 +634,9 @@ pub struct StudyDefinitions {
     pub obliqueness: String,
     pub offset: String,
     pub wilcoxon: String,
+    pub arms: Vec<&'static str>,
+    pub inject_flips: f64,
+    pub injection: String,
 }
 
 /// A coverage map kept for the pictures (first stacks only).
@@ -501,14 +652,16 @@ pub struct CoverageMap {
 /// Pictures are kept for this many stacks (one per orientation).
 pub const MAPS_KEPT: usize = 3;
 
-/// Scores one finished stack.
-pub fn score_stack(
+/// Scores one finished run of a stack: the arm's numbers and its coverage map.
+pub fn score_arm(
+    arm: Arm,
     index: usize,
     config: &ScanConfig,
     brain: &BrainGrid,
     report: &ScanReport,
     fov_mm: f64,
-) -> (StackResult, CoverageMap) {
+    injected: &[u32],
+) -> (ArmResult, CoverageMap) {
     let psf = SlicePsf {
         fwhm_mm: config.thickness_mm,
         fov_mm,
@@ -520,15 +673,20 @@ pub fn score_stack(
     let (ce, cb) = (coverage(brain, &e3_sum), coverage(brain, &bl_sum));
     let s = &report.summary;
     let mean = |x: &Option<crate::stats::Summary>| x.map(|v| v.mean);
-    let result = StackResult {
-        index,
-        seed: config.seed,
-        ga_weeks: config.ga_weeks,
-        orientation: config.orientation.name(),
-        slices: config.slices,
-        scored_slices: s.obliqueness_deg.map_or(0, |o| o.n),
-        unprescribed: s.unprescribed,
-        brain_voxels: brain.brain_voxels(),
+    let flipped_slices = injected
+        .iter()
+        .filter_map(|&k| report.slices.iter().find(|r| r.index == k))
+        .map(|r| FlippedSlice {
+            index: r.index,
+            status: r.status,
+            reason: r.reason.clone(),
+            pose_error_deg: r.pose_error_deg,
+            obliqueness_deg: r.obliqueness_deg,
+            offset_mm: r.offset_mm,
+        })
+        .collect();
+    let result = ArmResult {
+        arm: arm.name(),
         e3pose: MethodMetrics {
             coverage_gap: ce.gap,
             irregularity_kl: ce.irregularity_kl,
@@ -541,8 +699,15 @@ pub fn score_stack(
             obliqueness_deg: mean(&s.blind_obliqueness_deg),
             offset_mm: mean(&s.blind_offset_mm),
         },
+        scored_slices: s.obliqueness_deg.map_or(0, |o| o.n),
+        unprescribed: s.unprescribed,
+        status_counts: s.status_counts.clone(),
+        pose_error_deg: mean(&s.pose_error_deg),
+        pose_error_mm: mean(&s.pose_error_mm),
+        flipped_slices,
+        slice_statuses: report.slices.iter().map(|r| r.status).collect(),
+        slice_obliqueness_deg: report.slices.iter().map(|r| r.obliqueness_deg).collect(),
         session_id: report.session_id.clone(),
-        model_id: report.model_id.clone(),
         extra_replies: report.extra_replies,
     };
     let map = CoverageMap {
@@ -555,17 +720,69 @@ pub fn score_stack(
     (result, map)
 }
 
-type Getter = fn(&MethodMetrics) -> Option<f64>;
+/// Scores one finished stack run in a single arm.
+pub fn score_stack(
+    index: usize,
+    config: &ScanConfig,
+    brain: &BrainGrid,
+    report: &ScanReport,
+    fov_mm: f64,
+) -> (StackResult, CoverageMap) {
+    let arm = match config.tracking {
+        None | Some(v1::Tracking::Unspecified) => Arm::ServerDefault,
+        Some(v1::Tracking::Raw) => Arm::Raw,
+        Some(v1::Tracking::Tracked) => Arm::Tracked,
+        Some(v1::Tracking::Predicted) => Arm::Predicted,
+    };
+    let (result, map) = score_arm(arm, index, config, brain, report, fov_mm, &[]);
+    (
+        stack_result(
+            index,
+            config,
+            brain,
+            &report.model_id,
+            Vec::new(),
+            vec![result],
+        ),
+        map,
+    )
+}
+
+/// A stack's record from its arms (the first arm fills the single-arm fields).
+fn stack_result(
+    index: usize,
+    config: &ScanConfig,
+    brain: &BrainGrid,
+    model_id: &str,
+    injected_flips: Vec<u32>,
+    arms: Vec<ArmResult>,
+) -> StackResult {
+    let first = &arms[0];
+    StackResult {
+        index,
+        seed: config.seed,
+        ga_weeks: config.ga_weeks,
+        orientation: config.orientation.name(),
+        slices: config.slices,
+        scored_slices: first.scored_slices,
+        unprescribed: first.unprescribed,
+        brain_voxels: brain.brain_voxels(),
+        e3pose: first.e3pose,
+        motion_blind: first.motion_blind,
+        session_id: first.session_id.clone(),
+        model_id: model_id.to_string(),
+        extra_replies: arms.iter().map(|a| a.extra_replies).sum(),
+        injected_flips,
+        arms,
+    }
+}
+
+/// Reads one metric of one method.
+pub type Getter = fn(&MethodMetrics) -> Option<f64>;
 
 /// The per-metric table over stacks.
 pub fn compare(stacks: &[StackResult]) -> Result<Vec<MetricComparison>, StatsError> {
-    let metrics: [(&'static str, &'static str, Getter); 4] = [
-        ("coverage gap", "fraction", |m| Some(m.coverage_gap)),
-        ("obliqueness", "deg", |m| m.obliqueness_deg),
-        ("coverage irregularity KL", "nats", |m| m.irregularity_kl),
-        ("slice offset", "mm", |m| m.offset_mm),
-    ];
-    metrics
+    METRICS
         .into_iter()
         .map(|(metric, unit, get)| {
             let (e, b): (Vec<f64>, Vec<f64>) = stacks
@@ -591,6 +808,114 @@ pub fn compare(stacks: &[StackResult]) -> Result<Vec<MetricComparison>, StatsErr
             })
         })
         .collect()
+}
+
+/// The study's four metrics: name, unit, getter.
+pub const METRICS: [(&str, &str, Getter); 4] = [
+    ("coverage gap", "fraction", |m| Some(m.coverage_gap)),
+    ("obliqueness", "deg", |m| m.obliqueness_deg),
+    ("coverage irregularity KL", "nats", |m| m.irregularity_kl),
+    ("slice offset", "mm", |m| m.offset_mm),
+];
+
+/// Which side of a paired arm comparison.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// The named arm's closed-loop prescriptions.
+    Arm(&'static str),
+    /// The named arm's own motion-blind prescriptions.
+    BlindOf(&'static str),
+}
+
+impl Side {
+    fn get(self, stack: &StackResult, get: Getter) -> Option<f64> {
+        let (name, blind) = match self {
+            Side::Arm(n) => (n, false),
+            Side::BlindOf(n) => (n, true),
+        };
+        let arm = stack.arms.iter().find(|a| a.arm == name)?;
+        get(if blind {
+            &arm.motion_blind
+        } else {
+            &arm.e3pose
+        })
+    }
+}
+
+/// The values of one metric on both sides, paired by stack: only stacks where
+/// both sides ran and the metric is finite both ways, in stack order.
+pub fn paired(stacks: &[StackResult], a: Side, b: Side, get: Getter) -> (Vec<f64>, Vec<f64>) {
+    stacks
+        .iter()
+        .filter_map(|s| Some((a.get(s, get)?, b.get(s, get)?)))
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .unzip()
+}
+
+/// One paired comparison of one metric.
+pub fn compare_sides(
+    stacks: &[StackResult],
+    (metric, unit, get): (&'static str, &'static str, Getter),
+    a: Side,
+    b: Side,
+) -> Result<ArmComparison, StatsError> {
+    let (x, y) = paired(stacks, a, b, get);
+    let (xm, ym) = (mean_sd(&x), mean_sd(&y));
+    let wilcoxon = if x.is_empty() {
+        None
+    } else {
+        Some(wilcoxon_signed_rank(&x, &y)?)
+    };
+    let name = |s: Side| match s {
+        Side::Arm(n) => n,
+        Side::BlindOf(_) => "motion-blind",
+    };
+    Ok(ArmComparison {
+        metric,
+        unit,
+        a: name(a),
+        b: name(b),
+        n: x.len(),
+        a_mean: xm.map(|m| m.0),
+        a_sd: xm.map(|m| m.1),
+        b_mean: ym.map(|m| m.0),
+        b_sd: ym.map(|m| m.1),
+        mean_difference: (!x.is_empty())
+            .then(|| x.iter().zip(&y).map(|(p, q)| p - q).sum::<f64>() / x.len() as f64),
+        wilcoxon,
+    })
+}
+
+/// Per metric: every arm against its motion-blind, then tracked and
+/// tracked + predicted against raw (where those arms ran).
+pub fn compare_arms(
+    stacks: &[StackResult],
+    arms: &[Arm],
+) -> Result<Vec<ArmComparison>, StatsError> {
+    let mut out = Vec::new();
+    for metric in METRICS {
+        for a in arms {
+            out.push(compare_sides(
+                stacks,
+                metric,
+                Side::Arm(a.name()),
+                Side::BlindOf(a.name()),
+            )?);
+        }
+        if arms.contains(&Arm::Raw) {
+            for a in [Arm::Predicted, Arm::Tracked] {
+                if arms.contains(&a) {
+                    out.push(compare_sides(
+                        stacks,
+                        metric,
+                        Side::Arm(a.name()),
+                        Side::Arm(Arm::Raw.name()),
+                    )?);
+                }
+            }
+        }
+    }
+    Ok(out)
 }
 
 fn definitions(c: &StudyConfig) -> StudyDefinitions {
@@ -627,6 +952,14 @@ fn definitions(c: &StudyConfig) -> StudyDefinitions {
                    exact when <= 50 pairs remain with no zeros and no ties, else normal \
                    approximation with tie-corrected variance, no continuity correction"
             .into(),
+        arms: c.arms.iter().map(|a| a.name()).collect(),
+        inject_flips: c.inject_flips,
+        injection: "with this probability per navigator (seeded by the stack, the same in \
+                    every arm), the navigator is sent with its affine turned by 180 degrees \
+                    about the axis through its FOV centre along its third voxel axis; the \
+                    voxels are unchanged, the head did not move, and the slice it prescribes \
+                    is scored as acquired"
+            .into(),
     }
 }
 
@@ -635,16 +968,35 @@ fn definitions(c: &StudyConfig) -> StudyDefinitions {
 pub enum StudyProgress {
     /// A stack starts: its index and slice count.
     Stack { index: usize, slices: usize },
+    /// An arm of stack `index` starts (only with more than one arm).
+    Arm { index: usize, arm: Arm },
     /// One more slice is done.
     Slice,
 }
 
-/// Runs every stack over a fresh link from `connect(stack index)`, scores
-/// it, and builds the comparison.
+/// Runs every stack in every arm over a fresh link from `connect(stack
+/// index)` (wrapped to inject the configured flips), scores it, and builds
+/// the comparisons.
 pub async fn run_slice_study<L, F, Fut>(
     connect: F,
     config: &StudyConfig,
+    progress: impl FnMut(StudyProgress),
+) -> Result<StudyReport, StudyError>
+where
+    L: PoseLink,
+    F: Fn(usize) -> Fut,
+    Fut: std::future::Future<Output = Result<L, LinkError>>,
+{
+    run_slice_study_with(connect, config, progress, |_| {}).await
+}
+
+/// [`run_slice_study`], handing each stack's result to `on_stack` as soon
+/// as it is scored (for a partial record of a long study).
+pub async fn run_slice_study_with<L, F, Fut>(
+    connect: F,
+    config: &StudyConfig,
     mut progress: impl FnMut(StudyProgress),
+    mut on_stack: impl FnMut(&StackResult),
 ) -> Result<StudyReport, StudyError>
 where
     L: PoseLink,
@@ -660,17 +1012,59 @@ where
             index: n,
             slices: scan.slices,
         });
-        let mut link = connect(n).await?;
-        let report = run_scan(&mut link, &scan, |_| progress(StudyProgress::Slice)).await?;
-        let (result, map) = score_stack(n, &scan, &brain, &report, config.fov_mm);
-        stacks.push(result);
-        if maps.len() < MAPS_KEPT {
-            maps.push(map);
+        let mut arms = Vec::with_capacity(config.arms.len());
+        let mut injected_flips: Option<Vec<u32>> = None;
+        let mut model_id = String::new();
+        for (a, &arm) in config.arms.iter().enumerate() {
+            if config.arms.len() > 1 {
+                progress(StudyProgress::Arm { index: n, arm });
+            }
+            let mut scan = scan.clone();
+            scan.tracking = arm.tracking();
+            if arm != Arm::ServerDefault {
+                scan.label = format!("{} ({})", scan.label, arm.name());
+            }
+            let mut link = FlipLink::new(connect(n).await?, config.injection_of(n));
+            let report = run_scan(&mut link, &scan, |_| progress(StudyProgress::Slice)).await?;
+            let injected = link.injected().to_vec();
+            match &injected_flips {
+                None => injected_flips = Some(injected.clone()),
+                Some(first) if *first != injected => {
+                    return Err(param(
+                        "inject flips",
+                        format!("stack {n}: arms flipped different navigators"),
+                    ));
+                }
+                Some(_) => {}
+            }
+            let (result, map) = score_arm(arm, n, &scan, &brain, &report, config.fov_mm, &injected);
+            if a == 0 {
+                model_id = report.model_id.clone();
+                if maps.len() < MAPS_KEPT {
+                    maps.push(map);
+                }
+            }
+            arms.push(result);
         }
+        stacks.push(stack_result(
+            n,
+            &scan,
+            &brain,
+            &model_id,
+            injected_flips.unwrap_or_default(),
+            arms,
+        ));
+        on_stack(&stacks[stacks.len() - 1]);
     }
+    let arm_comparisons = if config.arms.len() > 1 || config.inject_flips > 0.0 {
+        compare_arms(&stacks, &config.arms)?
+    } else {
+        Vec::new()
+    };
     Ok(StudyReport {
         definitions: definitions(config),
         comparisons: compare(&stacks)?,
+        arm_comparisons,
         stacks,
         maps,
     })
@@ -704,6 +1098,33 @@ pub fn markdown(report: &StudyReport) -> String {
         d.slice_delay_s,
         models.into_iter().collect::<Vec<_>>().join(", ")
     ));
+    if d.arms.len() > 1 || d.arms.first() != Some(&Arm::ServerDefault.name()) {
+        out.push_str(&format!("Arms: {}. ", d.arms.join(", ")));
+    }
+    if d.inject_flips > 0.0 {
+        let flips: usize = report.stacks.iter().map(|s| s.injected_flips.len()).sum();
+        let navs: usize = report.stacks.iter().map(|s| s.slices).sum();
+        out.push_str(&format!(
+            "Injected flips: probability {} per navigator, {} of {} navigators ({} of {} \
+             stacks had at least one); {}.",
+            d.inject_flips,
+            flips,
+            navs,
+            report
+                .stacks
+                .iter()
+                .filter(|s| !s.injected_flips.is_empty())
+                .count(),
+            report.stacks.len(),
+            d.injection
+        ));
+    }
+    if !out.ends_with("\n\n") {
+        out.push_str("\n\n");
+    }
+    if let Some(first) = d.arms.first() {
+        out.push_str(&format!("## First arm ({first}) against motion-blind\n\n"));
+    }
     out.push_str(
         "| metric | e3pose mean ± sd | motion-blind mean ± sd | Wilcoxon p | n |\n\
          |---|---|---|---|---|\n",
@@ -726,11 +1147,98 @@ pub fn markdown(report: &StudyReport) -> String {
             c.n
         ));
     }
+    if !report.arm_comparisons.is_empty() {
+        out.push_str(
+            "\n## Arms\n\nPaired over the stacks (n) where both sides are defined; each arm \
+             against the motion-blind prescriptions of its own run, and tracked arms against \
+             raw. Δ = mean of (a − b).\n\n\
+             | metric | a | b | a mean ± sd | b mean ± sd | Δ | Wilcoxon p | n |\n\
+             |---|---|---|---|---|---|---|---|\n",
+        );
+        for c in &report.arm_comparisons {
+            out.push_str(&format!(
+                "| {} ({}) | {} | {} | {} | {} | {} | {} | {} |\n",
+                c.metric,
+                c.unit,
+                c.a,
+                c.b,
+                ms(c.a_mean, c.a_sd),
+                ms(c.b_mean, c.b_sd),
+                c.mean_difference.map_or("–".into(), sig),
+                c.wilcoxon.map_or("–".into(), |w| format!(
+                    "{} ({})",
+                    sig(w.p_value),
+                    match w.method {
+                        crate::stats::WilcoxonMethod::Exact => "exact",
+                        crate::stats::WilcoxonMethod::Normal => "normal approx.",
+                    }
+                )),
+                c.n
+            ));
+        }
+        out.push_str(&arm_status_table(report));
+    }
     out.push_str(&format!(
         "\nDefinitions. PSF: {}. Coverage gap: {}. Irregularity: {}. Obliqueness: {}. \
          Offset: {}. Wilcoxon: {}.\n\nEvery per-stack number is in study.json.\n",
         d.psf, d.coverage_gap, d.irregularity, d.obliqueness, d.offset, d.wilcoxon
     ));
+    out
+}
+
+/// Per arm: the reply statuses over all navigators, the mean pose error, and
+/// what the slices after injected flips looked like.
+fn arm_status_table(report: &StudyReport) -> String {
+    let Some(first) = report.stacks.first() else {
+        return String::new();
+    };
+    let mut out = String::from(
+        "\n| arm | statuses (all navigators) | pose error ° (mean of stack means) | \
+         slices after a flip: obliqueness ° mean (max) | their statuses |\n\
+         |---|---|---|---|---|\n",
+    );
+    for (i, arm) in first.arms.iter().enumerate() {
+        let runs: Vec<&ArmResult> = report.stacks.iter().filter_map(|s| s.arms.get(i)).collect();
+        let mut statuses = std::collections::BTreeMap::<String, usize>::new();
+        let mut flip_statuses = std::collections::BTreeMap::<&str, usize>::new();
+        for r in &runs {
+            for (k, v) in &r.status_counts {
+                *statuses.entry(k.clone()).or_default() += v;
+            }
+            for f in &r.flipped_slices {
+                *flip_statuses.entry(f.status).or_default() += 1;
+            }
+        }
+        let pose: Vec<f64> = runs.iter().filter_map(|r| r.pose_error_deg).collect();
+        let flips: Vec<f64> = runs
+            .iter()
+            .flat_map(|r| r.flipped_slices.iter().filter_map(|f| f.obliqueness_deg))
+            .collect();
+        let join = |m: Vec<String>| {
+            if m.is_empty() {
+                "–".into()
+            } else {
+                m.join(", ")
+            }
+        };
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} |\n",
+            arm.arm,
+            join(statuses.iter().map(|(k, v)| format!("{k} {v}")).collect()),
+            mean_sd(&pose).map_or("–".into(), |m| sig(m.0)),
+            mean_sd(&flips).map_or("–".into(), |m| format!(
+                "{} ({})",
+                sig(m.0),
+                sig(flips.iter().cloned().fold(f64::NEG_INFINITY, f64::max))
+            )),
+            join(
+                flip_statuses
+                    .iter()
+                    .map(|(k, v)| format!("{k} {v}"))
+                    .collect()
+            ),
+        ));
+    }
     out
 }
 
@@ -845,6 +1353,160 @@ mod tests {
         assert_eq!(c.ga_of(0), 20.0);
         assert_eq!(c.ga_of(59), 38.0);
         assert_eq!(StudyConfig::orientation_of(4), Orientation::Coronal);
+    }
+
+    fn metrics(gap: f64, obl: Option<f64>) -> MethodMetrics {
+        MethodMetrics {
+            coverage_gap: gap,
+            irregularity_kl: Some(gap),
+            obliqueness_deg: obl,
+            offset_mm: Some(1.0),
+        }
+    }
+
+    fn arm_result(arm: Arm, e3: MethodMetrics, blind: MethodMetrics) -> ArmResult {
+        ArmResult {
+            arm: arm.name(),
+            e3pose: e3,
+            motion_blind: blind,
+            scored_slices: 1,
+            unprescribed: 0,
+            status_counts: Default::default(),
+            pose_error_deg: None,
+            pose_error_mm: None,
+            flipped_slices: Vec::new(),
+            slice_statuses: Vec::new(),
+            slice_obliqueness_deg: Vec::new(),
+            session_id: String::new(),
+            extra_replies: 0,
+        }
+    }
+
+    fn stack(index: usize, arms: Vec<ArmResult>) -> StackResult {
+        StackResult {
+            index,
+            seed: index as u64,
+            ga_weeks: 30.0,
+            orientation: "axial",
+            slices: 1,
+            scored_slices: 1,
+            unprescribed: 0,
+            brain_voxels: 1,
+            e3pose: arms[0].e3pose,
+            motion_blind: arms[0].motion_blind,
+            session_id: String::new(),
+            model_id: String::new(),
+            extra_replies: 0,
+            injected_flips: Vec::new(),
+            arms,
+        }
+    }
+
+    #[test]
+    fn arms_are_paired_by_stack_and_only_where_both_are_defined() {
+        let blind = |g| metrics(g, Some(50.0));
+        // The arms are stored in different orders on different stacks: the
+        // pairing goes by name, not by position.
+        let stacks = vec![
+            stack(
+                0,
+                vec![
+                    arm_result(Arm::Raw, metrics(0.1, Some(10.0)), blind(0.5)),
+                    arm_result(Arm::Tracked, metrics(0.2, Some(3.0)), blind(0.6)),
+                ],
+            ),
+            stack(
+                1,
+                vec![
+                    arm_result(Arm::Tracked, metrics(0.4, Some(4.0)), blind(0.7)),
+                    arm_result(Arm::Raw, metrics(0.3, None), blind(0.8)),
+                ],
+            ),
+            // No tracked run on this stack.
+            stack(
+                2,
+                vec![arm_result(Arm::Raw, metrics(0.9, Some(30.0)), blind(0.9))],
+            ),
+            stack(
+                3,
+                vec![
+                    arm_result(Arm::Raw, metrics(0.05, Some(20.0)), blind(0.4)),
+                    arm_result(Arm::Tracked, metrics(0.15, Some(f64::NAN)), blind(0.3)),
+                ],
+            ),
+        ];
+        let gap: Getter = |m| Some(m.coverage_gap);
+        let obl: Getter = |m| m.obliqueness_deg;
+        let (t, r) = (Side::Arm("tracked"), Side::Arm("raw"));
+        assert_eq!(
+            paired(&stacks, t, r, gap),
+            (vec![0.2, 0.4, 0.15], vec![0.1, 0.3, 0.05])
+        );
+        // Stack 1 has no raw obliqueness, stack 3 a non-finite tracked one.
+        assert_eq!(paired(&stacks, t, r, obl), (vec![3.0], vec![10.0]));
+        // Each arm against the motion-blind of its own run.
+        assert_eq!(
+            paired(&stacks, t, Side::BlindOf("tracked"), gap),
+            (vec![0.2, 0.4, 0.15], vec![0.6, 0.7, 0.3])
+        );
+        assert_eq!(
+            paired(&stacks, r, Side::BlindOf("raw"), gap).1,
+            vec![0.5, 0.8, 0.9, 0.4]
+        );
+        let c = compare_sides(&stacks, METRICS[0], t, r).expect("compare");
+        assert_eq!((c.a, c.b, c.n), ("tracked", "raw", 3));
+        assert!((c.mean_difference.expect("diff") - 0.1).abs() < 1e-12);
+        let all = compare_arms(&stacks, &[Arm::Raw, Arm::Tracked]).expect("arms");
+        // Per metric: raw and tracked against blind, tracked against raw.
+        assert_eq!(all.len(), 4 * 3);
+        assert_eq!(
+            all[..3].iter().map(|c| (c.a, c.b)).collect::<Vec<_>>(),
+            [
+                ("raw", "motion-blind"),
+                ("tracked", "motion-blind"),
+                ("tracked", "raw")
+            ]
+        );
+        // Without a raw arm there is nothing to compare against raw.
+        assert_eq!(
+            compare_arms(&stacks, &[Arm::Tracked]).expect("arms").len(),
+            4
+        );
+    }
+
+    #[test]
+    fn arms_parse_and_map_to_the_tracking_option() {
+        let arms: Vec<Arm> = ["raw", "tracked", "predicted", "default"]
+            .iter()
+            .map(|s| s.parse().expect("arm"))
+            .collect();
+        assert_eq!(
+            arms.iter().map(|a| a.tracking()).collect::<Vec<_>>(),
+            [
+                Some(v1::Tracking::Raw),
+                Some(v1::Tracking::Tracked),
+                Some(v1::Tracking::Predicted),
+                None
+            ]
+        );
+        assert!("kalman".parse::<Arm>().is_err());
+        let twice = StudyConfig {
+            arms: vec![Arm::Raw, Arm::Raw],
+            ..Default::default()
+        };
+        assert!(twice.validate().is_err());
+        let bad = StudyConfig {
+            inject_flips: 1.5,
+            ..Default::default()
+        };
+        assert!(bad.validate().is_err());
+        // The injection depends on the stack only: every arm gets the same.
+        let c = StudyConfig {
+            inject_flips: 0.2,
+            ..Default::default()
+        };
+        assert_eq!(c.injection_of(3), c.injection_of(3));
+        assert_ne!(c.injection_of(3).seed, c.injection_of(4).seed);
     }
 
     #[test]

@@ -401,6 +401,23 @@ struct StudyArgs {
     /// Ask the server not to record the sessions.
     #[arg(long)]
     no_record: bool,
+    /// Fewest slices per stack (slice counts are sized to the brain, then
+    /// clamped; default 23, or --max-slices when that is smaller).
+    #[arg(long)]
+    min_slices: Option<usize>,
+    /// Most slices per stack.
+    #[arg(long, default_value_t = 40)]
+    max_slices: usize,
+    /// Tracking arms, each run on every stack, comma-separated from
+    /// default (no option sent: the server's configuration decides), raw,
+    /// tracked, predicted; e.g. raw,tracked,predicted. The first arm fills
+    /// the single-arm table.
+    #[arg(long, default_value = "default", value_delimiter = ',')]
+    arms: Vec<e3pose_client_sim::study::Arm>,
+    /// Per-navigator probability of sending the navigator with its affine
+    /// turned by 180° about its FOV centre (an injected outlier; seeded).
+    #[arg(long, default_value_t = 0.0)]
+    inject_flips: f64,
     #[arg(long, default_value = "out/study")]
     out: PathBuf,
 }
@@ -419,7 +436,7 @@ fn motion_model(name: &str, tr: f64) -> Result<MotionModel> {
 fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     use e3pose_client_sim::link::GrpcLink;
     use e3pose_client_sim::scan::Pace;
-    use e3pose_client_sim::study::{StudyConfig, StudyProgress, markdown, run_slice_study};
+    use e3pose_client_sim::study::{StudyConfig, StudyProgress, markdown, run_slice_study_with};
     use e3pose_client_sim::study_chart::{coverage_map_png, obliqueness_scatter_png};
     let config = StudyConfig {
         stacks: args.stacks,
@@ -435,6 +452,12 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
             Pace::Fast
         },
         record: if args.no_record { Some(false) } else { None },
+        min_slices: args
+            .min_slices
+            .unwrap_or(StudyConfig::default().min_slices.min(args.max_slices)),
+        max_slices: args.max_slices,
+        arms: args.arms.clone(),
+        inject_flips: args.inject_flips,
         ..Default::default()
     };
     config.validate()?;
@@ -450,10 +473,16 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     );
     let started = Instant::now();
     let timeout = std::time::Duration::from_secs(60);
+    // Each scored stack is appended here at once, so a study cut short
+    // still leaves its finished stacks.
+    let partial = args.out.join("stacks.partial.jsonl");
+    let mut partial_file = std::fs::File::create(&partial)
+        .with_context(|| format!("creating {}", partial.display()))?;
     let report = runtime()?.block_on(async {
         let mut slices_done = 0usize;
         let mut stack_slices = 0usize;
-        run_slice_study(
+        let mut arm_name = "";
+        run_slice_study_with(
             |_| GrpcLink::connect(server, timeout),
             &config,
             |p| match p {
@@ -465,9 +494,22 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
                     stack_slices = slices;
                     bar.set_message(format!("stack {index}: brain grid, {slices} slices"));
                 }
+                StudyProgress::Arm { index, arm } => {
+                    slices_done = 0;
+                    arm_name = arm.name();
+                    bar.set_message(format!("stack {index}: {arm_name}"));
+                }
                 StudyProgress::Slice => {
                     slices_done += 1;
-                    bar.set_message(format!("slice {slices_done}/{stack_slices}"));
+                    bar.set_message(format!("{arm_name} slice {slices_done}/{stack_slices}"));
+                }
+            },
+            |stack| {
+                use std::io::Write as _;
+                // Best effort: the full report is written at the end anyway.
+                if let Ok(line) = serde_json::to_string(stack) {
+                    let _ = writeln!(partial_file, "{line}");
+                    let _ = partial_file.flush();
                 }
             },
         )
