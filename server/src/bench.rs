@@ -1,4 +1,6 @@
-//! `e3pose bench`: the whole pipeline's latency on this machine, per stage.
+//! `e3pose bench`: the whole pipeline's latency on this machine, per stage;
+//! with a calibrated bundle, interleaved with the same pipeline without its
+//! confidence views, so the confidence's cost is a ratio from one run.
 
 use std::time::Duration;
 
@@ -7,7 +9,7 @@ use e3pose_kernels::Backend;
 use serde::Serialize;
 
 use crate::model::Model;
-use crate::pipeline::{StageTimings, estimate_pose};
+use crate::pipeline::{PreprocessConfig, StageTimings, estimate_pose};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StageSummary {
@@ -23,7 +25,15 @@ pub struct BenchReport {
     pub backend: String,
     pub reps: usize,
     pub failures: usize,
+    /// The pipeline as the bundle configures it (with its confidence views).
     pub stages: Vec<StageSummary>,
+    /// Confidence views run per navigator in `stages`.
+    pub views: usize,
+    /// The same pipeline without confidence views, interleaved rep by rep
+    /// (absent when the bundle runs none).
+    pub stages_without_confidence: Option<Vec<StageSummary>>,
+    /// Median total with confidence over the median total without.
+    pub confidence_cost_ratio: Option<f64>,
 }
 
 fn summarise(stage: &'static str, mut v: Vec<f64>) -> StageSummary {
@@ -44,7 +54,8 @@ fn summarise(stage: &'static str, mut v: Vec<f64>) -> StageSummary {
     }
 }
 
-/// Runs `warmup` untimed and `reps` timed pipeline passes on `volume`.
+/// Runs `warmup` untimed and `reps` timed pipeline passes on `volume`; a
+/// bundle with confidence views also runs each rep without them.
 pub fn run(
     backend: &mut dyn Backend,
     model: &Model,
@@ -52,37 +63,64 @@ pub fn run(
     warmup: usize,
     reps: usize,
 ) -> BenchReport {
+    let with = &model.preprocess;
+    let without = (with.views > 0).then(|| PreprocessConfig {
+        views: 0,
+        calibration: None,
+        ..with.clone()
+    });
     for _ in 0..warmup {
-        let _ = estimate_pose(backend, &model.preprocess, volume);
+        let _ = estimate_pose(backend, with, volume);
+        if let Some(w) = &without {
+            let _ = estimate_pose(backend, w, volume);
+        }
     }
-    let mut timings: Vec<StageTimings> = Vec::with_capacity(reps);
+    let (mut timed, mut timed_without) = (Vec::with_capacity(reps), Vec::with_capacity(reps));
     let mut failures = 0;
     for _ in 0..reps {
-        match estimate_pose(backend, &model.preprocess, volume) {
-            Ok(est) => timings.push(est.timings),
-            Err(e) => {
-                failures += 1;
-                tracing::warn!(error = %e, "pipeline failed during bench");
+        let configs = std::iter::once((with, &mut timed))
+            .chain(without.as_ref().map(|w| (w, &mut timed_without)));
+        for (config, into) in configs {
+            match estimate_pose(backend, config, volume) {
+                Ok(est) => into.push(est.timings),
+                Err(e) => {
+                    failures += 1;
+                    tracing::warn!(error = %e, "pipeline failed during bench");
+                }
             }
         }
     }
+    let stages = summaries(&timed);
+    let stages_without = without.is_some().then(|| summaries(&timed_without));
+    let total = |s: &[StageSummary]| s.iter().find(|x| x.stage == "total").map(|x| x.median_ms);
+    let ratio = stages_without
+        .as_deref()
+        .and_then(|w| Some(total(&stages)? / total(w)?));
+    BenchReport {
+        model_id: model.id.clone(),
+        backend: backend.describe(),
+        reps,
+        failures,
+        stages,
+        views: with.views,
+        stages_without_confidence: stages_without,
+        confidence_cost_ratio: ratio,
+    }
+}
+
+fn summaries(timings: &[StageTimings]) -> Vec<StageSummary> {
     let ms = |f: fn(&StageTimings) -> Duration| {
         timings
             .iter()
             .map(|t| f(t).as_secs_f64() * 1e3)
             .collect::<Vec<_>>()
     };
-    BenchReport {
-        model_id: model.id.clone(),
-        backend: backend.describe(),
-        reps,
-        failures,
-        stages: vec![
-            summarise("preprocess", ms(|t| t.preprocess)),
-            summarise("segment", ms(|t| t.segment)),
-            summarise("crop", ms(|t| t.crop)),
-            summarise("rotate", ms(|t| t.rotate)),
-            summarise("total", ms(|t| t.total)),
-        ],
-    }
+    vec![
+        summarise("preprocess", ms(|t| t.preprocess)),
+        summarise("segment", ms(|t| t.segment)),
+        summarise("crop", ms(|t| t.crop)),
+        summarise("rotate", ms(|t| t.rotate)),
+        summarise("confidence", ms(|t| t.confidence)),
+        summarise("total", ms(|t| t.total)),
+    ]
 }

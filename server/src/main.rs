@@ -377,6 +377,24 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     s.stage, s.min_ms, s.median_ms, s.max_ms
                 ));
             }
+            if let (Some(without), Some(ratio)) = (
+                &report.stages_without_confidence,
+                report.confidence_cost_ratio,
+            ) {
+                text.push_str(&format!(
+                    "without the {} confidence views (interleaved):\n",
+                    report.views
+                ));
+                for s in without {
+                    text.push_str(&format!(
+                        "{:<11} {:>9.2} {:>9.2} {:>9.2}\n",
+                        s.stage, s.min_ms, s.median_ms, s.max_ms
+                    ));
+                }
+                text.push_str(&format!(
+                    "confidence cost: {ratio:.2}× the median total without it\n"
+                ));
+            }
             text.push_str(&serde_json::to_string(&report)?);
             text.push('\n');
             use std::io::Write;

@@ -1,8 +1,8 @@
 //! Prometheus metrics: per-stage latency, replies by status, queue depth.
 
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts,
-    Registry, TextEncoder,
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
+    IntGaugeVec, Opts, Registry, TextEncoder,
 };
 
 #[derive(Debug, Clone)]
@@ -21,6 +21,10 @@ pub struct Metrics {
     pub gpu_adapter_info: IntGaugeVec,
     /// Workers that left the GPU for the CPU after a device failure.
     pub backend_fallbacks: IntCounter,
+    /// Calibrated P(rotation error > 30°) of each estimate.
+    pub miss_probability: Histogram,
+    /// Replies by where their pose came from (estimate, confirmed, tracked, predicted).
+    pub pose_sources: IntCounterVec,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -34,7 +38,7 @@ impl Metrics {
         let registry =
             Registry::new_custom(Some("e3pose".into()), None).expect("static prefix is valid");
         let stage_seconds = HistogramVec::new(
-            HistogramOpts::new("stage_seconds", "Wall time per pipeline stage (queue, decode, preprocess, segment, crop, rotate, total)")
+            HistogramOpts::new("stage_seconds", "Wall time per pipeline stage (queue, decode, preprocess, segment, crop, rotate, confidence, total)")
                 .buckets(BUCKETS.to_vec()),
             &["stage"],
         )
@@ -88,6 +92,24 @@ impl Metrics {
             "Workers switched from the GPU to the CPU backend after a device failure",
         )
         .expect("static metric");
+        let miss_probability = Histogram::with_opts(
+            HistogramOpts::new(
+                "miss_probability",
+                "Calibrated probability that an estimate's rotation error exceeds 30 degrees",
+            )
+            .buckets(vec![
+                0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99,
+            ]),
+        )
+        .expect("static metric");
+        let pose_sources = IntCounterVec::new(
+            Opts::new(
+                "pose_source_total",
+                "Replies by where their pose came from (ESTIMATE, CONFIRMED, TRACKED, PREDICTED)",
+            ),
+            &["source"],
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -100,6 +122,8 @@ impl Metrics {
             Box::new(bridge_errors.clone()),
             Box::new(gpu_adapter_info.clone()),
             Box::new(backend_fallbacks.clone()),
+            Box::new(miss_probability.clone()),
+            Box::new(pose_sources.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -116,6 +140,8 @@ impl Metrics {
             bridge_errors,
             gpu_adapter_info,
             backend_fallbacks,
+            miss_probability,
+            pose_sources,
         }
     }
 

@@ -421,6 +421,17 @@ pub fn finish(
         .replies
         .with_label_values(&[status.as_str_name()])
         .inc();
+    if let Some(p) = reply.p_error_over_30 {
+        metrics.miss_probability.observe(p);
+    }
+    if let Ok(source) = v1::PoseSource::try_from(reply.pose_source)
+        && source != v1::PoseSource::Unspecified
+    {
+        metrics
+            .pose_sources
+            .with_label_values(&[source.as_str_name()])
+            .inc();
+    }
     session.count(reply);
     dashboard.exchange(&session.id, reply);
     session.record(|r| {

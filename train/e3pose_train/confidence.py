@@ -187,23 +187,29 @@ def fit(args) -> None:
     rows = []
     for data, est in args.set:
         got = load_set(Path(data), Path(est))
-        rows += [r for r in got if r["estimated"]]
+        rows += [dict(r, set=Path(data).name) for r in got if r["estimated"]]
         print(f"{data}: {sum(r['estimated'] for r in got)} of {len(got)} estimated")
     views = {r["views"] for r in rows}
     if views != {args.views}:
         raise SystemExit(f"the estimates ran {sorted(views)} views, --views says {args.views}")
     x = np.array([r["features"] for r in rows])
     err = np.array([r["rotation_error_deg"] for r in rows])
+    # A signal that never varies on the calibration set (e.g. the eyes, for
+    # a U-Net that never finds them) cannot be weighted: it is left out.
+    used = [i for i in range(len(FEATURES)) if x[:, i].std() > 1e-9]
+    names = [FEATURES[i] for i in used]
+    for i in sorted(set(range(len(FEATURES))) - set(used)):
+        print(f"left out {FEATURES[i]}: constant ({x[0, i]}) on the calibration set")
+    x = x[:, used]
     mean, scale = x.mean(0), x.std(0)
-    scale[scale < 1e-9] = 1.0
     xs = (x - mean) / scale
     models = {}
     for key, cut in (("miss_30", 30.0), ("miss_15", 15.0)):
         b, w = fit_logistic(xs, (err > cut).astype(float), l2=args.l2)
-        models[key] = model_json(FEATURES, mean, scale, b, w)
+        models[key] = model_json(names, mean, scale, b, w)
         p = predict(models[key], x)
         print(f"{key}: {int((err > cut).sum())} of {len(err)} positive; calibration AUROC {auroc(p, err > cut):.3f}")
-        for n, wi in sorted(zip(FEATURES, w), key=lambda t: -abs(t[1])):
+        for n, wi in sorted(zip(names, w), key=lambda t: -abs(t[1])):
             print(f"    {n:26s} {wi:+.3f}")
     p30 = predict(models["miss_30"], x)
     t, counts = choose_threshold(p30, err, args.max_false_flag)
@@ -221,6 +227,15 @@ def fit(args) -> None:
     }
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")
+    if args.table:
+        with open(args.table, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["set", "frame_id", "rotation_error_deg", "flip", *FEATURES, "p_error_over_30", "p_error_over_15"])
+            p15 = predict(models["miss_15"], x)
+            for r, a, b in zip(rows, p30, p15):
+                w.writerow([r["set"], r["frame_id"], f"{r['rotation_error_deg']:.3f}", int(r["flip"]),
+                            *(f"{v:.6g}" for v in r["features"]), f"{a:.4f}", f"{b:.4f}"])
+        print(f"wrote {args.table}")
 
 
 def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> list[dict]:
@@ -248,7 +263,7 @@ def report(args) -> None:
     miss, good = err > 30.0, err < 15.0
     flips = np.array([r["flip"] for r in rows])
     summary = {
-        "name": args.name, "data": str(data), "navigators": len(got), "estimated": len(rows),
+        "name": args.name, "data": Path(data).name, "navigators": len(got), "estimated": len(rows),
         "rotation_error_mean_deg": float(err.mean()), "rotation_error_median_deg": float(np.median(err)),
         "over_30": int(miss.sum()), "over_15": int((err > 15).sum()), "under_15": int(good.sum()),
         "flips": int(flips.sum()),
@@ -322,6 +337,7 @@ def main(argv=None) -> None:
     f.add_argument("--l2", type=float, default=1.0)
     f.add_argument("--max-false-flag", type=float, default=0.10)
     f.add_argument("--out", required=True, type=Path)
+    f.add_argument("--table", type=Path, help="also write every calibration navigator's signals, error and fit (CSV)")
     r = sub.add_parser("report", help="check a calibrated bundle's estimates on one set")
     r.add_argument("--set", nargs=2, action="append", required=True, metavar=("DATA", "ESTIMATES_JSON"))
     r.add_argument("--name", required=True)

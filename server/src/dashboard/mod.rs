@@ -95,6 +95,13 @@ pub struct RotationDeg {
     pub about_lps: [f64; 3],
 }
 
+/// What a reply says about trusting its pose.
+#[derive(Debug, Clone, Copy)]
+struct Confidence {
+    p_error_over_30: Option<f64>,
+    pose_source: Option<&'static str>,
+}
+
 /// One exchange, as the trajectory and latency charts need it.
 #[derive(Debug, Clone, Serialize)]
 pub struct Point {
@@ -109,6 +116,10 @@ pub struct Point {
     pub translation_mm: Option<[f64; 3]>,
     pub displacement_mm: Option<f64>,
     pub brain_volume_ml: f64,
+    /// Calibrated P(rotation error > 30°) of the navigator's estimate.
+    pub p_error_over_30: Option<f64>,
+    /// Where the pose sent came from (ESTIMATE, CONFIRMED, TRACKED, PREDICTED).
+    pub pose_source: Option<&'static str>,
 }
 
 #[derive(Debug)]
@@ -281,12 +292,32 @@ impl Dashboard {
             timings_ms,
             pose,
             reply.brain_volume_ml,
+            Confidence {
+                p_error_over_30: reply.p_error_over_30,
+                pose_source: v1::PoseSource::try_from(reply.pose_source)
+                    .ok()
+                    .filter(|s| *s != v1::PoseSource::Unspecified)
+                    .map(|s| s.as_str_name()),
+            },
         );
     }
 
     /// Notes a navigator refused before estimation (it could not be decoded).
     pub fn invalid_input(&self, session: &str, index: u32, reason: &str) {
-        self.note(session, index, "INVALID_INPUT", reason, None, None, 0.0);
+        let none = Confidence {
+            p_error_over_30: None,
+            pose_source: None,
+        };
+        self.note(
+            session,
+            index,
+            "INVALID_INPUT",
+            reason,
+            None,
+            None,
+            0.0,
+            none,
+        );
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -299,6 +330,7 @@ impl Dashboard {
         timings_ms: Option<StageMs>,
         pose: Option<Pose>,
         brain_volume_ml: f64,
+        confidence: Confidence,
     ) {
         let mut traces = self.hub.traces.lock();
         let trace = trace_mut(&mut traces, session);
@@ -331,6 +363,8 @@ impl Dashboard {
             translation_mm: pose.map(|p| vec3(&p.translation)),
             displacement_mm: relative.map(|r| r.1),
             brain_volume_ml,
+            p_error_over_30: confidence.p_error_over_30,
+            pose_source: confidence.pose_source,
         };
         trace.counts.add(status);
         if trace.points.len() >= MAX_POINTS {
