@@ -24,8 +24,9 @@ type Vec6 = SVector<f64, 6>;
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrackingConfig {
-    /// Filter the estimates across the session (off: each reply follows its
-    /// own navigator's estimate, as the safety table decides).
+    /// Filter the estimates across the session by default (off: each reply
+    /// follows its own navigator's estimate, as the safety table decides;
+    /// a session can still ask for tracking in its options).
     pub enabled: bool,
     /// Prescribe for the slice's acquisition time: the navigator time plus
     /// `slice_delay_s`, extrapolated on the tracked velocity.
@@ -55,7 +56,9 @@ pub struct TrackingConfig {
 impl Default for TrackingConfig {
     fn default() -> Self {
         Self {
-            enabled: true,
+            // Opt-in until the closed-loop study says otherwise
+            // (docs/study/tracking/): a session asks for it, or the config.
+            enabled: false,
             predict: true,
             slice_delay_s: 1.0,
             measurement_rotation_deg: 6.0,

@@ -19,7 +19,7 @@ use e3pose_server::config::Config;
 use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_server::model::Model;
 use e3pose_server::serve::{Running, start};
-use support::{Act, Script, Scripted, config, navigator};
+use support::{Act, Script, Scripted, config, navigator, norm_calibration};
 use tonic::transport::Channel;
 
 const OK: i32 = v1::Status::Ok as i32;
@@ -50,6 +50,29 @@ async fn server(
     let model = Model {
         id: "scripted-test".into(),
         preprocess: config(),
+        factory: Arc::new(move || {
+            Ok(Box::new(Scripted::new(script.clone())) as Box<dyn e3pose_kernels::Backend>)
+        }),
+    };
+    start(&cfg, model).await.expect("server starts")
+}
+
+/// A server whose model carries [`norm_calibration`], with the agreement
+/// check off, so only the confidence can call an estimate a miss.
+async fn calibrated(record_dir: &std::path::Path, script: &Arc<Script>) -> Running {
+    let mut cfg = Config::default();
+    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
+    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
+    cfg.recording.dir = record_dir.to_path_buf();
+    cfg.workers.threads = 1;
+    cfg.workers.reply_budget_ms = 0;
+    cfg.safety.min_axis_agreement = 0.0;
+    let script = script.clone();
+    let mut preprocess = config();
+    preprocess.calibration = Some(norm_calibration());
+    let model = Model {
+        id: "scripted-calibrated".into(),
+        preprocess,
         factory: Arc::new(move || {
             Ok(Box::new(Scripted::new(script.clone())) as Box<dyn e3pose_kernels::Backend>)
         }),
@@ -556,5 +579,53 @@ async fn deadline_replies_send_the_last_confirmed_pose() {
     // The confirmed pose, not either pending jump.
     assert_keeps(&r3, &r0);
     assert_eq!((confirmed(&s, &id), pending(&s, &id)), (Some(0), Some(2)));
+    s.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_confident_miss_falls_back_and_never_becomes_the_reference() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let script = Script::new();
+    let s = calibrated(dir.path(), &script).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c).await;
+    for act in [Act::Honest, Act::Honest, Act::Unsure, Act::Honest] {
+        script.push(act);
+    }
+    let mut replies = Vec::new();
+    for k in 0..4 {
+        replies.push(estimate(&mut c, &id, k, &head(k)).await);
+    }
+    let statuses: Vec<i32> = replies.iter().map(|p| p.status).collect();
+    assert_eq!(statuses, [OK, OK, FALLBACK, OK], "{}", replies[2].reason);
+    assert!(
+        replies[2]
+            .reason
+            .starts_with("low confidence: P(error > 30°) = 1.00 > 0.50"),
+        "{}",
+        replies[2].reason
+    );
+    assert!(
+        replies[2]
+            .reason
+            .ends_with("keeping the last confirmed pose (navigator 1)"),
+        "{}",
+        replies[2].reason
+    );
+    assert_keeps(&replies[2], &replies[1]);
+    // Every reply carries the calibrated probabilities.
+    assert!(replies[2].p_error_over_30.expect("calibrated") > 0.99);
+    assert!(replies[0].p_error_over_30.expect("calibrated") < 0.01);
+    assert!(replies[1].p_error_over_15.is_some());
+    assert_reads(&replies[3], &head(3));
+    assert_eq!(confirmed(&s, &id), Some(3));
+
+    // The session's first estimate a likely miss: flagged, never the reference.
+    let fresh = open(&mut c).await;
+    script.push(Act::Unsure);
+    let p = estimate(&mut c, &fresh, 0, &head(0)).await;
+    assert_eq!(p.status, LOW, "{}", p.reason);
+    assert!(p.reason.contains("no confirmed pose yet"), "{}", p.reason);
+    assert_eq!(confirmed(&s, &fresh), None);
     s.shutdown().await.expect("clean shutdown");
 }

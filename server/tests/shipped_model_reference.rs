@@ -88,13 +88,18 @@ impl Backend for Recording {
         self.inner.e3cnn_input_size()
     }
     fn segment(&mut self, input: &Array3<f32>) -> Result<Segmentation, KernelError> {
+        self.clear();
         self.unet_input = Some(input.clone());
         self.inner.segment(input)
     }
     fn rotation_axes(&mut self, input: &Array3<f32>) -> Result<RawAxes, KernelError> {
-        self.crop = Some(input.clone());
         let raw = self.inner.rotation_axes(input)?;
-        self.raw = Some(raw);
+        // The first E3CNN pass after a segmentation is the pose's crop; the
+        // bundle's confidence views follow it on rotated crops.
+        if self.crop.is_none() {
+            self.crop = Some(input.clone());
+            self.raw = Some(raw);
+        }
         Ok(raw)
     }
 }
@@ -336,7 +341,14 @@ fn the_pipeline_hands_the_networks_the_evaluations_inputs_on_the_golden_navigato
 
     let (model, mut backend) = backend();
     let volume = nifti::read_volume(fixture().join(format!("images/{id}.nii.gz"))).expect("reads");
-    estimate_pose(&mut backend, &model.preprocess, &volume).expect("estimates");
+    let est = estimate_pose(&mut backend, &model.preprocess, &volume).expect("estimates");
+    // The shipped bundle is calibrated and runs its confidence views.
+    assert!(
+        est.confidence.is_calibrated(),
+        "models/default has confidence.json"
+    );
+    assert_eq!(est.confidence.signals.views, model.preprocess.views);
+    assert!(model.preprocess.views > 0);
     for (name, got) in [
         (
             "unet.input",

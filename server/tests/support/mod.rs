@@ -141,6 +141,34 @@ pub enum Act {
     /// Holds the worker at the segmentation until [`Script::release`], then
     /// answers as the oracle.
     Hold,
+    /// The oracle's axes scaled by 1e-2: still plausible under a zero
+    /// agreement limit, but a calibration on the output norms
+    /// ([`norm_calibration`]) calls it a likely miss.
+    Unsure,
+}
+
+/// A confidence calibration that reads only the e_y norm: the oracle's
+/// (several voxels) gives P(error > 30°) ≈ 0, [`Act::Unsure`]'s ≈ 1; the
+/// threshold is 0.5. No views.
+pub fn norm_calibration() -> e3pose_server::confidence::Calibration {
+    use e3pose_server::confidence::{CALIBRATION_FORMAT, Calibration, Feature, Logistic, Term};
+    let model = Logistic {
+        intercept: -2.0,
+        terms: vec![Term {
+            feature: Feature::LogNormEy,
+            mean: 0.0,
+            scale: 1.0,
+            weight: -3.0,
+        }],
+    };
+    Calibration {
+        format: CALIBRATION_FORMAT.into(),
+        views: 0,
+        miss_30: model.clone(),
+        miss_15: model,
+        max_miss_probability: 0.5,
+        provenance: "test".into(),
+    }
 }
 
 #[derive(Default)]
@@ -240,10 +268,13 @@ impl Backend for Scripted {
     }
     fn rotation_axes(&mut self, input: &Array3<f32>) -> Result<RawAxes, KernelError> {
         let mut raw = self.inner.rotation_axes(input)?;
-        if self.act == Act::WeakAxes {
-            for axis in [&mut raw.e_x, &mut raw.e_y, &mut raw.e_z] {
-                axis.iter_mut().for_each(|c| *c *= 1e-4);
-            }
+        let scale = match self.act {
+            Act::WeakAxes => 1e-4,
+            Act::Unsure => 1e-2,
+            _ => 1.0,
+        };
+        for axis in [&mut raw.e_x, &mut raw.e_y, &mut raw.e_z] {
+            axis.iter_mut().for_each(|c| *c *= scale);
         }
         Ok(raw)
     }

@@ -1,0 +1,208 @@
+//! Tracking over the real tonic stack: a server configured to track (and
+//! predict), a session that asks for raw, a session that asks for tracking, where each reply's pose comes
+//! from, and a track that a flip or a half-turned navigator cannot move.
+//! The estimates come from the test oracle (`support`), which reads the
+//! pose off the synthetic head each navigator shows.
+
+mod support;
+
+use std::sync::Arc;
+
+use e3pose_core::metrics::rotation_error;
+use e3pose_core::nalgebra::{Point3, Rotation3, Translation3, Vector3};
+use e3pose_core::{Grid, Pose, Volume};
+use e3pose_proto::v1;
+use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
+use e3pose_server::config::Config;
+use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
+use e3pose_server::model::Model;
+use e3pose_server::serve::{Running, start};
+use support::{Script, Scripted, config, navigator};
+use tonic::transport::Channel;
+
+const OK: i32 = v1::Status::Ok as i32;
+const LOW: i32 = v1::Status::LowConfidence as i32;
+const TR_S: f64 = 3.0;
+
+async fn server(dir: &std::path::Path, tracking_by_default: bool) -> Running {
+    let mut cfg = Config::default();
+    cfg.tracking.enabled = tracking_by_default;
+    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
+    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
+    cfg.recording.dir = dir.to_path_buf();
+    cfg.workers.threads = 1;
+    cfg.workers.reply_budget_ms = 0;
+    let script = Script::new();
+    let model = Model {
+        id: "scripted-test".into(),
+        preprocess: config(),
+        factory: Arc::new(move || {
+            Ok(Box::new(Scripted::new(script.clone())) as Box<dyn e3pose_kernels::Backend>)
+        }),
+    };
+    start(&cfg, model).await.expect("server starts")
+}
+
+async fn client(s: &Running) -> PoseFeedbackClient<Channel> {
+    PoseFeedbackClient::connect(format!("http://{}", s.grpc_addr))
+        .await
+        .expect("connect")
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20)
+}
+
+async fn open(c: &mut PoseFeedbackClient<Channel>, tracking: Option<v1::Tracking>) -> String {
+    c.start_session(v1::StartSessionRequest {
+        client_name: "tracking".into(),
+        plan: Some(v1::StackPlan {
+            kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
+                orientation: v1::SliceOrientation::Axial as i32,
+                slices: 10,
+            })),
+            thickness_mm: 3.0,
+            spacing_mm: 3.5,
+        }),
+        options: Some(v1::SessionOptions {
+            record: Some(false),
+            label: String::new(),
+            tracking: tracking.map(|t| t as i32),
+        }),
+        ..Default::default()
+    })
+    .await
+    .expect("session")
+    .into_inner()
+    .session_id
+}
+
+/// The head at time `t`: turning at 1°/s about a fixed world axis.
+fn head(t: f64) -> Pose {
+    Pose::new(
+        Rotation3::from_axis_angle(&Vector3::z_axis(), t.to_radians())
+            * Rotation3::from_euler_angles(0.3, -0.2, 1.0),
+        Vector3::new(10.0, -25.0, 40.0),
+    )
+}
+
+fn grid() -> Grid {
+    let dir = Rotation3::from_euler_angles(0.1, 0.2, -0.3).into_inner();
+    Grid::centred([80, 80, 48], &dir, [3.0; 3], Point3::new(12.0, -30.0, 40.0)).expect("grid")
+}
+
+fn sent(p: &v1::Prescription) -> Pose {
+    pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid pose")
+}
+
+fn degrees(a: &Pose, b: &Pose) -> f64 {
+    rotation_error(&a.rotation, &b.rotation).to_degrees()
+}
+
+/// The same voxels under an affine turned by 180° about the world z axis
+/// through the grid's centre: the head appears turned by 180°.
+fn under_turned_affine(v: &Volume) -> Volume {
+    let c = v.grid().centre().coords;
+    let turn = Translation3::from(c).to_homogeneous()
+        * Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI).to_homogeneous()
+        * Translation3::from(-c).to_homogeneous();
+    Volume::new(v.data().clone(), turn * v.affine()).expect("finite navigator")
+}
+
+async fn scan(
+    c: &mut PoseFeedbackClient<Channel>,
+    id: &str,
+    n: u32,
+    turned_at: Option<u32>,
+) -> Vec<v1::Prescription> {
+    let mut out = Vec::new();
+    for k in 0..n {
+        let t = TR_S * k as f64;
+        let mut volume = navigator(&grid(), &head(t));
+        if turned_at == Some(k) {
+            volume = under_turned_affine(&volume);
+        }
+        let nav = navigator_from_volume(id, k, t, &volume);
+        out.push(c.estimate(nav).await.expect("answered").into_inner());
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_tracking_configured_a_session_is_tracked_and_predicted_to_the_slice() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = server(dir.path(), true).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c, None).await;
+    let replies = scan(&mut c, &id, 8, None).await;
+    assert!(replies.iter().all(|p| p.status == OK), "{replies:?}");
+    // The first reply has nothing to extrapolate from yet (zero velocity);
+    // every reply is the track predicted 1 s ahead.
+    for p in &replies {
+        assert_eq!(p.pose_source, v1::PoseSource::Predicted as i32);
+        assert_eq!(p.predicted_ahead_s, 1.0);
+        let own = pose_from_wire(p.estimated_pose.as_ref().expect("estimate")).expect("rigid");
+        let t = TR_S * p.index as f64;
+        assert!(degrees(&own, &head(t)) < 4.0, "the oracle reads the head");
+    }
+    // Once the track has its velocity, the pose sent is nearer the head at
+    // the slice's time than the navigator's own estimate is.
+    let last = replies.last().expect("replies");
+    let at_slice = head(TR_S * last.index as f64 + 1.0);
+    let own = pose_from_wire(last.estimated_pose.as_ref().expect("estimate")).expect("rigid");
+    assert!(
+        degrees(&sent(last), &at_slice) < degrees(&own, &at_slice),
+        "predicted {:.2}°, raw {:.2}° from the head at slice time",
+        degrees(&sent(last), &at_slice),
+        degrees(&own, &at_slice)
+    );
+    s.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_that_asks_for_raw_gets_each_estimate() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = server(dir.path(), true).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c, Some(v1::Tracking::Raw)).await;
+    for p in scan(&mut c, &id, 4, None).await {
+        assert_eq!(p.status, OK);
+        assert_eq!(p.pose_source, v1::PoseSource::Estimate as i32);
+        assert_eq!(p.predicted_ahead_s, 0.0);
+        assert_eq!(p.pose, p.estimated_pose, "raw sends the estimate itself");
+    }
+    s.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_half_turned_navigator_moves_neither_the_reply_nor_the_track() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Tracking off by default; the session asks for it.
+    let s = server(dir.path(), false).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c, Some(v1::Tracking::Tracked)).await;
+    let replies = scan(&mut c, &id, 7, Some(3)).await;
+    let statuses: Vec<i32> = replies.iter().map(|p| p.status).collect();
+    assert_eq!(
+        statuses,
+        [OK, OK, OK, LOW, OK, OK, OK],
+        "{}",
+        replies[3].reason
+    );
+    let own = pose_from_wire(replies[3].estimated_pose.as_ref().expect("estimate")).expect("rigid");
+    assert!(
+        degrees(&own, &head(9.0)) > 150.0,
+        "the navigator looks turned"
+    );
+    // Every reply, the turned one's included, follows the real head.
+    for p in &replies {
+        assert_eq!(p.pose_source, v1::PoseSource::Tracked as i32);
+        let t = TR_S * p.index as f64;
+        let off = degrees(&sent(p), &head(t));
+        assert!(off < 4.0, "navigator {}: {off:.1}° off the head", p.index);
+    }
+    let session = s.state.sessions.get(&id).expect("open");
+    assert_eq!(
+        session.state.lock().reference.confirmed.map(|c| c.index),
+        Some(6)
+    );
+    s.shutdown().await.expect("clean shutdown");
+}
