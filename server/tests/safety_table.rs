@@ -11,15 +11,17 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use e3pose_core::metrics::rotation_error;
-use e3pose_core::nalgebra::{Point3, Rotation3, Translation3, Vector3};
-use e3pose_core::{Grid, Pose, Volume};
+use e3pose_core::nalgebra::{Rotation3, Vector3};
+use e3pose_core::Pose;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_server::model::Model;
 use e3pose_server::serve::{Running, start};
-use support::{Act, Script, Scripted, config, navigator, norm_calibration};
+use support::{
+    Act, Script, Scripted, config, navigator, norm_calibration, oblique_grid, under_turned_affine,
+};
 use tonic::transport::Channel;
 
 const OK: i32 = v1::Status::Ok as i32;
@@ -131,13 +133,13 @@ fn turned(pose: &Pose, axis: Vector3<f64>, deg: f64) -> Pose {
     Pose::new(pose.rotation * r, pose.translation)
 }
 
-fn grid() -> Grid {
-    let dir = Rotation3::from_euler_angles(0.1, 0.2, -0.3).into_inner();
-    Grid::centred([80, 80, 48], &dir, [3.0; 3], Point3::new(12.0, -30.0, 40.0)).expect("grid")
-}
-
 fn nav(session: &str, k: u32, head: &Pose) -> v1::Navigator {
-    navigator_from_volume(session, k, 3.0 * k as f64, &navigator(&grid(), head))
+    navigator_from_volume(
+        session,
+        k,
+        3.0 * k as f64,
+        &navigator(&oblique_grid(), head),
+    )
 }
 
 async fn estimate(
@@ -416,16 +418,6 @@ async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
     s.shutdown().await.expect("clean shutdown");
 }
 
-/// The same voxels under an affine turned by 180° about the world z axis
-/// through the grid's centre: the head appears turned by 180°.
-fn under_turned_affine(v: &Volume) -> Volume {
-    let c = v.grid().centre().coords;
-    let turn = Translation3::from(c).to_homogeneous()
-        * Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI).to_homogeneous()
-        * Translation3::from(-c).to_homogeneous();
-    Volume::new(v.data().clone(), turn * v.affine()).expect("finite navigator")
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_navigator_under_a_180_degree_turned_affine_is_not_followed() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -435,7 +427,7 @@ async fn a_navigator_under_a_180_degree_turned_affine_is_not_followed() {
     let id = open(&mut c).await;
     let mut replies = Vec::new();
     for k in 0..5u32 {
-        let mut volume = navigator(&grid(), &head(k));
+        let mut volume = navigator(&oblique_grid(), &head(k));
         if k == 2 {
             volume = under_turned_affine(&volume);
         }

@@ -9,15 +9,15 @@ mod support;
 use std::sync::Arc;
 
 use e3pose_core::metrics::rotation_error;
-use e3pose_core::nalgebra::{Point3, Rotation3, Translation3, Vector3};
-use e3pose_core::{Grid, Pose, Volume};
+use e3pose_core::nalgebra::{Rotation3, Vector3};
+use e3pose_core::Pose;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_server::model::Model;
 use e3pose_server::serve::{Running, start};
-use support::{Script, Scripted, config, navigator};
+use support::{Script, Scripted, config, navigator, oblique_grid, under_turned_affine};
 use tonic::transport::Channel;
 
 const OK: i32 = v1::Status::Ok as i32;
@@ -84,27 +84,12 @@ fn head(t: f64) -> Pose {
     )
 }
 
-fn grid() -> Grid {
-    let dir = Rotation3::from_euler_angles(0.1, 0.2, -0.3).into_inner();
-    Grid::centred([80, 80, 48], &dir, [3.0; 3], Point3::new(12.0, -30.0, 40.0)).expect("grid")
-}
-
 fn sent(p: &v1::Prescription) -> Pose {
     pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid pose")
 }
 
 fn degrees(a: &Pose, b: &Pose) -> f64 {
     rotation_error(&a.rotation, &b.rotation).to_degrees()
-}
-
-/// The same voxels under an affine turned by 180° about the world z axis
-/// through the grid's centre: the head appears turned by 180°.
-fn under_turned_affine(v: &Volume) -> Volume {
-    let c = v.grid().centre().coords;
-    let turn = Translation3::from(c).to_homogeneous()
-        * Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI).to_homogeneous()
-        * Translation3::from(-c).to_homogeneous();
-    Volume::new(v.data().clone(), turn * v.affine()).expect("finite navigator")
 }
 
 async fn scan(
@@ -116,7 +101,7 @@ async fn scan(
     let mut out = Vec::new();
     for k in 0..n {
         let t = TR_S * k as f64;
-        let mut volume = navigator(&grid(), &head(t));
+        let mut volume = navigator(&oblique_grid(), &head(t));
         if turned_at == Some(k) {
             volume = under_turned_affine(&volume);
         }

@@ -9,7 +9,7 @@
 use std::collections::VecDeque;
 use std::sync::{Arc, Condvar, Mutex};
 
-use e3pose_core::nalgebra::{Point3, Vector3};
+use e3pose_core::nalgebra::{Point3, Rotation3, Translation3, Vector3};
 use e3pose_core::{Grid, Pose, Volume};
 use e3pose_kernels::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use e3pose_server::pipeline::PreprocessConfig;
@@ -278,4 +278,21 @@ impl Backend for Scripted {
         }
         Ok(raw)
     }
+}
+
+/// The navigators' grid of the gRPC tests: 80 × 80 × 48 voxels of 3 mm,
+/// obliquely oriented, about the head.
+pub fn oblique_grid() -> Grid {
+    let dir = Rotation3::from_euler_angles(0.1, 0.2, -0.3).into_inner();
+    Grid::centred([80, 80, 48], &dir, [3.0; 3], Point3::new(12.0, -30.0, 40.0)).expect("grid")
+}
+
+/// The same voxels under an affine turned by 180° about the world z axis
+/// through the grid's centre: the head appears turned by 180°.
+pub fn under_turned_affine(v: &Volume) -> Volume {
+    let c = v.grid().centre().coords;
+    let turn = Translation3::from(c).to_homogeneous()
+        * Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI).to_homogeneous()
+        * Translation3::from(-c).to_homogeneous();
+    Volume::new(v.data().clone(), turn * v.affine()).expect("finite navigator")
 }
