@@ -183,6 +183,25 @@ enum Command {
         #[command(flatten)]
         security: ClientSecurityArgs,
     },
+    /// Two study.json files of the same stacks under two conditions (e.g.
+    /// without and with --inject-flips): per arm and metric, the paired
+    /// Wilcoxon test of B against A, and of each tracked arm's change
+    /// against raw's change. Prints a markdown table (and writes it to --out).
+    StudyCompare {
+        /// The reference condition's study.json.
+        #[arg(long)]
+        a: PathBuf,
+        /// The other condition's study.json (same stacks: same seeds).
+        #[arg(long)]
+        b: PathBuf,
+        /// Names of the two conditions in the table.
+        #[arg(long, default_value = "A")]
+        a_name: String,
+        #[arg(long, default_value = "B")]
+        b_name: String,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Many concurrent simulated scanners at TR cadence: latency percentiles,
     /// throughput, statuses, and exactly one reply per request.
     Soak {
@@ -554,6 +573,160 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     Ok(())
 }
 
+/// See `Command::StudyCompare`.
+fn study_compare(
+    a: &std::path::Path,
+    b: &std::path::Path,
+    a_name: &str,
+    b_name: &str,
+    out: Option<&std::path::Path>,
+) -> Result<()> {
+    use e3pose_client_sim::stats::{WilcoxonMethod, mean_sd, wilcoxon_signed_rank};
+    let read = |p: &std::path::Path| -> Result<serde_json::Value> {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+    };
+    let (ja, jb) = (read(a)?, read(b)?);
+    let stacks = |j: &serde_json::Value| -> Vec<serde_json::Value> {
+        j["stacks"].as_array().cloned().unwrap_or_default()
+    };
+    let (sa, sb) = (stacks(&ja), stacks(&jb));
+    // Pair by stack index; the seeds must agree (the same phantom and trajectory).
+    let mut pairs = Vec::new();
+    for x in &sa {
+        if let Some(y) = sb.iter().find(|y| y["index"] == x["index"]) {
+            anyhow::ensure!(
+                x["seed"] == y["seed"],
+                "stack {} has seed {} in A and {} in B",
+                x["index"],
+                x["seed"],
+                y["seed"]
+            );
+            pairs.push((x.clone(), y.clone()));
+        }
+    }
+    let arm_names = |j: &serde_json::Value| -> Vec<String> {
+        j["definitions"]["arms"]
+            .as_array()
+            .map(|v| {
+                v.iter()
+                    .filter_map(|s| s.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let arms: Vec<String> = arm_names(&ja)
+        .into_iter()
+        .filter(|n| arm_names(&jb).contains(n))
+        .collect();
+    let metrics = [
+        ("coverage gap", "fraction", "coverage_gap"),
+        ("obliqueness", "deg", "obliqueness_deg"),
+        ("coverage irregularity KL", "nats", "irregularity_kl"),
+        ("slice offset", "mm", "offset_mm"),
+    ];
+    let value = |stack: &serde_json::Value, arm: &str, key: &str| -> Option<f64> {
+        stack["arms"].as_array()?.iter().find(|r| r["arm"] == arm)?["e3pose"][key]
+            .as_f64()
+            .filter(|v| v.is_finite())
+    };
+    let sig = |v: f64| {
+        if v == 0.0 || !v.is_finite() {
+            format!("{v}")
+        } else {
+            let mag = v.abs().log10().floor() as i32;
+            if !(-4..6).contains(&mag) {
+                format!("{v:.3e}")
+            } else {
+                format!("{v:.*}", (3 - mag).max(0) as usize)
+            }
+        }
+    };
+    let ms =
+        |v: &[f64]| mean_sd(v).map_or("–".into(), |(m, s)| format!("{} ± {}", sig(m), sig(s)));
+    let test = |x: &[f64], y: &[f64]| -> Result<String> {
+        if x.is_empty() {
+            return Ok("–".into());
+        }
+        let w = wilcoxon_signed_rank(x, y)?;
+        Ok(format!(
+            "{} ({})",
+            sig(w.p_value),
+            match w.method {
+                WilcoxonMethod::Exact => "exact",
+                WilcoxonMethod::Normal => "normal approx.",
+            }
+        ))
+    };
+    let mut text = format!(
+        "# {b_name} against {a_name}, paired by stack\n\n{} stacks in both ({}: {}, {}: {}). \
+         Δ = mean of ({b_name} − {a_name}) per stack.\n\n\
+         | metric | arm | {a_name} mean ± sd | {b_name} mean ± sd | Δ | Wilcoxon p | n |\n\
+         |---|---|---|---|---|---|---|\n",
+        pairs.len(),
+        a_name,
+        a.display(),
+        b_name,
+        b.display()
+    );
+    let mut changes = Vec::new();
+    for (metric, unit, key) in metrics {
+        for arm in &arms {
+            let (x, y): (Vec<f64>, Vec<f64>) = pairs
+                .iter()
+                .filter_map(|(p, q)| Some((value(p, arm, key)?, value(q, arm, key)?)))
+                .unzip();
+            let d: Vec<f64> = y.iter().zip(&x).map(|(q, p)| q - p).collect();
+            text.push_str(&format!(
+                "| {metric} ({unit}) | {arm} | {} | {} | {} | {} | {} |\n",
+                ms(&x),
+                ms(&y),
+                mean_sd(&d).map_or("–".into(), |m| sig(m.0)),
+                test(&y, &x)?,
+                x.len()
+            ));
+        }
+        // Each tracked arm's change against raw's change, on the same stacks.
+        if arms.iter().any(|a| a == "raw") {
+            for arm in arms.iter().filter(|a| *a != "raw") {
+                let (dt, dr): (Vec<f64>, Vec<f64>) = pairs
+                    .iter()
+                    .filter_map(|(p, q)| {
+                        Some((
+                            value(q, arm, key)? - value(p, arm, key)?,
+                            value(q, "raw", key)? - value(p, "raw", key)?,
+                        ))
+                    })
+                    .unzip();
+                changes.push(format!(
+                    "| {metric} ({unit}) | {arm} | {} | {} | {} | {} |\n",
+                    ms(&dt),
+                    ms(&dr),
+                    test(&dt, &dr)?,
+                    dt.len()
+                ));
+            }
+        }
+    }
+    if !changes.is_empty() {
+        text.push_str(&format!(
+            "\nChange from {a_name} to {b_name} ({b_name} − {a_name}) of each tracked arm \
+             against raw's change, paired by stack:\n\n\
+             | metric | arm | arm's change mean ± sd | raw's change mean ± sd | Wilcoxon p | n |\n\
+             |---|---|---|---|---|---|\n"
+        ));
+        for c in changes {
+            text.push_str(&c);
+        }
+    }
+    print!("{text}");
+    if let Some(path) = out {
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 /// "3s", "500ms", "10m", "1h" or plain seconds.
 fn parse_seconds(s: &str) -> Result<f64, String> {
     let s = s.trim();
@@ -785,6 +958,13 @@ fn main() -> Result<()> {
             study: args,
             security,
         } => study(&security.target(&server)?, &args)?,
+        Command::StudyCompare {
+            a,
+            b,
+            a_name,
+            b_name,
+            out,
+        } => study_compare(&a, &b, &a_name, &b_name, out.as_deref())?,
         Command::Soak {
             server,
             protocol,
