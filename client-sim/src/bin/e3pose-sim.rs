@@ -720,7 +720,8 @@ fn study_compare(
             text.push_str(&c);
         }
     }
-    print!("{text}");
+    use std::io::Write as _;
+    write!(std::io::stdout(), "{text}")?;
     if let Some(path) = out {
         std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
     }
