@@ -66,11 +66,13 @@ def permissive_bundle(dst: Path) -> Path:
 
 
 class Server:
-    def __init__(self, tmp: Path, config_text: str = ""):
+    def __init__(self, tmp: Path, config_text: str = "", calibration: dict | None = None):
         self.grpc_port = _free_port()
         self.http_port = _free_port()
         self.record_dir = tmp / "recordings"
         model = permissive_bundle(tmp / "bundle")
+        if calibration is not None:
+            (model / "confidence.json").write_text(json.dumps(calibration))
         self.model = model
         config = []
         if config_text:

@@ -19,7 +19,7 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
-from conftest import _binary
+from conftest import Server, _binary
 
 K = 4
 THICKNESS, SPACING = 3.0, 3.5
@@ -243,3 +243,75 @@ def test_sigterm_closes_open_recordings(server, stubs):
         assert summary is not None and summary.statistics.message_count >= 4
         ends = [d for _, c, _, d in reader.iter_decoded_messages(topics=["/session_end"])]
         assert len(ends) == 1 and ends[0].why == "server shutdown" and ends[0].navigators == 1
+
+
+def constant_calibration(p30: float, p15: float, views: int = 1) -> dict:
+    """A confidence.json whose models ignore the signals: P = the given constants."""
+    logit = lambda p: float(np.log(p / (1 - p)))  # noqa: E731
+    return {"format": "e3pose-confidence/1", "views": views,
+            "miss_30": {"intercept": logit(p30), "terms": []},
+            "miss_15": {"intercept": logit(p15), "terms": []},
+            "max_miss_probability": 0.5, "provenance": "interop test"}
+
+
+def test_confidence_and_tracking_fields_reach_grpcio_and_the_recording(tmp_path, stubs):
+    pb2, pb2_grpc = stubs
+    # The permissive bundle's estimates fail the agreement check; with it
+    # off, the constant calibration alone decides (0.2 < 0.5: OK).
+    s = Server(tmp_path, "[safety]\nmin_axis_agreement = 0.0\nmax_orthogonality_residual = 4.0\nmax_brain_ml = 1.0e6\n",
+               calibration=constant_calibration(0.2, 0.4))
+    try:
+        with grpc.insecure_channel(s.target) as ch:
+            stub = pb2_grpc.PoseFeedbackStub(ch)
+            plan = pb2.StackPlan(
+                parallel=pb2.ParallelStack(orientation=pb2.SLICE_ORIENTATION_AXIAL, slices=K),
+                thickness_mm=THICKNESS, spacing_mm=SPACING)
+            started = stub.StartSession(pb2.StartSessionRequest(
+                client_name="grpcio", plan=plan,
+                options=pb2.SessionOptions(tracking=pb2.TRACKING_PREDICTED)))
+            replies = []
+            for k in range(K):
+                # One head that does not move (the untrained model's estimates
+                # of moving blobs jump about): every estimate passes the table.
+                n = navigator(pb2, started.session_id, 0)
+                n.index, n.acquisition_time_s = k, 3.0 * k
+                replies.append(stub.Estimate(n))
+            end = stub.EndSession(pb2.EndSessionRequest(session_id=started.session_id))
+        for r in replies:
+            assert r.status == pb2.STATUS_OK, r.reason
+            assert r.HasField("p_error_over_30") and abs(r.p_error_over_30 - 0.2) < 1e-9
+            assert abs(r.p_error_over_15 - 0.4) < 1e-9
+            assert r.HasField("estimated_pose")
+            assert r.pose_source == pb2.POSE_SOURCE_PREDICTED and r.predicted_ahead_s == 1.0
+            assert r.timings.confidence_ms > 0  # one view ran
+        with open(end.recording, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            recorded = {}
+            for _, channel, _, decoded in reader.iter_decoded_messages():
+                recorded.setdefault(channel.topic, []).append(decoded)
+        assert recorded["/session"][0].tracking == pb2.TRACKING_PREDICTED
+        assert recorded["/session"][0].slice_delay_s == 1.0
+        assert [p.p_error_over_30 for p in recorded["/prescription"]] == [r.p_error_over_30 for r in replies]
+        assert all(p.pose_source == pb2.POSE_SOURCE_PREDICTED for p in recorded["/prescription"])
+        # /metrics counts them.
+        text = urllib.request.urlopen(f"http://127.0.0.1:{s.http_port}/metrics", timeout=10).read().decode()
+        families = {f.name: f for f in text_string_to_metric_families(text)}
+        count = [x.value for x in families["e3pose_miss_probability"].samples if x.name.endswith("_count")]
+        assert count == [K]
+        sources = {x.labels["source"]: x.value for x in families["e3pose_pose_source"].samples
+                   if x.name.endswith("_total")}
+        assert sources == {"POSE_SOURCE_PREDICTED": K}
+        # A confident miss (P 0.9 > 0.5) is never OK.
+    finally:
+        s.stop()
+    s2 = Server(tmp_path / "miss", "[safety]\nmin_axis_agreement = 0.0\nmax_orthogonality_residual = 4.0\nmax_brain_ml = 1.0e6\n",
+                calibration=constant_calibration(0.9, 0.95, views=0))
+    try:
+        with grpc.insecure_channel(s2.target) as ch:
+            stub = pb2_grpc.PoseFeedbackStub(ch)
+            sid = start(stub, pb2).session_id
+            r = stub.Estimate(navigator(pb2, sid, 0))
+            assert r.status == pb2.STATUS_LOW_CONFIDENCE, r.reason
+            assert r.reason.startswith("low confidence: P(error > 30°) = 0.90 > 0.50"), r.reason
+    finally:
+        s2.stop()
