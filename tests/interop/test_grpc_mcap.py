@@ -315,3 +315,48 @@ def test_confidence_and_tracking_fields_reach_grpcio_and_the_recording(tmp_path,
             assert r.reason.startswith("low confidence: P(error > 30°) = 0.90 > 0.50"), r.reason
     finally:
         s2.stop()
+
+
+def test_bad_frames_inside_one_stream_are_answered_and_the_scan_goes_on(server, stubs):
+    """Audit M7: over one grpcio Stream, a frame of the wrong size, one of an
+    unknown voxel type, one with NaN, and one for an unknown session each get
+    a STATUS_ERROR reply naming what was wrong; the good frames around them
+    are answered as usual, and the stream ends cleanly."""
+    pb2, pb2_grpc = stubs
+    with grpc.insecure_channel(server.target) as ch:
+        stub = pb2_grpc.PoseFeedbackStub(ch)
+        sid = start(stub, pb2).session_id
+        frames = [navigator(pb2, sid, 0)]
+        short = navigator(pb2, sid, 1)
+        short.voxels = short.voxels[:-4]
+        frames.append(short)
+        odd = navigator(pb2, sid, 2)
+        odd.voxel_type = 77
+        frames.append(odd)
+        nan = navigator(pb2, sid, 3)
+        vox = np.frombuffer(nan.voxels, dtype="<f4").copy()
+        vox[5] = np.nan
+        nan.voxels = vox.tobytes()
+        frames.append(nan)
+        frames.append(navigator(pb2, "no-such-session", 0))
+        frames.append(navigator(pb2, sid, 3))
+        requests = queue.Queue()
+        stream = stub.Stream(iter(requests.get, None))
+        replies = []
+        for f in frames:  # at scanner cadence: one in flight at a time
+            requests.put(f)
+            replies.append(next(stream))
+        requests.put(None)
+        assert list(stream) == []
+    assert [r.index for r in replies] == [0, 1, 2, 3, 0, 3]
+    good = [replies[0], replies[5]]
+    for r in good:
+        assert r.status != pb2.STATUS_ERROR and r.HasField("pose"), r.reason
+    bad = replies[1:5]
+    for r in bad:
+        assert r.status == pb2.STATUS_ERROR and not r.HasField("pose"), r
+    assert "bytes" in bad[0].reason, bad[0].reason
+    assert "voxel_type" in bad[1].reason and "77" in bad[1].reason, bad[1].reason
+    assert "finite" in bad[2].reason.lower() or "nan" in bad[2].reason.lower(), bad[2].reason
+    assert "unknown session" in bad[3].reason, bad[3].reason
+    assert bad[3].session_id == "no-such-session"
