@@ -49,6 +49,11 @@ fn erti_header_matches_what_a_c_compiler_lays_out() {
         .arg(&src)
         .status();
     match built {
+        // CI installs a C compiler (.ci/run: build-essential): there, a
+        // missing one is a broken machine, not a reason to pass.
+        Err(e) if std::env::var_os("CI").is_some() => {
+            panic!("no C compiler under CI ({e}): the layout check cannot run")
+        }
         Err(e) => {
             eprintln!("note: no C compiler ({e}); layout checked by the unit tests only");
             return;

@@ -8,9 +8,9 @@ mod support;
 
 use std::sync::Arc;
 
+use e3pose_core::Pose;
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Rotation3, Vector3};
-use e3pose_core::Pose;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
