@@ -143,9 +143,14 @@ pub async fn start_secured(
     health_reporter
         .set_serving::<PoseFeedbackServer<Service>>()
         .await;
+    // Both reflection versions: grpcurl speaks v1, while Python's
+    // grpcio-reflection, grpcui and Postman still speak v1alpha.
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(e3pose_proto::FILE_DESCRIPTOR_SET)
         .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(e3pose_proto::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
     let max = config.limits.max_message_mib << 20;
     let service = PoseFeedbackServer::new(Service {
         state: state.clone(),
@@ -206,6 +211,7 @@ pub async fn start_secured(
         let grpc = grpc_builder
             .add_service(health_service)
             .add_service(reflection)
+            .add_service(reflection_v1alpha)
             .add_service(service)
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
                 let _ = grpc_stop.wait_for(|s| *s).await;

@@ -360,3 +360,28 @@ def test_bad_frames_inside_one_stream_are_answered_and_the_scan_goes_on(server, 
     assert "finite" in bad[2].reason.lower() or "nan" in bad[2].reason.lower(), bad[2].reason
     assert "unknown session" in bad[3].reason, bad[3].reason
     assert bad[3].session_id == "no-such-session"
+
+
+def test_python_reflection_discovers_the_service_and_a_call_built_from_it_works(server):
+    """Python's grpcio-reflection speaks reflection v1alpha: from the server's
+    answers alone it finds e3pose.v1.PoseFeedback, builds the StartSession
+    request type, and the call succeeds."""
+    from google.protobuf import descriptor_pool, message_factory
+    from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+
+    with grpc.insecure_channel(server.target) as ch:
+        db = ProtoReflectionDescriptorDatabase(ch)
+        assert "e3pose.v1.PoseFeedback" in db.get_services()
+        pool = descriptor_pool.DescriptorPool(db)
+        service = pool.FindServiceByName("e3pose.v1.PoseFeedback")
+        method = service.FindMethodByName("StartSession")
+        request_cls = message_factory.GetMessageClass(method.input_type)
+        response_cls = message_factory.GetMessageClass(method.output_type)
+        plan_cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("e3pose.v1.StackPlan"))
+        request = request_cls(client_name="reflection", plan=plan_cls(
+            parallel={"orientation": 3, "slices": 4}, thickness_mm=3.0, spacing_mm=3.5))
+        call = ch.unary_unary(f"/{service.full_name}/{method.name}",
+                              request_serializer=lambda m: m.SerializeToString(),
+                              response_deserializer=response_cls.FromString)
+        started = call(request, timeout=10)
+        assert len(started.session_id) > 0 and len(started.planned_slices) == 4
