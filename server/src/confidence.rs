@@ -104,6 +104,22 @@ pub struct Signals {
     pub eyes_found: bool,
     pub eye_direction_error_deg: f64,
     pub brain_volume_ml: f64,
+    /// The segmented brain's own shape, independent of the E3CNN: the angle
+    /// between e_y and the mask's longest principal axis (sign-blind, 0–90°;
+    /// a fetal brain is longest front to back), and how elongated the mask
+    /// is (√ of the largest over the middle second moment; near 1 the axis
+    /// means little).
+    pub brain_axis_angle_deg: f64,
+    pub brain_elongation: f64,
+}
+
+/// The brain mask's shape: its longest principal axis (world, unit) and its
+/// elongation (√ of the largest over the middle eigenvalue of the second
+/// moments about the centre of mass).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BrainShape {
+    pub long_axis: Vector3<f64>,
+    pub elongation: f64,
 }
 
 impl Signals {
@@ -117,6 +133,7 @@ impl Signals {
         brain_centre: &Point3<f64>,
         eyes: Option<EyeEvidence>,
         brain_volume_ml: f64,
+        shape: Option<BrainShape>,
     ) -> Self {
         let mut spreads: Vec<f64> = views
             .iter()
@@ -150,6 +167,15 @@ impl Signals {
             eyes_found: eye.is_some(),
             eye_direction_error_deg: eye.unwrap_or(0.0),
             brain_volume_ml,
+            brain_axis_angle_deg: shape.map_or(0.0, |b| {
+                let ey = rotation * Vector3::y();
+                ey.dot(&b.long_axis)
+                    .abs()
+                    .clamp(0.0, 1.0)
+                    .acos()
+                    .to_degrees()
+            }),
+            brain_elongation: shape.map_or(1.0, |b| b.elongation),
         }
     }
 
@@ -167,6 +193,11 @@ impl Signals {
             Feature::EyesFound => f64::from(u8::from(self.eyes_found)),
             Feature::EyeDirectionErrorDeg => self.eye_direction_error_deg,
             Feature::LogBrainVolumeMl => log(self.brain_volume_ml),
+            Feature::BrainAxisAngleDeg => self.brain_axis_angle_deg,
+            Feature::BrainAxisAngleXElongation => {
+                self.brain_axis_angle_deg * (self.brain_elongation - 1.0)
+            }
+            Feature::LogBrainElongation => log(self.brain_elongation),
         }
     }
 }
@@ -185,6 +216,10 @@ pub enum Feature {
     EyesFound,
     EyeDirectionErrorDeg,
     LogBrainVolumeMl,
+    BrainAxisAngleDeg,
+    /// The angle weighted by how much the mask's shape says (elongation − 1).
+    BrainAxisAngleXElongation,
+    LogBrainElongation,
 }
 
 /// One standardised input of a logistic model.
@@ -407,6 +442,7 @@ mod tests {
             &Point3::origin(),
             eyes,
             200.0,
+            None,
         )
     }
 
@@ -454,6 +490,7 @@ mod tests {
             &Point3::origin(),
             seen(3.0),
             200.0,
+            None,
         );
         assert!(
             (f.eye_direction_error_deg - 130.0).abs() < 1e-6,
@@ -469,9 +506,50 @@ mod tests {
             &Point3::origin(),
             seen(0.5),
             200.0,
+            None,
         );
         assert!(!few.eyes_found);
         assert_eq!(few.value(Feature::EyesFound), 0.0);
+    }
+
+    #[test]
+    fn the_brain_axis_angle_is_sign_blind_and_zero_along_e_y() {
+        let along = |axis: Vector3<f64>| {
+            let shape = BrainShape {
+                long_axis: axis.normalize(),
+                elongation: 1.3,
+            };
+            Signals::new(
+                &ident(),
+                [0.5; 3],
+                0.0,
+                &[],
+                &Point3::origin(),
+                None,
+                200.0,
+                Some(shape),
+            )
+        };
+        assert!(along(Vector3::y()).brain_axis_angle_deg < 1e-9);
+        assert!(along(-Vector3::y()).brain_axis_angle_deg < 1e-9);
+        assert!((along(Vector3::z()).brain_axis_angle_deg - 90.0).abs() < 1e-9);
+        let tilted = along(Vector3::new(0.0, 1.0, 1.0));
+        assert!((tilted.brain_axis_angle_deg - 45.0).abs() < 1e-9);
+        assert!((tilted.value(Feature::BrainAxisAngleXElongation) - 45.0 * 0.3).abs() < 1e-9);
+        let none = Signals::new(
+            &ident(),
+            [0.5; 3],
+            0.0,
+            &[],
+            &Point3::origin(),
+            None,
+            200.0,
+            None,
+        );
+        assert_eq!(
+            (none.brain_axis_angle_deg, none.brain_elongation),
+            (0.0, 1.0)
+        );
     }
 
     fn calibration() -> Calibration {

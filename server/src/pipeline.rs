@@ -14,7 +14,8 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::confidence::{
-    Calibration, Confidence, EYE_SOFT_THRESHOLD, EyeEvidence, Signals, ViewEstimate, view_rotation,
+    BrainShape, Calibration, Confidence, EYE_SOFT_THRESHOLD, EyeEvidence, Signals, ViewEstimate,
+    view_rotation,
 };
 
 /// Preprocessing parameters; they travel with the model bundle.
@@ -243,6 +244,7 @@ fn run_stages(
         &com,
         eyes,
         brain_volume_ml,
+        brain_shape(&brain_mask, &unet_grid),
     );
     let confidence = match &config.calibration {
         Some(cal) => cal.assess(signals),
@@ -283,6 +285,38 @@ fn eye_evidence(p: &ndarray::ArrayView3<f32>, grid: &Grid) -> Option<EyeEvidence
     (mass > 0.0).then(|| EyeEvidence {
         centre: grid.voxel_to_world(e3pose_core::nalgebra::Point3::from(sum / mass)),
         mass,
+    })
+}
+
+/// The principal axes of the brain mask's voxels in world coordinates.
+fn brain_shape(mask: &Mask, grid: &Grid) -> Option<BrainShape> {
+    let mut n = 0.0;
+    let mut sum = Vector3::zeros();
+    let mut outer = Matrix3::zeros();
+    for ((i, j, k), &b) in mask.bits().indexed_iter() {
+        if b {
+            let p = grid
+                .voxel_to_world(e3pose_core::nalgebra::Point3::new(
+                    i as f64, j as f64, k as f64,
+                ))
+                .coords;
+            n += 1.0;
+            sum += p;
+            outer += p * p.transpose();
+        }
+    }
+    if n < 4.0 {
+        return None;
+    }
+    let mean = sum / n;
+    let cov = outer / n - mean * mean.transpose();
+    let eig = cov.symmetric_eigen();
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let (largest, middle) = (eig.eigenvalues[order[0]], eig.eigenvalues[order[1]]);
+    (middle > 0.0 && largest.is_finite()).then(|| BrainShape {
+        long_axis: eig.eigenvectors.column(order[0]).into_owned(),
+        elongation: (largest / middle).sqrt(),
     })
 }
 

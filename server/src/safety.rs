@@ -302,6 +302,7 @@ pub(crate) fn test_estimate(pose: Pose) -> PoseEstimate {
             &e3pose_core::nalgebra::Point3::origin(),
             None,
             200.0,
+            None,
         )),
         timings: Default::default(),
     }

@@ -49,6 +49,9 @@ FEATURES = [
     "eyes_found",
     "eye_direction_error_deg",
     "log_brain_volume_ml",
+    "brain_axis_angle_deg",
+    "brain_axis_angle_x_elongation",
+    "log_brain_elongation",
 ]
 HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0])
 
@@ -68,7 +71,18 @@ def feature_value(signals: dict, name: str) -> float:
         "eyes_found": lambda: 1.0 if signals["eyes_found"] else 0.0,
         "eye_direction_error_deg": lambda: float(signals["eye_direction_error_deg"]),
         "log_brain_volume_ml": lambda: log(signals["brain_volume_ml"]),
+        "brain_axis_angle_deg": lambda: float(signals["brain_axis_angle_deg"]),
+        "brain_axis_angle_x_elongation": lambda: float(signals["brain_axis_angle_deg"])
+        * (float(signals["brain_elongation"]) - 1.0),
+        "log_brain_elongation": lambda: log(signals["brain_elongation"]),
     }[name]()
+
+
+def features_of(signals: dict, source) -> list[float]:
+    try:
+        return [feature_value(signals, n) for n in FEATURES]
+    except KeyError as e:
+        raise ValueError(f"{source}: the estimates carry no signal {e} (made by an older e3pose?)") from None
 
 
 def geodesic_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -107,7 +121,7 @@ def load_set(data: Path, estimates: Path) -> list[dict]:
             "rotation_error_deg": geodesic_deg(r_est, r_true),
             "flip": geodesic_deg(r_est, r_true @ HALF_TURN_Z) < 30.0,
             "translation_error_mm": float(np.linalg.norm(pv[:3, 3] - t_true)) * float(row["voxel_mm"]),
-            "features": [feature_value(conf["signals"], n) for n in FEATURES],
+            "features": features_of(conf["signals"], estimates),
             "views": int(conf["signals"]["views"]),
             "p_error_over_30": None if p30 is None else float(p30),
             "p_error_over_15": None if p15 is None else float(p15),

@@ -48,12 +48,14 @@ def test_the_threshold_catches_every_miss_unless_that_flags_too_many_good():
 def test_features_follow_the_rust_names_and_logs():
     signals = {"view_spread_median_deg": 3.0, "view_spread_max_deg": 9.0, "norms": [2.0, 0.5, 0.25],
                "min_vector_norm": 0.2, "orthogonality_residual": 0.1, "eyes_found": True,
-               "eye_direction_error_deg": 12.0, "brain_volume_ml": 150.0}
+               "eye_direction_error_deg": 12.0, "brain_volume_ml": 150.0,
+               "brain_axis_angle_deg": 20.0, "brain_elongation": 1.5}
     v = dict(zip(conf.FEATURES, (conf.feature_value(signals, n) for n in conf.FEATURES)))
     assert v["log_norm_ex"] == pytest.approx(math.log(2.0))
     assert v["log_min_vector_norm"] == pytest.approx(math.log(0.2))
     assert v["eyes_found"] == 1.0 and v["eye_direction_error_deg"] == 12.0
     assert v["log_brain_volume_ml"] == pytest.approx(math.log(150.0))
+    assert v["brain_axis_angle_x_elongation"] == pytest.approx(10.0)
     # The names are the Rust enum's (server/src/confidence.rs, serde snake_case).
     rust = (conf.Path(__file__).resolve().parents[2] / "server/src/confidence.rs").read_text()
     for name in conf.FEATURES:
@@ -76,7 +78,8 @@ def write_set(tmp_path, truth_angles, est_rotations):
         m[:3, 3] = [10, 11, 13]
         signals = {"views": 2, "view_spread_median_deg": 1.0, "view_spread_max_deg": 2.0, "norms": [1, 1, 1],
                    "min_vector_norm": 1.0, "orthogonality_residual": 0.0, "eyes_found": False,
-                   "eye_direction_error_deg": 0.0, "brain_volume_ml": 200.0}
+                   "eye_direction_error_deg": 0.0, "brain_volume_ml": 200.0,
+                   "brain_axis_angle_deg": 5.0, "brain_elongation": 1.2}
         records.append({"file": f"x/images/sim{k:06d}.nii.gz", "status": "OK", "reason": "",
                         "pose_voxel": m.tolist(),
                         "confidence": {"p_error_over_30": 0.2, "p_error_over_15": 0.3, "signals": signals}})
