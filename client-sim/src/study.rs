@@ -21,7 +21,7 @@
 //! head pose at that slice's acquisition time.
 
 use nalgebra::{Point3, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::link::{FlipInjection, FlipLink, LinkError, PoseLink};
@@ -497,7 +497,7 @@ pub fn coverage(grid: &BrainGrid, summed: &[f64]) -> Coverage {
 }
 
 /// One method's numbers on one stack.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MethodMetrics {
     pub coverage_gap: f64,
     pub irregularity_kl: Option<f64>,
@@ -507,12 +507,12 @@ pub struct MethodMetrics {
 }
 
 /// One stack of the study.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StackResult {
     pub index: usize,
     pub seed: u64,
     pub ga_weeks: f64,
-    pub orientation: &'static str,
+    pub orientation: String,
     pub slices: usize,
     /// Slices scored both ways (the server had sent a pose by then), first arm.
     pub scored_slices: usize,
@@ -532,9 +532,9 @@ pub struct StackResult {
 }
 
 /// One arm's run of one stack.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ArmResult {
-    pub arm: &'static str,
+    pub arm: String,
     pub e3pose: MethodMetrics,
     /// Motion-blind prescriptions from this run's first returned pose.
     pub motion_blind: MethodMetrics,
@@ -548,17 +548,17 @@ pub struct ArmResult {
     pub flipped_slices: Vec<FlippedSlice>,
     /// Per slice, in order: the reply's status and the slice's obliqueness
     /// (° against the true target; None while unprescribed).
-    pub slice_statuses: Vec<&'static str>,
+    pub slice_statuses: Vec<String>,
     pub slice_obliqueness_deg: Vec<Option<f64>>,
     pub session_id: String,
     pub extra_replies: usize,
 }
 
 /// What became of the slice after an injected flip.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FlippedSlice {
     pub index: u32,
-    pub status: &'static str,
+    pub status: String,
     pub reason: String,
     pub pose_error_deg: Option<f64>,
     pub obliqueness_deg: Option<f64>,
@@ -678,7 +678,7 @@ pub fn score_arm(
         .filter_map(|&k| report.slices.iter().find(|r| r.index == k))
         .map(|r| FlippedSlice {
             index: r.index,
-            status: r.status,
+            status: r.status.to_string(),
             reason: r.reason.clone(),
             pose_error_deg: r.pose_error_deg,
             obliqueness_deg: r.obliqueness_deg,
@@ -686,7 +686,7 @@ pub fn score_arm(
         })
         .collect();
     let result = ArmResult {
-        arm: arm.name(),
+        arm: arm.name().to_string(),
         e3pose: MethodMetrics {
             coverage_gap: ce.gap,
             irregularity_kl: ce.irregularity_kl,
@@ -705,7 +705,7 @@ pub fn score_arm(
         pose_error_deg: mean(&s.pose_error_deg),
         pose_error_mm: mean(&s.pose_error_mm),
         flipped_slices,
-        slice_statuses: report.slices.iter().map(|r| r.status).collect(),
+        slice_statuses: report.slices.iter().map(|r| r.status.to_string()).collect(),
         slice_obliqueness_deg: report.slices.iter().map(|r| r.obliqueness_deg).collect(),
         session_id: report.session_id.clone(),
         extra_replies: report.extra_replies,
@@ -762,7 +762,7 @@ fn stack_result(
         index,
         seed: config.seed,
         ga_weeks: config.ga_weeks,
-        orientation: config.orientation.name(),
+        orientation: config.orientation.name().to_string(),
         slices: config.slices,
         scored_slices: first.scored_slices,
         unprescribed: first.unprescribed,
@@ -1056,17 +1056,30 @@ where
         ));
         on_stack(&stacks[stacks.len() - 1]);
     }
+    let mut report = report_from_stacks(config, stacks)?;
+    report.maps = maps;
+    Ok(report)
+}
+
+/// The report (without coverage maps) of stacks already run under `config`,
+/// e.g. read back from a study's stacks.partial.jsonl.
+pub fn report_from_stacks(
+    config: &StudyConfig,
+    stacks: Vec<StackResult>,
+) -> Result<StudyReport, StudyError> {
     let arm_comparisons = if config.arms.len() > 1 || config.inject_flips > 0.0 {
         compare_arms(&stacks, &config.arms)?
     } else {
         Vec::new()
     };
+    let mut definitions = definitions(config);
+    definitions.stacks = stacks.len();
     Ok(StudyReport {
-        definitions: definitions(config),
+        definitions,
         comparisons: compare(&stacks)?,
         arm_comparisons,
         stacks,
-        maps,
+        maps: Vec::new(),
     })
 }
 
@@ -1206,7 +1219,7 @@ fn arm_status_table(report: &StudyReport) -> String {
                 *statuses.entry(k.clone()).or_default() += v;
             }
             for f in &r.flipped_slices {
-                *flip_statuses.entry(f.status).or_default() += 1;
+                *flip_statuses.entry(f.status.as_str()).or_default() += 1;
             }
         }
         let pose: Vec<f64> = runs.iter().filter_map(|r| r.pose_error_deg).collect();
@@ -1366,7 +1379,7 @@ mod tests {
 
     fn arm_result(arm: Arm, e3: MethodMetrics, blind: MethodMetrics) -> ArmResult {
         ArmResult {
-            arm: arm.name(),
+            arm: arm.name().to_string(),
             e3pose: e3,
             motion_blind: blind,
             scored_slices: 1,
@@ -1387,7 +1400,7 @@ mod tests {
             index,
             seed: index as u64,
             ga_weeks: 30.0,
-            orientation: "axial",
+            orientation: "axial".into(),
             slices: 1,
             scored_slices: 1,
             unprescribed: 0,

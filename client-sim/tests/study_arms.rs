@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex};
 
 use e3pose_client_sim::link::{Closed, LinkError, PoseLink};
 use e3pose_client_sim::scan::scene;
-use e3pose_client_sim::study::{Arm, StudyConfig, markdown, run_slice_study};
+use e3pose_client_sim::study::{Arm, StudyConfig, markdown, report_from_stacks, run_slice_study};
 use e3pose_client_sim::wire::{plane_to_wire, vec3};
 use e3pose_core::Pose;
 use e3pose_core::geometry::{StackPlan, prescribe};
@@ -152,7 +152,11 @@ async fn every_arm_runs_every_stack_with_its_tracking_option_and_the_same_flips(
     for (n, stack) in report.stacks.iter().enumerate() {
         assert_eq!(stack.index, n);
         assert_eq!(
-            stack.arms.iter().map(|a| a.arm).collect::<Vec<_>>(),
+            stack
+                .arms
+                .iter()
+                .map(|a| a.arm.as_str())
+                .collect::<Vec<_>>(),
             ["raw", "tracked", "tracked + predicted"]
         );
         // The recorded flips are what the server received, in every arm.
@@ -198,6 +202,23 @@ async fn every_arm_runs_every_stack_with_its_tracking_option_and_the_same_flips(
         assert_eq!(c.mean_difference, Some(0.0), "{}", c.metric);
         assert_eq!(c.wilcoxon.expect("test").p_value, 1.0);
     }
+    // The stacks read back (as from stacks.partial.jsonl) give the same tables.
+    let lines: Vec<String> = report
+        .stacks
+        .iter()
+        .map(|s| serde_json::to_string(s).expect("json"))
+        .collect();
+    let back: Vec<e3pose_client_sim::study::StackResult> = lines
+        .iter()
+        .map(|l| serde_json::from_str(l).expect("parse"))
+        .collect();
+    let again = report_from_stacks(&config, back).expect("report");
+    // (Floats may lose their last bit through JSON: compare what is reported.)
+    assert_eq!(again.arm_comparisons.len(), report.arm_comparisons.len());
+    for (x, y) in again.arm_comparisons.iter().zip(&report.arm_comparisons) {
+        assert_eq!((x.metric, x.a, x.b, x.n), (y.metric, y.a, y.b, y.n));
+    }
+    assert_eq!(markdown(&again), markdown(&report));
     let md = markdown(&report);
     assert!(md.contains("## Arms"), "{md}");
     assert!(md.contains("| obliqueness (deg) | tracked | raw |"), "{md}");

@@ -437,6 +437,11 @@ struct StudyArgs {
     /// turned by 180° about its FOV centre (an injected outlier; seeded).
     #[arg(long, default_value_t = 0.0)]
     inject_flips: f64,
+    /// Run nothing: rebuild study.json, study.md and the obliqueness scatter
+    /// (no coverage maps) from a study's stacks.partial.jsonl, with the
+    /// other flags as that study was run.
+    #[arg(long)]
+    from_partial: Option<PathBuf>,
     #[arg(long, default_value = "out/study")]
     out: PathBuf,
 }
@@ -486,6 +491,28 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    if let Some(partial) = &args.from_partial {
+        let text = std::fs::read_to_string(partial)
+            .with_context(|| format!("reading {}", partial.display()))?;
+        let stacks = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(serde_json::from_str)
+            .collect::<Result<Vec<e3pose_client_sim::study::StackResult>, _>>()
+            .with_context(|| format!("parsing {}", partial.display()))?;
+        let report = e3pose_client_sim::study::report_from_stacks(&config, stacks)?;
+        let json = args.out.join("study.json");
+        std::fs::write(&json, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", json.display()))?;
+        let md = args.out.join("study.md");
+        let text = markdown(&report);
+        std::fs::write(&md, &text).with_context(|| format!("writing {}", md.display()))?;
+        let scatter = args.out.join("obliqueness_vs_ga.png");
+        obliqueness_scatter_png(&report.stacks).write_png(&scatter)?;
+        use std::io::Write as _;
+        write!(std::io::stdout(), "{text}")?;
+        return Ok(());
+    }
     let bar = ProgressBar::new(config.stacks as u64).with_style(
         ProgressStyle::with_template("{elapsed_precise} {bar:30} {pos}/{len} stacks  {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
