@@ -342,13 +342,12 @@ fn the_pipeline_hands_the_networks_the_evaluations_inputs_on_the_golden_navigato
     let (model, mut backend) = backend();
     let volume = nifti::read_volume(fixture().join(format!("images/{id}.nii.gz"))).expect("reads");
     let est = estimate_pose(&mut backend, &model.preprocess, &volume).expect("estimates");
-    // The shipped bundle is calibrated and runs its confidence views.
+    // The shipped bundle is calibrated, and runs the views it asks for.
     assert!(
         est.confidence.is_calibrated(),
         "models/default has confidence.json"
     );
     assert_eq!(est.confidence.signals.views, model.preprocess.views);
-    assert!(model.preprocess.views > 0);
     for (name, got) in [
         (
             "unet.input",

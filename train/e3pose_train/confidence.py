@@ -204,16 +204,20 @@ def fit(args) -> None:
         rows += [dict(r, set=Path(data).name) for r in got if r["estimated"]]
         print(f"{data}: {sum(r['estimated'] for r in got)} of {len(got)} estimated")
     views = {r["views"] for r in rows}
-    if views != {args.views}:
+    if args.views > 0 and views != {args.views}:
         raise SystemExit(f"the estimates ran {sorted(views)} views, --views says {args.views}")
+    if args.views == 0:
+        # No views in the bundle: the view signals cannot be used.
+        args.without = sorted(set(args.without) | {"view_spread_median_deg", "view_spread_max_deg"})
     x = np.array([r["features"] for r in rows])
     err = np.array([r["rotation_error_deg"] for r in rows])
     # A signal that never varies on the calibration set (e.g. the eyes, for
     # a U-Net that never finds them) cannot be weighted: it is left out.
-    used = [i for i in range(len(FEATURES)) if x[:, i].std() > 1e-9]
+    used = [i for i in range(len(FEATURES)) if x[:, i].std() > 1e-9 and FEATURES[i] not in args.without]
     names = [FEATURES[i] for i in used]
     for i in sorted(set(range(len(FEATURES))) - set(used)):
-        print(f"left out {FEATURES[i]}: constant ({x[0, i]}) on the calibration set")
+        why = "asked" if FEATURES[i] in args.without else f"constant ({x[0, i]}) on the calibration set"
+        print(f"left out {FEATURES[i]}: {why}")
     x = x[:, used]
     mean, scale = x.mean(0), x.std(0)
     xs = (x - mean) / scale
@@ -236,7 +240,7 @@ def fit(args) -> None:
         "max_miss_probability": t,
         "provenance": (f"fitted by e3pose_train.confidence on {len(rows)} simulated navigators of the "
                        f"training family ({', '.join(str(Path(d).name) for d, _ in args.set)}); "
-                       f"L2 {args.l2}; threshold: every calibration error > 30° flagged unless that "
+                       f"signals {', '.join(names)}; L2 {args.l2}; threshold: every calibration error > 30° flagged unless that "
                        f"flags > {args.max_false_flag:.0%} of errors < 15°; at it {counts}"),
     }
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
@@ -250,6 +254,38 @@ def fit(args) -> None:
                 w.writerow([r["set"], r["frame_id"], f"{r['rotation_error_deg']:.3f}", int(r["flip"]),
                             *(f"{v:.6g}" for v in r["features"]), f"{a:.4f}", f"{b:.4f}"])
         print(f"wrote {args.table}")
+
+
+def cross_validated_auroc(x: np.ndarray, y: np.ndarray, l2: float, seed: int, folds: int = 5) -> float:
+    idx = np.random.default_rng(seed).permutation(len(x))
+    p = np.zeros(len(x))
+    for f in np.array_split(idx, folds):
+        tr = np.setdiff1d(idx, f)
+        m, sd = x[tr].mean(0), x[tr].std(0)
+        sd[sd < 1e-9] = 1.0
+        b, w = fit_logistic((x[tr] - m) / sd, y[tr], l2=l2)
+        p[f] = 1.0 / (1.0 + np.exp(-(b + ((x[f] - m) / sd) @ w)))
+    return auroc(p, y > 0.5)
+
+
+def cv(args) -> None:
+    """Choose signals on the calibration set itself: 5-fold cross-validated
+    AUROC with and without the named signals, over several fold draws."""
+    rows = []
+    for data, est in args.set:
+        rows += [r for r in load_set(Path(data), Path(est)) if r["estimated"]]
+    x = np.array([r["features"] for r in rows])
+    err = np.array([r["rotation_error_deg"] for r in rows])
+    base = [i for i, n in enumerate(FEATURES)
+            if n not in args.without and n not in args.candidate and x[:, i].std() > 1e-9]
+    more = base + [FEATURES.index(n) for n in args.candidate]
+    for cut in (30.0, 15.0):
+        y = (err > cut).astype(float)
+        a = [cross_validated_auroc(x[:, base], y, args.l2, s) for s in range(args.draws)]
+        b = [cross_validated_auroc(x[:, more], y, args.l2, s) for s in range(args.draws)]
+        print(f"error > {cut:.0f}°: without {', '.join(args.candidate)}: CV AUROC {np.mean(a):.4f} "
+              f"({min(a):.4f}-{max(a):.4f}); with: {np.mean(b):.4f} ({min(b):.4f}-{max(b):.4f}); "
+              f"{args.draws} draws of 5 folds, {len(rows)} navigators")
 
 
 def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> list[dict]:
@@ -347,11 +383,19 @@ def main(argv=None) -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     f = sub.add_parser("fit", help="fit confidence.json on training-family navigators")
     f.add_argument("--set", nargs=2, action="append", required=True, metavar=("DATA", "ESTIMATES_JSON"))
-    f.add_argument("--views", type=int, required=True)
+    f.add_argument("--views", type=int, required=True,
+                   help="views the bundle runs (0: none; the view signals are then left out)")
+    f.add_argument("--without", default=[], type=lambda t: t.split(","), help="signals to leave out")
     f.add_argument("--l2", type=float, default=1.0)
     f.add_argument("--max-false-flag", type=float, default=0.10)
     f.add_argument("--out", required=True, type=Path)
     f.add_argument("--table", type=Path, help="also write every calibration navigator's signals, error and fit (CSV)")
+    c = sub.add_parser("cv", help="cross-validated AUROC with and without candidate signals")
+    c.add_argument("--set", nargs=2, action="append", required=True, metavar=("DATA", "ESTIMATES_JSON"))
+    c.add_argument("--candidate", required=True, type=lambda t: t.split(","))
+    c.add_argument("--without", default=[], type=lambda t: t.split(","), help="signals left out of both")
+    c.add_argument("--l2", type=float, default=1.0)
+    c.add_argument("--draws", type=int, default=5)
     r = sub.add_parser("report", help="check a calibrated bundle's estimates on one set")
     r.add_argument("--set", nargs=2, action="append", required=True, metavar=("DATA", "ESTIMATES_JSON"))
     r.add_argument("--name", required=True)
@@ -359,7 +403,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.cmd == "report" and len(args.set) != 1:
         raise SystemExit("report takes one --set")
-    {"fit": fit, "report": report}[args.cmd](args)
+    {"fit": fit, "report": report, "cv": cv}[args.cmd](args)
 
 
 if __name__ == "__main__":
