@@ -86,6 +86,31 @@ def main():
                             wo.append(b)
             print(f"| {arm} | {fmt(w)} | {fmt(wo)} |")
 
+        print()
+        print("Per-stack change of mean obliqueness ° (with flips − without), by the")
+        print("stack's flips: a flip of navigator 0 or two consecutive flips, or neither:")
+        print()
+        print("| arm | stacks | n | mean change | median change |")
+        print("|---|---|---|---|---|")
+        for arm in arms:
+            for label, want in (("flip of navigator 0 or a run of 2+", True),
+                                ("isolated flips only, or none", False)):
+                d = []
+                for s in flipped:
+                    f = set(s["injected_flips"])
+                    worst = 0 in f or any(k + 1 in f for k in f)
+                    c = clean.get(s["index"])
+                    if worst != want or c is None:
+                        continue
+                    a = next((x for x in s["arms"] if x["arm"] == arm), None)
+                    b = next((x for x in c["arms"] if x["arm"] == arm), None)
+                    if a and b and a["e3pose"]["obliqueness_deg"] is not None \
+                            and b["e3pose"]["obliqueness_deg"] is not None:
+                        d.append(a["e3pose"]["obliqueness_deg"] - b["e3pose"]["obliqueness_deg"])
+                if d:
+                    print(f"| {arm} | {label} | {len(d)} | {statistics.mean(d):.2f} | "
+                          f"{statistics.median(d):.2f} |")
+
 
 if __name__ == "__main__":
     main()
