@@ -74,6 +74,13 @@ pub struct SafetyLimits {
     /// unset, the model bundle's own threshold (`confidence.json`). Without
     /// a calibration in the bundle there is no such check.
     pub max_miss_probability: Option<f64>,
+    /// Hold a session's first plausible estimate as unconfirmed until the
+    /// next estimated navigator agrees with it (within the motion limits),
+    /// instead of taking it as the reference at once. Off by default. With
+    /// it, a front/back flip at the first navigator is never the reference:
+    /// it is sent flagged (LOW_CONFIDENCE), and the next true estimate
+    /// starts over.
+    pub confirm_first_estimate: bool,
 }
 
 impl Default for SafetyLimits {
@@ -86,6 +93,7 @@ impl Default for SafetyLimits {
             max_rotation_jump_deg: 60.0,
             max_translation_jump_mm: 30.0,
             max_miss_probability: None,
+            confirm_first_estimate: false,
         }
     }
 }
@@ -197,7 +205,7 @@ impl Reference {
                 self.confirmed = Some(new);
                 self.pending = None;
             }
-            Verdict::Jump { .. } => self.pending = Some(new),
+            Verdict::Jump { .. } | Verdict::FirstUnconfirmed => self.pending = Some(new),
             Verdict::Implausible { .. } => self.pending = None,
         }
     }
@@ -227,6 +235,11 @@ pub enum Verdict {
         why: Vec<String>,
         keep: NavigatorPose,
     },
+    /// Plausible, with no confirmed pose yet, under
+    /// [`SafetyLimits::confirm_first_estimate`]: send it flagged
+    /// (LOW_CONFIDENCE); it becomes the pending estimate that the next
+    /// navigator must agree with.
+    FirstUnconfirmed,
     /// Implausible in itself (`why`): never OK, never the reference. Send
     /// the confirmed pose `keep` (FALLBACK), or without one the new pose,
     /// flagged (LOW_CONFIDENCE).
@@ -252,7 +265,20 @@ pub fn judge(
         };
     }
     let Some(confirmed) = reference.confirmed else {
-        return Verdict::Ok;
+        if !limits.confirm_first_estimate {
+            return Verdict::Ok;
+        }
+        return match reference.pending {
+            Some(first)
+                if first.index < index && jumps(limits, &first.pose, &est.pose).is_empty() =>
+            {
+                Verdict::ConfirmsJump {
+                    jump: first,
+                    why: vec!["the session's first estimate".into()],
+                }
+            }
+            _ => Verdict::FirstUnconfirmed,
+        };
     };
     let why = jumps(limits, &confirmed.pose, &est.pose);
     if why.is_empty() {
@@ -549,6 +575,47 @@ mod tests {
                 keep: None,
             }
         );
+    }
+
+    #[test]
+    fn judge_holds_the_first_estimate_until_the_next_agrees_when_asked() {
+        let held = SafetyLimits {
+            confirm_first_estimate: true,
+            ..limits()
+        };
+        let good = pose(0.0, [0.0; 3]);
+        let e = test_estimate(good);
+        let mut r = Reference::default();
+        assert_eq!(judge(&held, &e, 0, &r), Verdict::FirstUnconfirmed);
+        r.update(0, good, &Verdict::FirstUnconfirmed);
+        assert_eq!((r.confirmed, r.pending), (None, Some(at(0, good))));
+        // The next estimate agrees: confirmed, and the reference.
+        let next = test_estimate(turned_about_ez(&good, 5.0));
+        let v = judge(&held, &next, 1, &r);
+        assert_eq!(
+            v,
+            Verdict::ConfirmsJump {
+                jump: at(0, good),
+                why: vec!["the session's first estimate".into()],
+            }
+        );
+        // A flip as the first estimate: the true head after it does not
+        // agree, so it is held in its place; the head's second estimate confirms.
+        let mut f = Reference::default();
+        let flip = turned_about_ez(&good, 180.0);
+        f.update(0, flip, &judge(&held, &test_estimate(flip), 0, &f));
+        assert_eq!(
+            judge(&held, &test_estimate(good), 1, &f),
+            Verdict::FirstUnconfirmed
+        );
+        f.update(1, good, &Verdict::FirstUnconfirmed);
+        assert!(matches!(
+            judge(&held, &test_estimate(good), 2, &f),
+            Verdict::ConfirmsJump { jump, .. } if jump == at(1, good)
+        ));
+        // A navigator cannot confirm itself; by default the first estimate passes.
+        assert_eq!(judge(&held, &e, 0, &r), Verdict::FirstUnconfirmed);
+        assert_eq!(judge(&limits(), &e, 0, &Reference::default()), Verdict::Ok);
     }
 
     #[test]

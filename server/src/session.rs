@@ -254,6 +254,13 @@ impl Session {
                         ),
                         Some((est.pose, Source::Estimate)),
                     ),
+                    (Verdict::FirstUnconfirmed, _) => (
+                        v1::Status::LowConfidence,
+                        "the session's first estimate: sent flagged, unconfirmed until the \
+                         next navigator agrees"
+                            .to_string(),
+                        Some((est.pose, Source::Estimate)),
+                    ),
                     (Verdict::Jump { why, keep }, _) => (
                         v1::Status::LowConfidence,
                         format!(
@@ -916,5 +923,38 @@ mod tests {
         let p = run(&fresh, 0, Ok(miss));
         assert_eq!(p.status, LOW);
         assert_eq!(confirmed(&fresh), None);
+    }
+
+    #[test]
+    fn a_flip_as_the_first_estimate_is_never_the_reference_when_first_estimates_are_held() {
+        let held = SafetyLimits {
+            confirm_first_estimate: true,
+            ..SafetyLimits::default()
+        };
+        let s = session();
+        let flip = turned_about_ez(&head(0), 180.0);
+        let p = s.prescribe(0, 0.0, &good(flip), &held);
+        assert_eq!(p.status, LOW);
+        assert_eq!(
+            p.reason,
+            "the session's first estimate: sent flagged, unconfirmed until the next navigator agrees"
+        );
+        assert_follows(&s, &p, &flip);
+        assert_eq!(confirmed(&s), None);
+        // The true head disagrees with it: held again, in its place.
+        assert_eq!(s.prescribe(1, 2.0, &good(head(1)), &held).status, LOW);
+        assert_eq!(confirmed(&s), None);
+        // The head again: confirmed, and from here on the table as usual.
+        let p = s.prescribe(2, 4.0, &good(head(2)), &held);
+        assert_eq!(p.status, OK);
+        assert!(
+            p.reason
+                .starts_with("confirms the jump at navigator 1 (the session's first estimate)"),
+            "{}",
+            p.reason
+        );
+        assert_eq!(confirmed(&s), Some((2, head(2))));
+        assert_eq!(s.prescribe(3, 6.0, &good(flip), &held).status, LOW);
+        assert_eq!(confirmed(&s), Some((2, head(2))));
     }
 }

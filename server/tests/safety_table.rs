@@ -62,7 +62,16 @@ async fn server(
 /// A server whose model carries [`norm_calibration`], with the agreement
 /// check off, so only the confidence can call an estimate a miss.
 async fn calibrated(record_dir: &std::path::Path, script: &Arc<Script>) -> Running {
+    calibrated_with(record_dir, script, false).await
+}
+
+async fn calibrated_with(
+    record_dir: &std::path::Path,
+    script: &Arc<Script>,
+    confirm_first_estimate: bool,
+) -> Running {
     let mut cfg = Config::default();
+    cfg.safety.confirm_first_estimate = confirm_first_estimate;
     cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
     cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
     cfg.recording.dir = record_dir.to_path_buf();
@@ -619,5 +628,34 @@ async fn a_confident_miss_falls_back_and_never_becomes_the_reference() {
     assert_eq!(p.status, LOW, "{}", p.reason);
     assert!(p.reason.contains("no confirmed pose yet"), "{}", p.reason);
     assert_eq!(confirmed(&s, &fresh), None);
+    s.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_held_first_estimate_is_flagged_until_the_next_navigator_agrees() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let script = Script::new();
+    let s = calibrated_with(dir.path(), &script, true).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c).await;
+    let first = estimate(&mut c, &id, 0, &head(0)).await;
+    assert_eq!(first.status, LOW, "{}", first.reason);
+    assert!(
+        first.reason.starts_with("the session's first estimate"),
+        "{}",
+        first.reason
+    );
+    assert_reads(&first, &head(0));
+    assert_eq!((confirmed(&s, &id), pending(&s, &id)), (None, Some(0)));
+    let second = estimate(&mut c, &id, 1, &head(1)).await;
+    assert_eq!(second.status, OK, "{}", second.reason);
+    assert!(
+        second
+            .reason
+            .starts_with("confirms the jump at navigator 0"),
+        "{}",
+        second.reason
+    );
+    assert_eq!(confirmed(&s, &id), Some(1));
     s.shutdown().await.expect("clean shutdown");
 }
