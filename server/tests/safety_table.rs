@@ -17,10 +17,10 @@ use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
-use e3pose_server::model::Model;
-use e3pose_server::serve::{Running, start};
+use e3pose_server::serve::Running;
 use support::{
-    Act, Script, Scripted, config, navigator, norm_calibration, oblique_grid, under_turned_affine,
+    Act, Script, config, navigator, norm_calibration, oblique_grid, scripted_server,
+    under_turned_affine,
 };
 use tonic::transport::Channel;
 
@@ -42,21 +42,9 @@ async fn server(
     queue: usize,
 ) -> Running {
     let mut cfg = Config::default();
-    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
-    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
-    cfg.recording.dir = record_dir.to_path_buf();
-    cfg.workers.threads = 1;
     cfg.workers.reply_budget_ms = budget_ms;
     cfg.workers.queue_capacity = queue;
-    let script = script.clone();
-    let model = Model {
-        id: "scripted-test".into(),
-        preprocess: config(),
-        factory: Arc::new(move || {
-            Ok(Box::new(Scripted::new(script.clone())) as Box<dyn e3pose_kernels::Backend>)
-        }),
-    };
-    start(&cfg, model).await.expect("server starts")
+    scripted_server(record_dir, script, cfg, config()).await
 }
 
 /// A server whose model carries [`norm_calibration`], with the agreement
@@ -72,23 +60,11 @@ async fn calibrated_with(
 ) -> Running {
     let mut cfg = Config::default();
     cfg.safety.confirm_first_estimate = confirm_first_estimate;
-    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
-    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
-    cfg.recording.dir = record_dir.to_path_buf();
-    cfg.workers.threads = 1;
     cfg.workers.reply_budget_ms = 0;
     cfg.safety.min_axis_agreement = 0.0;
-    let script = script.clone();
     let mut preprocess = config();
     preprocess.calibration = Some(norm_calibration());
-    let model = Model {
-        id: "scripted-calibrated".into(),
-        preprocess,
-        factory: Arc::new(move || {
-            Ok(Box::new(Scripted::new(script.clone())) as Box<dyn e3pose_kernels::Backend>)
-        }),
-    };
-    start(&cfg, model).await.expect("server starts")
+    scripted_server(record_dir, script, cfg, preprocess).await
 }
 
 /// A server that never sheds.

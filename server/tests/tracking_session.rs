@@ -6,8 +6,6 @@
 
 mod support;
 
-use std::sync::Arc;
-
 use e3pose_core::Pose;
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Rotation3, Vector3};
@@ -15,9 +13,8 @@ use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
-use e3pose_server::model::Model;
-use e3pose_server::serve::{Running, start};
-use support::{Script, Scripted, config, navigator, oblique_grid, under_turned_affine};
+use e3pose_server::serve::Running;
+use support::{Script, config, navigator, oblique_grid, scripted_server, under_turned_affine};
 use tonic::transport::Channel;
 
 const OK: i32 = v1::Status::Ok as i32;
@@ -27,20 +24,8 @@ const TR_S: f64 = 3.0;
 async fn server(dir: &std::path::Path, tracking_by_default: bool) -> Running {
     let mut cfg = Config::default();
     cfg.tracking.enabled = tracking_by_default;
-    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
-    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
-    cfg.recording.dir = dir.to_path_buf();
-    cfg.workers.threads = 1;
     cfg.workers.reply_budget_ms = 0;
-    let script = Script::new();
-    let model = Model {
-        id: "scripted-test".into(),
-        preprocess: config(),
-        factory: Arc::new(move || {
-            Ok(Box::new(Scripted::new(script.clone())) as Box<dyn e3pose_kernels::Backend>)
-        }),
-    };
-    start(&cfg, model).await.expect("server starts")
+    scripted_server(dir, &Script::new(), cfg, config()).await
 }
 
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {

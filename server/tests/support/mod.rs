@@ -296,3 +296,27 @@ pub fn under_turned_affine(v: &Volume) -> Volume {
         * Translation3::from(-c).to_homogeneous();
     Volume::new(v.data().clone(), turn * v.affine()).expect("finite navigator")
 }
+
+/// A server on loopback ports (chosen by the OS) with one worker whose
+/// backend follows `script`: `cfg` with its listeners, recording directory
+/// and worker count set here, the model "scripted-test" on `preprocess`.
+pub async fn scripted_server(
+    record_dir: &std::path::Path,
+    script: &Arc<Script>,
+    mut cfg: e3pose_server::config::Config,
+    preprocess: PreprocessConfig,
+) -> e3pose_server::serve::Running {
+    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
+    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
+    cfg.recording.dir = record_dir.to_path_buf();
+    cfg.workers.threads = 1;
+    let script = script.clone();
+    let model = e3pose_server::model::Model {
+        id: "scripted-test".into(),
+        preprocess,
+        factory: Arc::new(move || Ok(Box::new(Scripted::new(script.clone())) as Box<dyn Backend>)),
+    };
+    e3pose_server::serve::start(&cfg, model)
+        .await
+        .expect("server starts")
+}
