@@ -155,10 +155,6 @@ impl Tracker {
         &self.config
     }
 
-    pub fn is_started(&self) -> bool {
-        self.state.is_some()
-    }
-
     /// Forgets the track (the next measurement starts it again).
     pub fn reset(&mut self) {
         self.state = None;
