@@ -190,6 +190,17 @@ struct Hub {
     closing: tokio::sync::watch::Sender<bool>,
 }
 
+impl Hub {
+    /// Counts the event before a watcher can see it, so a watcher that has
+    /// received it never reads a count that leaves it out.
+    fn broadcast(&self, event: Arc<Event>) {
+        self.events_sent.fetch_add(1, Ordering::SeqCst);
+        if self.events.send(event).is_err() {
+            self.events_sent.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+}
+
 /// A cheap handle to the dashboard hub; clones share it.
 #[derive(Debug, Clone)]
 pub struct Dashboard {
@@ -262,7 +273,7 @@ impl Dashboard {
     pub fn stats(&self) -> DashboardStats {
         DashboardStats {
             slices_built: self.hub.slices_built.load(Ordering::Relaxed),
-            events_sent: self.hub.events_sent.load(Ordering::Relaxed),
+            events_sent: self.hub.events_sent.load(Ordering::SeqCst),
             slices_dropped: self.hub.slices_dropped.load(Ordering::Relaxed),
         }
     }
@@ -388,9 +399,7 @@ impl Dashboard {
     }
 
     fn send(&self, event: Event) {
-        if self.hub.events.send(Arc::new(event)).is_ok() {
-            self.hub.events_sent.fetch_add(1, Ordering::Relaxed);
-        }
+        self.hub.broadcast(Arc::new(event));
     }
 
     /// Whether a worker should hand its navigator over after replying.
@@ -505,8 +514,6 @@ fn draw_loop(hub: &Hub, rx: Receiver<SliceJob>) {
         if let Some(t) = hub.traces.lock().iter_mut().find(|t| t.id == job.session) {
             t.slices = Some(event.clone());
         }
-        if hub.events.send(event).is_ok() {
-            hub.events_sent.fetch_add(1, Ordering::Relaxed);
-        }
+        hub.broadcast(event);
     }
 }
