@@ -80,13 +80,29 @@ model_id="$(sed -n 's/.*"model_id"[[:space:]]*:[[:space:]]*"\([^"]*\)".*/\1/p' "
 if [ -z "$model_id" ]; then
   model_id="model-$(sha256sum "$model/weights.safetensors" | cut -c1-12)"
 fi
-dest="/opt/e3pose/models/$model_id"
+# Everything the server reads from a bundle: the networks, the confidence
+# calibration and the eye stage it names. The version directory is named by
+# the id and a digest of these, so a bundle recalibrated under the same id
+# installs as a new version and the old one stays for rollback.
+bundle_files=(manifest.json weights.safetensors)
+if [ -f "$model/confidence.json" ]; then
+  bundle_files+=(confidence.json)
+fi
+if [ -f "$model/eye-stage/manifest.json" ]; then
+  bundle_files+=(eye-stage/manifest.json eye-stage/weights.safetensors)
+fi
+digest="$(cd "$model" && sha256sum "${bundle_files[@]}" | sha256sum | cut -c1-12)"
+dest="/opt/e3pose/models/$model_id-$digest"
 if [ ! -d "$dest" ]; then
-  install -d -o root -g root -m 0755 "$dest"
-  install -o root -g root -m 0644 "$model/manifest.json" "$model/weights.safetensors" "$dest/"
-  if [ -f "$model/MODEL_CARD.md" ]; then
-    install -o root -g root -m 0644 "$model/MODEL_CARD.md" "$dest/"
-  fi
+  # Copied aside and renamed whole: an interrupted copy is never "current".
+  rm -rf "$dest.partial"
+  for f in "${bundle_files[@]}" MODEL_CARD.md; do
+    if [ -f "$model/$f" ]; then
+      install -D -o root -g root -m 0644 "$model/$f" "$dest.partial/$f"
+    fi
+  done
+  chmod -R u=rwX,go=rX "$dest.partial"
+  mv -T "$dest.partial" "$dest"
 fi
 # "current" is a symlink: switching models (and rolling back) is one ln -sfn.
 ln -sfn "$dest" /opt/e3pose/models/current.new

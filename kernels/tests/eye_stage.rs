@@ -7,7 +7,7 @@ use e3pose_kernels::{BundleError, EyeStage, UNet};
 use serde_json::{Value, json};
 
 fn shipped() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/eye-stage")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/default/eye-stage")
 }
 
 /// A private copy of the shipped stage (manifest + weights).

@@ -9,7 +9,7 @@ use e3pose_kernels::Backend;
 use serde::Serialize;
 
 use crate::model::Model;
-use crate::pipeline::{PreprocessConfig, StageTimings, estimate_pose};
+use crate::pipeline::{PreprocessConfig, StageTimings, estimate_pose_with_eyes};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StageSummary {
@@ -29,8 +29,10 @@ pub struct BenchReport {
     pub stages: Vec<StageSummary>,
     /// Confidence views run per navigator in `stages`.
     pub views: usize,
-    /// The same pipeline without confidence views, interleaved rep by rep
-    /// (absent when the bundle runs none).
+    /// The eye stage run per navigator in `stages`, if any.
+    pub eye_stage: Option<String>,
+    /// The same pipeline without confidence views and eye stage, interleaved
+    /// rep by rep (absent when the bundle runs neither).
     pub stages_without_confidence: Option<Vec<StageSummary>>,
     /// Median total with confidence over the median total without.
     pub confidence_cost_ratio: Option<f64>,
@@ -55,7 +57,8 @@ fn summarise(stage: &'static str, mut v: Vec<f64>) -> StageSummary {
 }
 
 /// Runs `warmup` untimed and `reps` timed pipeline passes on `volume`; a
-/// bundle with confidence views also runs each rep without them.
+/// bundle with confidence views or an eye stage also runs each rep without
+/// them (and without the calibration), interleaved.
 pub fn run(
     backend: &mut dyn Backend,
     model: &Model,
@@ -64,24 +67,32 @@ pub fn run(
     reps: usize,
 ) -> BenchReport {
     let with = &model.preprocess;
-    let without = (with.views > 0).then(|| PreprocessConfig {
+    let mut eyes = model.eye_segmenter();
+    let without = (with.views > 0 || eyes.is_some()).then(|| PreprocessConfig {
         views: 0,
         calibration: None,
         ..with.clone()
     });
+    let mut pass = |backend: &mut dyn Backend, confident: bool| {
+        let mut timings = StageTimings::default();
+        match (confident, &without) {
+            (false, Some(w)) => estimate_pose_with_eyes(backend, None, w, volume, &mut timings),
+            _ => estimate_pose_with_eyes(backend, eyes.as_mut(), with, volume, &mut timings),
+        }
+    };
     for _ in 0..warmup {
-        let _ = estimate_pose(backend, with, volume);
-        if let Some(w) = &without {
-            let _ = estimate_pose(backend, w, volume);
+        let _ = pass(backend, true);
+        if without.is_some() {
+            let _ = pass(backend, false);
         }
     }
     let (mut timed, mut timed_without) = (Vec::with_capacity(reps), Vec::with_capacity(reps));
     let mut failures = 0;
     for _ in 0..reps {
-        let configs = std::iter::once((with, &mut timed))
-            .chain(without.as_ref().map(|w| (w, &mut timed_without)));
-        for (config, into) in configs {
-            match estimate_pose(backend, config, volume) {
+        let runs = std::iter::once((true, &mut timed))
+            .chain(without.is_some().then_some((false, &mut timed_without)));
+        for (confident, into) in runs {
+            match pass(backend, confident) {
                 Ok(est) => into.push(est.timings),
                 Err(e) => {
                     failures += 1;
@@ -103,6 +114,7 @@ pub fn run(
         failures,
         stages,
         views: with.views,
+        eye_stage: model.eye_stage.as_ref().map(|s| s.model_id().to_owned()),
         stages_without_confidence: stages_without,
         confidence_cost_ratio: ratio,
     }

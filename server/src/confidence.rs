@@ -46,6 +46,9 @@ pub const MAX_VIEWS: usize = 8;
 /// The file a bundle's calibration lives in.
 pub const CALIBRATION_FILE: &str = "confidence.json";
 
+/// The folder in a bundle that holds the eye stage its calibration names.
+pub const EYE_STAGE_DIR: &str = "eye-stage";
+
 /// The calibration file's format name.
 pub const CALIBRATION_FORMAT: &str = "e3pose-confidence/1";
 
@@ -281,6 +284,11 @@ pub struct Calibration {
     pub miss_15: Logistic,
     /// An estimate whose P(error > 30°) exceeds this is not OK.
     pub max_miss_probability: f64,
+    /// The model id of the eye stage whose eyes the eye signals were
+    /// fitted on; it ships in the bundle's [`EYE_STAGE_DIR`]. Without one,
+    /// the eye signals come from the pose U-Net's own eye posterior.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eye_stage: Option<String>,
     /// Where the models were fitted and the threshold chosen (free text).
     #[serde(default)]
     pub provenance: String,
@@ -556,6 +564,7 @@ mod tests {
         Calibration {
             format: CALIBRATION_FORMAT.into(),
             views: 2,
+            eye_stage: None,
             miss_30: Logistic {
                 intercept: -2.0,
                 terms: vec![Term {

@@ -9,8 +9,9 @@ use e3pose_kernels::Backend;
 use serde::Serialize;
 
 use crate::confidence::Confidence;
+use crate::eye_stage::EyeSegmenter;
 use crate::model::Model;
-use crate::pipeline::{PoseEstimate, StageTimings, estimate_pose_timed, pose_in_voxels};
+use crate::pipeline::{PoseEstimate, StageTimings, estimate_pose_with_eyes, pose_in_voxels};
 use crate::safety::{SafetyLimits, implausibilities};
 
 /// One input's result, as written out.
@@ -32,6 +33,9 @@ pub struct EstimateRecord {
     pub axis_norms: Option<[f64; 3]>,
     /// The confidence signals and, with a calibrated bundle, the miss probabilities.
     pub confidence: Option<Confidence>,
+    /// The eye stage whose eyes the eye signals come from (absent: the pose
+    /// U-Net's own eye posterior).
+    pub eye_stage: Option<String>,
     pub timings_ms: Option<Timings>,
 }
 
@@ -53,6 +57,7 @@ fn rows(m: &Matrix4<f64>) -> [[f64; 4]; 4] {
 /// Estimates the pose in one file; failures become an ERROR record.
 pub fn estimate_file(
     backend: &mut dyn Backend,
+    eye_stage: Option<&mut EyeSegmenter>,
     model: &Model,
     limits: &SafetyLimits,
     path: &Path,
@@ -69,6 +74,7 @@ pub fn estimate_file(
         brain_volume_ml: None,
         axis_norms: None,
         confidence: None,
+        eye_stage: eye_stage.as_ref().map(|s| s.model_id().to_owned()),
         timings_ms: None,
     };
     let t0 = std::time::Instant::now();
@@ -81,7 +87,7 @@ pub fn estimate_file(
     };
     let read_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut stages = StageTimings::default();
-    match estimate_pose_timed(backend, &model.preprocess, &volume, &mut stages) {
+    match estimate_pose_with_eyes(backend, eye_stage, &model.preprocess, &volume, &mut stages) {
         Ok(est) => fill(&mut rec, &est, &volume, limits, read_ms),
         Err(e) => rec.reason = e.to_string(),
     }

@@ -12,6 +12,7 @@ pub mod convert;
 pub mod dashboard;
 pub mod demo;
 pub mod estimate;
+pub mod eye_stage;
 pub mod grpc;
 pub mod http;
 pub mod metrics;

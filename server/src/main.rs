@@ -232,7 +232,7 @@ enum Command {
         #[arg(long)]
         landmark_model: Option<PathBuf>,
         /// A second-stage eye U-Net (an `e3pose-eye-stage` directory, e.g.
-        /// models/eye-stage) whose eye mask, on its fine crop about the
+        /// models/default/eye-stage) whose eye mask, on its fine crop about the
         /// brain centre, the landmark baseline uses.
         #[arg(long)]
         eye_stage: Option<PathBuf>,
@@ -266,6 +266,10 @@ enum Command {
         /// bundle's count (for fitting a calibration; 0 runs none).
         #[arg(long, value_parser = clap::value_parser!(u8).range(0..=e3pose_server::confidence::MAX_VIEWS as i64))]
         views: Option<u8>,
+        /// Run this eye stage for the confidence's eye signals, in place of
+        /// the one the bundle's calibration names (for fitting a calibration).
+        #[arg(long)]
+        eye_stage: Option<PathBuf>,
         /// Write here instead of standard output.
         #[arg(long)]
         output: Option<PathBuf>,
@@ -381,9 +385,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 &report.stages_without_confidence,
                 report.confidence_cost_ratio,
             ) {
+                let mut dropped = Vec::new();
+                if report.views > 0 {
+                    dropped.push(format!("the {} confidence views", report.views));
+                }
+                if let Some(id) = &report.eye_stage {
+                    dropped.push(format!("the eye stage {id}"));
+                }
                 text.push_str(&format!(
-                    "without the {} confidence views (interleaved):\n",
-                    report.views
+                    "without {} (interleaved):\n",
+                    dropped.join(" and ")
                 ));
                 for s in without {
                     text.push_str(&format!(
@@ -512,6 +523,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             backend,
             format,
             views,
+            eye_stage,
             output,
             inputs,
         } => {
@@ -520,12 +532,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             if let Some(k) = views {
                 model.preprocess.views = usize::from(k);
             }
+            if let Some(dir) = eye_stage {
+                let stage = e3pose_kernels::EyeStage::load(&dir)
+                    .with_context(|| format!("loading the eye stage {}", dir.display()))?;
+                model.eye_stage = Some(std::sync::Arc::new(stage));
+            }
             let mut engine = (model.factory)().context("building the backend")?;
+            let mut eyes = model.eye_segmenter();
             let limits = e3pose_server::safety::SafetyLimits::default();
             let files = expand_inputs(&inputs).context("listing inputs")?;
             let records: Vec<_> = files
                 .iter()
-                .map(|f| estimate_file(engine.as_mut(), &model, &limits, f))
+                .map(|f| estimate_file(engine.as_mut(), eyes.as_mut(), &model, &limits, f))
                 .collect();
             let text = match format {
                 Format::Json => serde_json::to_string_pretty(&records)? + "\n",

@@ -1,11 +1,15 @@
 //! A loaded model: its identity, its preprocessing, and a way to make one
 //! backend per worker (each worker owns its weights layout and scratch).
 
+use std::path::Path;
 use std::sync::Arc;
 
-use e3pose_kernels::{Backend, KernelError};
+use e3pose_core::{Connectivity, RotationRule};
+use e3pose_kernels::{Backend, BackendKind, Bundle, Engine, EyeStage, KernelError};
+use thiserror::Error;
 
-use crate::confidence::Calibration;
+use crate::confidence::{Calibration, EYE_STAGE_DIR};
+use crate::eye_stage::EyeSegmenter;
 use crate::pipeline::PreprocessConfig;
 
 /// Builds a fresh backend instance for one worker thread.
@@ -16,6 +20,9 @@ pub struct Model {
     pub id: String,
     pub preprocess: PreprocessConfig,
     pub factory: BackendFactory,
+    /// The eye stage the confidence runs on every navigator, when the
+    /// bundle's calibration names one (each worker plans its own network).
+    pub eye_stage: Option<Arc<EyeStage>>,
 }
 
 impl std::fmt::Debug for Model {
@@ -26,12 +33,6 @@ impl std::fmt::Debug for Model {
             .finish_non_exhaustive()
     }
 }
-
-use std::path::Path;
-
-use e3pose_core::{Connectivity, RotationRule};
-use e3pose_kernels::{BackendKind, Bundle, Engine};
-use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum ModelError {
@@ -48,6 +49,20 @@ pub enum ModelError {
         dir: String,
         #[source]
         source: crate::confidence::CalibrationError,
+    },
+    #[error("eye stage {dir}: {source}")]
+    EyeStage {
+        dir: String,
+        #[source]
+        source: Box<e3pose_kernels::BundleError>,
+    },
+    #[error(
+        "eye stage {dir} is {found:?}; the confidence calibration was fitted with {expected:?}"
+    )]
+    EyeStageMismatch {
+        dir: String,
+        found: String,
+        expected: String,
     },
     #[error("model bundle {dir}: backend cannot run it: {source}")]
     Backend {
@@ -131,6 +146,13 @@ impl Model {
                 dir: d.clone(),
                 source,
             })?;
+        let eye_stage = match calibration.as_ref().and_then(|c| c.eye_stage.as_deref()) {
+            None => None,
+            Some(id) => Some(Arc::new(load_named_eye_stage(
+                &dir.join(EYE_STAGE_DIR),
+                id,
+            )?)),
+        };
         let preprocess = PreprocessConfig {
             unet_dims: p.unet_grid,
             unet_spacing_mm: p.unet_spacing_mm,
@@ -156,8 +178,32 @@ impl Model {
             id,
             preprocess,
             factory,
+            eye_stage,
         })
     }
+
+    /// One worker's eye stage network, when the model runs one.
+    pub fn eye_segmenter(&self) -> Option<EyeSegmenter> {
+        self.eye_stage.as_deref().map(EyeSegmenter::new)
+    }
+}
+
+/// The eye stage in `dir`, refused unless its model id is `id` (the one the
+/// calibration was fitted with).
+pub fn load_named_eye_stage(dir: &Path, id: &str) -> Result<EyeStage, ModelError> {
+    let d = dir.display().to_string();
+    let stage = EyeStage::load(dir).map_err(|source| ModelError::EyeStage {
+        dir: d.clone(),
+        source: Box::new(source),
+    })?;
+    if stage.model_id() != id {
+        return Err(ModelError::EyeStageMismatch {
+            dir: d,
+            found: stage.model_id().to_owned(),
+            expected: id.to_owned(),
+        });
+    }
+    Ok(stage)
 }
 
 /// Which backend a command asks for.

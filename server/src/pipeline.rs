@@ -17,6 +17,7 @@ use crate::confidence::{
     BrainShape, Calibration, Confidence, EYE_SOFT_THRESHOLD, EyeEvidence, Signals, ViewEstimate,
     view_rotation,
 };
+use crate::eye_stage::{EyeSegmenter, EyeStageError};
 
 /// Preprocessing parameters; they travel with the model bundle.
 #[derive(Debug, Clone, PartialEq)]
@@ -58,6 +59,8 @@ pub enum PipelineError {
     Axes(#[from] AxisError),
     #[error("invalid geometry: {0}")]
     Geometry(#[from] VolumeError),
+    #[error("eye stage failed: {0}")]
+    EyeStage(#[from] EyeStageError),
     #[error("network input grid {backend:?} differs from the preprocessing grid {config:?}")]
     GridMismatch {
         backend: [usize; 3],
@@ -122,9 +125,22 @@ pub fn estimate_pose_timed(
     volume: &Volume,
     timings: &mut StageTimings,
 ) -> Result<PoseEstimate, PipelineError> {
+    estimate_pose_with_eyes(backend, None, config, volume, timings)
+}
+
+/// [`estimate_pose_timed`], with the eye stage (when given) looking for the
+/// eyes at its finer resolution about the brain centre for the confidence's
+/// eye signal, in place of the pose U-Net's own eye posterior.
+pub fn estimate_pose_with_eyes(
+    backend: &mut dyn Backend,
+    eye_stage: Option<&mut EyeSegmenter>,
+    config: &PreprocessConfig,
+    volume: &Volume,
+    timings: &mut StageTimings,
+) -> Result<PoseEstimate, PipelineError> {
     let t0 = Instant::now();
     *timings = StageTimings::default();
-    let result = run_stages(backend, config, volume, t0, timings);
+    let result = run_stages(backend, eye_stage, config, volume, t0, timings);
     timings.total = t0.elapsed();
     result.map(|mut est| {
         est.timings = *timings;
@@ -134,6 +150,7 @@ pub fn estimate_pose_timed(
 
 fn run_stages(
     backend: &mut dyn Backend,
+    eye_stage: Option<&mut EyeSegmenter>,
     config: &PreprocessConfig,
     volume: &Volume,
     t0: Instant,
@@ -177,7 +194,7 @@ fn run_stages(
             .mapv(|p| p > config.eye_threshold),
     );
     let eye_voxels = eye_mask.count();
-    let eyes = eye_evidence(&seg.probabilities.index_axis(Axis(0), 2), &unet_grid);
+    let unet_eyes = eye_evidence(&seg.probabilities.index_axis(Axis(0), 2), &unet_grid);
     let found = (
         brain_mask.centre_of_mass_world(&unet_grid),
         brain_mask.bounding_box(),
@@ -236,6 +253,10 @@ fn run_stages(
         };
         views.push(view);
     }
+    let eyes = match eye_stage {
+        Some(stage) => stage_eye_evidence(stage.segment_normalised(&normalised, com)?),
+        None => unet_eyes,
+    };
     let signals = Signals::new(
         &axes.rotation,
         axes.norms,
@@ -286,6 +307,16 @@ fn eye_evidence(p: &ndarray::ArrayView3<f32>, grid: &Grid) -> Option<EyeEvidence
         centre: grid.voxel_to_world(e3pose_core::nalgebra::Point3::from(sum / mass)),
         mass,
     })
+}
+
+/// The eye stage's two-eye mask as evidence: its centre (world) and its
+/// voxel count.
+fn stage_eye_evidence(found: crate::eye_stage::EyeStageOutput) -> Option<EyeEvidence> {
+    let mass = found.eyes.count() as f64;
+    found
+        .eyes
+        .centre_of_mass_world(&found.grid)
+        .map(|centre| EyeEvidence { centre, mass })
 }
 
 /// The principal axes of the brain mask's voxels in world coordinates.

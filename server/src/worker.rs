@@ -28,9 +28,10 @@ use tokio::sync::oneshot;
 
 use crate::convert::{InputError, navigator_volume};
 use crate::dashboard::{Dashboard, SliceJob};
+use crate::eye_stage::EyeSegmenter;
 use crate::metrics::Metrics;
 use crate::model::Model;
-use crate::pipeline::{StageTimings, estimate_pose_timed};
+use crate::pipeline::{StageTimings, estimate_pose_with_eyes};
 use crate::recorder::unix_now_ns;
 use crate::safety::SafetyLimits;
 use crate::session::Session;
@@ -221,6 +222,10 @@ fn warm_up(backend: &mut dyn Backend) -> Result<(), e3pose_kernels::KernelError>
 }
 
 fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
+    let mut eyes = shared.model.eye_segmenter();
+    if let Some(stage) = eyes.as_mut() {
+        stage.warm_up();
+    }
     loop {
         let job = {
             let mut q = shared.queue.lock();
@@ -268,7 +273,14 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         }
         let started = Instant::now();
         let run = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            process(shared, backend.as_mut(), &session, &navigator, enqueued)
+            process(
+                shared,
+                backend.as_mut(),
+                eyes.as_mut(),
+                &session,
+                &navigator,
+                enqueued,
+            )
         }));
         let took = started.elapsed().as_micros() as u64;
         let old = shared.compute_us.load(Ordering::Relaxed);
@@ -281,6 +293,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                 if let Ok(b) = (shared.model.factory)() {
                     backend = b;
                 }
+                eyes = shared.model.eye_segmenter();
                 let p = session.unprocessed(
                     navigator.index,
                     navigator.acquisition_time_s,
@@ -302,6 +315,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
 fn process(
     shared: &Shared,
     backend: &mut dyn Backend,
+    eyes: Option<&mut EyeSegmenter>,
     session: &Session,
     navigator: &v1::Navigator,
     enqueued: Instant,
@@ -317,7 +331,13 @@ fn process(
     };
     let decode_s = t0.elapsed().as_secs_f64();
     let mut stages = StageTimings::default();
-    let outcome = estimate_pose_timed(backend, &shared.model.preprocess, &volume, &mut stages);
+    let outcome = estimate_pose_with_eyes(
+        backend,
+        eyes,
+        &shared.model.preprocess,
+        &volume,
+        &mut stages,
+    );
     let mut reply = session.prescribe(
         navigator.index,
         navigator.acquisition_time_s,

@@ -108,6 +108,7 @@ async fn a_gpu_failure_is_answered_by_the_cpu_and_flagged() {
     let model = Model {
         id: "fallback-test".into(),
         preprocess: config(),
+        eye_stage: None,
         factory: Arc::new(|| {
             Ok(Box::new(FailingGpu {
                 inner: Oracle::new(),

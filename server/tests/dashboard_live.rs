@@ -30,6 +30,7 @@ fn oracle() -> Model {
     Model {
         id: "oracle-test".into(),
         preprocess: config(),
+        eye_stage: None,
         factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
     }
 }

@@ -109,3 +109,65 @@ fn the_lines_the_installer_rewrites_exist() {
     }
     assert!(script.contains("token_file = \"/etc/e3pose/token\""));
 }
+
+/// The installer's model step, run on its own against a scratch root (the
+/// step's text with `/opt/e3pose` moved there and without the ownership
+/// flags): what it installs must be a bundle the server loads whole, with its
+/// calibration and the eye stage that calibration names. (It once copied the
+/// networks only, and the installed server ran uncalibrated.)
+#[test]
+fn the_installed_model_is_the_whole_bundle() {
+    let script = std::fs::read_to_string(deploy().join("install.sh")).expect("script");
+    let start = script.find("step \"model bundle\"").expect("model step");
+    let end = start
+        + script[start..]
+            .find("echo \"    current model")
+            .expect("its end");
+    let scratch = tempfile::tempdir().expect("tmp");
+    let opt = scratch.path().join("opt");
+    std::fs::create_dir_all(opt.join("models")).expect("mkdir");
+    let step = script[start..end]
+        .replace("/opt/e3pose", &opt.display().to_string())
+        .replace("-o root -g root ", "");
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default");
+    let run = |what: &str| {
+        let out = Command::new("bash")
+            .args(["-euo", "pipefail", "-c"])
+            .arg(format!(
+                "step() {{ :; }}\nmodel={}\n{step}",
+                model.display()
+            ))
+            .output()
+            .expect("bash");
+        assert!(
+            out.status.success(),
+            "{what}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    run("first install");
+    run("the same bundle again");
+    let current = opt.join("models/current");
+    let installed = std::fs::canonicalize(&current).expect("current links to a version");
+    let versions = std::fs::read_dir(opt.join("models"))
+        .expect("models")
+        .filter(|e| e.as_ref().is_ok_and(|e| e.path() != current))
+        .count();
+    assert_eq!(
+        versions, 1,
+        "a second run of the same bundle adds no version"
+    );
+    let loaded = e3pose_server::model::Model::load(&current, e3pose_kernels::BackendKind::Cpu)
+        .unwrap_or_else(|e| panic!("{}: {e}", installed.display()));
+    assert!(
+        loaded.preprocess.calibration.is_some(),
+        "the installed bundle lost its confidence calibration"
+    );
+    let shipped = e3pose_server::model::Model::load(&model, e3pose_kernels::BackendKind::Cpu)
+        .expect("shipped");
+    assert_eq!(loaded.preprocess, shipped.preprocess);
+    assert_eq!(
+        loaded.eye_stage.as_ref().map(|s| s.model_id().to_owned()),
+        shipped.eye_stage.as_ref().map(|s| s.model_id().to_owned())
+    );
+}

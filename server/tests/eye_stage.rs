@@ -8,12 +8,12 @@ use std::path::PathBuf;
 use e3pose_core::nalgebra::{Matrix4, Point3};
 use e3pose_core::{Mask, Volume};
 use e3pose_kernels::EyeStage;
-use e3pose_server::sensitivity::eye_stage::{EyeSegmenter, EyeStageError, two_eye_components};
+use e3pose_server::eye_stage::{EyeSegmenter, EyeStageError, two_eye_components};
 use e3pose_server::sensitivity::landmark::{landmark_pose, landmark_pose_on_grids};
 use ndarray::{Array1, Array3, Array4};
 
 fn stage_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/eye-stage")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/default/eye-stage")
 }
 
 struct Golden {

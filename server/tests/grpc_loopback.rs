@@ -32,6 +32,7 @@ async fn server(record_dir: &std::path::Path, max_message_mib: usize) -> Running
     let model = Model {
         id: "oracle-test".into(),
         preprocess: config(),
+        eye_stage: None,
         factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
     };
     start(&cfg, model).await.expect("server starts")

@@ -105,6 +105,7 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
     let model = Model {
         id: "gated".into(),
         preprocess: config(),
+        eye_stage: None,
         factory: Arc::new(move || {
             Ok(Box::new(Gated {
                 inner: Oracle::new(),
@@ -172,6 +173,7 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     let model = Model {
         id: "gated".into(),
         preprocess: config(),
+        eye_stage: None,
         factory: Arc::new(move || {
             Ok(Box::new(Gated {
                 inner: Oracle::new(),

@@ -26,6 +26,7 @@ fn model() -> Model {
     Model {
         id: "oracle-test".into(),
         preprocess: config(),
+        eye_stage: None,
         factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
     }
 }

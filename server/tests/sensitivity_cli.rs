@@ -231,7 +231,7 @@ fn malformed_parameters_fail_with_a_message_not_a_panic() {
 /// no eyes, so every landmark (U-Net) success here is the stage's.
 #[test]
 fn an_eye_stage_supplies_the_landmark_eyes() {
-    let stage = root().join("models/eye-stage");
+    let stage = root().join("models/default/eye-stage");
     let (dir, _, r) = small_run(&["--eye-stage".as_ref(), stage.as_os_str()], "3", "3", "0");
     let manifest = manifest_of(&stage);
     assert_eq!(r["eye_stage_id"], manifest["model_id"]);

@@ -10,7 +10,7 @@ chooses the threshold the bundle ships with.
 Fitting uses simulated navigators of the *training* family only, never a
 held-out set:
 
-    e3pose estimate --backend cpu --views 2 --format json --output CAL.json DATA/images
+    e3pose estimate --backend cpu --views 2 [--eye-stage STAGE] --format json --output CAL.json DATA/images
     python -m e3pose_train.confidence fit --views 2 \\
         --set DATA_A CAL_A.json --set DATA_B CAL_B.json --out BUNDLE/confidence.json
 
@@ -123,6 +123,7 @@ def load_set(data: Path, estimates: Path) -> list[dict]:
             "translation_error_mm": float(np.linalg.norm(pv[:3, 3] - t_true)) * float(row["voxel_mm"]),
             "features": features_of(conf["signals"], estimates),
             "views": int(conf["signals"]["views"]),
+            "eye_stage": rec.get("eye_stage"),
             "p_error_over_30": None if p30 is None else float(p30),
             "p_error_over_15": None if p15 is None else float(p15),
         })
@@ -197,6 +198,15 @@ def choose_threshold(p30: np.ndarray, err: np.ndarray, max_false_flag: float) ->
                "flagged_under_15": int((good & (p30 > t)).sum()), "under_15": int(good.sum())}
 
 
+def eye_stage_of(rows: list[dict]):
+    """The eye stage every estimate took its eyes from (None: the pose
+    U-Net's own). The bundle must run the same one, so a mix is refused."""
+    stages = {r.get("eye_stage") for r in rows}
+    if len(stages) > 1:
+        raise SystemExit(f"the estimates took their eyes from different eye stages: {sorted(map(str, stages))}")
+    return stages.pop() if stages else None
+
+
 def fit(args) -> None:
     rows = []
     for data, est in args.set:
@@ -206,6 +216,7 @@ def fit(args) -> None:
     views = {r["views"] for r in rows}
     if args.views > 0 and views != {args.views}:
         raise SystemExit(f"the estimates ran {sorted(views)} views, --views says {args.views}")
+    eye_stage = eye_stage_of(rows)
     if args.views == 0:
         # No views in the bundle: the view signals cannot be used.
         args.without = sorted(set(args.without) | {"view_spread_median_deg", "view_spread_max_deg"})
@@ -235,6 +246,7 @@ def fit(args) -> None:
     out = {
         "format": FORMAT,
         "views": args.views,
+        **({"eye_stage": eye_stage} if eye_stage is not None else {}),
         "miss_30": models["miss_30"],
         "miss_15": models["miss_15"],
         "max_miss_probability": t,

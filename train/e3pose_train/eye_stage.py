@@ -1,6 +1,6 @@
 """Export / load the second-stage eye model (spec: train/BUNDLE.md section 8).
 
-    python -m e3pose_train.eye_stage --checkpoint CKPT_DIR --out models/eye-stage --model-id ID \\
+    python -m e3pose_train.eye_stage --checkpoint CKPT_DIR --out models/default/eye-stage --model-id ID \\
         --golden-data DATASET [--metrics VAL_JSON]
 
 An eye stage is a directory of its own: ``manifest.json`` (format

@@ -113,3 +113,28 @@ def test_fit_refuses_estimates_made_with_another_view_count(tmp_path):
                                    out=tmp_path / "c.json")
     with pytest.raises(SystemExit, match="ran \\[2\\] views"):
         conf.fit(args)
+
+
+def test_fit_names_the_eye_stage_the_estimates_used_and_refuses_a_mix(tmp_path):
+    truth = [(0.0, 0.0, float(a)) for a in range(0, 180, 12)]
+    # Half the estimates right, half turned 180° about e_z: both classes.
+    est = [rotation_from_euler_xyz_deg(t) @ (np.diag([-1.0, -1.0, 1.0]) if k % 2 else np.eye(3))
+           for k, t in enumerate(truth)]
+    data, path = write_set(tmp_path, truth, est)
+    records = json.loads(path.read_text())
+    for k, r in enumerate(records[:-1]):
+        r["eye_stage"] = "eyes-test"
+        r["confidence"]["signals"]["eyes_found"] = True
+        r["confidence"]["signals"]["eye_direction_error_deg"] = 150.0 if k % 2 else 10.0
+    path.write_text(json.dumps(records))
+    out = tmp_path / "c.json"
+    args = conf.argparse.Namespace(set=[(str(data), str(path))], views=2, l2=1.0, max_false_flag=0.1,
+                                   out=out, without=[], table=None)
+    conf.fit(args)
+    fitted = json.loads(out.read_text())
+    assert fitted["eye_stage"] == "eyes-test"
+    assert "eye_direction_error_deg" in [t["feature"] for t in fitted["miss_30"]["terms"]]
+    records[0]["eye_stage"] = None
+    path.write_text(json.dumps(records))
+    with pytest.raises(SystemExit, match="different eye stages"):
+        conf.fit(args)

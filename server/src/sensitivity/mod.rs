@@ -58,7 +58,6 @@
 //! clusters) is counted per point, never dropped silently; mean ± sd and
 //! median are over the navigators that gave a rotation.
 
-pub mod eye_stage;
 pub mod landmark;
 
 use std::path::{Path, PathBuf};
@@ -79,6 +78,7 @@ use e3pose_kernels::{EyeStage, KernelError};
 use serde::Serialize;
 use thiserror::Error;
 
+use crate::eye_stage;
 use crate::model::Model;
 use crate::pipeline::estimate_pose;
 

@@ -167,6 +167,7 @@ pub fn norm_calibration() -> e3pose_server::confidence::Calibration {
         miss_30: model.clone(),
         miss_15: model,
         max_miss_probability: 0.5,
+        eye_stage: None,
         provenance: "test".into(),
     }
 }
@@ -314,6 +315,7 @@ pub async fn scripted_server(
     let model = e3pose_server::model::Model {
         id: "scripted-test".into(),
         preprocess,
+        eye_stage: None,
         factory: Arc::new(move || Ok(Box::new(Scripted::new(script.clone())) as Box<dyn Backend>)),
     };
     e3pose_server::serve::start(&cfg, model)

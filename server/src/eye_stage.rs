@@ -1,14 +1,15 @@
-//! The landmark baseline's eye stage: a second U-Net
-//! ([`e3pose_kernels::EyeStage`]) that looks for the eyes on a fine crop
-//! about the first stage's brain centre, where the pose bundle's 6 mm U-Net
-//! cannot see them.
+//! The eye stage: a second U-Net ([`e3pose_kernels::EyeStage`]) that looks
+//! for the eyes on a fine crop about the first stage's brain centre, where
+//! the pose bundle's 6 mm U-Net cannot see them. The confidence uses it as a
+//! front/back check independent of the E3CNN (when the bundle's calibration
+//! names one), and `e3pose sensitivity`'s landmark baseline takes its eyes.
 //!
 //! The crop is built exactly as the trainer builds it
 //! (`train/e3pose_train/train_eye_unet.py`, `eye_crop`): the navigator
 //! min-max scaled to [0, 1], antialiased and resampled trilinearly onto the
 //! stage's grid (its spacing, the navigator's axes) centred on the brain
-//! centre of mass, scaled again. The stage runs on the CPU: it serves an
-//! offline study, never the scanner.
+//! centre of mass, scaled again. The stage runs on the CPU, on the worker's
+//! own thread, with its network planned once per worker.
 
 use e3pose_core::nalgebra::Point3;
 use e3pose_core::{Connectivity, Grid, Mask, Volume, VolumeError};
@@ -129,14 +130,31 @@ impl EyeSegmenter {
         })
     }
 
+    /// One pass on an empty crop, so the first navigator does not pay for
+    /// first-touch costs.
+    pub fn warm_up(&mut self) {
+        let [x, y, z] = self.dims;
+        let _ = self.probabilities(&Array3::zeros((x, y, z)));
+    }
+
     /// The eye mask about `brain_centre` (world mm) on `navigator`.
     pub fn segment(
         &mut self,
         navigator: &Volume,
         brain_centre: Point3<f64>,
     ) -> Result<EyeStageOutput, EyeStageError> {
-        let grid = self.crop_grid(navigator, brain_centre)?;
-        let crop = Self::crop(navigator, &grid);
+        self.segment_normalised(&crate::pipeline::normalised(navigator), brain_centre)
+    }
+
+    /// [`Self::segment`] on a navigator already min-max scaled (the
+    /// pipeline's own copy, so it is not scaled twice).
+    pub fn segment_normalised(
+        &mut self,
+        normalised: &Volume,
+        brain_centre: Point3<f64>,
+    ) -> Result<EyeStageOutput, EyeStageError> {
+        let grid = self.crop_grid(normalised, brain_centre)?;
+        let crop = crate::pipeline::unit_resample(normalised, &grid);
         let (class, threshold) = (self.eye_class, self.threshold);
         let probs = self.probabilities(crop.data())?;
         let eye_p = probs.index_axis(ndarray::Axis(0), class);
