@@ -101,6 +101,9 @@ pub struct LimitsConfig {
     pub max_message_mib: usize,
     /// Largest navigator accepted, voxels.
     pub max_voxels: u64,
+    /// Most sessions open at once; StartSession beyond it is refused with
+    /// RESOURCE_EXHAUSTED (each open session holds a recording file).
+    pub max_sessions: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -341,6 +344,7 @@ impl Default for LimitsConfig {
         Self {
             max_message_mib: 64,
             max_voxels: crate::convert::DEFAULT_MAX_VOXELS,
+            max_sessions: crate::session::MAX_SESSIONS,
         }
     }
 }
@@ -397,6 +401,12 @@ impl Config {
             return Err(ConfigError::Invalid(
                 "workers.queue_capacity must be at least 1".into(),
             ));
+        }
+        if !(1..=crate::session::MAX_SESSIONS).contains(&self.limits.max_sessions) {
+            return Err(ConfigError::Invalid(format!(
+                "limits.max_sessions must be 1..={}",
+                crate::session::MAX_SESSIONS
+            )));
         }
         if self.limits.max_message_mib == 0 || self.limits.max_message_mib > 1024 {
             return Err(ConfigError::Invalid(

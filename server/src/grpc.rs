@@ -120,6 +120,8 @@ impl AppState {
             .as_ref()
             .and_then(|f| f.centre.as_ref())
             .map(|c| Point3::new(c.x, c.y, c.z));
+        // The place first: a full server refuses before it creates a file.
+        let slot = self.sessions.reserve().ok_or(OpenError::TooMany)?;
         let id = uuid::Uuid::new_v4().simple().to_string();
         let record = req
             .options
@@ -171,10 +173,7 @@ impl AppState {
                 slice_delay_s: self.tracking.slice_delay_s,
             })
         });
-        if let Err(s) = self.sessions.insert(session.clone()) {
-            close_session(&s, "refused: too many sessions");
-            return Err(OpenError::TooMany);
-        }
+        slot.fill(session.clone());
         self.metrics.sessions_open.set(self.sessions.len() as i64);
         tracing::info!(session = %id, slices = planned.len(), client = %crate::untrusted::loggable(&req.client_name), "session started");
         Ok(session)

@@ -100,7 +100,7 @@ pub async fn start_secured(
     }
     tracing::info!(model = %model_id, backend = %backend, adapter = ?adapter.as_ref().map(|a| a.to_string()), threads = config.workers.threads, "workers ready");
     let state = Arc::new(AppState {
-        sessions: Default::default(),
+        sessions: crate::session::Sessions::with_limit(config.limits.max_sessions),
         pool: parking_lot::Mutex::new(Some(pool)),
         model_id,
         backend,

@@ -107,7 +107,8 @@ pub struct Session {
 
 static OPENED: AtomicU64 = AtomicU64::new(0);
 
-/// Upper bound on concurrently open sessions (each holds a file and a thread).
+/// Upper bound on concurrently open sessions (each holds a file and a
+/// thread); the default of `[limits] max_sessions` and its largest value.
 pub const MAX_SESSIONS: usize = 256;
 
 impl Session {
@@ -381,41 +382,96 @@ fn follow(reply: &mut v1::Prescription, pose: &Pose, plane: &e3pose_core::Plane)
 }
 
 /// The open sessions.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct Sessions {
-    map: Mutex<HashMap<String, Arc<Session>>>,
+    inner: Mutex<OpenSessions>,
+    limit: usize,
+}
+
+#[derive(Debug, Default)]
+struct OpenSessions {
+    map: HashMap<String, Arc<Session>>,
+    /// Places taken by sessions still being opened (their recording file is
+    /// being created): they count against the limit, so a client that keeps
+    /// asking when the server is full creates no file at all.
+    reserved: usize,
+}
+
+/// A place among the open sessions, held while one is being opened; given
+/// back when dropped unfilled.
+#[derive(Debug)]
+pub struct SessionSlot<'a> {
+    sessions: &'a Sessions,
+    filled: bool,
+}
+
+impl SessionSlot<'_> {
+    /// The session takes the place.
+    pub fn fill(mut self, session: Arc<Session>) {
+        let mut open = self.sessions.inner.lock();
+        open.reserved -= 1;
+        open.map.insert(session.id.clone(), session);
+        self.filled = true;
+    }
+}
+
+impl Drop for SessionSlot<'_> {
+    fn drop(&mut self) {
+        if !self.filled {
+            self.sessions.inner.lock().reserved -= 1;
+        }
+    }
+}
+
+impl Default for Sessions {
+    fn default() -> Self {
+        Self::with_limit(MAX_SESSIONS)
+    }
 }
 
 impl Sessions {
-    pub fn get(&self, id: &str) -> Option<Arc<Session>> {
-        self.map.lock().get(id).cloned()
+    /// At most `limit` open at once (capped at [`MAX_SESSIONS`]).
+    pub fn with_limit(limit: usize) -> Self {
+        Self {
+            inner: Mutex::default(),
+            limit: limit.min(MAX_SESSIONS),
+        }
     }
 
-    /// Inserts unless the limit is reached.
-    pub fn insert(&self, session: Arc<Session>) -> Result<(), Arc<Session>> {
-        let mut map = self.map.lock();
-        if map.len() >= MAX_SESSIONS {
-            return Err(session);
+    pub fn get(&self, id: &str) -> Option<Arc<Session>> {
+        self.inner.lock().map.get(id).cloned()
+    }
+
+    /// A place for one more session, unless the limit is reached (counting
+    /// the sessions still being opened).
+    pub fn reserve(&self) -> Option<SessionSlot<'_>> {
+        let mut open = self.inner.lock();
+        if open.map.len() + open.reserved >= self.limit {
+            return None;
         }
-        map.insert(session.id.clone(), session);
-        Ok(())
+        open.reserved += 1;
+        Some(SessionSlot {
+            sessions: self,
+            filled: false,
+        })
     }
 
     /// Claims the newest open session no bridge has taken (a planning tool
     /// opened it with StartSession; the scanner's images arrive over a bridge).
     pub fn claim_newest(&self) -> Option<Arc<Session>> {
-        let map = self.map.lock();
-        let mut open: Vec<&Arc<Session>> = map.values().filter(|s| !s.is_claimed()).collect();
+        let sessions = self.inner.lock();
+        let mut open: Vec<&Arc<Session>> =
+            sessions.map.values().filter(|s| !s.is_claimed()).collect();
         open.sort_by_key(|s| std::cmp::Reverse(s.opened));
         open.into_iter().find(|s| s.claim()).cloned()
     }
 
     pub fn remove(&self, id: &str) -> Option<Arc<Session>> {
-        self.map.lock().remove(id)
+        self.inner.lock().map.remove(id)
     }
 
     pub fn len(&self) -> usize {
-        self.map.lock().len()
+        self.inner.lock().map.len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -423,7 +479,7 @@ impl Sessions {
     }
 
     pub fn drain(&self) -> Vec<Arc<Session>> {
-        self.map.lock().drain().map(|(_, s)| s).collect()
+        self.inner.lock().map.drain().map(|(_, s)| s).collect()
     }
 }
 
@@ -956,5 +1012,21 @@ mod tests {
         assert_eq!(confirmed(&s), Some((2, head(2))));
         assert_eq!(s.prescribe(3, 6.0, &good(flip), &held).status, LOW);
         assert_eq!(confirmed(&s), Some((2, head(2))));
+    }
+
+    #[test]
+    fn a_session_slot_counts_against_the_limit_until_filled_or_given_back() {
+        let sessions = Sessions::with_limit(2);
+        let a = sessions.reserve().expect("first place");
+        let b = sessions.reserve().expect("second place");
+        assert!(sessions.reserve().is_none(), "two places held: full");
+        drop(b);
+        let b = sessions.reserve().expect("a dropped place is given back");
+        a.fill(Arc::new(session()));
+        assert_eq!(sessions.len(), 1);
+        assert!(sessions.reserve().is_none(), "one open, one held: full");
+        drop(b);
+        assert!(sessions.reserve().is_some());
+        assert!(Sessions::with_limit(10_000).limit <= MAX_SESSIONS);
     }
 }

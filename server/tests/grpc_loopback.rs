@@ -302,3 +302,125 @@ async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
         .expect("read");
     out
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_session_cap_refuses_the_next_session_and_the_open_ones_are_still_served() {
+    const CAP: usize = 3;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut cfg = Config::default();
+    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
+    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
+    cfg.recording.dir = dir.path().to_path_buf();
+    cfg.limits.max_sessions = CAP;
+    cfg.validate().expect("a valid config");
+    let model = Model {
+        id: "oracle-test".into(),
+        preprocess: config(),
+        eye_stage: None,
+        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
+    };
+    let s = start(&cfg, model).await.expect("server starts");
+    let mut c = client(&s).await;
+    let mut open_ids = Vec::new();
+    for _ in 0..CAP {
+        open_ids.push(open(&mut c).await);
+    }
+    let refused = c
+        .start_session(v1::StartSessionRequest {
+            client_name: "one too many".into(),
+            plan: Some(plan()),
+            ..Default::default()
+        })
+        .await
+        .expect_err("the cap is reached");
+    assert_eq!(refused.code(), Code::ResourceExhausted, "{refused:?}");
+    assert!(refused.message().contains("too many open sessions"));
+    // Every open session is still served.
+    for id in &open_ids {
+        let p = c.estimate(nav(id, 0)).await.expect("estimate").into_inner();
+        check_prescription(&p, 0);
+    }
+    // Closing one makes room for exactly one more.
+    c.end_session(v1::EndSessionRequest {
+        session_id: open_ids[0].clone(),
+    })
+    .await
+    .expect("end");
+    let next = open(&mut c).await;
+    let p = c
+        .estimate(nav(&next, 0))
+        .await
+        .expect("estimate")
+        .into_inner();
+    check_prescription(&p, 0);
+    let again = c
+        .start_session(v1::StartSessionRequest {
+            plan: Some(plan()),
+            ..Default::default()
+        })
+        .await
+        .expect_err("full again");
+    assert_eq!(again.code(), Code::ResourceExhausted);
+    // A refused session leaves no recording behind: one file per session
+    // that was really opened.
+    s.shutdown().await.expect("clean shutdown");
+    let files = std::fs::read_dir(dir.path())
+        .expect("recordings")
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+        })
+        .count();
+    assert_eq!(
+        files,
+        CAP + 1,
+        "recordings: one per session opened, none for a refusal"
+    );
+
+    let mut bad = Config::default();
+    bad.limits.max_sessions = 0;
+    let err = bad.validate().expect_err("a cap of 0 is refused");
+    assert!(err.to_string().contains("limits.max_sessions"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_navigator_beyond_the_plan_is_an_error_reply_and_the_session_goes_on() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = server(dir.path(), 64).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c).await;
+    let p = c
+        .estimate(nav(&id, 0))
+        .await
+        .expect("estimate")
+        .into_inner();
+    check_prescription(&p, 0);
+    for beyond in [SLICES, SLICES + 7, u32::MAX] {
+        let mut n = nav(&id, 1);
+        n.index = beyond;
+        let p = c
+            .estimate(n)
+            .await
+            .expect("a reply, not a failed call")
+            .into_inner();
+        assert_eq!(p.index, beyond);
+        assert_eq!(p.status, v1::Status::Error as i32, "{}", p.reason);
+        assert!(
+            p.reason.contains("beyond the stack plan"),
+            "{beyond}: {}",
+            p.reason
+        );
+        assert!(
+            p.next_plane.is_none(),
+            "no plane to send for a slice that is not planned"
+        );
+    }
+    // The session is unharmed: the next planned navigator is answered as usual.
+    let p = c
+        .estimate(nav(&id, 1))
+        .await
+        .expect("estimate")
+        .into_inner();
+    check_prescription(&p, 1);
+    s.shutdown().await.expect("clean shutdown");
+}
