@@ -48,6 +48,7 @@ async fn a_small_study_scores_both_methods() {
     .await
     .expect("study");
     assert_eq!(report.stacks.len(), 3);
+    let mut oblique = (0.0, 0.0);
     assert_eq!(
         slices,
         report.stacks.iter().map(|s| s.slices).sum::<usize>()
@@ -63,13 +64,34 @@ async fn a_small_study_scores_both_methods() {
             s.e3pose.obliqueness_deg.expect("scored"),
             s.motion_blind.obliqueness_deg.expect("scored"),
         );
-        // The oracle's pose is exact at navigator time; the slice comes 1 s later.
-        assert!(e <= b + 1e-9 || e < 3.0, "{e} vs {b}");
+        // The oracle's pose is exact at navigator time; the slice comes 1 s
+        // later, so what is left is that second's motion (a few degrees,
+        // more when a jump falls inside it).
+        assert!(e <= b + 1e-9 || e < 3.5, "{e} vs {b}");
+        oblique.0 += e;
+        oblique.1 += b;
     }
+    // Following the head beats ignoring it, over the stacks.
+    assert!(oblique.0 < oblique.1, "{oblique:?}");
     assert_eq!(report.comparisons.len(), 4);
     for c in &report.comparisons {
         assert_eq!(c.n, 3, "{}", c.metric);
-        assert!(c.wilcoxon.expect("test").p_value <= 1.0);
+        let w = c.wilcoxon.expect("test");
+        // Three pairs without ties or zeros: the exact two-sided p of the
+        // statistic min(W+, W-) is 2·P(W+ <= w) over the 8 sign patterns of
+        // the ranks 1, 2, 3 (W+ = 0, 1, 2, 3 hold 1, 2, 3, 5 of them).
+        if w.n_nonzero == 3 && w.method == e3pose_client_sim::stats::WilcoxonMethod::Exact {
+            let expected = match w.statistic as u32 {
+                0 => 0.25,
+                1 => 0.5,
+                2 => 0.75,
+                _ => 1.0,
+            };
+            assert_eq!(w.statistic.fract(), 0.0, "{}: {w:?}", c.metric);
+            assert!((w.p_value - expected).abs() < 1e-12, "{}: {w:?}", c.metric);
+        } else {
+            assert!(w.p_value > 0.0 && w.p_value <= 1.0, "{}: {w:?}", c.metric);
+        }
     }
     let md = markdown(&report);
     assert!(md.contains("| coverage gap (fraction) |"), "{md}");
