@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use crate::config::Config;
 use crate::model::{BackendRequest, Model, load_model};
-use crate::pipeline::estimate_pose;
+use crate::pipeline::{StageTimings, estimate_pose_with_eyes};
 use crate::safety::implausibilities;
 use crate::security::{Security, TokenOrigin, wildcard_exposure};
 
@@ -143,8 +143,20 @@ pub fn run(options: &CheckOptions, out: &mut dyn Write) -> std::io::Result<bool>
         "model bundle",
         Model::load(&config.model.dir, e3pose_kernels::BackendKind::Cpu),
         |m| {
+            let confidence = match (&m.preprocess.calibration, &m.eye_stage) {
+                (None, _) => "uncalibrated: replies carry no miss probability".to_string(),
+                (Some(c), None) => format!(
+                    "confidence calibrated, threshold {:.3}",
+                    c.max_miss_probability
+                ),
+                (Some(c), Some(s)) => format!(
+                    "confidence calibrated, threshold {:.3}, eye stage {}",
+                    c.max_miss_probability,
+                    s.model_id()
+                ),
+            };
             format!(
-                "{} loads and validates (model {})",
+                "{} loads and validates (model {}; {confidence})",
                 config.model.dir.display(),
                 m.id
             )
@@ -365,11 +377,20 @@ fn warm_up(
             );
         }
     };
+    // The whole of what a worker runs, the eye stage included.
+    let mut eyes = model.eye_segmenter();
     let mut times = Vec::with_capacity(TIMED_RUNS);
     let mut last = None;
     for run in 0..=TIMED_RUNS {
         let t0 = Instant::now();
-        match estimate_pose(engine.as_mut(), &model.preprocess, &volume) {
+        let mut stages = StageTimings::default();
+        match estimate_pose_with_eyes(
+            engine.as_mut(),
+            eyes.as_mut(),
+            &model.preprocess,
+            &volume,
+            &mut stages,
+        ) {
             Ok(est) => {
                 if run > 0 {
                     times.push(t0.elapsed());
