@@ -105,7 +105,11 @@ pub struct PoseEstimate {
     pub timings: StageTimings,
 }
 
-/// Runs the whole method on one volume.
+/// Runs the whole method on one volume, without an eye stage: the pose is
+/// the same, but a model whose calibration names an eye stage gets its eye
+/// signals from the U-Net instead. What answers a scanner (the workers,
+/// replay, `estimate`, `check`, `bench`) calls [`estimate_pose_with_eyes`]
+/// with `Model::eye_segmenter`.
 pub fn estimate_pose(
     backend: &mut dyn Backend,
     config: &PreprocessConfig,

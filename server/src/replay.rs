@@ -14,7 +14,7 @@ use thiserror::Error;
 
 use crate::convert::{plane_from_wire, pose_from_wire, stack_plan_from_wire};
 use crate::model::Model;
-use crate::pipeline::estimate_pose;
+use crate::pipeline::{StageTimings, estimate_pose_with_eyes};
 use crate::safety::SafetyLimits;
 use crate::session::Session;
 
@@ -268,6 +268,8 @@ pub fn replay_offline(
     )
     .with_tracking(mode, &tracking);
     let mut backend = (model.factory)().map_err(|e| ReplayError::Backend(e.to_string()))?;
+    // What a worker runs: the confidence's eye stage too, when the model has one.
+    let mut eyes = model.eye_segmenter();
     let total = recording.exchanges.len();
     let mut out = Vec::with_capacity(total);
     let start = std::time::Instant::now();
@@ -281,7 +283,14 @@ pub fn replay_offline(
                 match crate::convert::navigator_volume(&x.navigator, max_voxels) {
                     Err(e) => Outcome::Refused(e.to_string()),
                     Ok(volume) => {
-                        let est = estimate_pose(backend.as_mut(), &model.preprocess, &volume);
+                        let mut stages = StageTimings::default();
+                        let est = estimate_pose_with_eyes(
+                            backend.as_mut(),
+                            eyes.as_mut(),
+                            &model.preprocess,
+                            &volume,
+                            &mut stages,
+                        );
                         Outcome::Prescription(Box::new(session.prescribe(
                             x.navigator.index,
                             x.navigator.acquisition_time_s,

@@ -23,12 +23,21 @@ use tonic::transport::Channel;
 const SLICES: u32 = 4;
 
 async fn server(record_dir: &std::path::Path, max_message_mib: usize) -> Running {
+    server_with(record_dir, |cfg| {
+        cfg.limits.max_message_mib = max_message_mib
+    })
+    .await
+}
+
+/// The oracle server on loopback, `adjust` applied to its configuration.
+async fn server_with(record_dir: &std::path::Path, adjust: impl FnOnce(&mut Config)) -> Running {
     let mut cfg = Config::default();
     cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
     cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
     cfg.recording.dir = record_dir.to_path_buf();
-    cfg.limits.max_message_mib = max_message_mib;
     cfg.workers.threads = 2;
+    adjust(&mut cfg);
+    cfg.validate().expect("a valid test configuration");
     let model = Model {
         id: "oracle-test".into(),
         preprocess: config(),
@@ -307,19 +316,7 @@ async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
 async fn the_session_cap_refuses_the_next_session_and_the_open_ones_are_still_served() {
     const CAP: usize = 3;
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut cfg = Config::default();
-    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
-    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
-    cfg.recording.dir = dir.path().to_path_buf();
-    cfg.limits.max_sessions = CAP;
-    cfg.validate().expect("a valid config");
-    let model = Model {
-        id: "oracle-test".into(),
-        preprocess: config(),
-        eye_stage: None,
-        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
-    };
-    let s = start(&cfg, model).await.expect("server starts");
+    let s = server_with(dir.path(), |cfg| cfg.limits.max_sessions = CAP).await;
     let mut c = client(&s).await;
     let mut open_ids = Vec::new();
     for _ in 0..CAP {
