@@ -256,6 +256,7 @@ def main(argv=None):
                 row[f"rot_err_deg[{key}]"] = geodesic_deg(r, truth)
                 if rule == rules[0]:
                     row[f"axis_err_deg[{key}]"] = axis_errors_deg(r, truth)
+                    row[f"flip[{key}]"] = is_front_back_flip(r, truth)
                 if key == "default":
                     row["flip"] = is_front_back_flip(r, truth)
                     row["aad_mm"] = aad_mm(surf, s.spacing_mm, truth, s.brain_com, r, com)
@@ -294,6 +295,9 @@ def report(rows, args, ablations):
     lines += [f"Front/back flips (the estimate within {FLIP_WITHIN_DEG:.0f}° of the true head turned 180° about "
               f"e_z): {flips} of {len(ok)} ({100 * flips / max(len(ok), 1):.1f}%); the other "
               f"{len(failed) - flips} failures over 30° are not flips.", ""]
+    for name in ablations:
+        n = sum(bool(r.get(f"flip[{name}]")) for r in ok)
+        lines += [f"{name}: {n} front/back flips of {len(ok)} ({100 * n / max(len(ok), 1):.1f}%).", ""]
     lines += [f"Of the {len(failed)} rotation failures (> 30°), {sum(r['dice_brain'] < 0.5 for r in failed)} have a "
               f"brain Dice below 0.5 (the U-Net's mask is off, so the crop is too); "
               f"{sum(r['dice_brain'] < 0.5 for r in ok)} of the {len(ok)} volumes do. "
