@@ -5,6 +5,36 @@
 # The Python venv is .venv unless E3POSE_VENV names another.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+# The Debian packages the suites use (a C compiler, Vulkan with Mesa's
+# software driver, systemd-analyze, shellcheck, openssl, a headless Chromium,
+# Python's venv). Installed here when missing, so this one command works on a
+# fresh Debian machine; without root it names what to install and stops.
+debian_packages=(build-essential pkg-config python3 python3-venv python3-pip ca-certificates
+  mesa-vulkan-drivers libvulkan1 systemd shellcheck openssl chromium)
+if command -v dpkg-query >/dev/null; then
+  missing=()
+  for p in "${debian_packages[@]}"; do
+    if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed"; then
+      missing+=("$p")
+    fi
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    if [ "$(id -u)" -eq 0 ]; then
+      echo "test.sh: installing missing Debian packages: ${missing[*]}" >&2
+      export DEBIAN_FRONTEND=noninteractive
+      apt-get update
+      apt-get install -y --no-install-recommends "${missing[@]}"
+    else
+      echo "test.sh: missing Debian packages: ${missing[*]}" >&2
+      echo "test.sh: install them (sudo apt-get install --no-install-recommends ${missing[*]}) or run this as root" >&2
+      exit 1
+    fi
+  fi
+else
+  echo "test.sh: not a Debian system (no dpkg-query): make sure the equivalents of ${debian_packages[*]} are installed" >&2
+fi
+command -v cargo-nextest >/dev/null || cargo install --locked cargo-nextest
 venv="${E3POSE_VENV:-.venv}"
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
