@@ -22,17 +22,12 @@ use e3pose_server::serve::{Running, start};
 use e3pose_server::session::Session;
 use e3pose_server::worker::{Job, WorkerPool, WorkerSettings};
 use serde_json::Value;
-use support::{Oracle, config, navigator};
+use support::navigator;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
 fn oracle() -> Model {
-    Model {
-        id: "oracle-test".into(),
-        preprocess: config(),
-        eye_stage: None,
-        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
-    }
+    support::oracle_model()
 }
 
 async fn server() -> Running {

@@ -3,7 +3,6 @@
 
 mod support;
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use e3pose_core::geometry::{Orientation, StackPlan};
@@ -14,9 +13,8 @@ use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::{navigator_from_volume, plane_from_wire, pose_from_wire};
-use e3pose_server::model::Model;
 use e3pose_server::serve::{Running, start};
-use support::{Oracle, config, navigator};
+use support::navigator;
 use tonic::Code;
 use tonic::transport::Channel;
 
@@ -38,13 +36,9 @@ async fn server_with(record_dir: &std::path::Path, adjust: impl FnOnce(&mut Conf
     cfg.workers.threads = 2;
     adjust(&mut cfg);
     cfg.validate().expect("a valid test configuration");
-    let model = Model {
-        id: "oracle-test".into(),
-        preprocess: config(),
-        eye_stage: None,
-        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
-    };
-    start(&cfg, model).await.expect("server starts")
+    start(&cfg, support::oracle_model())
+        .await
+        .expect("server starts")
 }
 
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {

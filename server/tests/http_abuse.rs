@@ -5,18 +5,15 @@
 
 mod support;
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose};
 use e3pose_proto::v1;
-use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::navigator_from_volume;
-use e3pose_server::model::Model;
 use e3pose_server::serve::{Running, start};
-use support::{Oracle, config, navigator};
+use support::{client_with_session, navigator, oracle_model};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -35,13 +32,7 @@ async fn server(dir: &std::path::Path) -> Running {
     cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
     cfg.recording.dir = dir.to_path_buf();
     cfg.workers.threads = 1;
-    let model = Model {
-        id: "oracle-test".into(),
-        preprocess: config(),
-        eye_stage: None,
-        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
-    };
-    start(&cfg, model).await.expect("server starts")
+    start(&cfg, oracle_model()).await.expect("server starts")
 }
 
 /// Sends `request` and returns what came back before the server closed or
@@ -80,26 +71,7 @@ async fn still_healthy(s: &Running, after: &str) {
 }
 
 async fn scan_still_served(s: &Running) {
-    let mut c = PoseFeedbackClient::connect(format!("http://{}", s.grpc_addr))
-        .await
-        .expect("connect")
-        .max_encoding_message_size(64 << 20);
-    let id = c
-        .start_session(v1::StartSessionRequest {
-            plan: Some(v1::StackPlan {
-                kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
-                    orientation: v1::SliceOrientation::Axial as i32,
-                    slices: 2,
-                })),
-                thickness_mm: 3.0,
-                spacing_mm: 3.5,
-            }),
-            ..Default::default()
-        })
-        .await
-        .expect("session")
-        .into_inner()
-        .session_id;
+    let (mut c, id) = client_with_session(s, 2).await;
     let grid = Grid::centred(
         [64, 64, 40],
         &Rotation3::identity().into_inner(),

@@ -322,3 +322,49 @@ pub async fn scripted_server(
         .await
         .expect("server starts")
 }
+
+/// The oracle backend as a model ("oracle-test", [`config`]'s preprocessing).
+pub fn oracle_model() -> e3pose_server::model::Model {
+    e3pose_server::model::Model {
+        id: "oracle-test".into(),
+        preprocess: config(),
+        eye_stage: None,
+        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn Backend>)),
+    }
+}
+
+/// A client of `s`'s gRPC port (64 MiB messages) and a new session planned
+/// as `slices` axial slices of 3 mm every 3.5 mm.
+pub async fn client_with_session(
+    s: &e3pose_server::serve::Running,
+    slices: u32,
+) -> (
+    e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient<tonic::transport::Channel>,
+    String,
+) {
+    use e3pose_proto::v1;
+    let mut c =
+        v1::pose_feedback_client::PoseFeedbackClient::connect(format!("http://{}", s.grpc_addr))
+            .await
+            .expect("connect")
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+    let id = c
+        .start_session(v1::StartSessionRequest {
+            client_name: "test".into(),
+            plan: Some(v1::StackPlan {
+                kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
+                    orientation: v1::SliceOrientation::Axial as i32,
+                    slices,
+                })),
+                thickness_mm: 3.0,
+                spacing_mm: 3.5,
+            }),
+            ..Default::default()
+        })
+        .await
+        .expect("session")
+        .into_inner()
+        .session_id;
+    (c, id)
+}
