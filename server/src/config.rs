@@ -111,6 +111,9 @@ pub struct LimitsConfig {
 pub struct RecordingConfig {
     pub enabled: bool,
     pub dir: PathBuf,
+    /// "exchange" (default): every exchange reaches the disk before the next
+    /// is written; "never": the operating system decides.
+    pub fsync: crate::recorder::Fsync,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -354,6 +357,7 @@ impl Default for RecordingConfig {
         Self {
             enabled: true,
             dir: PathBuf::from("recordings"),
+            fsync: crate::recorder::Fsync::default(),
         }
     }
 }

@@ -33,6 +33,7 @@ pub struct RecordingSettings {
     pub dir: Option<PathBuf>,
     /// Record sessions that do not say otherwise.
     pub by_default: bool,
+    pub fsync: crate::recorder::Fsync,
 }
 
 /// Why a session could not be opened.
@@ -131,9 +132,13 @@ impl AppState {
         let recorder = match (&self.recording.dir, record) {
             (Some(dir), true) => {
                 let dir = dir.clone();
-                let dropped = self.metrics.recording_dropped.clone();
+                let hooks = crate::recorder::RecorderHooks {
+                    dropped: self.metrics.recording_dropped.clone(),
+                    failures: self.metrics.recording_failures.clone(),
+                    fsync: self.recording.fsync,
+                };
                 let sid = id.clone();
-                let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, dropped))
+                let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, hooks))
                     .await
                     .map_err(|e| OpenError::Recorder(format!("recorder task failed: {e}")))?
                     .map_err(|e| OpenError::Recorder(e.to_string()))?;

@@ -37,6 +37,9 @@ async fn readyz(State(s): State<HttpState>) -> impl IntoResponse {
         "adapter": s.app.adapter,
         "backend_fallbacks": s.app.metrics.backend_fallbacks.get(),
         "sessions_open": s.app.sessions.len(),
+        // Recordings stopped by a failed write (a full disk): the server
+        // still answers, but those sessions are no longer being recorded.
+        "recording_failures": s.app.metrics.recording_failures.get(),
     });
     let code = if ready {
         StatusCode::OK

@@ -15,6 +15,8 @@ pub struct Metrics {
     pub queue_depth: IntGauge,
     pub sessions_open: IntGauge,
     pub recording_dropped: IntCounter,
+    /// Recordings stopped by a failed write (a full disk).
+    pub recording_failures: IntCounter,
     pub backend_info: IntCounterVec,
     pub bridge_errors: IntCounterVec,
     /// The GPU adapter in use (value 1), absent on the CPU backend.
@@ -64,6 +66,11 @@ impl Metrics {
         let recording_dropped = IntCounter::new(
             "recording_dropped_total",
             "Messages the recorder could not keep up with",
+        )
+        .expect("static metric");
+        let recording_failures = IntCounter::new(
+            "recording_failures_total",
+            "Recordings stopped by a write that failed (a full disk): those sessions' later replies say they were not recorded",
         )
         .expect("static metric");
         let backend_info = IntCounterVec::new(
@@ -118,6 +125,7 @@ impl Metrics {
             Box::new(queue_depth.clone()),
             Box::new(sessions_open.clone()),
             Box::new(recording_dropped.clone()),
+            Box::new(recording_failures.clone()),
             Box::new(backend_info.clone()),
             Box::new(bridge_errors.clone()),
             Box::new(gpu_adapter_info.clone()),
@@ -136,6 +144,7 @@ impl Metrics {
             queue_depth,
             sessions_open,
             recording_dropped,
+            recording_failures,
             backend_info,
             bridge_errors,
             gpu_adapter_info,

@@ -2,11 +2,16 @@
 //!
 //! The writer runs on its own thread behind a bounded channel, so recording
 //! never blocks a reply. Each exchange ends its chunk (zstd-compressed) and
-//! flushes, so a crash loses at most the exchange being written.
+//! flushes; with the default `[recording] fsync = "exchange"` the flush also
+//! reaches the disk (`fdatasync`), so a power loss, not only a process crash,
+//! loses at most the exchange being written. A write that fails (a full
+//! disk) stops that recording, never the server: it is logged, counted in
+//! `/metrics` and `/readyz`, and every later reply of the session says that
+//! it was not recorded.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -15,7 +20,9 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use crossbeam_channel::{Sender, TrySendError, bounded};
 use e3pose_proto::{FILE_DESCRIPTOR_SET, foxglove, v1};
+use parking_lot::Mutex;
 use prost::Message;
+use serde::Deserialize;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -67,6 +74,83 @@ enum Entry {
     },
 }
 
+/// When a recording's writes are forced to the disk.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Fsync {
+    /// After every exchange (`fdatasync` as its chunk closes): a power loss
+    /// loses at most the exchange being written.
+    #[default]
+    Exchange,
+    /// Never: the operating system writes back when it likes (a process
+    /// crash still loses nothing already flushed; a power loss may).
+    Never,
+}
+
+/// What a recorder reports to, and how it writes.
+#[derive(Debug, Clone)]
+pub struct RecorderHooks {
+    /// Messages the writer could not keep up with.
+    pub dropped: prometheus::IntCounter,
+    /// Recordings stopped by a write that failed.
+    pub failures: prometheus::IntCounter,
+    pub fsync: Fsync,
+}
+
+impl RecorderHooks {
+    /// Counters registered nowhere (tools and tests that record outside a
+    /// server), with `fsync`.
+    pub fn unregistered(fsync: Fsync) -> Self {
+        let counter = |name: &str| {
+            prometheus::IntCounter::new(name, "unregistered")
+                .unwrap_or_else(|_| unreachable!("a static metric name and help are valid"))
+        };
+        Self {
+            dropped: counter("recording_dropped_total"),
+            failures: counter("recording_failures_total"),
+            fsync,
+        }
+    }
+}
+
+/// The recording file: a flush with [`Fsync::Exchange`] reaches the disk.
+struct DiskFile {
+    file: File,
+    fsync: Fsync,
+}
+
+impl Write for DiskFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.file.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()?;
+        if self.fsync == Fsync::Exchange {
+            self.file.sync_data()?;
+        }
+        Ok(())
+    }
+}
+
+impl Seek for DiskFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        self.file.seek(pos)
+    }
+}
+
+/// An error and its causes, outermost first ("I/O error …: no space left").
+fn with_causes(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text.push_str(": ");
+        text.push_str(&c.to_string());
+        cause = c.source();
+    }
+    text
+}
+
 /// Messages waiting for the writer; beyond this a message is dropped and counted.
 pub const QUEUE_CAPACITY: usize = 512;
 /// Bytes waiting for the writer; bounds memory when navigators are large.
@@ -81,6 +165,8 @@ pub struct Recorder {
     /// Counts messages the writer could not keep up with (a metric).
     dropped: prometheus::IntCounter,
     queued_bytes: Arc<AtomicUsize>,
+    /// Why the recording stopped, once a write has failed.
+    failure: Arc<Mutex<Option<String>>>,
 }
 
 pub fn unix_now_ns() -> u64 {
@@ -96,7 +182,7 @@ impl Recorder {
     pub fn create(
         dir: &Path,
         session_id: &str,
-        dropped: prometheus::IntCounter,
+        hooks: RecorderHooks,
     ) -> Result<Recorder, RecorderError> {
         let path = dir.join(format!("{session_id}.mcap"));
         let create_err = |source| RecorderError::Create {
@@ -120,12 +206,28 @@ impl Recorder {
             options.mode(0o600);
         }
         let file = options.open(&path).map_err(create_err)?;
+        let fsync = hooks.fsync;
+        Self::create_on(path, session_id, DiskFile { file, fsync }, hooks)
+    }
+
+    /// A recording named `path` written to `sink` (the file, or in tests a
+    /// writer that fails).
+    fn create_on<W: Write + Seek + Send + 'static>(
+        path: PathBuf,
+        session_id: &str,
+        sink: W,
+        hooks: RecorderHooks,
+    ) -> Result<Recorder, RecorderError> {
+        let create_err = |source| RecorderError::Create {
+            path: path.display().to_string(),
+            source,
+        };
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("e3pose")
             .library(concat!("e3pose ", env!("CARGO_PKG_VERSION")))
             .chunk_size(Some(4 << 20))
-            .create(BufWriter::new(file))?;
+            .create(BufWriter::new(sink))?;
         let mut channels = Vec::with_capacity(TOPICS.len());
         for (topic, ty) in TOPICS {
             let schema = writer.add_schema(ty, "protobuf", FILE_DESCRIPTOR_SET)?;
@@ -136,11 +238,14 @@ impl Recorder {
         let thread_path = path.clone();
         let queued_bytes = Arc::new(AtomicUsize::new(0));
         let writer_bytes = queued_bytes.clone();
+        let failure = Arc::new(Mutex::new(None));
+        let writer_failure = failure.clone();
+        let failures = hooks.failures.clone();
         let thread = std::thread::Builder::new()
             .name(format!("mcap-{}", &session_id[..session_id.len().min(8)]))
             .spawn(move || {
                 let mut sequence = 0u32;
-                let mut write = |writer: &mut mcap::Writer<BufWriter<File>>, e: Entry| -> Result<(), mcap::McapError> {
+                let mut write = |writer: &mut mcap::Writer<BufWriter<W>>, e: Entry| -> Result<(), mcap::McapError> {
                     let Entry::Message {
                         topic,
                         bytes,
@@ -167,6 +272,13 @@ impl Recorder {
                     writer_bytes.fetch_sub(bytes.len(), Ordering::Relaxed);
                     if let Err(e) = write(&mut writer, entry) {
                         tracing::error!(path = %thread_path.display(), error = %e, "recording write failed; recording stops");
+                        failures.inc();
+                        *writer_failure.lock() = Some(format!("recording write failed: {}", with_causes(&e)));
+                        // Later messages are taken off the queue and dropped.
+                        for entry in rx.iter() {
+                            let Entry::Message { bytes, .. } = &entry;
+                            writer_bytes.fetch_sub(bytes.len(), Ordering::Relaxed);
+                        }
                         return;
                     }
                 }
@@ -179,9 +291,15 @@ impl Recorder {
             path,
             tx: Some(tx),
             thread: Some(thread),
-            dropped,
+            dropped: hooks.dropped,
             queued_bytes,
+            failure,
         })
+    }
+
+    /// Why the recording stopped, when a write has failed.
+    pub fn failure(&self) -> Option<String> {
+        self.failure.lock().clone()
     }
 
     pub fn path(&self) -> &Path {
@@ -318,6 +436,50 @@ fn timestamp(unix_ns: u64) -> prost_types::Timestamp {
     }
 }
 
+/// Test doubles: a recorder on a disk that fills up.
+#[cfg(test)]
+pub(crate) mod full_disk {
+    use super::*;
+
+    /// A sink that takes `budget` bytes and then fails like a full disk.
+    pub(crate) struct FullAfter {
+        inner: std::io::Cursor<Vec<u8>>,
+        budget: usize,
+    }
+
+    impl Write for FullAfter {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            if self.inner.get_ref().len() + buf.len() > self.budget {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::StorageFull,
+                    "no space left on device (test)",
+                ));
+            }
+            self.inner.write(buf)
+        }
+
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Seek for FullAfter {
+        fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+            self.inner.seek(pos)
+        }
+    }
+
+    /// A recorder whose disk takes `budget` bytes, then fails.
+    pub(crate) fn recorder(budget: usize, hooks: RecorderHooks) -> Recorder {
+        let sink = FullAfter {
+            inner: std::io::Cursor::new(Vec::new()),
+            budget,
+        };
+        Recorder::create_on(PathBuf::from("full.mcap"), "full", sink, hooks)
+            .unwrap_or_else(|e| panic!("the header fits in {budget} bytes: {e}"))
+    }
+}
+
 #[cfg(all(test, unix))]
 mod permissions {
     use super::*;
@@ -333,11 +495,75 @@ mod permissions {
     fn new_recording_directories_are_0700_and_files_0600() {
         let tmp = tempfile::tempdir().expect("tempdir");
         let dir = tmp.path().join("site").join("recordings");
-        let counter = prometheus::IntCounter::new("dropped", "test").expect("counter");
-        let rec = Recorder::create(&dir, "s1", counter).expect("recorder");
+        let rec = Recorder::create(&dir, "s1", RecorderHooks::unregistered(Fsync::Exchange))
+            .expect("recorder");
         assert_eq!(mode(&tmp.path().join("site")), 0o700);
         assert_eq!(mode(&dir), 0o700);
         assert_eq!(mode(&dir.join("s1.mcap")), 0o600);
         drop(rec);
+    }
+
+    #[test]
+    fn a_full_disk_stops_the_recording_says_why_and_counts_it() {
+        let hooks = RecorderHooks::unregistered(Fsync::Never);
+        let failures = hooks.failures.clone();
+        let rec = super::full_disk::recorder(64 << 10, hooks);
+        assert_eq!(rec.failure(), None);
+        // Navigators of 40 kB each (incompressible), one exchange at a time.
+        let mut seed = 1u64;
+        for index in 0..16 {
+            let voxels = (0..40_000)
+                .map(|_| {
+                    seed = seed
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (seed >> 56) as u8
+                })
+                .collect();
+            rec.navigator(&v1::Navigator {
+                index,
+                voxels,
+                ..Default::default()
+            });
+            rec.prescription(&v1::Prescription {
+                index,
+                ..Default::default()
+            });
+        }
+        // The writer runs on its own thread: wait for it to hit the wall.
+        let t = std::time::Instant::now();
+        while rec.failure().is_none() {
+            assert!(
+                t.elapsed() < std::time::Duration::from_secs(30),
+                "no failure seen"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let why = rec.failure().expect("failure");
+        assert!(why.contains("no space left on device"), "{why}");
+        assert_eq!(failures.get(), 1);
+        // Later messages are refused quietly, and closing does not hang.
+        rec.prescription(&v1::Prescription::default());
+        rec.close(&v1::SessionEnded::default());
+        assert_eq!(failures.get(), 1);
+    }
+
+    #[test]
+    fn with_fsync_per_exchange_every_flush_reaches_the_file() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let rec = Recorder::create(
+            tmp.path(),
+            "s",
+            RecorderHooks::unregistered(Fsync::Exchange),
+        )
+        .expect("recorder");
+        rec.prescription(&v1::Prescription {
+            index: 7,
+            ..Default::default()
+        });
+        let path = rec.path().to_path_buf();
+        rec.close(&v1::SessionEnded::default());
+        let bytes = std::fs::read(path).expect("file");
+        assert!(bytes.starts_with(b"\x89MCAP0\r\n") && bytes.ends_with(b"\x89MCAP0\r\n"));
     }
 }

@@ -781,8 +781,8 @@ mod tests {
         assert!(r.text().contains("FAIL"));
     }
 
-    fn counter() -> prometheus::IntCounter {
-        prometheus::IntCounter::new("dropped", "test").expect("counter")
+    fn counter() -> crate::recorder::RecorderHooks {
+        crate::recorder::RecorderHooks::unregistered(crate::recorder::Fsync::Exchange)
     }
 
     fn navigator(index: u32) -> v1::Navigator {

@@ -109,6 +109,7 @@ pub async fn start_secured(
         recording: RecordingSettings {
             dir: Some(config.recording.dir.clone()),
             by_default: config.recording.enabled,
+            fsync: config.recording.fsync,
         },
         dashboard,
         tracking: config.tracking.clone(),

@@ -175,6 +175,36 @@ impl Session {
         outcome: &Result<PoseEstimate, PipelineError>,
         limits: &SafetyLimits,
     ) -> v1::Prescription {
+        let mut reply = self.prescribe_unmarked(index, time_s, outcome, limits);
+        self.mark_unrecorded(&mut reply);
+        reply
+    }
+
+    /// Why this session's recording stopped, once a write failed.
+    pub fn recording_failure(&self) -> Option<String> {
+        self.recorder.lock().as_ref().and_then(Recorder::failure)
+    }
+
+    /// A reply of a session whose recording has stopped says so: the
+    /// operator must not count on the MCAP file for this exchange.
+    fn mark_unrecorded(&self, reply: &mut v1::Prescription) {
+        if let Some(why) = self.recording_failure() {
+            let note = format!("not recorded ({why})");
+            if reply.reason.is_empty() {
+                reply.reason = note;
+            } else {
+                reply.reason = format!("{}; {note}", reply.reason);
+            }
+        }
+    }
+
+    fn prescribe_unmarked(
+        &self,
+        index: u32,
+        time_s: f64,
+        outcome: &Result<PoseEstimate, PipelineError>,
+        limits: &SafetyLimits,
+    ) -> v1::Prescription {
         let mut reply = v1::Prescription {
             session_id: self.id.clone(),
             index,
@@ -322,6 +352,12 @@ impl Session {
     /// pose if there is one (or the track, for a tracking session). It says
     /// nothing about the head, so a pending jump stays pending.
     pub fn unprocessed(&self, index: u32, time_s: f64, why: &str) -> v1::Prescription {
+        let mut reply = self.unprocessed_unmarked(index, time_s, why);
+        self.mark_unrecorded(&mut reply);
+        reply
+    }
+
+    fn unprocessed_unmarked(&self, index: u32, time_s: f64, why: &str) -> v1::Prescription {
         let state = self.state.lock();
         let mut reply = v1::Prescription {
             session_id: self.id.clone(),
@@ -1028,5 +1064,64 @@ mod tests {
         drop(b);
         assert!(sessions.reserve().is_some());
         assert!(Sessions::with_limit(10_000).limit <= MAX_SESSIONS);
+    }
+
+    #[test]
+    fn once_the_recording_fails_every_reply_says_it_was_not_recorded() {
+        let plan = StackPlan::parallel(Orientation::Axial, 8, 3.0, 3.0).expect("plan");
+        let hooks = crate::recorder::RecorderHooks::unregistered(crate::recorder::Fsync::Never);
+        // Room for the header and little else.
+        let recorder = crate::recorder::full_disk::recorder(64 << 10, hooks);
+        let s = Session::new("s".into(), plan, "test".into(), Some(recorder), None);
+        let limits = SafetyLimits::default();
+        let first = s.prescribe(0, 0.0, &good(head(0)), &limits);
+        assert!(!first.reason.contains("not recorded"), "{}", first.reason);
+        // Fill the disk: a navigator the size of a real one.
+        // Incompressible, so the chunk cannot shrink to fit.
+        let mut seed = 7u64;
+        let voxels: Vec<u8> = (0..200_000)
+            .map(|_| {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (seed >> 56) as u8
+            })
+            .collect();
+        s.record(|r| {
+            r.navigator(&v1::Navigator {
+                voxels,
+                ..Default::default()
+            });
+            r.prescription(&first);
+        });
+        let t = std::time::Instant::now();
+        while s.recording_failure().is_none() {
+            assert!(
+                t.elapsed() < std::time::Duration::from_secs(30),
+                "the write never failed"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let next = s.prescribe(1, 3.0, &good(head(0)), &limits);
+        assert_eq!(
+            next.status,
+            v1::Status::Ok as i32,
+            "the reply itself is unchanged"
+        );
+        assert!(
+            next.reason
+                .starts_with("not recorded (recording write failed"),
+            "{}",
+            next.reason
+        );
+        let skipped = s.unprocessed(2, 6.0, "superseded by a newer navigator");
+        assert!(
+            skipped
+                .reason
+                .starts_with("superseded by a newer navigator")
+                && skipped.reason.contains("; not recorded ("),
+            "{}",
+            skipped.reason
+        );
     }
 }
