@@ -469,6 +469,19 @@ pub(crate) mod full_disk {
         }
     }
 
+    /// `n` bytes that zstd cannot shrink (an LCG's top byte), so a chunk
+    /// holding them cannot shrink to fit.
+    pub(crate) fn incompressible(n: usize, mut seed: u64) -> Vec<u8> {
+        (0..n)
+            .map(|_| {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (seed >> 56) as u8
+            })
+            .collect()
+    }
+
     /// A recorder whose disk takes `budget` bytes, then fails.
     pub(crate) fn recorder(budget: usize, hooks: RecorderHooks) -> Recorder {
         let sink = FullAfter {
@@ -509,17 +522,9 @@ mod permissions {
         let failures = hooks.failures.clone();
         let rec = super::full_disk::recorder(64 << 10, hooks);
         assert_eq!(rec.failure(), None);
-        // Navigators of 40 kB each (incompressible), one exchange at a time.
-        let mut seed = 1u64;
+        // Navigators of 40 kB each, one exchange at a time.
         for index in 0..16 {
-            let voxels = (0..40_000)
-                .map(|_| {
-                    seed = seed
-                        .wrapping_mul(6364136223846793005)
-                        .wrapping_add(1442695040888963407);
-                    (seed >> 56) as u8
-                })
-                .collect();
+            let voxels = super::full_disk::incompressible(40_000, u64::from(index));
             rec.navigator(&v1::Navigator {
                 index,
                 voxels,

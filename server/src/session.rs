@@ -1077,16 +1077,7 @@ mod tests {
         let first = s.prescribe(0, 0.0, &good(head(0)), &limits);
         assert!(!first.reason.contains("not recorded"), "{}", first.reason);
         // Fill the disk: a navigator the size of a real one.
-        // Incompressible, so the chunk cannot shrink to fit.
-        let mut seed = 7u64;
-        let voxels: Vec<u8> = (0..200_000)
-            .map(|_| {
-                seed = seed
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (seed >> 56) as u8
-            })
-            .collect();
+        let voxels = crate::recorder::full_disk::incompressible(200_000, 7);
         s.record(|r| {
             r.navigator(&v1::Navigator {
                 voxels,
