@@ -39,8 +39,9 @@ async fn server(dir: &std::path::Path) -> Running {
 /// went quiet for two seconds (the status line is all these tests need).
 async fn exchange(addr: std::net::SocketAddr, request: &[u8]) -> String {
     let mut c = TcpStream::connect(addr).await.expect("connect");
-    // The server may close mid-write (it refused the request): that is an answer.
-    let _ = c.write_all(request).await;
+    // The server may close mid-write (it refused the request), or stop
+    // reading: either is an answer, and neither may hang the test.
+    let _ = tokio::time::timeout(Duration::from_secs(10), c.write_all(request)).await;
     let mut got = Vec::new();
     let mut buf = [0u8; 4096];
     loop {
