@@ -522,11 +522,7 @@ mod tests {
 
     #[test]
     fn the_brain_axis_angle_is_sign_blind_and_zero_along_e_y() {
-        let along = |axis: Vector3<f64>| {
-            let shape = BrainShape {
-                long_axis: axis.normalize(),
-                elongation: 1.3,
-            };
+        let with_shape = |shape: Option<BrainShape>| {
             Signals::new(
                 &ident(),
                 [0.5; 3],
@@ -535,8 +531,14 @@ mod tests {
                 &Point3::origin(),
                 None,
                 200.0,
-                Some(shape),
+                shape,
             )
+        };
+        let along = |axis: Vector3<f64>| {
+            with_shape(Some(BrainShape {
+                long_axis: axis.normalize(),
+                elongation: 1.3,
+            }))
         };
         assert!(along(Vector3::y()).brain_axis_angle_deg < 1e-9);
         assert!(along(-Vector3::y()).brain_axis_angle_deg < 1e-9);
@@ -544,16 +546,7 @@ mod tests {
         let tilted = along(Vector3::new(0.0, 1.0, 1.0));
         assert!((tilted.brain_axis_angle_deg - 45.0).abs() < 1e-9);
         assert!((tilted.value(Feature::BrainAxisAngleXElongation) - 45.0 * 0.3).abs() < 1e-9);
-        let none = Signals::new(
-            &ident(),
-            [0.5; 3],
-            0.0,
-            &[],
-            &Point3::origin(),
-            None,
-            200.0,
-            None,
-        );
+        let none = with_shape(None);
         assert_eq!(
             (none.brain_axis_angle_deg, none.brain_elongation),
             (0.0, 1.0)

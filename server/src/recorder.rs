@@ -274,7 +274,8 @@ impl Recorder {
                         tracing::error!(path = %thread_path.display(), error = %e, "recording write failed; recording stops");
                         failures.inc();
                         *writer_failure.lock() = Some(format!("recording write failed: {}", with_causes(&e)));
-                        // Later messages are taken off the queue and dropped.
+                        // What was queued before the failure was seen is taken
+                        // off and dropped; `send` queues nothing more.
                         for entry in rx.iter() {
                             let Entry::Message { bytes, .. } = &entry;
                             writer_bytes.fetch_sub(bytes.len(), Ordering::Relaxed);
@@ -308,6 +309,11 @@ impl Recorder {
 
     fn send(&self, topic: Topic, msg: &impl Message, flush: bool) {
         let Some(tx) = &self.tx else { return };
+        // A stopped recording takes nothing more: no navigator is encoded
+        // only to be thrown away by the writer.
+        if self.failure.lock().is_some() {
+            return;
+        }
         let len = msg.encoded_len();
         if self.queued_bytes.fetch_add(len, Ordering::Relaxed) + len > QUEUE_BYTES {
             self.queued_bytes.fetch_sub(len, Ordering::Relaxed);

@@ -460,7 +460,7 @@ fn motion_model(name: &str, tr: f64) -> Result<MotionModel> {
 fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     use e3pose_client_sim::link::GrpcLink;
     use e3pose_client_sim::scan::Pace;
-    use e3pose_client_sim::study::{StudyConfig, StudyProgress, markdown, run_slice_study_with};
+    use e3pose_client_sim::study::{StudyConfig, StudyProgress, run_slice_study_with};
     use e3pose_client_sim::study_chart::{coverage_map_png, obliqueness_scatter_png};
     let config = StudyConfig {
         stacks: args.stacks,
@@ -501,12 +501,7 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
             .collect::<Result<Vec<e3pose_client_sim::study::StackResult>, _>>()
             .with_context(|| format!("parsing {}", partial.display()))?;
         let report = e3pose_client_sim::study::report_from_stacks(&config, stacks)?;
-        let json = args.out.join("study.json");
-        std::fs::write(&json, serde_json::to_string_pretty(&report)?)
-            .with_context(|| format!("writing {}", json.display()))?;
-        let md = args.out.join("study.md");
-        let text = markdown(&report);
-        std::fs::write(&md, &text).with_context(|| format!("writing {}", md.display()))?;
+        let text = write_study_report(&args.out, &report)?;
         let scatter = args.out.join("obliqueness_vs_ga.png");
         obliqueness_scatter_png(&report.stacks).write_png(&scatter)?;
         use std::io::Write as _;
@@ -563,12 +558,7 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     let extra: usize = report.stacks.iter().map(|s| s.extra_replies).sum();
-    let json = args.out.join("study.json");
-    std::fs::write(&json, serde_json::to_string_pretty(&report)?)
-        .with_context(|| format!("writing {}", json.display()))?;
-    let md = args.out.join("study.md");
-    let text = markdown(&report);
-    std::fs::write(&md, &text).with_context(|| format!("writing {}", md.display()))?;
+    let text = write_study_report(&args.out, &report)?;
     let mut pngs = Vec::new();
     for map in &report.maps {
         let path = args.out.join(format!("coverage_stack{}.png", map.stack));
@@ -586,8 +576,8 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
         "{} stacks in {:.1} s; wrote {}, {} and {}",
         report.stacks.len(),
         started.elapsed().as_secs_f64(),
-        json.display(),
-        md.display(),
+        args.out.join("study.json").display(),
+        args.out.join("study.md").display(),
         pngs.iter()
             .map(|p| p.display().to_string())
             .collect::<Vec<_>>()
@@ -601,6 +591,20 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
 }
 
 /// See `Command::StudyCompare`.
+/// Writes `study.json` and `study.md` into `out`; returns the markdown.
+fn write_study_report(
+    out: &std::path::Path,
+    report: &e3pose_client_sim::study::StudyReport,
+) -> Result<String> {
+    let json = out.join("study.json");
+    std::fs::write(&json, serde_json::to_string_pretty(report)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let md = out.join("study.md");
+    let text = e3pose_client_sim::study::markdown(report);
+    std::fs::write(&md, &text).with_context(|| format!("writing {}", md.display()))?;
+    Ok(text)
+}
+
 fn study_compare(
     a: &std::path::Path,
     b: &std::path::Path,
