@@ -11,7 +11,6 @@ use e3pose_core::geometry::{Orientation, StackPlan};
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose};
 use e3pose_proto::v1;
-use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
 use e3pose_server::convert::navigator_from_volume;
 use e3pose_server::dashboard::{Dashboard, DashboardStats};
@@ -269,27 +268,7 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
     let hello = sse.next_of("hello").await;
     assert_eq!(hello["budget_ms"], 1000.0);
 
-    let mut c = PoseFeedbackClient::connect(format!("http://{}", s.grpc_addr))
-        .await
-        .expect("connect")
-        .max_encoding_message_size(64 << 20);
-    let id = c
-        .start_session(v1::StartSessionRequest {
-            client_name: "dashboard-test".into(),
-            plan: Some(v1::StackPlan {
-                kind: Some(v1::stack_plan::Kind::Parallel(v1::ParallelStack {
-                    orientation: v1::SliceOrientation::Axial as i32,
-                    slices: N,
-                })),
-                thickness_mm: 3.0,
-                spacing_mm: 3.5,
-            }),
-            ..Default::default()
-        })
-        .await
-        .expect("session")
-        .into_inner()
-        .session_id;
+    let (mut c, id) = support::client_with_session(&s, N).await;
     for k in 0..N {
         let nav = navigator_from_volume(&id, k, 3.0 * k as f64, &navigator(&grid(), &head(k)));
         let reply = c.estimate(nav).await.expect("estimate").into_inner();
