@@ -396,7 +396,7 @@ pub fn generate_sample(
                 .with_orientation(random_tilt(&mut rng, 20.0));
             let grid = spec_fov.grid()?;
             // Randomised anatomy comes with every artefact drawn over a wider range.
-            let wide = spec.anatomy == AnatomyRange::Randomised;
+            let wide = spec.anatomy.is_randomised();
             let pick = |typical: (f64, f64), randomised: (f64, f64)| {
                 if wide { randomised } else { typical }
             };
@@ -524,6 +524,7 @@ pub fn write_dataset(
         "anatomy": procedural.then_some(match spec.anatomy {
             AnatomyRange::Typical => "typical",
             AnatomyRange::Randomised => "randomised",
+            AnatomyRange::RandomisedRigidNeck => "randomised-rigid-neck",
         }),
         "labels": {"0": "background", "1": "brain", "2": "eyes"},
         "csv_columns": CSV_HEADER,

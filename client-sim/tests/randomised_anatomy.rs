@@ -113,3 +113,39 @@ fn a_typical_phantom_is_unchanged_by_the_new_option() {
     let r = randomised(30.0, 7);
     assert_eq!(a.biometry.ga_weeks, r.biometry.ga_weeks);
 }
+
+fn with_anatomy(ga: f64, seed: u64, anatomy: AnatomyRange) -> Phantom {
+    let options = PhantomOptions {
+        anatomy,
+        ..PhantomOptions::default()
+    };
+    Phantom::sample_with(ga, seed, &options).expect("valid phantom")
+}
+
+/// The neck ablation changes the neck alone: the same seed gives the same
+/// head, and a body that stays within the typical fetus's forward flexion.
+#[test]
+fn the_rigid_neck_ablation_keeps_the_head_and_stiffens_only_the_neck() {
+    let mut moved = 0;
+    for seed in 0..16 {
+        let ga = 22.0 + seed as f64;
+        let free = with_anatomy(ga, 500 + seed, AnatomyRange::Randomised);
+        let rigid = with_anatomy(ga, 500 + seed, AnatomyRange::RandomisedRigidNeck);
+        assert_eq!(free.eye_centres(), rigid.eye_centres(), "seed {seed}");
+        let brain = brain_samples(&free, 3.0);
+        assert_eq!(brain, brain_samples(&rigid, 3.0), "seed {seed}: the brain moved");
+        // Typical flexion keeps the trunk below and behind or below the
+        // head, never rotated or bent sideways: no lateral component.
+        let d = rigid.body_direction();
+        assert!(d.z < 0.0, "seed {seed}: body below the head, {d}");
+        let typical = with_anatomy(ga, 500 + seed, AnatomyRange::Typical).body_direction();
+        assert!(
+            d.x.abs() <= typical.x.abs() + 0.15,
+            "seed {seed}: rigid neck bent sideways: {d} (typical {typical})"
+        );
+        if (free.body_direction() - d).norm() > 0.2 {
+            moved += 1;
+        }
+    }
+    assert!(moved >= 8, "articulation moved the body in only {moved} of 16");
+}

@@ -27,6 +27,8 @@ use nalgebra::Point3;
 enum AnatomyArg {
     Typical,
     Randomised,
+    /// `randomised` with the typical fetus's neck: the neck ablation.
+    RandomisedRigidNeck,
 }
 
 impl From<AnatomyArg> for AnatomyRange {
@@ -34,6 +36,7 @@ impl From<AnatomyArg> for AnatomyRange {
         match a {
             AnatomyArg::Typical => AnatomyRange::Typical,
             AnatomyArg::Randomised => AnatomyRange::Randomised,
+            AnatomyArg::RandomisedRigidNeck => AnatomyRange::RandomisedRigidNeck,
         }
     }
 }

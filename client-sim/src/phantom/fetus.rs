@@ -198,6 +198,9 @@ pub(crate) struct Variation {
     neck_flexion_deg: f64,
     neck_rotation_deg: f64,
     neck_bend_deg: f64,
+    /// `false`: the three neck angles above are ignored and the neck is the
+    /// typical fetus's (the neck ablation).
+    pub(crate) articulated_neck: bool,
     /// A hand brought to the head: the head-frame direction it touches.
     hand_to_head: Option<V3>,
     /// The umbilical cord looped past the head: the direction it passes.
@@ -232,6 +235,7 @@ impl Variation {
             neck_flexion_deg: uniform(rng, -60.0, 60.0),
             neck_rotation_deg: uniform(rng, -45.0, 45.0),
             neck_bend_deg: uniform(rng, -30.0, 30.0),
+            articulated_neck: true,
             hand_to_head: coin(rng, 0.4).then(|| unit_vector(rng)),
             cord_past_head: coin(rng, 0.4).then(|| unit_vector(rng)),
             sulci: coin(rng, 0.8),
@@ -1071,11 +1075,12 @@ impl Body {
         let ofd = f.bio.ofd_mm;
         let bpd = f.bio.bpd_mm;
         let flex = uniform(rng, -10.0, 35.0);
-        let flex = variation.map_or(flex, |v| v.neck_flexion_deg).to_radians();
+        let neck = variation.filter(|v| v.articulated_neck);
+        let flex = neck.map_or(flex, |v| v.neck_flexion_deg).to_radians();
         // Lateral bend tilts the neck towards a shoulder (about e_y), rotation
         // turns the trunk about the neck; both are zero for a typical fetus.
-        let bend = variation.map_or(0.0, |v| v.neck_bend_deg).to_radians();
-        let twist = variation.map_or(0.0, |v| v.neck_rotation_deg).to_radians();
+        let bend = neck.map_or(0.0, |v| v.neck_bend_deg).to_radians();
+        let twist = neck.map_or(0.0, |v| v.neck_rotation_deg).to_radians();
         let neck_dir = Rotation3::from_axis_angle(&Vector3::y_axis(), bend)
             * Rotation3::from_axis_angle(&Vector3::x_axis(), flex)
             * v3(0.0, -0.3, -1.0).normalize();

@@ -90,6 +90,17 @@ pub enum AnatomyRange {
     /// rotation ±45°, lateral bend ±30°); sometimes a hand on the head or the
     /// cord looped past it; a random smooth deformation of the whole scene.
     Randomised,
+    /// [`AnatomyRange::Randomised`] with the typical fetus's neck (flexed
+    /// forward −10°…35°, no rotation or bend): the neck ablation of the
+    /// randomisation. Every other draw is the same as `Randomised`'s.
+    RandomisedRigidNeck,
+}
+
+impl AnatomyRange {
+    /// Whether anatomy (and every artefact range) is domain-randomised.
+    pub fn is_randomised(self) -> bool {
+        !matches!(self, AnatomyRange::Typical)
+    }
 }
 
 impl Default for PhantomOptions {
@@ -216,14 +227,11 @@ impl Phantom {
         }
         let mut rng = rng_from_seed(derive_seed(seed, 0, 0x5048_414e));
         let biometry = Biometry::sample(ga_weeks, &mut rng)?;
-        let variation = match options.anatomy {
-            AnatomyRange::Typical => None,
-            AnatomyRange::Randomised => Some(Variation::draw(&mut rng_from_seed(derive_seed(
-                seed,
-                0,
-                0x5641_5259,
-            )))),
-        };
+        let variation = options.anatomy.is_randomised().then(|| {
+            let mut v = Variation::draw(&mut rng_from_seed(derive_seed(seed, 0, 0x5641_5259)));
+            v.articulated_neck = options.anatomy != AnatomyRange::RandomisedRigidNeck;
+            v
+        });
         let fetus = fetus::Fetus::build(
             biometry,
             options.lesion.as_ref(),
@@ -241,13 +249,10 @@ impl Phantom {
         }
         let tex_seed = rand::RngExt::random(&mut rng);
         let tex_rot = crate::rng::uniform_rotation(&mut rng);
-        let deformation =
-            match options.anatomy {
-                AnatomyRange::Typical => None,
-                AnatomyRange::Randomised => Some(Deformation::draw(&mut rng_from_seed(
-                    derive_seed(seed, 0, 0x4445_464f),
-                ))),
-            };
+        let deformation = options
+            .anatomy
+            .is_randomised()
+            .then(|| Deformation::draw(&mut rng_from_seed(derive_seed(seed, 0, 0x4445_464f))));
         let mut p = Phantom {
             biometry,
             options: *options,
