@@ -14,14 +14,14 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use e3pose_core::geometry::Orientation;
-use e3pose_core::{Plane, Pose, StackPlan, Volume};
+use e3pose_core::{Plane, StackPlan, Volume};
 use e3pose_proto::v1;
 
 use crate::bridge_client::erti::{ErtiClient, ErtiOptions, PingReply};
 use crate::bridge_client::mrd::{MrdClient, MrdReply, ServerMessage};
 use crate::bridge_client::{BridgeClientError, SliceFrame};
 use crate::link::{Closed, GrpcLink, GrpcTarget, LinkError, PoseLink};
-use crate::wire::{plane_from_wire, plane_to_wire, vec3, volume_from_navigator};
+use e3pose_proto::convert::{NavigatorLimits, plane_from_wire, plane_to_wire, pose_to_wire, vec3};
 
 /// Where a bridge session's stack plan comes from.
 #[derive(Debug, Clone)]
@@ -148,16 +148,6 @@ fn planned_slices(
             protocol,
             reason: e.to_string(),
         })
-}
-
-fn pose_to_wire(p: &Pose) -> v1::Pose {
-    let r = p.rotation.matrix();
-    v1::Pose {
-        rotation: (0..3)
-            .flat_map(|i| (0..3).map(move |j| r[(i, j)]))
-            .collect(),
-        translation: Some(vec3(&p.translation)),
-    }
 }
 
 fn frame_plane(protocol: &'static str, frame: &SliceFrame) -> Result<Plane, LinkError> {
@@ -333,10 +323,12 @@ impl PoseLink for ErtiLink {
 
     async fn exchange(&mut self, navigator: v1::Navigator) -> Result<v1::Prescription, LinkError> {
         let index = navigator.index;
-        let volume = volume_from_navigator(&navigator).map_err(|e| LinkError::Protocol {
-            protocol: ERTI,
-            reason: e.to_string(),
-        })?;
+        let volume =
+            e3pose_proto::convert::navigator_volume(&navigator, NavigatorLimits::UNBOUNDED)
+                .map_err(|e| LinkError::Protocol {
+                    protocol: ERTI,
+                    reason: e.to_string(),
+                })?;
         let o = self.options;
         let outcome = blocking(&mut self.client, move |c| erti_exchange(c, &volume, o))
             .await?
@@ -535,10 +527,12 @@ impl PoseLink for MrdLink {
 
     async fn exchange(&mut self, navigator: v1::Navigator) -> Result<v1::Prescription, LinkError> {
         let index = navigator.index;
-        let volume = volume_from_navigator(&navigator).map_err(|e| LinkError::Protocol {
-            protocol: MRD,
-            reason: e.to_string(),
-        })?;
+        let volume =
+            e3pose_proto::convert::navigator_volume(&navigator, NavigatorLimits::UNBOUNDED)
+                .map_err(|e| LinkError::Protocol {
+                    protocol: MRD,
+                    reason: e.to_string(),
+                })?;
         // Replies are matched by image_index; others read meanwhile are stray.
         let (mine, others) = blocking(&mut self.client, move |c| {
             let sent = c.send(&volume)?;

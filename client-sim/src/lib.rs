@@ -26,8 +26,8 @@
 //! - [`scan`]: the closed-loop interleaved acquisition against a pose server
 //!   (over a [`link::PoseLink`]), scored against motion-blind prescriptions.
 //! - [`soak`]: many concurrent scanners at TR cadence, latency and reply books.
-//! - [`wire`], [`link`], [`stats`], [`chart`]: e3pose.v1 encoding, the gRPC
-//!   link, percentiles and the reply ledger, PNG charts.
+//! - [`link`], [`stats`], [`chart`]: the gRPC link (messages encoded by
+//!   `e3pose_proto::convert`), percentiles and the reply ledger, PNG charts.
 //!
 //! A simulated session, navigator by navigator:
 //!
@@ -76,7 +76,6 @@ pub mod soak;
 pub mod stats;
 pub mod study;
 pub mod study_chart;
-pub mod wire;
 
 pub use acquisition::{
     Acquisition, NavigatorSpec, Psf, RenderOptions, Scene, acquire, acquire_navigator,

@@ -508,7 +508,7 @@ pub fn half_turned_navigator(mut navigator: v1::Navigator) -> v1::Navigator {
     if let (&[a, b, c], 16) = (&navigator.dims[..], navigator.affine.len()) {
         let affine = nalgebra::Matrix4::from_row_slice(&navigator.affine);
         let turned = half_turned_affine(&affine, [a as usize, b as usize, c as usize]);
-        navigator.affine = crate::wire::affine_to_wire(&turned);
+        navigator.affine = e3pose_proto::convert::affine_to_wire(&turned);
     }
     navigator
 }
@@ -626,14 +626,17 @@ mod flip_tests {
             index: 3,
             dims: vec![54, 54, 20],
             voxels: vec![7; 16],
-            affine: crate::wire::affine_to_wire(&affine()),
+            affine: e3pose_proto::convert::affine_to_wire(&affine()),
             ..Default::default()
         };
         let turned = half_turned_navigator(nav.clone());
         assert_eq!(turned.voxels, nav.voxels);
         assert_eq!(turned.dims, nav.dims);
         let expect = half_turned_affine(&affine(), [54, 54, 20]);
-        assert_eq!(turned.affine, crate::wire::affine_to_wire(&expect));
+        assert_eq!(
+            turned.affine,
+            e3pose_proto::convert::affine_to_wire(&expect)
+        );
         // Unreadable dims: sent as it was.
         let odd = v1::Navigator {
             dims: vec![54, 54],

@@ -28,11 +28,11 @@ use thiserror::Error;
 
 use crate::link::{LinkError, PoseLink};
 use crate::stats::Summary;
-use crate::wire::{
-    WireError, navigator_from_volume, plane_to_wire, point_from_wire, prescription_geometry, vec3,
-};
 use crate::{
     ArtifactSpec, MotionModel, NavigatorSpec, Phantom, SimError, SpinHistory, acquire_navigator,
+};
+use e3pose_proto::convert::{
+    WireError, navigator_from_volume, plane_to_wire, point_from_wire, prescription_geometry, vec3,
 };
 
 #[derive(Debug, Error)]

@@ -21,10 +21,10 @@ use serde::Serialize;
 use crate::link::{LinkError, PoseLink};
 use crate::scan::status_name;
 use crate::stats::{LedgerReport, ReplyLedger, Summary};
-use crate::wire::navigator_from_volume;
 use crate::{
     ArtifactSpec, MotionModel, NavigatorSpec, Phantom, SimError, SpinHistory, acquire_navigator,
 };
+use e3pose_proto::convert::navigator_from_volume;
 
 /// The latency budget a scanner allows per navigator.
 pub const BUDGET_MS: f64 = 1000.0;

@@ -133,7 +133,11 @@ fn the_rigid_neck_ablation_keeps_the_head_and_stiffens_only_the_neck() {
         let rigid = with_anatomy(ga, 500 + seed, AnatomyRange::RandomisedRigidNeck);
         assert_eq!(free.eye_centres(), rigid.eye_centres(), "seed {seed}");
         let brain = brain_samples(&free, 3.0);
-        assert_eq!(brain, brain_samples(&rigid, 3.0), "seed {seed}: the brain moved");
+        assert_eq!(
+            brain,
+            brain_samples(&rigid, 3.0),
+            "seed {seed}: the brain moved"
+        );
         // Typical flexion keeps the trunk below and behind or below the
         // head, never rotated or bent sideways: no lateral component.
         let d = rigid.body_direction();
@@ -147,5 +151,8 @@ fn the_rigid_neck_ablation_keeps_the_head_and_stiffens_only_the_neck() {
             moved += 1;
         }
     }
-    assert!(moved >= 8, "articulation moved the body in only {moved} of 16");
+    assert!(
+        moved >= 8,
+        "articulation moved the body in only {moved} of 16"
+    );
 }

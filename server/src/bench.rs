@@ -8,8 +8,8 @@ use e3pose_core::Volume;
 use e3pose_kernels::Backend;
 use serde::Serialize;
 
-use crate::model::Model;
-use crate::pipeline::{PreprocessConfig, StageTimings, estimate_pose_with_eyes};
+use e3pose_engine::model::Model;
+use e3pose_engine::pipeline::{PreprocessConfig, StageTimings, estimate_pose_with_eyes};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct StageSummary {

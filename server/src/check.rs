@@ -9,10 +9,10 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::config::Config;
-use crate::model::{BackendRequest, Model, load_model};
-use crate::pipeline::{StageTimings, estimate_pose_with_eyes};
-use crate::safety::implausibilities;
 use crate::security::{Security, TokenOrigin, wildcard_exposure};
+use e3pose_engine::model::{BackendRequest, Model, load_model};
+use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
+use e3pose_engine::safety::implausibilities;
 
 /// Least free space on the recording file system by default, MiB. An hour
 /// of navigators every 3 s records well under 1 GiB; this leaves margin.

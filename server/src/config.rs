@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use thiserror::Error;
 
-use crate::safety::SafetyLimits;
+use e3pose_engine::safety::SafetyLimits;
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
@@ -36,7 +36,7 @@ pub struct Config {
     pub limits: LimitsConfig,
     pub recording: RecordingConfig,
     pub safety: SafetyLimits,
-    pub tracking: crate::tracking::TrackingConfig,
+    pub tracking: e3pose_engine::tracking::TrackingConfig,
     pub logging: LoggingConfig,
     pub erti: ErtiConfig,
     pub mrd: MrdConfig,
@@ -310,7 +310,7 @@ fn check_bridge(
     let wire = stack
         .to_wire()
         .map_err(|e| ConfigError::Invalid(format!("{section}.{e}")))?;
-    crate::convert::stack_plan_from_wire(&wire)
+    e3pose_proto::convert::stack_plan_from_wire(&wire)
         .map_err(|e| ConfigError::Invalid(format!("{section}.stack: {e}")))?;
     Ok(())
 }
@@ -346,7 +346,7 @@ impl Default for LimitsConfig {
     fn default() -> Self {
         Self {
             max_message_mib: 64,
-            max_voxels: crate::convert::DEFAULT_MAX_VOXELS,
+            max_voxels: e3pose_proto::convert::DEFAULT_MAX_VOXELS,
             max_sessions: crate::session::MAX_SESSIONS,
         }
     }

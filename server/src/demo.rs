@@ -12,7 +12,7 @@ use e3pose_client_sim::link::GrpcLink;
 use e3pose_client_sim::scan::{ScanConfig, StudyReport, run_study};
 
 use crate::config::Config;
-use crate::model::Model;
+use e3pose_engine::model::Model;
 
 #[derive(Debug, Clone)]
 pub struct DemoOptions {

@@ -8,11 +8,13 @@ use e3pose_core::nifti;
 use e3pose_kernels::Backend;
 use serde::Serialize;
 
-use crate::confidence::Confidence;
-use crate::eye_stage::EyeSegmenter;
-use crate::model::Model;
-use crate::pipeline::{PoseEstimate, StageTimings, estimate_pose_with_eyes, pose_in_voxels};
-use crate::safety::{SafetyLimits, implausibilities};
+use e3pose_engine::confidence::Confidence;
+use e3pose_engine::eye_stage::EyeSegmenter;
+use e3pose_engine::model::Model;
+use e3pose_engine::pipeline::{
+    PoseEstimate, StageTimings, estimate_pose_with_eyes, pose_in_voxels,
+};
+use e3pose_engine::safety::{SafetyLimits, implausibilities};
 
 /// One input's result, as written out.
 #[derive(Debug, Clone, Serialize)]

@@ -18,14 +18,13 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::convert::{
-    InputError, plane_to_wire, stack_plan_from_wire, tracking_mode_from_wire, tracking_mode_to_wire,
-};
+use crate::convert::{tracking_mode_from_wire, tracking_mode_to_wire};
 use crate::metrics::Metrics;
 use crate::recorder::{Recorder, unix_now_ns};
 use crate::session::{Session, Sessions, TrackingMode};
-use crate::tracking::TrackingConfig;
 use crate::worker::{Job, JobResult, SubmitError, WorkerPool, finish};
+use e3pose_engine::tracking::TrackingConfig;
+use e3pose_proto::convert::{WireError, plane_to_wire, stack_plan_from_wire};
 
 /// Recording settings.
 #[derive(Debug, Clone, Default)]
@@ -232,7 +231,7 @@ pub struct Service {
     pub state: Arc<AppState>,
 }
 
-fn invalid(e: InputError) -> Status {
+fn invalid(e: WireError) -> Status {
     Status::invalid_argument(e.to_string())
 }
 
@@ -269,7 +268,7 @@ impl PoseFeedback for Service {
         let plan = req
             .plan
             .as_ref()
-            .ok_or_else(|| invalid(InputError::Missing("plan")))?;
+            .ok_or_else(|| invalid(WireError::Missing("plan")))?;
         let plan = stack_plan_from_wire(plan).map_err(invalid)?;
         let session = self
             .state

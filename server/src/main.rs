@@ -5,9 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
+use e3pose_engine::model::{BackendRequest, Model};
 use e3pose_server::config::Config;
 use e3pose_server::estimate::{CSV_HEADER, csv_row, estimate_file, expand_inputs};
-use e3pose_server::model::{BackendRequest, Model};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -31,7 +31,7 @@ enum BackendChoice {
 
 /// Loads the model on the chosen backend (the rule is `model::load_model`'s).
 fn load_model(dir: &std::path::Path, choice: BackendChoice) -> anyhow::Result<Model> {
-    Ok(e3pose_server::model::load_model(dir, choice.request())?)
+    Ok(e3pose_engine::model::load_model(dir, choice.request())?)
 }
 
 impl BackendChoice {
@@ -264,7 +264,7 @@ enum Command {
         format: Format,
         /// Rotated E3CNN views for the confidence signals, in place of the
         /// bundle's count (for fitting a calibration; 0 runs none).
-        #[arg(long, value_parser = clap::value_parser!(u8).range(0..=e3pose_server::confidence::MAX_VIEWS as i64))]
+        #[arg(long, value_parser = clap::value_parser!(u8).range(0..=e3pose_engine::confidence::MAX_VIEWS as i64))]
         views: Option<u8>,
         /// Run this eye stage for the confidence's eye signals, in place of
         /// the one the bundle's calibration names (for fitting a calibration).
@@ -539,7 +539,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             let mut engine = (model.factory)().context("building the backend")?;
             let mut eyes = model.eye_segmenter();
-            let limits = e3pose_server::safety::SafetyLimits::default();
+            let limits = e3pose_engine::safety::SafetyLimits::default();
             let files = expand_inputs(&inputs).context("listing inputs")?;
             let records: Vec<_> = files
                 .iter()
@@ -580,8 +580,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 }
 
 fn sensitivity(
-    model: &e3pose_server::model::Model,
-    landmark_model: Option<&e3pose_server::model::Model>,
+    model: &e3pose_engine::model::Model,
+    landmark_model: Option<&e3pose_engine::model::Model>,
     eye_stage: Option<&e3pose_kernels::EyeStage>,
     config: &e3pose_server::sensitivity::SensitivityConfig,
     out: &std::path::Path,

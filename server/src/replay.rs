@@ -12,11 +12,11 @@ use prost::Message;
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::convert::{plane_from_wire, pose_from_wire, stack_plan_from_wire};
-use crate::model::Model;
-use crate::pipeline::{StageTimings, estimate_pose_with_eyes};
-use crate::safety::SafetyLimits;
 use crate::session::Session;
+use e3pose_engine::model::Model;
+use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
+use e3pose_engine::safety::SafetyLimits;
+use e3pose_proto::convert::{plane_from_wire, pose_from_wire, stack_plan_from_wire};
 
 #[derive(Debug, Error)]
 pub enum ReplayError {
@@ -253,7 +253,7 @@ pub fn replay_offline(
         .as_ref()
         .and_then(|f| f.centre.as_ref())
         .map(|c| Point3::new(c.x, c.y, c.z));
-    let tracking = crate::tracking::TrackingConfig {
+    let tracking = e3pose_engine::tracking::TrackingConfig {
         slice_delay_s: recording.started.slice_delay_s,
         ..Default::default()
     };
@@ -470,7 +470,8 @@ pub fn compare(
         (Outcome::Refused(_), Outcome::Refused(_)) => c.identical = true,
         (Outcome::Prescription(a), Outcome::Prescription(b)) => {
             c.identical = same_prescription(a, b);
-            let pose = |p: &v1::Prescription| p.pose.as_ref().and_then(|x| pose_from_wire(x).ok());
+            let pose =
+                |p: &v1::Prescription| p.pose.as_ref().and_then(|x| pose_from_wire(x, "pose").ok());
             let plane = |p: &v1::Prescription| {
                 p.next_plane
                     .as_ref()
@@ -645,10 +646,10 @@ impl ReplayReport {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::convert::{plane_to_wire, pose_to_wire};
     use crate::recorder::Recorder;
     use e3pose_core::nalgebra::{Rotation3, Vector3};
     use e3pose_core::{Plane, Pose};
+    use e3pose_proto::convert::{plane_to_wire, pose_to_wire};
 
     fn prescription(index: u32, status: v1::Status, pose: Option<Pose>) -> v1::Prescription {
         v1::Prescription {

@@ -16,10 +16,10 @@ use crate::dashboard::Dashboard;
 use crate::grpc::{AppState, RecordingSettings, Service};
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
-use crate::model::Model;
 use crate::security::{GrpcAuth, HttpAuth, Security, require_http_token};
 use crate::tls::TlsListener;
 use crate::worker::{WorkerPool, WorkerSettings};
+use e3pose_engine::model::Model;
 
 /// A running server's addresses and a handle to stop it.
 #[derive(Debug)]

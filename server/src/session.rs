@@ -1,6 +1,6 @@
 //! Sessions: a stack plan, the safety reference (last confirmed pose and a
 //! pending jump), a recording, and the rule that turns one estimate into one
-//! prescription (the decision table is in [`crate::safety`]).
+//! prescription (the decision table is in [`e3pose_engine::safety`]).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -12,11 +12,11 @@ use e3pose_core::{Pose, StackPlan};
 use e3pose_proto::v1;
 use parking_lot::Mutex;
 
-use crate::convert::{plane_to_wire, point3, pose_to_wire};
-use crate::pipeline::{PipelineError, PoseEstimate};
 use crate::recorder::Recorder;
-use crate::safety::{NavigatorPose, Reference, SafetyLimits, Verdict, judge};
-use crate::tracking::{Applied, Tracker, TrackingConfig};
+use e3pose_engine::pipeline::{PipelineError, PoseEstimate};
+use e3pose_engine::safety::{NavigatorPose, Reference, SafetyLimits, Verdict, judge};
+use e3pose_engine::tracking::{Applied, Tracker, TrackingConfig};
+use e3pose_proto::convert::{plane_to_wire, point3, pose_to_wire};
 
 #[derive(Debug, Default)]
 pub struct SessionState {
@@ -525,8 +525,8 @@ mod tests {
     use e3pose_core::nalgebra::{Rotation3, Vector3};
 
     use super::*;
-    use crate::convert::pose_from_wire;
-    use crate::safety::{jumps, test_estimate};
+    use e3pose_engine::safety::{jumps, test_estimate};
+    use e3pose_proto::convert::pose_from_wire;
 
     const OK: i32 = v1::Status::Ok as i32;
     const LOW: i32 = v1::Status::LowConfidence as i32;
@@ -573,7 +573,7 @@ mod tests {
 
     /// The reply follows exactly `pose`: T, T·P for its slice, the FOV centre.
     fn assert_follows(s: &Session, p: &v1::Prescription, pose: &Pose) {
-        let got = pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid");
+        let got = pose_from_wire(p.pose.as_ref().expect("a pose"), "pose").expect("rigid");
         assert!(
             (got.to_matrix() - pose.to_matrix()).norm() < 1e-9,
             "navigator {}: sent {got:?}, expected {pose:?}",
@@ -873,7 +873,7 @@ mod tests {
     }
 
     fn sent(p: &v1::Prescription) -> Pose {
-        pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid")
+        pose_from_wire(p.pose.as_ref().expect("a pose"), "pose").expect("rigid")
     }
 
     fn degrees_between(a: &Pose, b: &Pose) -> f64 {

@@ -26,18 +26,19 @@ use e3pose_proto::v1;
 use parking_lot::{Condvar, Mutex};
 use tokio::sync::oneshot;
 
-use crate::convert::{InputError, navigator_volume};
+use crate::convert::navigator_volume;
 use crate::dashboard::{Dashboard, SliceJob};
-use crate::eye_stage::EyeSegmenter;
 use crate::metrics::Metrics;
-use crate::model::Model;
-use crate::pipeline::{StageTimings, estimate_pose_with_eyes};
 use crate::recorder::unix_now_ns;
-use crate::safety::SafetyLimits;
 use crate::session::Session;
+use e3pose_engine::eye_stage::EyeSegmenter;
+use e3pose_engine::model::Model;
+use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
+use e3pose_engine::safety::SafetyLimits;
+use e3pose_proto::convert::WireError;
 
 /// What a navigator gets back.
-pub type JobResult = Result<v1::Prescription, InputError>;
+pub type JobResult = Result<v1::Prescription, WireError>;
 
 #[derive(Debug)]
 pub struct Job {
@@ -382,7 +383,7 @@ fn process(
     let pose = reply
         .pose
         .as_ref()
-        .and_then(|p| crate::convert::pose_from_wire(p).ok());
+        .and_then(|p| e3pose_proto::convert::pose_from_wire(p, "pose").ok());
     if let Some(pose) = pose {
         session.record(|r| {
             let now = unix_now_ns();
@@ -469,7 +470,7 @@ pub fn record_input_error(
     dashboard: &Dashboard,
     session: &Session,
     navigator: &v1::Navigator,
-    e: &InputError,
+    e: &WireError,
 ) {
     metrics
         .rejected

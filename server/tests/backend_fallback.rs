@@ -10,12 +10,12 @@ use std::sync::Arc;
 
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose};
+use e3pose_engine::model::Model;
 use e3pose_kernels::{AdapterSummary, Backend, BackendKind, KernelError, RawAxes, Segmentation};
+use e3pose_proto::convert::navigator_from_volume;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::convert::navigator_from_volume;
-use e3pose_server::model::Model;
 use e3pose_server::serve::start;
 use ndarray::Array3;
 use support::{Oracle, config, navigator};

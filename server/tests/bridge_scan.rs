@@ -12,12 +12,12 @@ use std::time::Duration;
 use e3pose_client_sim::bridge_link::{BridgePlan, ErtiLink, ErtiLinkOptions, MrdLink};
 use e3pose_client_sim::link::{Closed, GrpcLink, LinkError, PoseLink};
 use e3pose_client_sim::scan::{Pace, ScanConfig, ScanReport, run_scan, slice_line};
-use e3pose_client_sim::wire::{plane_from_wire, pose_from_wire};
 use e3pose_core::geometry::Orientation;
+use e3pose_engine::model::Model;
 use e3pose_kernels::BackendKind;
+use e3pose_proto::convert::{plane_from_wire, pose_from_wire};
 use e3pose_proto::v1;
 use e3pose_server::config::{Config, PlanSource};
-use e3pose_server::model::Model;
 use e3pose_server::serve::{Running, start};
 
 const SLICES: usize = 4;

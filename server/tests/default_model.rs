@@ -188,8 +188,8 @@ fn default_model_gives_the_python_rotation_on_committed_navigators() {
 #[test]
 fn the_rotation_rule_comes_from_the_manifest() {
     use e3pose_core::RotationRule;
+    use e3pose_engine::model::{Model, ModelError};
     use e3pose_kernels::BackendKind;
-    use e3pose_server::model::{Model, ModelError};
 
     let src = root().join("models/default");
     let with_manifest = |edit: &dyn Fn(&mut serde_json::Value)| {

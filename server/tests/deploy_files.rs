@@ -157,13 +157,13 @@ fn the_installed_model_is_the_whole_bundle() {
         versions, 1,
         "a second run of the same bundle adds no version"
     );
-    let loaded = e3pose_server::model::Model::load(&current, e3pose_kernels::BackendKind::Cpu)
+    let loaded = e3pose_engine::model::Model::load(&current, e3pose_kernels::BackendKind::Cpu)
         .unwrap_or_else(|e| panic!("{}: {e}", installed.display()));
     assert!(
         loaded.preprocess.calibration.is_some(),
         "the installed bundle lost its confidence calibration"
     );
-    let shipped = e3pose_server::model::Model::load(&model, e3pose_kernels::BackendKind::Cpu)
+    let shipped = e3pose_engine::model::Model::load(&model, e3pose_kernels::BackendKind::Cpu)
         .expect("shipped");
     assert_eq!(loaded.preprocess, shipped.preprocess);
     assert_eq!(

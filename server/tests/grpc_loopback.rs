@@ -9,10 +9,10 @@ use e3pose_core::geometry::{Orientation, StackPlan};
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose};
+use e3pose_proto::convert::{navigator_from_volume, plane_from_wire, pose_from_wire};
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::convert::{navigator_from_volume, plane_from_wire, pose_from_wire};
 use e3pose_server::serve::{Running, start};
 use support::navigator;
 use tonic::Code;
@@ -92,7 +92,7 @@ fn nav(session: &str, k: u32) -> v1::Navigator {
 fn check_prescription(p: &v1::Prescription, k: u32) {
     assert_eq!(p.index, k);
     assert_eq!(p.status, v1::Status::Ok as i32, "{}", p.reason);
-    let pose = pose_from_wire(p.pose.as_ref().expect("pose")).expect("rigid pose");
+    let pose = pose_from_wire(p.pose.as_ref().expect("pose"), "pose").expect("rigid pose");
     assert!(rotation_error(&pose.rotation, &head(k).rotation).to_degrees() < 4.0);
     // The plane must be exactly T_k · P_k.
     let planned =

@@ -9,9 +9,9 @@ use std::time::Duration;
 
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose};
+use e3pose_proto::convert::navigator_from_volume;
 use e3pose_proto::v1;
 use e3pose_server::config::Config;
-use e3pose_server::convert::navigator_from_volume;
 use e3pose_server::serve::{Running, start};
 use support::{client_with_session, navigator, oracle_model};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};

@@ -9,7 +9,7 @@ mod support;
 
 use e3pose_core::nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose, Volume};
-use e3pose_server::pipeline::{PipelineError, StageTimings, estimate_pose, estimate_pose_timed};
+use e3pose_engine::pipeline::{PipelineError, StageTimings, estimate_pose, estimate_pose_timed};
 use ndarray::Array3;
 use support::{Oracle, config, navigator};
 

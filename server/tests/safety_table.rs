@@ -1,4 +1,4 @@
-//! The safety table (`e3pose_server::safety`, README "The server") row by
+//! The safety table (`e3pose_engine::safety`, README "The server") row by
 //! row, over the real tonic stack: for each row the status, the reason, and
 //! which pose the reply carries. The estimates come from the test oracle,
 //! which reads the pose off the synthetic head each navigator shows; a
@@ -13,10 +13,10 @@ use std::time::{Duration, Instant};
 use e3pose_core::Pose;
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Rotation3, Vector3};
+use e3pose_proto::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_server::serve::Running;
 use support::{
     Act, Script, config, navigator, norm_calibration, oblique_grid, scripted_server,
@@ -143,7 +143,7 @@ async fn estimate(
 }
 
 fn sent(p: &v1::Prescription) -> Pose {
-    pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid pose")
+    pose_from_wire(p.pose.as_ref().expect("a pose"), "pose").expect("rigid pose")
 }
 
 /// The reply's pose is the oracle's reading of `head` (its plane and FOV

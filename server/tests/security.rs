@@ -8,10 +8,10 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use e3pose_engine::model::Model;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::model::Model;
 use e3pose_server::security::{Security, SecurityError};
 use e3pose_server::serve::{Running, start};
 use support::{Oracle, config};

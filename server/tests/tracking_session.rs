@@ -9,10 +9,10 @@ mod support;
 use e3pose_core::Pose;
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Rotation3, Vector3};
+use e3pose_proto::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::convert::{navigator_from_volume, pose_from_wire};
 use e3pose_server::serve::Running;
 use support::{Script, config, navigator, oblique_grid, scripted_server, under_turned_affine};
 use tonic::transport::Channel;
@@ -70,7 +70,7 @@ fn head(t: f64) -> Pose {
 }
 
 fn sent(p: &v1::Prescription) -> Pose {
-    pose_from_wire(p.pose.as_ref().expect("a pose")).expect("rigid pose")
+    pose_from_wire(p.pose.as_ref().expect("a pose"), "pose").expect("rigid pose")
 }
 
 fn degrees(a: &Pose, b: &Pose) -> f64 {
@@ -109,7 +109,8 @@ async fn with_tracking_configured_a_session_is_tracked_and_predicted_to_the_slic
     for p in &replies {
         assert_eq!(p.pose_source, v1::PoseSource::Predicted as i32);
         assert_eq!(p.predicted_ahead_s, 1.0);
-        let own = pose_from_wire(p.estimated_pose.as_ref().expect("estimate")).expect("rigid");
+        let own =
+            pose_from_wire(p.estimated_pose.as_ref().expect("estimate"), "pose").expect("rigid");
         let t = TR_S * p.index as f64;
         assert!(degrees(&own, &head(t)) < 4.0, "the oracle reads the head");
     }
@@ -117,7 +118,8 @@ async fn with_tracking_configured_a_session_is_tracked_and_predicted_to_the_slic
     // the slice's time than the navigator's own estimate is.
     let last = replies.last().expect("replies");
     let at_slice = head(TR_S * last.index as f64 + 1.0);
-    let own = pose_from_wire(last.estimated_pose.as_ref().expect("estimate")).expect("rigid");
+    let own =
+        pose_from_wire(last.estimated_pose.as_ref().expect("estimate"), "pose").expect("rigid");
     assert!(
         degrees(&sent(last), &at_slice) < degrees(&own, &at_slice),
         "predicted {:.2}°, raw {:.2}° from the head at slice time",
@@ -157,7 +159,11 @@ async fn a_half_turned_navigator_moves_neither_the_reply_nor_the_track() {
         "{}",
         replies[3].reason
     );
-    let own = pose_from_wire(replies[3].estimated_pose.as_ref().expect("estimate")).expect("rigid");
+    let own = pose_from_wire(
+        replies[3].estimated_pose.as_ref().expect("estimate"),
+        "pose",
+    )
+    .expect("rigid");
     assert!(
         degrees(&own, &head(9.0)) > 150.0,
         "the navigator looks turned"

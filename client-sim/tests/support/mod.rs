@@ -3,9 +3,9 @@
 
 use e3pose_client_sim::Trajectory;
 use e3pose_client_sim::link::{Closed, LinkError, PoseLink};
-use e3pose_client_sim::wire::{plane_to_wire, vec3};
 use e3pose_core::Pose;
 use e3pose_core::geometry::{StackPlan, prescribe};
+use e3pose_proto::convert::{plane_to_wire, vec3};
 use e3pose_proto::v1;
 
 /// Answers each navigator with the true pose at its acquisition time; the

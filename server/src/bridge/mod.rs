@@ -19,10 +19,10 @@ use tokio::io::{AsyncRead, AsyncReadExt};
 use tokio::time::Instant;
 
 use crate::config::{BridgeTimeouts, PlanSource, StackConfig};
-use crate::convert::stack_plan_from_wire;
 use crate::grpc::{AppState, OpenError};
 use crate::recorder::unix_now_ns;
 use crate::session::Session;
+use e3pose_proto::convert::stack_plan_from_wire;
 
 /// A sans-I/O framer: says how many bytes it needs, takes exactly those.
 pub trait Framer {

@@ -25,8 +25,8 @@ use parking_lot::Mutex;
 use serde::Serialize;
 use tokio::sync::broadcast;
 
-use crate::pipeline::PoseEstimate;
 use crate::recorder::unix_now_ns;
+use e3pose_engine::pipeline::PoseEstimate;
 use snapshot::MaskOnGrid;
 
 /// Events kept for slow browsers before they start skipping.
@@ -285,7 +285,7 @@ impl Dashboard {
         let pose = reply
             .pose
             .as_ref()
-            .and_then(|p| crate::convert::pose_from_wire(p).ok());
+            .and_then(|p| e3pose_proto::convert::pose_from_wire(p, "pose").ok());
         let timings_ms = reply.timings.as_ref().map(|t| StageMs {
             queue: t.queue_ms,
             decode: t.decode_ms,

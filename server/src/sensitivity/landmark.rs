@@ -176,7 +176,7 @@ pub fn landmark_pose(
 }
 
 /// The baseline with the brain and the eyes segmented on different grids
-/// (the eyes by a finer second stage, [`crate::eye_stage`]).
+/// (the eyes by a finer second stage, [`e3pose_engine::eye_stage`]).
 pub fn landmark_pose_on_grids(
     brain: &Mask,
     brain_grid: &Grid,

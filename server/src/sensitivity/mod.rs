@@ -78,9 +78,9 @@ use e3pose_kernels::{EyeStage, KernelError};
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::eye_stage;
-use crate::model::Model;
-use crate::pipeline::estimate_pose;
+use e3pose_engine::eye_stage;
+use e3pose_engine::model::Model;
+use e3pose_engine::pipeline::estimate_pose;
 
 /// Default first phantom seed (cases use `base_seed + n`).
 pub const DEFAULT_BASE_SEED: u64 = 800_000;
@@ -770,7 +770,7 @@ pub fn run(
 /// eyes about its centre; `peak` gets the stage's highest eye posterior.
 fn second_stage_landmarks(
     stage: &mut eye_stage::EyeSegmenter,
-    first: &crate::pipeline::PoseEstimate,
+    first: &e3pose_engine::pipeline::PoseEstimate,
     navigator: &e3pose_core::Volume,
     peak: &mut Option<f64>,
 ) -> Result<landmark::LandmarkFrame, String> {

@@ -11,8 +11,8 @@ use std::sync::{Arc, Condvar, Mutex};
 
 use e3pose_core::nalgebra::{Point3, Rotation3, Translation3, Vector3};
 use e3pose_core::{Grid, Pose, Volume};
+use e3pose_engine::pipeline::PreprocessConfig;
 use e3pose_kernels::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
-use e3pose_server::pipeline::PreprocessConfig;
 use ndarray::{Array3, Array4};
 
 pub struct Oracle {
@@ -150,8 +150,8 @@ pub enum Act {
 /// A confidence calibration that reads only the e_y norm: the oracle's
 /// (several voxels) gives P(error > 30°) ≈ 0, [`Act::Unsure`]'s ≈ 1; the
 /// threshold is 0.5. No views.
-pub fn norm_calibration() -> e3pose_server::confidence::Calibration {
-    use e3pose_server::confidence::{CALIBRATION_FORMAT, Calibration, Feature, Logistic, Term};
+pub fn norm_calibration() -> e3pose_engine::confidence::Calibration {
+    use e3pose_engine::confidence::{CALIBRATION_FORMAT, Calibration, Feature, Logistic, Term};
     let model = Logistic {
         intercept: -2.0,
         terms: vec![Term {
@@ -312,7 +312,7 @@ pub async fn scripted_server(
     cfg.recording.dir = record_dir.to_path_buf();
     cfg.workers.threads = 1;
     let script = script.clone();
-    let model = e3pose_server::model::Model {
+    let model = e3pose_engine::model::Model {
         id: "scripted-test".into(),
         preprocess,
         eye_stage: None,
@@ -324,8 +324,8 @@ pub async fn scripted_server(
 }
 
 /// The oracle backend as a model ("oracle-test", [`config`]'s preprocessing).
-pub fn oracle_model() -> e3pose_server::model::Model {
-    e3pose_server::model::Model {
+pub fn oracle_model() -> e3pose_engine::model::Model {
+    e3pose_engine::model::Model {
         id: "oracle-test".into(),
         preprocess: config(),
         eye_stage: None,

@@ -296,9 +296,10 @@ pub fn judge(
 }
 
 /// A stand-in estimate for tests: `pose`, with the diagnostics of a
-/// plausible one (200 ml, axis agreement 0.9, residual 0.01).
-#[cfg(test)]
-pub(crate) fn test_estimate(pose: Pose) -> PoseEstimate {
+/// plausible one (200 ml, axis agreement 0.9, residual 0.01). Built with the
+/// `test-support` feature for the daemon's session tests.
+#[cfg(any(test, feature = "test-support"))]
+pub fn test_estimate(pose: Pose) -> PoseEstimate {
     use e3pose_core::Grid;
     use e3pose_core::axes::AxisEstimate;
     use e3pose_core::mask::Mask;

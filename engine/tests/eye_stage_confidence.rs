@@ -6,10 +6,10 @@
 use std::path::{Path, PathBuf};
 
 use e3pose_core::nifti;
+use e3pose_engine::confidence::{Calibration, EYE_STAGE_DIR};
+use e3pose_engine::model::{Model, ModelError};
+use e3pose_engine::pipeline::{PipelineError, StageTimings, estimate_pose_with_eyes};
 use e3pose_kernels::BackendKind;
-use e3pose_server::confidence::{Calibration, EYE_STAGE_DIR};
-use e3pose_server::model::{Model, ModelError};
-use e3pose_server::pipeline::{PipelineError, StageTimings, estimate_pose_with_eyes};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")

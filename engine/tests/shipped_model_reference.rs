@@ -28,9 +28,9 @@ use std::path::{Path, PathBuf};
 
 use e3pose_core::nalgebra::{Matrix3, Rotation3, Vector3};
 use e3pose_core::nifti;
+use e3pose_engine::model::Model;
+use e3pose_engine::pipeline::{PipelineError, estimate_pose, pose_in_voxels};
 use e3pose_kernels::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
-use e3pose_server::model::Model;
-use e3pose_server::pipeline::{PipelineError, estimate_pose, pose_in_voxels};
 use ndarray::Array3;
 
 const MAX_ROTATION_DIFF_DEG: f64 = 0.5;
@@ -46,7 +46,7 @@ fn root() -> PathBuf {
 }
 
 fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/heldout-6mm")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../server/tests/fixtures/heldout-6mm")
 }
 
 /// The real backend, keeping what the pipeline hands it and gets back.
