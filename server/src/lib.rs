@@ -1,15 +1,16 @@
-//! The e3pose daemon as a library: the pose pipeline, sessions and their
-//! safety rules, the worker pool, the gRPC and HTTP interfaces, the scanner
-//! bridges (ERTI, MRD), MCAP recording and replay, the loopback demo, the
-//! optional bearer token and TLS, and the pre-exam check.
+//! The e3pose daemon as a library: sessions, the worker pool, the gRPC and
+//! HTTP interfaces, the scanner bridges (ERTI, MRD), MCAP recording and
+//! in-process replay, the optional bearer token and TLS, and the pre-exam
+//! check. The pose pipeline and its rules are `e3pose-engine`; the tools that
+//! also need the simulator (demo, sensitivity, live replay) are `e3pose-lab`.
 
 pub mod bench;
 pub mod bridge;
 pub mod check;
+pub mod cli;
 pub mod config;
 pub mod convert;
 pub mod dashboard;
-pub mod demo;
 pub mod estimate;
 pub mod grpc;
 pub mod http;
@@ -17,7 +18,6 @@ pub mod metrics;
 pub mod recorder;
 pub mod replay;
 pub mod security;
-pub mod sensitivity;
 pub mod serve;
 pub mod session;
 pub mod tls;

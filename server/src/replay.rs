@@ -41,8 +41,6 @@ pub enum ReplayError {
     BadPlan { path: String, reason: String },
     #[error("cannot build the backend: {0}")]
     Backend(String),
-    #[error("live replay: {0}")]
-    Link(#[from] e3pose_client_sim::link::LinkError),
 }
 
 /// How fast to replay.
@@ -55,7 +53,7 @@ pub enum Pace {
 }
 
 /// When navigator `n` is due, relative to the first (recorded pace).
-fn due(recording: &Recording, n: usize) -> std::time::Duration {
+pub fn due(recording: &Recording, n: usize) -> std::time::Duration {
     let first = recording.exchanges.first().map_or(0, |x| x.log_time_ns);
     let t = recording.exchanges[n].log_time_ns.saturating_sub(first);
     std::time::Duration::from_nanos(t)
@@ -220,7 +218,7 @@ pub enum Outcome {
 
 /// Replies the server gave without running the pipeline; replaying them
 /// through the pipeline would not reproduce the recorded session.
-fn unprocessed(p: &v1::Prescription) -> bool {
+pub fn unprocessed(p: &v1::Prescription) -> bool {
     ["superseded", "server overloaded", "server shutting down"]
         .iter()
         .any(|r| p.reason.starts_with(r))
@@ -309,52 +307,11 @@ pub fn replay_offline(
 
 /// The tracking a recorded session ran with. Recordings made before the
 /// server tracked the head carry none: they ran raw.
-fn recorded_tracking(recording: &Recording) -> v1::Tracking {
+pub fn recorded_tracking(recording: &Recording) -> v1::Tracking {
     match v1::Tracking::try_from(recording.started.tracking) {
         Ok(v1::Tracking::Unspecified) | Err(_) => v1::Tracking::Raw,
         Ok(t) => t,
     }
-}
-
-/// Sends every recorded navigator to a live server at `addr` in a new
-/// session with the recorded plan (not recorded again unless the server
-/// insists), over the simulator's gRPC link.
-pub async fn replay_live(
-    recording: &Recording,
-    target: impl Into<e3pose_client_sim::link::GrpcTarget>,
-    pace: Pace,
-    mut progress: impl FnMut(usize, usize),
-) -> Result<Vec<Option<Outcome>>, ReplayError> {
-    use e3pose_client_sim::link::{GrpcLink, PoseLink};
-    let mut link = GrpcLink::connect(target, std::time::Duration::from_secs(60)).await?;
-    let mut request = recording.started.request.clone().unwrap_or_default();
-    request.client_name = format!("e3pose replay of {}", recording.started.session_id);
-    request.options = Some(v1::SessionOptions {
-        record: Some(false),
-        label: "replay".into(),
-        tracking: Some(recorded_tracking(recording) as i32),
-    });
-    let session = link.open(request).await?.session_id;
-    let total = recording.exchanges.len();
-    let mut out = Vec::with_capacity(total);
-    let start = tokio::time::Instant::now();
-    for (n, x) in recording.exchanges.iter().enumerate() {
-        if pace == Pace::Recorded {
-            tokio::time::sleep_until(start + due(recording, n)).await;
-        }
-        let outcome = match &x.recorded {
-            Recorded::Prescription(p) if unprocessed(p) => None,
-            _ => {
-                let mut nav = x.navigator.clone();
-                nav.session_id = session.clone();
-                Some(Outcome::Prescription(Box::new(link.exchange(nav).await?)))
-            }
-        };
-        out.push(outcome);
-        progress(n + 1, total);
-    }
-    link.close().await?;
-    Ok(out)
 }
 
 /// Regression limits: a pose or plane moving by more, or any status change, fails.
@@ -544,6 +501,31 @@ pub struct ReplayReport {
 }
 
 impl ReplayReport {
+    /// Compares each recorded answer with its replayed `outcomes` (one per
+    /// exchange, in order) and builds the report.
+    pub fn from_outcomes(
+        path: &str,
+        recording: &Recording,
+        model: &str,
+        thresholds: Thresholds,
+        outcomes: &[Option<Outcome>],
+    ) -> ReplayReport {
+        let comparisons = recording
+            .exchanges
+            .iter()
+            .zip(outcomes)
+            .map(|(x, new)| {
+                compare(
+                    x.navigator.index,
+                    recorded_outcome(&x.recorded).as_ref(),
+                    new.as_ref(),
+                    &thresholds,
+                )
+            })
+            .collect();
+        Self::build(path, recording, model, thresholds, comparisons)
+    }
+
     pub fn build(
         path: &str,
         recording: &Recording,

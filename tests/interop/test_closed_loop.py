@@ -127,7 +127,7 @@ def test_closed_loop_scan_is_recorded_and_replays_identically(live, tmp_path, st
     # And so does the live server, in a new session.
     live_report = tmp_path / "replay-live.json"
     rep = subprocess.run(
-        [str(_binary()), "replay", str(recording), "--against", addr,
+        [str(_binary().parent / "e3pose-lab"), "replay", str(recording), "--against", addr,
          "--max-rot-deg", "1e-6", "--max-trans-mm", "1e-6", "--json", str(live_report)],
         capture_output=True, text=True, timeout=600,
     )

@@ -171,7 +171,7 @@ def test_simulator_and_replay_reach_a_secured_server(secure_server, tmp_path):
     recording = stack["recording"]
     report = tmp_path / "replay.json"
     rep = subprocess.run(
-        [str(_binary()), "replay", recording, "--against", s.target, "--token-file", str(token_file),
+        [str(_binary().parent / "e3pose-lab"), "replay", recording, "--against", s.target, "--token-file", str(token_file),
          "--tls-ca", s.ca_file, "--tls-domain", "localhost",
          "--max-rot-deg", "1e-6", "--max-trans-mm", "1e-6", "--json", str(report)],
         capture_output=True, text=True, timeout=600)
@@ -179,7 +179,7 @@ def test_simulator_and_replay_reach_a_secured_server(secure_server, tmp_path):
     r = json.loads(report.read_text())
     assert (r["compared"], r["failed"]) == (2, 0), rep.stdout
     rep = subprocess.run(
-        [str(_binary()), "replay", recording, "--against", s.target, "--tls-ca", s.ca_file,
+        [str(_binary().parent / "e3pose-lab"), "replay", recording, "--against", s.target, "--tls-ca", s.ca_file,
          "--tls-domain", "localhost"],
         capture_output=True, text=True, timeout=600, env={**os.environ, "E3POSE_TOKEN": ""})
     assert rep.returncode != 0

@@ -1,12 +1,11 @@
-//! `e3pose sensitivity`: rotation error against voxel size (with and without
+//! `e3pose-lab sensitivity`: rotation error against voxel size (with and without
 //! the spin-history artifact), against the initial head orientation and
 //! against the size of an asymmetric lesion, for E(3)-Pose and three
 //! baselines, all on the same simulated navigators.
 //!
-//! It lives in the server crate, not in `e3pose-sim`, because it runs the
-//! pipeline in-process: the landmark baseline needs the U-Net's eye mask,
-//! which never travels over the wire (and `e3pose-client-sim` cannot link
-//! the server).
+//! It runs the pipeline in-process, because the landmark baseline needs the
+//! U-Net's eye mask, which never travels over the wire; so it lives in the
+//! lab, which links both the engine and the simulator.
 //!
 //! # Navigators
 //! Case n (0 ≤ n < `per_point`) is one test phantom, seed `base_seed + n`

@@ -11,8 +11,8 @@ use anyhow::Context;
 use e3pose_client_sim::link::GrpcLink;
 use e3pose_client_sim::scan::{ScanConfig, StudyReport, run_study};
 
-use crate::config::Config;
 use e3pose_engine::model::Model;
+use e3pose_server::config::Config;
 
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
@@ -51,7 +51,7 @@ pub fn run(
     let model_id = model.id.clone();
     let study = rt.block_on(async {
         writeln!(out, "starting e3pose on loopback (model {model_id}) ...")?;
-        let running = crate::serve::start(&cfg, model).await?;
+        let running = e3pose_server::serve::start(&cfg, model).await?;
         let addr = running.grpc_addr.to_string();
         writeln!(
             out,

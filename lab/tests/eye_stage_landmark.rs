@@ -9,7 +9,7 @@ use e3pose_core::nalgebra::{Matrix4, Point3};
 use e3pose_core::{Mask, Volume};
 use e3pose_engine::eye_stage::{EyeSegmenter, EyeStageError, two_eye_components};
 use e3pose_kernels::EyeStage;
-use e3pose_server::sensitivity::landmark::{landmark_pose, landmark_pose_on_grids};
+use e3pose_lab::sensitivity::landmark::{landmark_pose, landmark_pose_on_grids};
 use ndarray::{Array1, Array3, Array4};
 
 fn stage_dir() -> PathBuf {

@@ -1,4 +1,4 @@
-//! `e3pose sensitivity` end to end on a handful of navigators with the
+//! `e3pose-lab sensitivity` end to end on a handful of navigators with the
 //! shipped model: the JSON has every point, method and navigator, failures
 //! add up, and the figures are PNGs. Bad parameters fail with a message.
 
@@ -19,7 +19,7 @@ fn small_run(
     lesion_mm: &str,
 ) -> (tempfile::TempDir, String, serde_json::Value) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose-lab"))
         .args(["sensitivity", "--backend", "cpu", "--model"])
         .arg(root().join("models/default"))
         .args(extra)
@@ -28,7 +28,7 @@ fn small_run(
         .args(["--per-point", per_point, "--voxel-mm", voxel_mm])
         .args(["--orientation-bins", "1", "--lesion-mm", lesion_mm])
         .output()
-        .expect("run e3pose");
+        .expect("run e3pose-lab");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "sensitivity failed: {stderr}");
     let text = std::fs::read_to_string(dir.path().join("sensitivity.json")).expect("json");
@@ -175,7 +175,7 @@ fn a_landmark_model_supplies_the_baseline_masks_only() {
 
 #[test]
 fn a_missing_landmark_model_is_named_in_the_error() {
-    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose-lab"))
         .args([
             "sensitivity",
             "--backend",
@@ -188,7 +188,7 @@ fn a_missing_landmark_model_is_named_in_the_error() {
         .args(["--landmark-model", "/nonexistent/bundle"])
         .args(["--out", "/nonexistent/never-written"])
         .output()
-        .expect("run e3pose");
+        .expect("run e3pose-lab");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(!stderr.contains("panicked"), "{stderr}");
@@ -205,7 +205,7 @@ fn malformed_parameters_fail_with_a_message_not_a_panic() {
         &["--lesion-mm=-5"],
         &["--per-point", "many"],
     ] {
-        let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+        let out = Command::new(env!("CARGO_BIN_EXE_e3pose-lab"))
             .args([
                 "sensitivity",
                 "--backend",
@@ -215,7 +215,7 @@ fn malformed_parameters_fail_with_a_message_not_a_panic() {
             ])
             .args(args)
             .output()
-            .expect("run e3pose");
+            .expect("run e3pose-lab");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{args:?} succeeded");
         assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
@@ -272,7 +272,7 @@ fn an_eye_stage_supplies_the_landmark_eyes() {
 
 #[test]
 fn a_pose_bundle_given_as_the_eye_stage_is_refused_by_name() {
-    let out = Command::new(env!("CARGO_BIN_EXE_e3pose"))
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose-lab"))
         .args([
             "sensitivity",
             "--backend",
@@ -286,7 +286,7 @@ fn a_pose_bundle_given_as_the_eye_stage_is_refused_by_name() {
         .arg(root().join("models/default"))
         .args(["--out", "/nonexistent/never-written"])
         .output()
-        .expect("run e3pose");
+        .expect("run e3pose-lab");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(!stderr.contains("panicked"), "{stderr}");
