@@ -8,5 +8,6 @@ pub mod confidence;
 pub mod eye_stage;
 pub mod model;
 pub mod pipeline;
+pub mod prescription;
 pub mod safety;
 pub mod tracking;

@@ -1,14 +1,13 @@
 //! The daemon's edge between the wire and the engine. The core ↔ wire
-//! conversions live in `e3pose_proto::convert`; this module adds what needs
-//! the engine's or the session's rules: a navigator decoded under the
-//! pipeline's limits, and the session's tracking option.
+//! conversions live in `e3pose_proto::convert`; this module adds the
+//! engine's types: a navigator decoded under the pipeline's limits, the
+//! session's tracking option, and the reply as a `Prescription`.
 
 use e3pose_core::Volume;
 use e3pose_engine::pipeline::MAX_AXIS_SKEW;
-use e3pose_proto::convert::{NavigatorLimits, WireError};
+use e3pose_engine::prescription::{PoseSource, Reply, ReplyStatus, ReplyTimings, TrackingMode};
+use e3pose_proto::convert::{NavigatorLimits, WireError, plane_to_wire, point3, pose_to_wire};
 use e3pose_proto::v1;
-
-use crate::session::TrackingMode;
 
 /// Decodes and validates a navigator's volume: at most `max_voxels`, and
 /// voxel axes as orthogonal as the pipeline needs.
@@ -39,6 +38,66 @@ pub fn tracking_mode_to_wire(mode: TrackingMode) -> v1::Tracking {
         TrackingMode::Tracked => v1::Tracking::Tracked,
         TrackingMode::Predicted => v1::Tracking::Predicted,
     }
+}
+
+pub fn status_to_wire(status: ReplyStatus) -> v1::Status {
+    match status {
+        ReplyStatus::Ok => v1::Status::Ok,
+        ReplyStatus::LowConfidence => v1::Status::LowConfidence,
+        ReplyStatus::Fallback => v1::Status::Fallback,
+        ReplyStatus::Error => v1::Status::Error,
+    }
+}
+
+pub fn pose_source_to_wire(source: PoseSource) -> v1::PoseSource {
+    match source {
+        PoseSource::Estimate => v1::PoseSource::Estimate,
+        PoseSource::Confirmed => v1::PoseSource::Confirmed,
+        PoseSource::Tracked => v1::PoseSource::Tracked,
+        PoseSource::Predicted => v1::PoseSource::Predicted,
+    }
+}
+
+pub fn timings_to_wire(t: &ReplyTimings) -> v1::StageTimings {
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    v1::StageTimings {
+        queue_ms: ms(t.queue),
+        decode_ms: ms(t.decode),
+        preprocess_ms: ms(t.stages.preprocess),
+        segment_ms: ms(t.stages.segment),
+        crop_ms: ms(t.stages.crop),
+        rotate_ms: ms(t.stages.rotate),
+        confidence_ms: ms(t.stages.confidence),
+        total_ms: ms(t.total),
+    }
+}
+
+/// The reply as session `session_id`'s prescription from model `model_id`.
+pub fn prescription_to_wire(session_id: &str, model_id: &str, reply: &Reply) -> v1::Prescription {
+    let mut p = v1::Prescription {
+        session_id: session_id.to_string(),
+        index: reply.index,
+        status: status_to_wire(reply.status) as i32,
+        reason: reply.reason.clone(),
+        timings: reply.timings.as_ref().map(timings_to_wire),
+        model_id: model_id.to_string(),
+        ..Default::default()
+    };
+    if let Some(f) = &reply.followed {
+        p.pose = Some(pose_to_wire(&f.pose));
+        p.next_plane = Some(plane_to_wire(&f.next_plane));
+        p.next_fov_centre = Some(point3(&f.fov_centre));
+        p.pose_source = pose_source_to_wire(f.source) as i32;
+        p.predicted_ahead_s = f.predicted_ahead_s;
+    }
+    if let Some(e) = &reply.estimate {
+        p.estimated_pose = Some(pose_to_wire(&e.pose));
+        p.brain_volume_ml = e.brain_volume_ml;
+        p.axis_norms = e.axis_norms.to_vec();
+        p.p_error_over_30 = e.p_error_over_30;
+        p.p_error_over_15 = e.p_error_over_15;
+    }
+    p
 }
 
 #[cfg(test)]

@@ -14,6 +14,7 @@ use e3pose_engine::model::Model;
 use e3pose_engine::pipeline::{
     PoseEstimate, StageTimings, estimate_pose_with_eyes, pose_in_voxels,
 };
+use e3pose_engine::prescription::ReplyStatus;
 use e3pose_engine::safety::{SafetyLimits, implausibilities};
 
 /// One input's result, as written out.
@@ -21,7 +22,7 @@ use e3pose_engine::safety::{SafetyLimits, implausibilities};
 pub struct EstimateRecord {
     pub file: String,
     /// OK, LOW_CONFIDENCE or ERROR.
-    pub status: &'static str,
+    pub status: ReplyStatus,
     pub reason: String,
     pub model_id: String,
     /// Head frame → world (LPS mm), row-major 4×4.
@@ -66,7 +67,7 @@ pub fn estimate_file(
 ) -> EstimateRecord {
     let mut rec = EstimateRecord {
         file: path.display().to_string(),
-        status: "ERROR",
+        status: ReplyStatus::Error,
         reason: String::new(),
         model_id: model.id.clone(),
         pose_world: None,
@@ -120,9 +121,9 @@ fn fill(
 ) {
     let why = implausibilities(limits, est);
     rec.status = if why.is_empty() {
-        "OK"
+        ReplyStatus::Ok
     } else {
-        "LOW_CONFIDENCE"
+        ReplyStatus::LowConfidence
     };
     rec.reason = why.join("; ");
     rec.pose_world = Some(rows(&est.pose.to_matrix()));
@@ -151,7 +152,7 @@ fn csv_field(s: &str) -> String {
 pub fn csv_row(r: &EstimateRecord) -> String {
     let mut f: Vec<String> = vec![
         csv_field(&r.file),
-        r.status.to_string(),
+        r.status.name().to_string(),
         csv_field(&r.model_id),
     ];
     match r.pose_world {

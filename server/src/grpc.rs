@@ -5,7 +5,6 @@
 use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use e3pose_core::StackPlan;
@@ -18,11 +17,12 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::convert::{tracking_mode_from_wire, tracking_mode_to_wire};
+use crate::convert::{prescription_to_wire, tracking_mode_from_wire, tracking_mode_to_wire};
 use crate::metrics::Metrics;
 use crate::recorder::{Recorder, unix_now_ns};
-use crate::session::{Session, Sessions, TrackingMode};
+use crate::session::{Session, Sessions};
 use crate::worker::{Job, JobResult, SubmitError, WorkerPool, finish};
+use e3pose_engine::prescription::{Reply, TrackingMode};
 use e3pose_engine::tracking::TrackingConfig;
 use e3pose_proto::convert::{WireError, plane_to_wire, stack_plan_from_wire};
 
@@ -78,7 +78,7 @@ impl AppState {
         navigator: v1::Navigator,
     ) -> oneshot::Receiver<JobResult> {
         self.metrics.navigators.inc();
-        session.navigators.fetch_add(1, Ordering::Relaxed);
+        session.note_navigator();
         let (tx, rx) = oneshot::channel();
         let job = Job {
             session,
@@ -215,11 +215,12 @@ fn close_session(s: &Session, why: &str) -> Option<PathBuf> {
     let recorder = s.recorder.lock().take();
     recorder.map(|r| {
         let path = r.path().to_path_buf();
+        let counts = s.counts();
         r.close(&v1::SessionEnded {
             session_id: s.id.clone(),
-            navigators: s.navigators.load(Ordering::Relaxed),
-            prescriptions: s.prescriptions.load(Ordering::Relaxed),
-            errors: s.errors.load(Ordering::Relaxed),
+            navigators: counts.navigators,
+            prescriptions: counts.prescriptions,
+            errors: counts.errors,
             why: why.to_string(),
         });
         path
@@ -302,9 +303,10 @@ impl PoseFeedback for Service {
             .end_session(&id, "ended by client")
             .await
             .ok_or_else(|| Status::not_found(format!("unknown session {id:?}")))?;
+        let counts = session.counts();
         Ok(Response::new(v1::EndSessionResponse {
-            navigators: session.navigators.load(Ordering::Relaxed),
-            prescriptions: session.prescriptions.load(Ordering::Relaxed),
+            navigators: counts.navigators,
+            prescriptions: counts.prescriptions,
             recording: recording
                 .map(|p| p.display().to_string())
                 .unwrap_or_default(),
@@ -317,8 +319,12 @@ impl PoseFeedback for Service {
     ) -> Result<Response<v1::Prescription>, Status> {
         let nav = request.into_inner();
         let session = self.session(&nav.session_id)?;
-        match self.enqueue(session, nav).await {
-            Ok(Ok(p)) => Ok(Response::new(p)),
+        match self.enqueue(session.clone(), nav).await {
+            Ok(Ok(reply)) => Ok(Response::new(prescription_to_wire(
+                &session.id,
+                &session.model_id,
+                &reply,
+            ))),
             Ok(Err(e)) => Err(invalid(e)),
             Err(_) => Err(Status::unavailable("worker stopped before answering")),
         }
@@ -358,40 +364,24 @@ impl PoseFeedback for Service {
                             .rejected
                             .with_label_values(&[&format!("{:?}", status.code())])
                             .inc();
-                        let reply = v1::Prescription {
-                            session_id,
-                            index,
-                            status: v1::Status::Error as i32,
-                            reason: status.message().to_string(),
-                            ..Default::default()
-                        };
-                        if out_tx.send(Ok(reply)).await.is_err() {
+                        let reply = Reply::error(index, status.message());
+                        let wire = prescription_to_wire(&session_id, "", &reply);
+                        if out_tx.send(Ok(wire)).await.is_err() {
                             break;
                         }
                         continue;
                     }
                 };
-                let rx = this.enqueue(session, nav);
+                let rx = this.enqueue(session.clone(), nav);
                 let tx = out_tx.clone();
                 pending.spawn(async move {
                     let reply = match rx.await {
-                        Ok(Ok(p)) => p,
-                        Ok(Err(e)) => v1::Prescription {
-                            session_id,
-                            index,
-                            status: v1::Status::Error as i32,
-                            reason: format!("invalid navigator: {e}"),
-                            ..Default::default()
-                        },
-                        Err(_) => v1::Prescription {
-                            session_id,
-                            index,
-                            status: v1::Status::Error as i32,
-                            reason: "worker stopped before answering".into(),
-                            ..Default::default()
-                        },
+                        Ok(Ok(reply)) => reply,
+                        Ok(Err(e)) => Reply::error(index, format!("invalid navigator: {e}")),
+                        Err(_) => Reply::error(index, "worker stopped before answering"),
                     };
-                    let _ = tx.send(Ok(reply)).await;
+                    let wire = prescription_to_wire(&session.id, &session.model_id, &reply);
+                    let _ = tx.send(Ok(wire)).await;
                 });
             }
             while pending.join_next().await.is_some() {}

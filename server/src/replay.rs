@@ -12,6 +12,7 @@ use prost::Message;
 use serde::Serialize;
 use thiserror::Error;
 
+use crate::convert::prescription_to_wire;
 use crate::session::Session;
 use e3pose_engine::model::Model;
 use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
@@ -289,11 +290,16 @@ pub fn replay_offline(
                             &volume,
                             &mut stages,
                         );
-                        Outcome::Prescription(Box::new(session.prescribe(
+                        let reply = session.prescribe(
                             x.navigator.index,
                             x.navigator.acquisition_time_s,
                             &est,
                             limits,
+                        );
+                        Outcome::Prescription(Box::new(prescription_to_wire(
+                            &session.id,
+                            &session.model_id,
+                            &reply,
                         )))
                     }
                 },

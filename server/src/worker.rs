@@ -26,7 +26,7 @@ use e3pose_proto::v1;
 use parking_lot::{Condvar, Mutex};
 use tokio::sync::oneshot;
 
-use crate::convert::navigator_volume;
+use crate::convert::{navigator_volume, pose_source_to_wire, prescription_to_wire, status_to_wire};
 use crate::dashboard::{Dashboard, SliceJob};
 use crate::metrics::Metrics;
 use crate::recorder::unix_now_ns;
@@ -34,11 +34,12 @@ use crate::session::Session;
 use e3pose_engine::eye_stage::EyeSegmenter;
 use e3pose_engine::model::Model;
 use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
+use e3pose_engine::prescription::{Reply, ReplyStatus, ReplyTimings};
 use e3pose_engine::safety::SafetyLimits;
 use e3pose_proto::convert::WireError;
 
 /// What a navigator gets back.
-pub type JobResult = Result<v1::Prescription, WireError>;
+pub type JobResult = Result<Reply, WireError>;
 
 #[derive(Debug)]
 pub struct Job {
@@ -349,22 +350,12 @@ fn process(
     if let Some(why) = backend.take_fallback_notice() {
         flag_backend_fallback(m, session, &mut reply, why);
     }
-    let mut timings = v1::StageTimings {
-        queue_ms: queue_s * 1e3,
-        decode_ms: decode_s * 1e3,
-        ..Default::default()
-    };
     m.observe_stage("queue", queue_s);
     m.observe_stage("decode", decode_s);
     // Stage times are reported for failed estimates too (a "no brain" still
     // shows what the segmentation cost); a stage that never ran reads 0 in
     // the reply and stays out of the histograms.
     let t = &stages;
-    timings.preprocess_ms = t.preprocess.as_secs_f64() * 1e3;
-    timings.segment_ms = t.segment.as_secs_f64() * 1e3;
-    timings.crop_ms = t.crop.as_secs_f64() * 1e3;
-    timings.rotate_ms = t.rotate.as_secs_f64() * 1e3;
-    timings.confidence_ms = t.confidence.as_secs_f64() * 1e3;
     for (stage, d) in [
         ("preprocess", t.preprocess),
         ("segment", t.segment),
@@ -377,13 +368,14 @@ fn process(
         }
     }
     let total = queue_s + t0.elapsed().as_secs_f64();
-    timings.total_ms = total * 1e3;
     m.observe_stage("total", total);
-    reply.timings = Some(timings);
-    let pose = reply
-        .pose
-        .as_ref()
-        .and_then(|p| e3pose_proto::convert::pose_from_wire(p, "pose").ok());
+    reply.timings = Some(ReplyTimings {
+        queue: Duration::from_secs_f64(queue_s),
+        decode: Duration::from_secs_f64(decode_s),
+        stages,
+        total: Duration::from_secs_f64(total),
+    });
+    let pose = reply.pose();
     if let Some(pose) = pose {
         session.record(|r| {
             let now = unix_now_ns();
@@ -399,7 +391,7 @@ fn process(
     let slices = shared.dashboard.wants_slices().then(|| SliceJob {
         session: session.id.clone(),
         index: reply.index,
-        status: crate::dashboard::status_name(reply.status),
+        status: reply.status.name(),
         volume,
         estimate: outcome.ok(),
         pose,
@@ -410,23 +402,13 @@ fn process(
 /// The GPU failed while estimating this navigator and the CPU answered it:
 /// the reply says so (FALLBACK unless it is already worse), and the worker
 /// stays on the CPU.
-fn flag_backend_fallback(
-    metrics: &Metrics,
-    session: &Session,
-    reply: &mut v1::Prescription,
-    why: String,
-) {
+fn flag_backend_fallback(metrics: &Metrics, session: &Session, reply: &mut Reply, why: String) {
     tracing::warn!(session = %session.id, index = reply.index, reason = %why, "compute backend fell back to the CPU");
     metrics.backend_fallbacks.inc();
-    let worse = [v1::Status::Fallback as i32, v1::Status::Error as i32];
-    if !worse.contains(&reply.status) {
-        reply.status = v1::Status::Fallback as i32;
+    if !matches!(reply.status, ReplyStatus::Fallback | ReplyStatus::Error) {
+        reply.status = ReplyStatus::Fallback;
     }
-    reply.reason = if reply.reason.is_empty() {
-        why
-    } else {
-        format!("{why}; {}", reply.reason)
-    };
+    reply.prefix_reason(&why);
 }
 
 /// Counts and records a reply (with the navigator it answers).
@@ -435,32 +417,30 @@ pub fn finish(
     dashboard: &Dashboard,
     session: &Session,
     navigator: &v1::Navigator,
-    reply: &v1::Prescription,
+    reply: &Reply,
 ) {
-    let status = v1::Status::try_from(reply.status).unwrap_or(v1::Status::Unspecified);
+    let wire_status = status_to_wire(reply.status);
     metrics
         .replies
-        .with_label_values(&[status.as_str_name()])
+        .with_label_values(&[wire_status.as_str_name()])
         .inc();
-    if let Some(p) = reply.p_error_over_30 {
+    if let Some(p) = reply.estimate.and_then(|e| e.p_error_over_30) {
         metrics.miss_probability.observe(p);
     }
-    if let Ok(source) = v1::PoseSource::try_from(reply.pose_source)
-        && source != v1::PoseSource::Unspecified
-    {
+    if let Some(f) = &reply.followed {
         metrics
             .pose_sources
-            .with_label_values(&[source.as_str_name()])
+            .with_label_values(&[pose_source_to_wire(f.source).as_str_name()])
             .inc();
     }
-    session.count(reply);
+    session.note_reply(reply);
     dashboard.exchange(&session.id, reply);
     session.record(|r| {
         r.navigator(navigator);
-        r.prescription(reply);
+        r.prescription(&prescription_to_wire(&session.id, &session.model_id, reply));
     });
-    if status != v1::Status::Ok {
-        tracing::info!(session = %session.id, index = reply.index, status = status.as_str_name(), reason = %reply.reason, "non-OK prescription");
+    if reply.status != ReplyStatus::Ok {
+        tracing::info!(session = %session.id, index = reply.index, status = reply.status.name(), reason = %reply.reason, "non-OK prescription");
     }
 }
 
@@ -476,9 +456,7 @@ pub fn record_input_error(
         .rejected
         .with_label_values(&["InvalidArgument"])
         .inc();
-    session
-        .errors
-        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    session.note_invalid();
     tracing::warn!(session = %session.id, index = navigator.index, error = %e, "invalid navigator");
     dashboard.invalid_input(&session.id, navigator.index, &e.to_string());
     session.record(|r| {

@@ -401,7 +401,12 @@ fn nobody_watching_means_no_dashboard_work() {
         })
         .expect("queued");
         let reply = rx.blocking_recv().expect("reply").expect("prescription");
-        assert_eq!(reply.status, v1::Status::Ok as i32, "{}", reply.reason);
+        assert_eq!(
+            reply.status,
+            e3pose_engine::prescription::ReplyStatus::Ok,
+            "{}",
+            reply.reason
+        );
     };
     run(0);
     run(1);

@@ -10,10 +10,10 @@ use e3pose_core::geometry::{Orientation, StackPlan};
 use e3pose_core::nalgebra::{Matrix3, Point3};
 use e3pose_core::{Grid, Pose};
 use e3pose_engine::model::Model;
+use e3pose_engine::prescription::ReplyStatus;
 use e3pose_engine::safety::SafetyLimits;
 use e3pose_kernels::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use e3pose_proto::convert::navigator_from_volume;
-use e3pose_proto::v1;
 use e3pose_server::dashboard::Dashboard;
 use e3pose_server::metrics::Metrics;
 use e3pose_server::session::Session;
@@ -142,7 +142,7 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
     assert!(b0.reason.contains("superseded"), "{}", b0.reason);
     assert_eq!(
         b0.status,
-        v1::Status::Error as i32,
+        ReplyStatus::Error,
         "no good pose yet: ERROR, not a guess"
     );
     // c0 finds the queue full: refused synchronously, the caller answers it.
@@ -160,8 +160,8 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
         .expect("rt");
     let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
     let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
-    assert_eq!((a0.index, a0.status), (0, v1::Status::Ok as i32));
-    assert_eq!((b1.index, b1.status), (1, v1::Status::Ok as i32));
+    assert_eq!((a0.index, a0.status), (0, ReplyStatus::Ok));
+    assert_eq!((b1.index, b1.status), (1, ReplyStatus::Ok));
     pool.shutdown();
 }
 
@@ -210,11 +210,11 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
         .expect("rt");
     let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
     let b0 = rt.block_on(b0).expect("b0 answered").expect("valid");
-    assert_eq!((a0.index, a0.status), (0, v1::Status::Ok as i32));
+    assert_eq!((a0.index, a0.status), (0, ReplyStatus::Ok));
     assert!(b0.reason.contains("deadline"), "{}", b0.reason);
     assert_eq!(
         b0.status,
-        v1::Status::Error as i32,
+        ReplyStatus::Error,
         "no good pose yet in session b: ERROR, not a guess"
     );
     // Only a0 reached the backend: b0 was never estimated.
@@ -224,6 +224,6 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     let (j, b1) = job(&b, 1);
     pool.submit(j).expect("queued");
     let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
-    assert_eq!((b1.index, b1.status), (1, v1::Status::Ok as i32));
+    assert_eq!((b1.index, b1.status), (1, ReplyStatus::Ok));
     pool.shutdown();
 }

@@ -169,14 +169,12 @@ fn assert_keeps(p: &v1::Prescription, earlier: &v1::Prescription) {
 
 fn confirmed(s: &Running, session: &str) -> Option<u32> {
     let session = s.state.sessions.get(session).expect("open session");
-    let state = session.state.lock();
-    state.reference.confirmed.map(|c| c.index)
+    session.reference().confirmed.map(|c| c.index)
 }
 
 fn pending(s: &Running, session: &str) -> Option<u32> {
     let session = s.state.sessions.get(session).expect("open session");
-    let state = session.state.lock();
-    state.reference.pending.map(|c| c.index)
+    session.reference().pending.map(|c| c.index)
 }
 
 async fn wait_until(what: &str, mut f: impl FnMut() -> bool) {

@@ -176,9 +176,6 @@ async fn a_half_turned_navigator_moves_neither_the_reply_nor_the_track() {
         assert!(off < 4.0, "navigator {}: {off:.1}° off the head", p.index);
     }
     let session = s.state.sessions.get(&id).expect("open");
-    assert_eq!(
-        session.state.lock().reference.confirmed.map(|c| c.index),
-        Some(6)
-    );
+    assert_eq!(session.reference().confirmed.map(|c| c.index), Some(6));
     s.shutdown().await.expect("clean shutdown");
 }

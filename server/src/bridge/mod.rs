@@ -22,6 +22,7 @@ use crate::config::{BridgeTimeouts, PlanSource, StackConfig};
 use crate::grpc::{AppState, OpenError};
 use crate::recorder::unix_now_ns;
 use crate::session::Session;
+use e3pose_engine::prescription::Reply;
 use e3pose_proto::convert::stack_plan_from_wire;
 
 /// A sans-I/O framer: says how many bytes it needs, takes exactly those.
@@ -191,7 +192,7 @@ pub fn reject(
         .inc();
     tracing::warn!(protocol, kind, %peer, session = session.map(|s| s.id.as_str()).unwrap_or("-"), %reason, "bridge message refused");
     if let Some(s) = session {
-        s.errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        s.note_invalid();
         s.record(|r| {
             r.error(&v1::RecordedError {
                 session_id: s.id.clone(),
@@ -226,14 +227,9 @@ pub fn record_exchange(
 
 /// The prescribed slice frame of a reply as a row-major 4×4 (columns read,
 /// phase, normal, centre; LPS mm), if the reply has one.
-pub fn plane_matrix(reply: &v1::Prescription) -> Option<[f64; 16]> {
-    let p = reply.next_plane.as_ref()?;
-    let (o, r, ph, n) = (
-        p.origin.as_ref()?,
-        p.read.as_ref()?,
-        p.phase.as_ref()?,
-        p.normal.as_ref()?,
-    );
+pub fn plane_matrix(reply: &Reply) -> Option<[f64; 16]> {
+    let p = &reply.followed.as_ref()?.next_plane;
+    let (o, r, ph, n) = (p.origin(), p.read(), p.phase(), p.normal());
     Some([
         r.x, ph.x, n.x, o.x, //
         r.y, ph.y, n.y, o.y, //

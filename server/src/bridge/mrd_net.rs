@@ -33,6 +33,8 @@ use crate::config::MrdConfig;
 use crate::grpc::AppState;
 use crate::session::Session;
 use crate::worker::JobResult;
+use e3pose_core::nalgebra::Vector3;
+use e3pose_engine::prescription::Reply;
 
 const PROTOCOL: &str = "mrd";
 
@@ -54,41 +56,34 @@ impl Mrd {
     }
 }
 
-fn v3(v: &Option<v1::Vec3>) -> serde_json::Value {
-    match v {
-        Some(v) => json!([v.x, v.y, v.z]),
-        None => serde_json::Value::Null,
-    }
+fn v3(v: &Vector3<f64>) -> serde_json::Value {
+    json!([v.x, v.y, v.z])
 }
 
 /// The TEXT body answering one image.
-pub fn reply_json(reply: &v1::Prescription, image_index: u16) -> String {
-    let status = v1::Status::try_from(reply.status).unwrap_or(v1::Status::Unspecified);
-    let status = status
-        .as_str_name()
-        .strip_prefix("STATUS_")
-        .unwrap_or("UNSPECIFIED");
+pub fn reply_json(session_id: &str, reply: &Reply, image_index: u16) -> String {
     let mut o = json!({
         "type": "e3pose.prescription",
-        "session_id": reply.session_id,
+        "session_id": session_id,
         "index": reply.index,
         "image_index": image_index,
-        "status": status,
+        "status": reply.status.name(),
         "reason": reply.reason,
     });
     if let Some(m) = plane_matrix(reply) {
         o["matrix"] = json!(m.to_vec());
     }
-    if let Some(p) = &reply.next_plane {
+    if let Some(f) = &reply.followed {
+        let p = &f.next_plane;
         o["plane"] = json!({
-            "origin": v3(&p.origin), "read": v3(&p.read), "phase": v3(&p.phase), "normal": v3(&p.normal),
+            "origin": v3(&p.origin().coords), "read": v3(&p.read()), "phase": v3(&p.phase()), "normal": v3(&p.normal()),
         });
-    }
-    if reply.next_fov_centre.is_some() {
-        o["fov_centre"] = v3(&reply.next_fov_centre);
-    }
-    if let Some(p) = &reply.pose {
-        o["pose"] = json!({"rotation": p.rotation, "translation": v3(&p.translation)});
+        o["fov_centre"] = v3(&f.fov_centre.coords);
+        let r = f.pose.rotation.matrix();
+        let rotation: Vec<f64> = (0..3)
+            .flat_map(|i| (0..3).map(move |j| r[(i, j)]))
+            .collect();
+        o["pose"] = json!({"rotation": rotation, "translation": v3(&f.pose.translation)});
     }
     o.to_string()
 }
@@ -279,7 +274,7 @@ async fn connection(mrd: Arc<Mrd>, stream: TcpStream, peer: SocketAddr) {
                 pending.spawn(async move {
                     let result: Result<JobResult, _> = rx.await;
                     let text = match result {
-                        Ok(Ok(p)) => reply_json(&p, image_index),
+                        Ok(Ok(p)) => reply_json(&sid, &p, image_index),
                         Ok(Err(e)) => error_json(
                             &sid,
                             Some(index),

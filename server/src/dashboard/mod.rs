@@ -20,13 +20,13 @@ use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::Vector3;
 use e3pose_core::{Pose, Volume};
-use e3pose_proto::v1;
 use parking_lot::Mutex;
 use serde::Serialize;
 use tokio::sync::broadcast;
 
 use crate::recorder::unix_now_ns;
 use e3pose_engine::pipeline::PoseEstimate;
+use e3pose_engine::prescription::Reply;
 use snapshot::MaskOnGrid;
 
 /// Events kept for slow browsers before they start skipping.
@@ -280,35 +280,32 @@ impl Dashboard {
 
     /// Notes one reply: its numbers join the session's trace, and watching
     /// browsers get an "exchange" event.
-    pub fn exchange(&self, session: &str, reply: &v1::Prescription) {
-        let status = status_name(reply.status);
-        let pose = reply
-            .pose
-            .as_ref()
-            .and_then(|p| e3pose_proto::convert::pose_from_wire(p, "pose").ok());
-        let timings_ms = reply.timings.as_ref().map(|t| StageMs {
-            queue: t.queue_ms,
-            decode: t.decode_ms,
-            preprocess: t.preprocess_ms,
-            segment: t.segment_ms,
-            crop: t.crop_ms,
-            rotate: t.rotate_ms,
-            total: t.total_ms,
+    pub fn exchange(&self, session: &str, reply: &Reply) {
+        let timings_ms = reply.timings.as_ref().map(|t| {
+            let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+            StageMs {
+                queue: ms(t.queue),
+                decode: ms(t.decode),
+                preprocess: ms(t.stages.preprocess),
+                segment: ms(t.stages.segment),
+                crop: ms(t.stages.crop),
+                rotate: ms(t.stages.rotate),
+                total: ms(t.total),
+            }
         });
         self.note(
             session,
             reply.index,
-            status,
+            reply.status.name(),
             &reply.reason,
             timings_ms,
-            pose,
-            reply.brain_volume_ml,
+            reply.pose(),
+            reply.estimate.map_or(0.0, |e| e.brain_volume_ml),
             Confidence {
-                p_error_over_30: reply.p_error_over_30,
-                pose_source: v1::PoseSource::try_from(reply.pose_source)
-                    .ok()
-                    .filter(|s| *s != v1::PoseSource::Unspecified)
-                    .map(|s| s.as_str_name()),
+                p_error_over_30: reply.estimate.and_then(|e| e.p_error_over_30),
+                pose_source: reply
+                    .followed
+                    .map(|f| crate::convert::pose_source_to_wire(f.source).as_str_name()),
             },
         );
     }
@@ -450,13 +447,6 @@ impl Dashboard {
             self.hub.budget_ms
         ))
     }
-}
-
-/// A wire status as the dashboard names it ("OK", "FALLBACK", ...).
-pub fn status_name(status: i32) -> &'static str {
-    let wire = v1::Status::try_from(status).map_or("", |s| s.as_str_name());
-    let name = wire.strip_prefix("STATUS_").unwrap_or(wire);
-    STATUSES.into_iter().find(|k| *k == name).unwrap_or("ERROR")
 }
 
 fn vec3(v: &Vector3<f64>) -> [f64; 3] {

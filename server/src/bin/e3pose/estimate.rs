@@ -77,7 +77,10 @@ impl Args {
                 std::io::stdout().write_all(text.as_bytes())?;
             }
         }
-        let failed: Vec<_> = records.iter().filter(|r| r.status == "ERROR").collect();
+        let failed: Vec<_> = records
+            .iter()
+            .filter(|r| r.status == e3pose_engine::prescription::ReplyStatus::Error)
+            .collect();
         for r in &failed {
             eprintln!("{}: {}", r.file, r.reason);
         }
