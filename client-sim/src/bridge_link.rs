@@ -223,7 +223,7 @@ fn erti_exchange(
 /// The ERTI protocol as a scanner speaks it: the ICE program pushes each
 /// navigator to the image port, the sequence pings the transform port until
 /// the slice frame P̃ comes back. The plan comes from a gRPC planning
-/// session (see the README: ERTI carries no plan and no session end).
+/// session (see docs/server.md, "Scanner bridges": ERTI carries no plan and no session end).
 ///
 /// From P̃ alone the link derives what it honestly can: the plane, and the
 /// pose T = P̃·P⁻¹ with the planned slice P of that index (exact: the

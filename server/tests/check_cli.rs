@@ -83,7 +83,7 @@ const ITEMS: [&str; 9] = [
 /// The shipped model on this machine's own backend choice passes every item.
 /// The budget is the configuration's maximum: this test is about the
 /// checks, not the speed of a debug build on a shared machine (the real
-/// budget line is exercised below and timed by hand, see the README).
+/// budget line is exercised below and timed by hand, see docs/deployment.md).
 #[test]
 fn passes_with_the_default_model() {
     let tmp = tempfile::tempdir().expect("tempdir");

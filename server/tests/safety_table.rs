@@ -1,4 +1,4 @@
-//! The safety table (`e3pose_engine::safety`, README "The server") row by
+//! The safety table (`e3pose_engine::safety`, docs/server.md, "Safety rules") row by
 //! row, over the real tonic stack: for each row the status, the reason, and
 //! which pose the reply carries. The estimates come from the test oracle,
 //! which reads the pose off the synthetic head each navigator shows; a
