@@ -1,14 +1,10 @@
-//! The e3pose.v1 gRPC service (tonic): sessions, unary Estimate and the
-//! bidirectional scanner Stream. Handlers only route; compute runs on the
-//! worker pool.
+//! The e3pose.v1 gRPC adapter (tonic): sessions, unary Estimate and the
+//! bidirectional scanner Stream. Handlers translate the wire and call the
+//! application service ([`crate::app::App`]); compute runs on its worker pool.
 
-use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
 
-use e3pose_core::StackPlan;
-use e3pose_core::nalgebra::Point3;
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_server::PoseFeedback;
 use futures::Stream;
@@ -17,219 +13,16 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::convert::{prescription_to_wire, tracking_mode_from_wire, tracking_mode_to_wire};
-use crate::metrics::Metrics;
-use crate::recorder::{Recorder, unix_now_ns};
-use crate::session::{Session, Sessions};
-use crate::worker::{Job, JobResult, SubmitError, WorkerPool, finish};
-use e3pose_engine::prescription::{Reply, TrackingMode};
-use e3pose_engine::tracking::TrackingConfig;
+use crate::app::{App, OpenError};
+use crate::convert::prescription_to_wire;
+use crate::session::Session;
+use crate::worker::JobResult;
+use e3pose_engine::prescription::Reply;
 use e3pose_proto::convert::{WireError, plane_to_wire, stack_plan_from_wire};
-
-/// Recording settings.
-#[derive(Debug, Clone, Default)]
-pub struct RecordingSettings {
-    pub dir: Option<PathBuf>,
-    /// Record sessions that do not say otherwise.
-    pub by_default: bool,
-    pub fsync: crate::recorder::Fsync,
-}
-
-/// Why a session could not be opened.
-#[derive(Debug, thiserror::Error)]
-pub enum OpenError {
-    #[error("too many open sessions")]
-    TooMany,
-    #[error("{0}")]
-    Recorder(String),
-}
-
-/// Everything the handlers share.
-#[derive(Debug)]
-pub struct AppState {
-    pub sessions: Sessions,
-    pub pool: parking_lot::Mutex<Option<WorkerPool>>,
-    pub model_id: String,
-    pub backend: String,
-    /// The GPU adapter the backend runs on (`None` on the CPU).
-    pub adapter: Option<e3pose_kernels::AdapterSummary>,
-    pub metrics: Metrics,
-    pub recording: RecordingSettings,
-    /// The live dashboard's hub (what the workers publish to).
-    pub dashboard: crate::dashboard::Dashboard,
-    /// How sessions follow the head unless they ask otherwise.
-    pub tracking: TrackingConfig,
-}
-
-impl AppState {
-    fn submit(&self, job: Job) -> Result<(), SubmitError> {
-        match self.pool.lock().as_ref() {
-            Some(pool) => pool.submit(job),
-            None => Err(SubmitError::ShuttingDown(Box::new(job))),
-        }
-    }
-
-    /// Queues a navigator; the receiver yields exactly one result. Refusals
-    /// (overload, shutdown) are answered, counted and recorded here, so every
-    /// interface (gRPC, the bridges) follows one policy.
-    pub fn enqueue(
-        &self,
-        session: Arc<Session>,
-        navigator: v1::Navigator,
-    ) -> oneshot::Receiver<JobResult> {
-        self.metrics.navigators.inc();
-        session.note_navigator();
-        let (tx, rx) = oneshot::channel();
-        let job = Job {
-            session,
-            navigator,
-            enqueued: Instant::now(),
-            reply: tx,
-        };
-        if let Err(refused) = self.submit(job) {
-            let (job, why) = match refused {
-                SubmitError::Overloaded(j) => (j, "server overloaded"),
-                SubmitError::ShuttingDown(j) => (j, "server shutting down"),
-            };
-            let reply =
-                job.session
-                    .unprocessed(job.navigator.index, job.navigator.acquisition_time_s, why);
-            finish(
-                &self.metrics,
-                &self.dashboard,
-                &job.session,
-                &job.navigator,
-                &reply,
-            );
-            let _ = job.reply.send(Ok(reply));
-        }
-        rx
-    }
-
-    /// Opens a session: its recording (unless the request or the settings
-    /// say not to), the `/session` record, and its place among the open
-    /// sessions. `claimed` marks a session a bridge owns from the start.
-    pub async fn open_session(
-        &self,
-        req: v1::StartSessionRequest,
-        plan: StackPlan,
-        claimed: bool,
-    ) -> Result<Arc<Session>, OpenError> {
-        let fov_centre = req
-            .initial_fov
-            .as_ref()
-            .and_then(|f| f.centre.as_ref())
-            .map(|c| Point3::new(c.x, c.y, c.z));
-        // The place first: a full server refuses before it creates a file.
-        let slot = self.sessions.reserve().ok_or(OpenError::TooMany)?;
-        let id = uuid::Uuid::new_v4().simple().to_string();
-        let record = req
-            .options
-            .as_ref()
-            .and_then(|o| o.record)
-            .unwrap_or(self.recording.by_default);
-        let recorder = match (&self.recording.dir, record) {
-            (Some(dir), true) => {
-                let dir = dir.clone();
-                let hooks = crate::recorder::RecorderHooks {
-                    dropped: self.metrics.recording_dropped.clone(),
-                    failures: self.metrics.recording_failures.clone(),
-                    fsync: self.recording.fsync,
-                };
-                let sid = id.clone();
-                let r = tokio::task::spawn_blocking(move || Recorder::create(&dir, &sid, hooks))
-                    .await
-                    .map_err(|e| OpenError::Recorder(format!("recorder task failed: {e}")))?
-                    .map_err(|e| OpenError::Recorder(e.to_string()))?;
-                Some(r)
-            }
-            _ => None,
-        };
-        let planned: Vec<v1::Plane> = plan.slices.iter().map(plane_to_wire).collect();
-        let mode = req
-            .options
-            .as_ref()
-            .and_then(|o| o.tracking)
-            .and_then(tracking_mode_from_wire)
-            .unwrap_or_else(|| TrackingMode::configured(&self.tracking));
-        let session = Arc::new(
-            Session::new(
-                id.clone(),
-                plan,
-                self.model_id.clone(),
-                recorder,
-                fov_centre,
-            )
-            .with_tracking(mode, &self.tracking),
-        );
-        if claimed {
-            session.claim();
-        }
-        session.record(|r| {
-            r.session_started(&v1::SessionStarted {
-                session_id: id.clone(),
-                request: Some(req.clone()),
-                model_id: self.model_id.clone(),
-                server_version: env!("CARGO_PKG_VERSION").into(),
-                started_unix_s: unix_now_ns() as f64 * 1e-9,
-                planned_slices: planned.clone(),
-                tracking: tracking_mode_to_wire(mode) as i32,
-                slice_delay_s: self.tracking.slice_delay_s,
-            })
-        });
-        slot.fill(session.clone());
-        self.metrics.sessions_open.set(self.sessions.len() as i64);
-        tracing::info!(session = %id, slices = planned.len(), client = %crate::untrusted::loggable(&req.client_name), "session started");
-        Ok(session)
-    }
-
-    /// Removes a session and closes its recording (off the async threads:
-    /// closing waits for the writer).
-    pub async fn end_session(
-        &self,
-        id: &str,
-        why: &str,
-    ) -> Option<(Arc<Session>, Option<PathBuf>)> {
-        let session = self.sessions.remove(id)?;
-        self.metrics.sessions_open.set(self.sessions.len() as i64);
-        let s = session.clone();
-        let why = why.to_string();
-        let recording = tokio::task::spawn_blocking(move || close_session(&s, &why))
-            .await
-            .ok()
-            .flatten();
-        tracing::info!(session = %id, "session ended");
-        Some((session, recording))
-    }
-
-    /// Closes every open session's recording (server shutdown).
-    pub fn close_all_sessions(&self, why: &str) {
-        for s in self.sessions.drain() {
-            close_session(&s, why);
-        }
-        self.metrics.sessions_open.set(0);
-    }
-}
-
-fn close_session(s: &Session, why: &str) -> Option<PathBuf> {
-    let recorder = s.recorder.lock().take();
-    recorder.map(|r| {
-        let path = r.path().to_path_buf();
-        let counts = s.counts();
-        r.close(&v1::SessionEnded {
-            session_id: s.id.clone(),
-            navigators: counts.navigators,
-            prescriptions: counts.prescriptions,
-            errors: counts.errors,
-            why: why.to_string(),
-        });
-        path
-    })
-}
 
 #[derive(Debug, Clone)]
 pub struct Service {
-    pub state: Arc<AppState>,
+    pub state: Arc<App>,
 }
 
 fn invalid(e: WireError) -> Status {

@@ -10,11 +10,11 @@ use axum::http::{StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::get;
 
-use crate::grpc::AppState;
+use crate::app::App;
 
 #[derive(Debug, Clone)]
 pub struct HttpState {
-    pub app: Arc<AppState>,
+    pub app: Arc<App>,
     /// Set once the model is loaded and every backend has run a warm-up navigator.
     pub ready: Arc<AtomicBool>,
 }

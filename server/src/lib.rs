@@ -4,6 +4,7 @@
 //! check. The pose pipeline and its rules are `e3pose-engine`; the tools that
 //! also need the simulator (demo, sensitivity, live replay) are `e3pose-lab`.
 
+pub mod app;
 pub mod bench;
 pub mod bridge;
 pub mod check;

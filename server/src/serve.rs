@@ -9,11 +9,12 @@ use e3pose_proto::v1::pose_feedback_server::PoseFeedbackServer;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
+use crate::app::{App, RecordingSettings};
 use crate::bridge::erti_net::{self, Erti};
 use crate::bridge::mrd_net::{self, Mrd};
 use crate::config::Config;
 use crate::dashboard::Dashboard;
-use crate::grpc::{AppState, RecordingSettings, Service};
+use crate::grpc::Service;
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
 use crate::security::{GrpcAuth, HttpAuth, Security, require_http_token};
@@ -30,7 +31,7 @@ pub struct Running {
     pub erti_addrs: Option<(SocketAddr, SocketAddr)>,
     /// MRD port, when `[mrd]` is enabled.
     pub mrd_addr: Option<SocketAddr>,
-    pub state: Arc<AppState>,
+    pub state: Arc<App>,
     stop: tokio::sync::watch::Sender<bool>,
     task: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
@@ -99,7 +100,7 @@ pub async fn start_secured(
             .set(1);
     }
     tracing::info!(model = %model_id, backend = %backend, adapter = ?adapter.as_ref().map(|a| a.to_string()), threads = config.workers.threads, "workers ready");
-    let state = Arc::new(AppState {
+    let state = Arc::new(App {
         sessions: crate::session::Sessions::with_limit(config.limits.max_sessions),
         pool: parking_lot::Mutex::new(Some(pool)),
         model_id,

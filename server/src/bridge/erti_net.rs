@@ -26,8 +26,8 @@ use super::{
     ReadError, attach_session, connection_permit, plane_matrix, read_message, record_exchange,
     reject,
 };
+use crate::app::App;
 use crate::config::ErtiConfig;
-use crate::grpc::AppState;
 use crate::session::Session;
 
 const PROTOCOL: &str = "erti";
@@ -55,7 +55,7 @@ struct Feedback {
 /// State shared by both ERTI listeners.
 #[derive(Debug)]
 pub struct Erti {
-    app: Arc<AppState>,
+    app: Arc<App>,
     cfg: ErtiConfig,
     limits: ErtiLimits,
     series: tokio::sync::Mutex<Option<Series>>,
@@ -63,7 +63,7 @@ pub struct Erti {
 }
 
 impl Erti {
-    pub fn new(app: Arc<AppState>, cfg: ErtiConfig, max_voxels: u64) -> Arc<Self> {
+    pub fn new(app: Arc<App>, cfg: ErtiConfig, max_voxels: u64) -> Arc<Self> {
         let limits = ErtiLimits {
             max_voxels,
             max_pixel_bytes: (cfg.max_pixel_mib as u64) << 20,

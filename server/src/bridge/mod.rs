@@ -18,8 +18,8 @@ use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt};
 use tokio::time::Instant;
 
+use crate::app::{App, OpenError};
 use crate::config::{BridgeTimeouts, PlanSource, StackConfig};
-use crate::grpc::{AppState, OpenError};
 use crate::recorder::unix_now_ns;
 use crate::session::Session;
 use e3pose_engine::prescription::Reply;
@@ -150,7 +150,7 @@ pub enum AttachError {
 /// configured stack plan (owned by the bridge, closed by it), or the newest
 /// unclaimed gRPC session (owned by its gRPC client).
 pub async fn attach_session(
-    app: &AppState,
+    app: &App,
     source: PlanSource,
     stack: &StackConfig,
     client_name: String,
@@ -178,7 +178,7 @@ pub async fn attach_session(
 
 /// Logs, counts and (when a session is known) records a refused message.
 pub fn reject(
-    app: &AppState,
+    app: &App,
     protocol: &'static str,
     kind: &'static str,
     session: Option<&Session>,

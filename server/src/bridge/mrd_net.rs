@@ -29,8 +29,8 @@ use super::{
     ReadError, attach_session, connection_permit, plane_matrix, read_message, record_exchange,
     reject,
 };
+use crate::app::App;
 use crate::config::MrdConfig;
-use crate::grpc::AppState;
 use crate::session::Session;
 use crate::worker::JobResult;
 use e3pose_core::nalgebra::Vector3;
@@ -40,13 +40,13 @@ const PROTOCOL: &str = "mrd";
 
 #[derive(Debug)]
 pub struct Mrd {
-    app: Arc<AppState>,
+    app: Arc<App>,
     cfg: MrdConfig,
     limits: MrdLimits,
 }
 
 impl Mrd {
-    pub fn new(app: Arc<AppState>, cfg: MrdConfig, max_voxels: u64) -> Arc<Self> {
+    pub fn new(app: Arc<App>, cfg: MrdConfig, max_voxels: u64) -> Arc<Self> {
         let limits = MrdLimits {
             max_text_bytes: (cfg.max_text_kib as u64) << 10,
             max_image_bytes: (cfg.max_message_mib as u64) << 20,
