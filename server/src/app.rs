@@ -15,10 +15,10 @@ use e3pose_proto::v1;
 use tokio::sync::oneshot;
 
 use crate::convert::{tracking_mode_from_wire, tracking_mode_to_wire};
-use crate::metrics::Metrics;
+use crate::observers::{Exchange, Observers};
 use crate::recorder::{Recorder, unix_now_ns};
 use crate::session::{Session, Sessions};
-use crate::worker::{Job, JobResult, SubmitError, WorkerPool, finish};
+use crate::worker::{Job, JobResult, SubmitError, WorkerPool};
 
 /// Recording settings.
 #[derive(Debug, Clone, Default)]
@@ -47,10 +47,9 @@ pub struct App {
     pub backend: String,
     /// The GPU adapter the backend runs on (`None` on the CPU).
     pub adapter: Option<e3pose_kernels::AdapterSummary>,
-    pub metrics: Metrics,
+    /// The metrics, the dashboard hub: what every exchange is published to.
+    pub observers: Observers,
     pub recording: RecordingSettings,
-    /// The live dashboard's hub (what the workers publish to).
-    pub dashboard: crate::dashboard::Dashboard,
     /// How sessions follow the head unless they ask otherwise.
     pub tracking: TrackingConfig,
 }
@@ -71,7 +70,7 @@ impl App {
         session: Arc<Session>,
         navigator: v1::Navigator,
     ) -> oneshot::Receiver<JobResult> {
-        self.metrics.navigators.inc();
+        self.observers.metrics.navigators.inc();
         session.note_navigator();
         let (tx, rx) = oneshot::channel();
         let job = Job {
@@ -88,12 +87,12 @@ impl App {
             let reply =
                 job.session
                     .unprocessed(job.navigator.index, job.navigator.acquisition_time_s, why);
-            finish(
-                &self.metrics,
-                &self.dashboard,
+            self.observers.publish(
                 &job.session,
-                &job.navigator,
-                &reply,
+                Exchange::Answered {
+                    navigator: &job.navigator,
+                    reply: &reply,
+                },
             );
             let _ = job.reply.send(Ok(reply));
         }
@@ -126,8 +125,8 @@ impl App {
             (Some(dir), true) => {
                 let dir = dir.clone();
                 let hooks = crate::recorder::RecorderHooks {
-                    dropped: self.metrics.recording_dropped.clone(),
-                    failures: self.metrics.recording_failures.clone(),
+                    dropped: self.observers.metrics.recording_dropped.clone(),
+                    failures: self.observers.metrics.recording_failures.clone(),
                     fsync: self.recording.fsync,
                 };
                 let sid = id.clone();
@@ -172,7 +171,10 @@ impl App {
             })
         });
         slot.fill(session.clone());
-        self.metrics.sessions_open.set(self.sessions.len() as i64);
+        self.observers
+            .metrics
+            .sessions_open
+            .set(self.sessions.len() as i64);
         tracing::info!(session = %id, slices = planned.len(), client = %crate::untrusted::loggable(&req.client_name), "session started");
         Ok(session)
     }
@@ -185,7 +187,10 @@ impl App {
         why: &str,
     ) -> Option<(Arc<Session>, Option<PathBuf>)> {
         let session = self.sessions.remove(id)?;
-        self.metrics.sessions_open.set(self.sessions.len() as i64);
+        self.observers
+            .metrics
+            .sessions_open
+            .set(self.sessions.len() as i64);
         let s = session.clone();
         let why = why.to_string();
         let recording = tokio::task::spawn_blocking(move || close_session(&s, &why))
@@ -201,7 +206,7 @@ impl App {
         for s in self.sessions.drain() {
             close_session(&s, why);
         }
-        self.metrics.sessions_open.set(0);
+        self.observers.metrics.sessions_open.set(0);
     }
 }
 

@@ -153,6 +153,7 @@ impl PoseFeedback for Service {
                     Ok(s) => s,
                     Err(status) => {
                         this.state
+                            .observers
                             .metrics
                             .rejected
                             .with_label_values(&[&format!("{:?}", status.code())])

@@ -35,11 +35,11 @@ async fn readyz(State(s): State<HttpState>) -> impl IntoResponse {
         "model_id": s.app.model_id,
         "backend": s.app.backend,
         "adapter": s.app.adapter,
-        "backend_fallbacks": s.app.metrics.backend_fallbacks.get(),
+        "backend_fallbacks": s.app.observers.metrics.backend_fallbacks.get(),
         "sessions_open": s.app.sessions.len(),
         // Recordings stopped by a failed write (a full disk): the server
         // still answers, but those sessions are no longer being recorded.
-        "recording_failures": s.app.metrics.recording_failures.get(),
+        "recording_failures": s.app.observers.metrics.recording_failures.get(),
     });
     let code = if ready {
         StatusCode::OK
@@ -59,6 +59,6 @@ async fn metrics(State(s): State<HttpState>) -> impl IntoResponse {
             header::CONTENT_TYPE,
             "text/plain; version=0.0.4; charset=utf-8",
         )],
-        s.app.metrics.render(),
+        s.app.observers.metrics.render(),
     )
 }

@@ -16,6 +16,7 @@ pub mod estimate;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
+pub mod observers;
 pub mod recorder;
 pub mod replay;
 pub mod security;

@@ -17,6 +17,7 @@ use crate::dashboard::Dashboard;
 use crate::grpc::Service;
 use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
+use crate::observers::Observers;
 use crate::security::{GrpcAuth, HttpAuth, Security, require_http_token};
 use crate::tls::TlsListener;
 use crate::worker::{WorkerPool, WorkerSettings};
@@ -81,10 +82,10 @@ pub async fn start_secured(
         0 => 1000.0,
         ms => ms as f64,
     });
+    let observers = Observers::new(metrics.clone(), dashboard);
     let pool = tokio::task::spawn_blocking({
-        let metrics = metrics.clone();
-        let dashboard = dashboard.clone();
-        move || WorkerPool::start(model, settings, metrics, dashboard)
+        let observers = observers.clone();
+        move || WorkerPool::start(model, settings, observers)
     })
     .await??;
     let backend = pool.backend_description.clone();
@@ -106,13 +107,12 @@ pub async fn start_secured(
         model_id,
         backend,
         adapter,
-        metrics,
+        observers,
         recording: RecordingSettings {
             dir: Some(config.recording.dir.clone()),
             by_default: config.recording.enabled,
             fsync: config.recording.fsync,
         },
-        dashboard,
         tracking: config.tracking.clone(),
     });
 
@@ -174,7 +174,7 @@ pub async fn start_secured(
     let mut http_stop = stop_rx.clone();
     // Open dashboard streams end with the server, so they never hold up the
     // graceful shutdown.
-    let dashboard = state.dashboard.clone();
+    let dashboard = state.observers.dashboard.clone();
     let http_shutdown = async move {
         let _ = http_stop.wait_for(|s| *s).await;
         dashboard.close();

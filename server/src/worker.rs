@@ -26,9 +26,10 @@ use e3pose_proto::v1;
 use parking_lot::{Condvar, Mutex};
 use tokio::sync::oneshot;
 
-use crate::convert::{navigator_volume, pose_source_to_wire, prescription_to_wire, status_to_wire};
-use crate::dashboard::{Dashboard, SliceJob};
+use crate::convert::navigator_volume;
+use crate::dashboard::SliceJob;
 use crate::metrics::Metrics;
+use crate::observers::{Exchange, Observers};
 use crate::recorder::unix_now_ns;
 use crate::session::Session;
 use e3pose_engine::eye_stage::EyeSegmenter;
@@ -72,8 +73,7 @@ struct Shared {
     ready: Condvar,
     settings: WorkerSettings,
     model: Model,
-    metrics: Metrics,
-    dashboard: Dashboard,
+    observers: Observers,
     /// Moving average of decode-to-reply compute time, µs (0 until measured).
     compute_us: AtomicU64,
 }
@@ -108,8 +108,7 @@ impl WorkerPool {
     pub fn start(
         model: Model,
         settings: WorkerSettings,
-        metrics: Metrics,
-        dashboard: Dashboard,
+        observers: Observers,
     ) -> Result<Self, e3pose_kernels::KernelError> {
         let threads = settings.threads.max(1);
         let mut backends = Vec::with_capacity(threads);
@@ -118,7 +117,7 @@ impl WorkerPool {
             warm_up(b.as_mut())?;
             if let Some(why) = b.take_fallback_notice() {
                 tracing::warn!(reason = %why, "backend fell back during warm-up");
-                metrics.backend_fallbacks.inc();
+                observers.metrics.backend_fallbacks.inc();
             }
             backends.push(b);
         }
@@ -129,8 +128,7 @@ impl WorkerPool {
             ready: Condvar::new(),
             settings,
             model,
-            metrics,
-            dashboard,
+            observers,
             compute_us: AtomicU64::new(0),
         });
         let threads = backends
@@ -173,12 +171,12 @@ impl WorkerPool {
                 old.navigator.acquisition_time_s,
                 "superseded by a newer navigator",
             );
-            finish(
-                &self.shared.metrics,
-                &self.shared.dashboard,
+            self.shared.observers.publish(
                 &old.session,
-                &old.navigator,
-                &reply,
+                Exchange::Answered {
+                    navigator: &old.navigator,
+                    reply: &reply,
+                },
             );
             let _ = old.reply.send(Ok(reply));
             q.pending.insert(key, job);
@@ -189,7 +187,11 @@ impl WorkerPool {
         }
         q.order.push_back(key.clone());
         q.pending.insert(key, job);
-        self.shared.metrics.queue_depth.set(q.pending.len() as i64);
+        self.shared
+            .observers
+            .metrics
+            .queue_depth
+            .set(q.pending.len() as i64);
         drop(q);
         self.shared.ready.notify_one();
         Ok(())
@@ -234,7 +236,11 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
             loop {
                 if let Some(key) = q.order.pop_front() {
                     if let Some(job) = q.pending.remove(&key) {
-                        shared.metrics.queue_depth.set(q.pending.len() as i64);
+                        shared
+                            .observers
+                            .metrics
+                            .queue_depth
+                            .set(q.pending.len() as i64);
                         break job;
                     }
                     continue;
@@ -269,7 +275,13 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
             );
             tracing::warn!(session = %session.id, index = navigator.index, waited_ms = waited.as_millis() as u64, "navigator answered unestimated: it would miss the reply budget");
             let p = session.unprocessed(navigator.index, navigator.acquisition_time_s, &why);
-            finish(&shared.metrics, &shared.dashboard, &session, &navigator, &p);
+            shared.observers.publish(
+                &session,
+                Exchange::Answered {
+                    navigator: &navigator,
+                    reply: &p,
+                },
+            );
             let _ = reply.send(Ok(p));
             continue;
         }
@@ -301,7 +313,13 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                     navigator.acquisition_time_s,
                     "internal error while estimating the pose",
                 );
-                finish(&shared.metrics, &shared.dashboard, &session, &navigator, &p);
+                shared.observers.publish(
+                    &session,
+                    Exchange::Answered {
+                        navigator: &navigator,
+                        reply: &p,
+                    },
+                );
                 (Ok(p), None)
             }
         };
@@ -309,7 +327,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         let _ = reply.send(result);
         // The dashboard's drawing starts only once the reply is on its way.
         if let Some(job) = slices {
-            shared.dashboard.offer_slices(job);
+            shared.observers.dashboard.offer_slices(job);
         }
     }
 }
@@ -327,7 +345,13 @@ fn process(
     let volume = match navigator_volume(navigator, shared.settings.max_voxels) {
         Ok(v) => v,
         Err(e) => {
-            record_input_error(&shared.metrics, &shared.dashboard, session, navigator, &e);
+            shared.observers.publish(
+                session,
+                Exchange::Invalid {
+                    navigator,
+                    error: &e,
+                },
+            );
             return (Err(e), None);
         }
     };
@@ -346,7 +370,7 @@ fn process(
         &outcome,
         &shared.settings.limits,
     );
-    let m = &shared.metrics;
+    let m = &shared.observers.metrics;
     if let Some(why) = backend.take_fallback_notice() {
         flag_backend_fallback(m, session, &mut reply, why);
     }
@@ -385,10 +409,16 @@ fn process(
             );
         });
     }
-    finish(m, &shared.dashboard, session, navigator, &reply);
+    shared.observers.publish(
+        session,
+        Exchange::Answered {
+            navigator,
+            reply: &reply,
+        },
+    );
     // Only a watched dashboard takes the navigator (moved, not copied);
     // otherwise it is freed here as before.
-    let slices = shared.dashboard.wants_slices().then(|| SliceJob {
+    let slices = shared.observers.dashboard.wants_slices().then(|| SliceJob {
         session: session.id.clone(),
         index: reply.index,
         status: reply.status.name(),
@@ -409,64 +439,4 @@ fn flag_backend_fallback(metrics: &Metrics, session: &Session, reply: &mut Reply
         reply.status = ReplyStatus::Fallback;
     }
     reply.prefix_reason(&why);
-}
-
-/// Counts and records a reply (with the navigator it answers).
-pub fn finish(
-    metrics: &Metrics,
-    dashboard: &Dashboard,
-    session: &Session,
-    navigator: &v1::Navigator,
-    reply: &Reply,
-) {
-    let wire_status = status_to_wire(reply.status);
-    metrics
-        .replies
-        .with_label_values(&[wire_status.as_str_name()])
-        .inc();
-    if let Some(p) = reply.estimate.and_then(|e| e.p_error_over_30) {
-        metrics.miss_probability.observe(p);
-    }
-    if let Some(f) = &reply.followed {
-        metrics
-            .pose_sources
-            .with_label_values(&[pose_source_to_wire(f.source).as_str_name()])
-            .inc();
-    }
-    session.note_reply(reply);
-    dashboard.exchange(&session.id, reply);
-    session.record(|r| {
-        r.navigator(navigator);
-        r.prescription(&prescription_to_wire(&session.id, &session.model_id, reply));
-    });
-    if reply.status != ReplyStatus::Ok {
-        tracing::info!(session = %session.id, index = reply.index, status = reply.status.name(), reason = %reply.reason, "non-OK prescription");
-    }
-}
-
-/// Records an input that could not be decoded (the navigator and the error).
-pub fn record_input_error(
-    metrics: &Metrics,
-    dashboard: &Dashboard,
-    session: &Session,
-    navigator: &v1::Navigator,
-    e: &WireError,
-) {
-    metrics
-        .rejected
-        .with_label_values(&["InvalidArgument"])
-        .inc();
-    session.note_invalid();
-    tracing::warn!(session = %session.id, index = navigator.index, error = %e, "invalid navigator");
-    dashboard.invalid_input(&session.id, navigator.index, &e.to_string());
-    session.record(|r| {
-        r.navigator(navigator);
-        r.error(&v1::RecordedError {
-            session_id: session.id.clone(),
-            index: navigator.index,
-            code: "InvalidArgument".into(),
-            reason: e.to_string(),
-            unix_s: unix_now_ns() as f64 * 1e-9,
-        });
-    });
 }

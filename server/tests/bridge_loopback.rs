@@ -154,6 +154,7 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> 
 async fn refused(s: &Running, protocol: &str, kind: &str, at_least: u64) {
     let c = s
         .state
+        .observers
         .metrics
         .bridge_errors
         .with_label_values(&[protocol, kind]);

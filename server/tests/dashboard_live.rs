@@ -17,6 +17,7 @@ use e3pose_proto::v1;
 use e3pose_server::config::Config;
 use e3pose_server::dashboard::{Dashboard, DashboardStats};
 use e3pose_server::metrics::Metrics;
+use e3pose_server::observers::Observers;
 use e3pose_server::serve::{Running, start};
 use e3pose_server::session::Session;
 use e3pose_server::worker::{Job, WorkerPool, WorkerSettings};
@@ -347,7 +348,7 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
     assert_eq!(idx, [0, 1, 2]);
     assert_eq!(v["slices"]["index"], N - 1);
     assert_eq!(
-        s.state.dashboard.stats(),
+        s.state.observers.dashboard.stats(),
         DashboardStats {
             slices_built: N as u64,
             events_sent: 2 * N as u64,
@@ -380,8 +381,12 @@ fn nobody_watching_means_no_dashboard_work() {
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
-    let mut pool =
-        WorkerPool::start(oracle(), settings, Metrics::new(), dashboard.clone()).expect("pool");
+    let mut pool = WorkerPool::start(
+        oracle(),
+        settings,
+        Observers::new(Metrics::new(), dashboard.clone()),
+    )
+    .expect("pool");
     let plan = StackPlan::parallel(Orientation::Axial, 4, 3.0, 3.0).expect("plan");
     let session = Arc::new(Session::new(
         "quiet".into(),

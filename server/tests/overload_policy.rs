@@ -16,6 +16,7 @@ use e3pose_kernels::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use e3pose_proto::convert::navigator_from_volume;
 use e3pose_server::dashboard::Dashboard;
 use e3pose_server::metrics::Metrics;
+use e3pose_server::observers::Observers;
 use e3pose_server::session::Session;
 use e3pose_server::worker::{Job, SubmitError, WorkerPool, WorkerSettings};
 use ndarray::Array3;
@@ -122,8 +123,12 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
-    let mut pool =
-        WorkerPool::start(model, settings, Metrics::new(), Dashboard::default()).expect("pool");
+    let mut pool = WorkerPool::start(
+        model,
+        settings,
+        Observers::new(Metrics::new(), Dashboard::default()),
+    )
+    .expect("pool");
     let (a, b, c) = (session("a"), session("b"), session("c"));
 
     // a0 occupies the only worker.
@@ -193,8 +198,12 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
         max_voxels: 1 << 24,
         limits: SafetyLimits::default(),
     };
-    let mut pool =
-        WorkerPool::start(model, settings, Metrics::new(), Dashboard::default()).expect("pool");
+    let mut pool = WorkerPool::start(
+        model,
+        settings,
+        Observers::new(Metrics::new(), Dashboard::default()),
+    )
+    .expect("pool");
     let (a, b) = (session("a"), session("b"));
     let (j, a0) = job(&a, 0);
     pool.submit(j).expect("queued");

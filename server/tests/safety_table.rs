@@ -468,7 +468,7 @@ async fn superseded_and_overloaded_replies_send_the_last_confirmed_pose() {
     let a3 = a.clone();
     let waiting = tokio::spawn(async move { estimate(&mut c3, &a3, 3, &head(3)).await });
     wait_until("navigator 3 queued", || {
-        s.state.metrics.queue_depth.get() == 1
+        s.state.observers.metrics.queue_depth.get() == 1
     })
     .await;
     // a's navigator 4 supersedes 3, which is answered at once.
@@ -533,7 +533,7 @@ async fn deadline_replies_send_the_last_confirmed_pose() {
     let i3 = id.clone();
     let late = tokio::spawn(async move { estimate(&mut c3, &i3, 3, &head(3)).await });
     wait_until("navigator 3 queued", || {
-        s.state.metrics.queue_depth.get() == 1
+        s.state.observers.metrics.queue_depth.get() == 1
     })
     .await;
     tokio::time::sleep(Duration::from_millis(2500)).await;

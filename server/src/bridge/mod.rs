@@ -186,7 +186,8 @@ pub fn reject(
     peer: &std::net::SocketAddr,
     reason: &str,
 ) {
-    app.metrics
+    app.observers
+        .metrics
         .bridge_errors
         .with_label_values(&[protocol, kind])
         .inc();

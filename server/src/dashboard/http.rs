@@ -95,6 +95,7 @@ fn json(body: String) -> Response {
 async fn sessions(State(s): State<HttpState>) -> Response {
     let list: Vec<serde_json::Value> = s
         .app
+        .observers
         .dashboard
         .sessions()
         .into_iter()
@@ -111,7 +112,7 @@ async fn sessions(State(s): State<HttpState>) -> Response {
         serde_json::json!({
             "model_id": s.app.model_id,
             "backend": s.app.backend,
-            "budget_ms": s.app.dashboard.budget_ms(),
+            "budget_ms": s.app.observers.dashboard.budget_ms(),
             "sessions": list,
         })
         .to_string(),
@@ -119,7 +120,7 @@ async fn sessions(State(s): State<HttpState>) -> Response {
 }
 
 async fn session(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
-    match s.app.dashboard.session_json(&id) {
+    match s.app.observers.dashboard.session_json(&id) {
         Some(body) => json(body),
         None => (
             StatusCode::NOT_FOUND,
@@ -136,12 +137,12 @@ async fn session(State(s): State<HttpState>, Path(id): Path<String>) -> Response
 async fn events(
     State(s): State<HttpState>,
 ) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
-    let rx = s.app.dashboard.subscribe();
+    let rx = s.app.observers.dashboard.subscribe();
     let hello = SseEvent::default().event("hello").data(
         serde_json::json!({
             "model_id": s.app.model_id,
             "backend": s.app.backend,
-            "budget_ms": s.app.dashboard.budget_ms(),
+            "budget_ms": s.app.observers.dashboard.budget_ms(),
         })
         .to_string(),
     );
@@ -157,7 +158,7 @@ async fn events(
     });
     // Ends when the server stops, so an open dashboard never holds up
     // the graceful shutdown.
-    let mut closing = s.app.dashboard.closing();
+    let mut closing = s.app.observers.dashboard.closing();
     let until_closed = async move {
         let _ = closing.wait_for(|c| *c).await;
     };

@@ -1,0 +1,97 @@
+//! What watches the exchanges: the metrics, the live dashboard, each
+//! session's counters and its recording. Every interface and the worker pool
+//! publish one [`Exchange`] per navigator to [`Observers::publish`], so the
+//! bookkeeping is written once.
+
+use e3pose_engine::prescription::{Reply, ReplyStatus};
+use e3pose_proto::convert::WireError;
+use e3pose_proto::v1;
+
+use crate::convert::{pose_source_to_wire, prescription_to_wire, status_to_wire};
+use crate::dashboard::Dashboard;
+use crate::metrics::Metrics;
+use crate::recorder::unix_now_ns;
+use crate::session::Session;
+
+/// One navigator's exchange.
+#[derive(Debug, Clone, Copy)]
+pub enum Exchange<'a> {
+    /// Answered with a reply (by the pipeline, or without it: superseded,
+    /// overload, deadline, shutdown, internal error).
+    Answered {
+        navigator: &'a v1::Navigator,
+        reply: &'a Reply,
+    },
+    /// Refused before estimation: the navigator could not be decoded.
+    Invalid {
+        navigator: &'a v1::Navigator,
+        error: &'a WireError,
+    },
+}
+
+/// The observers, shared by the application service and its worker pool
+/// (cheap to clone: each part is a handle).
+#[derive(Debug, Clone)]
+pub struct Observers {
+    pub metrics: Metrics,
+    pub dashboard: Dashboard,
+}
+
+impl Observers {
+    pub fn new(metrics: Metrics, dashboard: Dashboard) -> Self {
+        Self { metrics, dashboard }
+    }
+
+    /// Counts, shows and records one exchange of `session`.
+    pub fn publish(&self, session: &Session, exchange: Exchange<'_>) {
+        match exchange {
+            Exchange::Answered { navigator, reply } => self.answered(session, navigator, reply),
+            Exchange::Invalid { navigator, error } => self.invalid(session, navigator, error),
+        }
+    }
+
+    fn answered(&self, session: &Session, navigator: &v1::Navigator, reply: &Reply) {
+        let m = &self.metrics;
+        m.replies
+            .with_label_values(&[status_to_wire(reply.status).as_str_name()])
+            .inc();
+        if let Some(p) = reply.estimate.and_then(|e| e.p_error_over_30) {
+            m.miss_probability.observe(p);
+        }
+        if let Some(f) = &reply.followed {
+            m.pose_sources
+                .with_label_values(&[pose_source_to_wire(f.source).as_str_name()])
+                .inc();
+        }
+        session.note_reply(reply);
+        self.dashboard.exchange(&session.id, reply);
+        session.record(|r| {
+            r.navigator(navigator);
+            r.prescription(&prescription_to_wire(&session.id, &session.model_id, reply));
+        });
+        if reply.status != ReplyStatus::Ok {
+            tracing::info!(session = %session.id, index = reply.index, status = reply.status.name(), reason = %reply.reason, "non-OK prescription");
+        }
+    }
+
+    fn invalid(&self, session: &Session, navigator: &v1::Navigator, e: &WireError) {
+        self.metrics
+            .rejected
+            .with_label_values(&["InvalidArgument"])
+            .inc();
+        session.note_invalid();
+        tracing::warn!(session = %session.id, index = navigator.index, error = %e, "invalid navigator");
+        self.dashboard
+            .invalid_input(&session.id, navigator.index, &e.to_string());
+        session.record(|r| {
+            r.navigator(navigator);
+            r.error(&v1::RecordedError {
+                session_id: session.id.clone(),
+                index: navigator.index,
+                code: "InvalidArgument".into(),
+                reason: e.to_string(),
+                unix_s: unix_now_ns() as f64 * 1e-9,
+            });
+        });
+    }
+}
