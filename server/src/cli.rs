@@ -71,6 +71,35 @@ impl From<ThresholdArgs> for crate::replay::Thresholds {
     }
 }
 
+/// `--model` and `--backend`: the bundle and the engine that runs it.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Model bundle directory.
+    #[arg(long, default_value = "models/default")]
+    pub model: std::path::PathBuf,
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendChoice,
+}
+
+impl ModelArgs {
+    pub fn load(&self) -> anyhow::Result<Model> {
+        load_model(&self.model, self.backend)
+    }
+}
+
+/// What every replay shares: its pace, when a prescription counts as moved,
+/// and where the JSON report goes.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReplayArgs {
+    #[arg(long, value_enum, default_value = "max")]
+    pub pace: ReplayPace,
+    #[command(flatten)]
+    pub thresholds: ThresholdArgs,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+}
+
 /// Loads the model on the chosen backend (the rule is `model::load_model`'s).
 pub fn load_model(dir: &Path, choice: BackendChoice) -> anyhow::Result<Model> {
     Ok(e3pose_engine::model::load_model(dir, choice.request())?)

@@ -5,14 +5,12 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use e3pose_client_sim::scan::{Pace, ScanConfig};
-use e3pose_server::cli::{BackendChoice, init_logging, load_model};
+use e3pose_server::cli::{ModelArgs, init_logging};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    #[arg(long, default_value = "models/default")]
-    model: PathBuf,
-    #[arg(long, value_enum, default_value = "auto")]
-    backend: BackendChoice,
+    #[command(flatten)]
+    model: ModelArgs,
     /// Where the session MCAP, scan.json and trajectory.png go.
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
@@ -33,8 +31,10 @@ pub struct Args {
 impl Args {
     pub fn run(self) -> anyhow::Result<ExitCode> {
         init_logging("text", "warn");
-        let model = load_model(&self.model, self.backend)
-            .with_context(|| e3pose_lab::demo::missing_model_hint(&self.model))?;
+        let model = self
+            .model
+            .load()
+            .with_context(|| e3pose_lab::demo::missing_model_hint(&self.model.model))?;
         let mut scan = ScanConfig {
             slices: self.slices,
             seed: self.seed,

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use e3pose_client_sim::cli_security::ClientSecurityArgs;
-use e3pose_server::cli::{ReplayPace, ThresholdArgs, finish_replay, init_logging, progress_bar};
+use e3pose_server::cli::{ReplayArgs, finish_replay, init_logging, progress_bar};
 use e3pose_server::replay::{Outcome, Recording, ReplayReport};
 
 #[derive(clap::Args, Debug)]
@@ -15,13 +15,8 @@ pub struct Args {
     /// The live server (host:port).
     #[arg(long)]
     against: String,
-    #[arg(long, value_enum, default_value = "max")]
-    pace: ReplayPace,
     #[command(flatten)]
-    thresholds: ThresholdArgs,
-    /// Also write the report as JSON here.
-    #[arg(long)]
-    json: Option<PathBuf>,
+    replay: ReplayArgs,
     /// Token and TLS for a secured server.
     #[command(flatten)]
     security: ClientSecurityArgs,
@@ -44,7 +39,7 @@ impl Args {
         let outcomes = rt.block_on(e3pose_lab::replay_live::replay_live(
             &recording,
             target,
-            self.pace.into(),
+            self.replay.pace.into(),
             |done: usize, _| bar.set_position(done as u64),
         ))?;
         bar.finish_and_clear();
@@ -60,9 +55,9 @@ impl Args {
             &self.recording.display().to_string(),
             &recording,
             &model_id,
-            self.thresholds.into(),
+            self.replay.thresholds.into(),
             &outcomes,
         );
-        finish_replay(&report, self.json.as_deref())
+        finish_replay(&report, self.replay.json.as_deref())
     }
 }

@@ -5,14 +5,12 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use e3pose_server::bench::StageSummary;
-use e3pose_server::cli::{BackendChoice, exit_code, init_logging, load_model};
+use e3pose_server::cli::{ModelArgs, exit_code, init_logging};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    #[arg(long, default_value = "models/default")]
-    model: PathBuf,
-    #[arg(long, value_enum, default_value = "auto")]
-    backend: BackendChoice,
+    #[command(flatten)]
+    model: ModelArgs,
     #[arg(long, default_value_t = 2)]
     warmup: usize,
     #[arg(long, default_value_t = 20)]
@@ -27,7 +25,7 @@ pub struct Args {
 impl Args {
     pub fn run(self) -> anyhow::Result<ExitCode> {
         init_logging("text", "warn");
-        let mut model = load_model(&self.model, self.backend)?;
+        let mut model = self.model.load()?;
         if let Some(t) = self.brain_threshold {
             model.preprocess.brain_threshold = t;
         }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use e3pose_server::cli::{BackendChoice, exit_code, init_logging, load_model};
+use e3pose_server::cli::{ModelArgs, exit_code, init_logging};
 use e3pose_server::estimate::{CSV_HEADER, csv_row, estimate_file, expand_inputs};
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq, Eq)]
@@ -15,10 +15,8 @@ enum Format {
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    #[arg(long, default_value = "models/default")]
-    model: PathBuf,
-    #[arg(long, value_enum, default_value = "auto")]
-    backend: BackendChoice,
+    #[command(flatten)]
+    model: ModelArgs,
     #[arg(long, value_enum, default_value = "json")]
     format: Format,
     /// Rotated E3CNN views for the confidence signals, in place of the
@@ -39,7 +37,7 @@ pub struct Args {
 impl Args {
     pub fn run(self) -> anyhow::Result<ExitCode> {
         init_logging("text", "warn");
-        let mut model = load_model(&self.model, self.backend)?;
+        let mut model = self.model.load()?;
         if let Some(k) = self.views {
             model.preprocess.views = usize::from(k);
         }

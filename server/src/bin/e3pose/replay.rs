@@ -4,30 +4,21 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use e3pose_server::cli::{
-    BackendChoice, ReplayPace, ThresholdArgs, finish_replay, init_logging, load_model, progress_bar,
-};
+use e3pose_server::cli::{ModelArgs, ReplayArgs, finish_replay, init_logging, progress_bar};
 use e3pose_server::config::Config;
 use e3pose_server::replay::{Recording, ReplayReport, replay_offline};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
     recording: PathBuf,
-    /// Model to replay with.
-    #[arg(long, default_value = "models/default")]
-    model: PathBuf,
-    #[arg(long, value_enum, default_value = "auto")]
-    backend: BackendChoice,
+    /// The model to replay with.
+    #[command(flatten)]
+    model: ModelArgs,
     /// Server configuration whose safety limits the replay applies.
     #[arg(long)]
     config: Option<PathBuf>,
-    #[arg(long, value_enum, default_value = "max")]
-    pace: ReplayPace,
     #[command(flatten)]
-    thresholds: ThresholdArgs,
-    /// Also write the report as JSON here.
-    #[arg(long)]
-    json: Option<PathBuf>,
+    replay: ReplayArgs,
 }
 
 impl Args {
@@ -38,7 +29,7 @@ impl Args {
             Some(p) => Config::load(p)?,
             None => Config::default(),
         };
-        let model = load_model(&self.model, self.backend)?;
+        let model = self.model.load()?;
         let bar = progress_bar(
             recording.exchanges.len() as u64,
             "replaying {bar:30} {pos}/{len} navigators",
@@ -48,7 +39,7 @@ impl Args {
             &model,
             &cfg.safety,
             cfg.limits.max_voxels,
-            self.pace.into(),
+            self.replay.pace.into(),
             |done: usize, _| bar.set_position(done as u64),
         )?;
         bar.finish_and_clear();
@@ -56,9 +47,9 @@ impl Args {
             &self.recording.display().to_string(),
             &recording,
             &model.id,
-            self.thresholds.into(),
+            self.replay.thresholds.into(),
             &outcomes,
         );
-        finish_replay(&report, self.json.as_deref())
+        finish_replay(&report, self.replay.json.as_deref())
     }
 }
