@@ -15,7 +15,7 @@ use std::path::{Component, Path, PathBuf};
 use thiserror::Error;
 
 use crate::assemble::{CompactParts, assemble_kernel};
-use crate::graph::{self, E3Node, Graph, StoredDtype, TensorReq, UnetNode};
+use crate::graph::{self, E3Graph, E3Node, Graph, StoredDtype, TensorReq, UnetGraph, UnetNode};
 use crate::irreps::{IrrepsParseError, conv_path_allowed};
 use crate::manifest::{self, E3OpKind, Manifest};
 
@@ -139,13 +139,32 @@ pub struct Tensor {
     pub data: Vec<f32>,
 }
 
+/// The validated f32 tensors of one weights file, by name: what a
+/// [`Bundle`]'s and an [`crate::EyeStage`]'s graphs read their weights from.
+#[derive(Debug, Clone, Default)]
+pub struct Weights(HashMap<String, Tensor>);
+
+impl Weights {
+    /// A validated tensor by name.
+    pub fn get(&self, name: &str) -> Option<&Tensor> {
+        self.0.get(name)
+    }
+
+    /// The data of a tensor a validated graph names (every such tensor
+    /// exists: the loader checked; an unknown name reads as empty).
+    pub(crate) fn data(&self, name: &str) -> &[f32] {
+        self.0.get(name).map_or(&[], |t| &t.data[..])
+    }
+}
+
 /// Assembles every compact e3conv kernel (all tensors validated) and adds it
 /// to `tensors` under the node's kernel name.
 fn assemble_compact_kernels(
     e3cnn: &Graph<E3Node>,
     basis: &HashMap<String, Vec<f64>>,
-    tensors: &mut HashMap<String, Tensor>,
+    weights: &mut Weights,
 ) -> Result<(), BundleError> {
+    let tensors = &mut weights.0;
     for node in &e3cnn.nodes {
         let E3Node::Conv {
             kernel,
@@ -187,12 +206,9 @@ fn assemble_compact_kernels(
 pub struct Bundle {
     dir: PathBuf,
     manifest: Manifest,
-    tensors: HashMap<String, Tensor>,
-    pub(crate) unet: Graph<UnetNode>,
-    pub(crate) unet_logits: usize,
-    pub(crate) unet_probs: usize,
-    pub(crate) e3cnn: Graph<E3Node>,
-    pub(crate) e3cnn_output: usize,
+    pub(crate) weights: Weights,
+    pub(crate) unet: UnetGraph,
+    pub(crate) e3cnn: E3Graph,
 }
 
 fn read(path: &Path) -> Result<Vec<u8>, BundleError> {
@@ -270,7 +286,7 @@ pub(crate) fn parse_safetensors<'a>(
 pub(crate) fn load_tensors(
     st: &safetensors::SafeTensors<'_>,
     reqs: &[TensorReq],
-) -> Result<(HashMap<String, Tensor>, HashMap<String, Vec<f64>>), BundleError> {
+) -> Result<(Weights, HashMap<String, Vec<f64>>), BundleError> {
     let mut tensors = HashMap::with_capacity(reqs.len());
     // The version-2 kernel basis: needed only to assemble kernels below.
     let mut basis: HashMap<String, Vec<f64>> = HashMap::new();
@@ -344,7 +360,7 @@ pub(crate) fn load_tensors(
             },
         );
     }
-    Ok((tensors, basis))
+    Ok((Weights(tensors), basis))
 }
 
 impl Bundle {
@@ -392,21 +408,16 @@ impl Bundle {
         let shapes = |name: &str| st.tensor(name).ok().map(|t| t.shape().to_vec());
 
         let mut reqs: Vec<TensorReq> = Vec::new();
-        let (unet, unet_logits, unet_probs) =
-            graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
-        let (e3cnn, e3cnn_output) =
-            graph::build_e3cnn(&manifest.e3cnn, manifest.version, &mut reqs, &shapes)?;
-        let (mut tensors, basis) = load_tensors(&st, &reqs)?;
-        assemble_compact_kernels(&e3cnn, &basis, &mut tensors)?;
+        let unet = graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
+        let e3cnn = graph::build_e3cnn(&manifest.e3cnn, manifest.version, &mut reqs, &shapes)?;
+        let (mut weights, basis) = load_tensors(&st, &reqs)?;
+        assemble_compact_kernels(&e3cnn.graph, &basis, &mut weights)?;
         let bundle = Self {
             dir,
             manifest,
-            tensors,
+            weights,
             unet,
-            unet_logits,
-            unet_probs,
             e3cnn,
-            e3cnn_output,
         };
         bundle.check_selection_rules()?;
         Ok(bundle)
@@ -417,7 +428,7 @@ impl Bundle {
     /// `nonzero_blocks` when the manifest gives it.
     fn check_selection_rules(&self) -> Result<(), BundleError> {
         let spec = &self.manifest.e3cnn;
-        for (op, node) in spec.ops.iter().zip(&self.e3cnn.nodes) {
+        for (op, node) in spec.ops.iter().zip(&self.e3cnn.graph.nodes) {
             let (
                 E3Node::Conv {
                     kernel,
@@ -435,13 +446,13 @@ impl Bundle {
             let taps = k * k * k;
             let (ci, co) = (irreps_in.dim(), irreps_out.dim());
             for (name, t, per) in [
-                (kernel, &self.tensors[kernel], taps),
-                (self_connection, &self.tensors[self_connection], 1),
+                (kernel, self.weights.data(kernel), taps),
+                (self_connection, self.weights.data(self_connection), 1),
             ] {
                 for (jo, bo) in irreps_out.blocks().iter().enumerate() {
                     for (ji, bi) in irreps_in.blocks().iter().enumerate() {
                         let nonzero = (bo.offset..bo.offset + bo.dim()).any(|o| {
-                            let row = &t.data[o * ci * per..(o + 1) * ci * per];
+                            let row = &t[o * ci * per..(o + 1) * ci * per];
                             row[bi.offset * per..(bi.offset + bi.dim()) * per]
                                 .iter()
                                 .any(|&v| v != 0.0)
@@ -474,7 +485,7 @@ impl Bundle {
                     }
                 }
             }
-            debug_assert_eq!(self.tensors[kernel].data.len(), co * ci * taps);
+            debug_assert_eq!(self.weights.data(kernel).len(), co * ci * taps);
         }
         Ok(())
     }
@@ -492,7 +503,7 @@ impl Bundle {
     /// (the name a version-1 bundle gives it); the f64 basis tensors are not
     /// kept.
     pub fn tensor(&self, name: &str) -> Option<&Tensor> {
-        self.tensors.get(name)
+        self.weights.get(name)
     }
 
     /// The format version the bundle was read as.
@@ -502,31 +513,30 @@ impl Bundle {
 
     /// The U-Net input grid.
     pub fn unet_input_dims(&self) -> [usize; 3] {
-        self.unet.values[self.unet.input].dims
+        self.unet.graph.input_dims()
     }
 
     /// The E3CNN input cube side.
     pub fn e3cnn_input_size(&self) -> usize {
-        self.e3cnn.values[self.e3cnn.input].dims[0]
+        self.e3cnn.graph.input_dims()[0]
     }
 
     /// Rough multiply-accumulate count of one forward of each network
     /// (dense kernels, all taps): `(unet, e3cnn)`.
     pub fn dense_macs(&self) -> (f64, f64) {
-        let unet = self
-            .unet
+        let (u, e) = (&self.unet.graph, &self.e3cnn.graph);
+        let unet = u
             .nodes
             .iter()
             .map(|n| match &n.kind {
                 UnetNode::Conv { k, c_in, c_out, .. } => {
                     (k * k * k * c_in * c_out) as f64
-                        * self.unet.values[n.output].dims.iter().product::<usize>() as f64
+                        * u.values[n.output].dims.iter().product::<usize>() as f64
                 }
                 _ => 0.0,
             })
             .sum();
-        let e3 = self
-            .e3cnn
+        let e3 = e
             .nodes
             .iter()
             .map(|n| match &n.kind {
@@ -537,7 +547,7 @@ impl Bundle {
                     ..
                 } => {
                     (k * k * k * irreps_in.dim() * irreps_out.dim()) as f64
-                        * self.e3cnn.values[n.output].dims.iter().product::<usize>() as f64
+                        * e.values[n.output].dims.iter().product::<usize>() as f64
                 }
                 _ => 0.0,
             })

@@ -9,6 +9,7 @@ use crate::bundle::Bundle;
 use crate::conv::Isa;
 use crate::gpu::{AdapterPolicy, AdapterSummary, GpuBackend};
 use crate::net::{E3Cnn, UNet};
+use crate::plan::check_input;
 
 /// Both networks compiled for the CPU, with their buffers.
 #[derive(Debug, Clone)]
@@ -17,17 +18,6 @@ pub struct CpuBackend {
     e3cnn: E3Cnn,
     classes: usize,
     isa: Isa,
-}
-
-fn check_input(input: &Array3<f32>, expected: [usize; 3]) -> Result<(), KernelError> {
-    let got = [input.dim().0, input.dim().1, input.dim().2];
-    if got != expected {
-        return Err(KernelError::InputShape { expected, got });
-    }
-    if input.iter().any(|v| !v.is_finite()) {
-        return Err(KernelError::NonFiniteInput);
-    }
-    Ok(())
 }
 
 impl CpuBackend {

@@ -7,14 +7,16 @@ use std::collections::HashMap;
 use crate::bundle::{BundleError, InstructionFault};
 use crate::irreps::{Irrep, Irreps};
 use crate::manifest::{
-    self, E3OpKind, E3cnnSpec, GateSegment, HeadPool, ScalarAct, TpInstruction, UnetOpKind,
-    UnetSpec,
+    self, E3OpKind, E3cnnSpec, GateRole, GateSegment, HeadPool, ScalarAct, TpInstruction,
+    UnetOpKind, UnetSpec,
 };
 
 /// Largest grid side a bundle may ask for.
 pub const MAX_SIDE: usize = 512;
 /// Most channels one value may have.
 pub const MAX_CHANNELS: usize = 1 << 14;
+/// Most inputs one op reads (a U-Net concat; the others read one).
+pub const MAX_INPUTS: usize = 4;
 
 /// A value of a network: channels on a spatial grid (batch 1).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -54,6 +56,27 @@ impl<K> Graph<K> {
     pub fn value_index(&self, name: &str) -> Option<usize> {
         self.values.iter().position(|v| v.name == name)
     }
+
+    /// The input value's grid.
+    pub fn input_dims(&self) -> [usize; 3] {
+        self.values[self.input].dims
+    }
+}
+
+/// A validated segmentation U-Net: its graph and the values read out of it.
+#[derive(Debug, Clone)]
+pub struct UnetGraph {
+    pub graph: Graph<UnetNode>,
+    /// The logits and the softmax probabilities (the network's result).
+    pub logits: usize,
+    pub probs: usize,
+}
+
+/// A validated E3CNN: its graph and the output-heads value.
+#[derive(Debug, Clone)]
+pub struct E3Graph {
+    pub graph: Graph<E3Node>,
+    pub output: usize,
 }
 
 /// Element type of a stored tensor: `F32`, except the version-2 kernel basis (`F64`).
@@ -244,7 +267,7 @@ pub fn build_unet(
     spec: &UnetSpec,
     reqs: &mut Vec<TensorReq>,
     shapes: &dyn Fn(&str) -> Option<Vec<usize>>,
-) -> Result<(Graph<UnetNode>, usize, usize), BundleError> {
+) -> Result<UnetGraph, BundleError> {
     let mut b = Builder {
         net: "unet",
         values: Vec::new(),
@@ -346,13 +369,13 @@ pub fn build_unet(
             }
             UnetOpKind::Concat => {
                 let ins = b.inputs(i, &op.inputs, None)?;
-                if ins.len() > crate::net::MAX_INPUTS {
+                if ins.len() > MAX_INPUTS {
                     return Err(b.err(
                         i,
                         format!(
                             "concat of {} values is not supported (at most {})",
                             ins.len(),
-                            crate::net::MAX_INPUTS
+                            MAX_INPUTS
                         ),
                     ));
                 }
@@ -403,15 +426,15 @@ pub fn build_unet(
     ) {
         return Err(b.err(spec.ops.len(), "probs is not the output of a softmax"));
     }
-    Ok((
-        Graph {
+    Ok(UnetGraph {
+        graph: Graph {
             values: b.values,
             nodes,
             input,
         },
         logits,
         probs,
-    ))
+    })
 }
 
 fn parse_irreps(s: &str) -> Result<Irreps, BundleError> {
@@ -461,59 +484,37 @@ fn check_gate(
             written[o] = true;
             Ok(())
         };
-    for seg in segments {
-        match *seg {
-            GateSegment::Scalar {
-                act,
-                in_start,
-                out_start,
-                count,
-            } => {
-                for j in 0..count {
-                    let Some(&(ir, m)) = cin.get(in_start + j) else {
-                        return Err(b.err(op, "scalar segment reads past irreps_in"));
-                    };
-                    if ir.l != 0 || (act == ScalarAct::Relu && ir.p != 1) {
-                        return Err(b.err(
-                            op,
-                            format!("{act:?} applied to a {ir} channel breaks equivariance"),
-                        ));
-                    }
-                    claim(out_start + j, (ir, m), &mut written)?;
+    for ch in segments.iter().flat_map(GateSegment::channels) {
+        match ch.role {
+            GateRole::Scalar(act) => {
+                let Some(&(ir, m)) = cin.get(ch.src) else {
+                    return Err(b.err(op, "scalar segment reads past irreps_in"));
+                };
+                if ir.l != 0 || (act == ScalarAct::Relu && ir.p != 1) {
+                    return Err(b.err(
+                        op,
+                        format!("{act:?} applied to a {ir} channel breaks equivariance"),
+                    ));
                 }
+                claim(ch.out, (ir, m), &mut written)?;
             }
-            GateSegment::Gated {
-                l,
-                mul,
-                in_start,
-                gate_start,
-                out_start,
-            } => {
-                let d = 2 * l as usize + 1;
-                for u in 0..mul {
-                    match cin.get(gate_start + u) {
-                        Some((g, _)) if g.is_scalar() => {}
-                        _ => {
-                            return Err(b.err(
-                                op,
-                                format!("gate channel {} is not a 0e scalar", gate_start + u),
-                            ));
-                        }
-                    }
-                    for m in 0..d {
-                        let c = in_start + u * d + m;
-                        let Some(&(ir, mm)) = cin.get(c) else {
-                            return Err(b.err(op, "gated segment reads past irreps_in"));
-                        };
-                        if ir.l != l || mm != m {
-                            return Err(b.err(
-                                op,
-                                format!("gated segment l={l} reads channel {c}, a {ir}[{mm}]"),
-                            ));
-                        }
-                        claim(out_start + u * d + m, (ir, m), &mut written)?;
+            GateRole::Gated { l, m, gate } => {
+                match cin.get(gate) {
+                    Some((g, _)) if g.is_scalar() => {}
+                    _ => {
+                        return Err(b.err(op, format!("gate channel {gate} is not a 0e scalar")));
                     }
                 }
+                let Some(&(ir, mm)) = cin.get(ch.src) else {
+                    return Err(b.err(op, "gated segment reads past irreps_in"));
+                };
+                if ir.l != l || mm != m {
+                    return Err(b.err(
+                        op,
+                        format!("gated segment l={l} reads channel {}, a {ir}[{mm}]", ch.src),
+                    ));
+                }
+                claim(ch.out, (ir, m), &mut written)?;
             }
         }
     }
@@ -614,7 +615,7 @@ pub fn build_e3cnn(
     version: u32,
     reqs: &mut Vec<TensorReq>,
     shapes: &dyn Fn(&str) -> Option<Vec<usize>>,
-) -> Result<(Graph<E3Node>, usize), BundleError> {
+) -> Result<E3Graph, BundleError> {
     let mut b = Builder {
         net: "e3cnn",
         values: Vec::new(),
@@ -941,12 +942,12 @@ pub fn build_e3cnn(
             ));
         }
     }
-    Ok((
-        Graph {
+    Ok(E3Graph {
+        graph: Graph {
             values: b.values,
             nodes,
             input,
         },
-        out,
-    ))
+        output: out,
+    })
 }

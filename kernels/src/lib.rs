@@ -32,7 +32,8 @@
 //! multiply-adds per voxel and channel pair). A full 3D Winograd is there
 //! too, opt-in (memory-bound on 2 cores). Norms, gates, pools, the heads and
 //! the U-Net ops are in [`ops`]; conv+ELU pairs of the U-Net are fused. All
-//! buffers are planned once per network ([`net`]).
+//! buffers are planned once per network, by the lowering both backends share
+//! (`plan`), and the CPU networks are in [`net`].
 
 pub mod assemble;
 pub mod backend;
@@ -45,6 +46,7 @@ pub mod irreps;
 pub mod manifest;
 pub mod net;
 pub mod ops;
+pub(crate) mod plan;
 pub mod stage;
 pub mod tapwise;
 pub mod winograd;

@@ -236,6 +236,66 @@ pub enum GateSegment {
     },
 }
 
+/// One output channel of a gate segment, decoded: where it comes from and
+/// how it is made. [`GateSegment::channels`] is the one decoding of the
+/// segment encoding; the graph check and both backends' lowering read it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GateChannel {
+    /// The output channel written.
+    pub out: usize,
+    /// The input channel it reads.
+    pub src: usize,
+    pub role: GateRole,
+}
+
+/// How a [`GateChannel`] is made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GateRole {
+    /// A scalar through its activation.
+    Scalar(ScalarAct),
+    /// Component `m` of an `l` irrep, times the sigmoid of scalar channel `gate`.
+    Gated { l: u32, m: usize, gate: usize },
+}
+
+impl GateSegment {
+    /// Every output channel the segment writes, in order (for a gated
+    /// segment: copy by copy, component by component). Indices are as the
+    /// manifest states them, unchecked ([`crate::graph`] checks them).
+    pub fn channels(&self) -> impl Iterator<Item = GateChannel> + '_ {
+        let (count, dim) = match *self {
+            GateSegment::Scalar { count, .. } => (count, 1),
+            GateSegment::Gated { l, mul, .. } => (mul, 2 * l as usize + 1),
+        };
+        (0..count.saturating_mul(dim)).map(move |j| match *self {
+            GateSegment::Scalar {
+                act,
+                in_start,
+                out_start,
+                ..
+            } => GateChannel {
+                out: out_start + j,
+                src: in_start + j,
+                role: GateRole::Scalar(act),
+            },
+            GateSegment::Gated {
+                l,
+                in_start,
+                gate_start,
+                out_start,
+                ..
+            } => GateChannel {
+                out: out_start + j,
+                src: in_start + j,
+                role: GateRole::Gated {
+                    l,
+                    m: j % dim,
+                    gate: gate_start + j / dim,
+                },
+            },
+        })
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScalarAct {

@@ -1,114 +1,41 @@
 //! The two networks, compiled from a validated bundle for the CPU: packed
-//! convolutions, per-op parameters, and buffers allocated once (values share
-//! buffers when their lifetimes do not overlap).
+//! convolutions, per-op parameters, and buffers allocated once. The
+//! schedule and the buffer plan come from [`crate::plan`] (the lowering the
+//! GPU shares); this backend fuses everything the plan offers.
 
-use crate::bundle::Bundle;
+use crate::bundle::{Bundle, Weights};
 use crate::conv::Epilogue;
-use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
-use crate::irreps::Irreps;
-use crate::manifest::{GateSegment, HeadPool, ScalarAct};
+use crate::graph::{E3Graph, E3Node, Graph, MAX_INPUTS, Node, UnetGraph, UnetNode, ValueInfo};
+use crate::manifest::HeadPool;
 use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
+use crate::plan::{self, E3Step, Fusions, UnetStep};
 use crate::winograd::{Algorithm, ConvOp, ConvOpScratch};
-
-/// Most inputs one op reads.
-pub const MAX_INPUTS: usize = 4;
 
 /// Called after every op with the value it defined.
 pub type Observer<'a> = &'a mut dyn FnMut(&ValueInfo, &[f32]);
 
-/// Buffer assignment: value → slot, slots sized for their largest value.
+/// The CPU kernels implement every fusion the plan knows.
+const CPU_FUSIONS: Fusions = Fusions {
+    concat_into_conv: true,
+    conv_elu: true,
+    elu_affine: true,
+    norm_into_gate: true,
+};
+
+/// The buffers of a [`plan::SlotPlan`]: value → slot, one buffer per slot.
 #[derive(Debug, Clone)]
 struct Slots {
     of_value: Vec<usize>,
     bufs: Vec<Vec<f32>>,
 }
 
-impl Slots {
-    /// `reads_until[i]`: node `i` runs as part of a fused step that writes
-    /// the output of node `reads_until[i]` (≥ `i`) while still reading node
-    /// `i`'s inputs, so those inputs must live through that node. Missing
-    /// entries mean `i` (no fusion).
-    fn plan<K>(g: &Graph<K>, keep: &[usize], reads_until: &[usize]) -> Self {
-        let nv = g.values.len();
-        // Last op that touches each value (its definition if nothing reads it).
-        let mut last_use = vec![0usize; nv];
-        for (i, node) in g.nodes.iter().enumerate() {
-            last_use[node.output] = i;
-            let until = reads_until.get(i).copied().unwrap_or(i).max(i);
-            for &v in &node.inputs {
-                last_use[v] = last_use[v].max(until);
-            }
-        }
-        for &v in keep {
-            last_use[v] = usize::MAX;
-        }
-        let mut of_value = vec![usize::MAX; nv];
-        let mut sizes: Vec<usize> = Vec::new();
-        let mut free: Vec<usize> = Vec::new();
-        let take = |len: usize, free: &mut Vec<usize>, sizes: &mut Vec<usize>| {
-            // Prefer the free slot whose size is closest to what is needed.
-            let best = free
-                .iter()
-                .enumerate()
-                .min_by_key(|&(_, &s)| sizes[s].abs_diff(len))
-                .map(|(k, _)| k);
-            let s = match best {
-                Some(k) => free.swap_remove(k),
-                None => {
-                    sizes.push(0);
-                    sizes.len() - 1
-                }
-            };
-            sizes[s] = sizes[s].max(len);
-            s
-        };
-        of_value[g.input] = take(g.values[g.input].len(), &mut free, &mut sizes);
-        for (i, node) in g.nodes.iter().enumerate() {
-            // Taken before the inputs are released: an op never writes over its inputs.
-            of_value[node.output] = take(g.values[node.output].len(), &mut free, &mut sizes);
-            let mut done: Vec<usize> = node.inputs.clone();
-            done.push(node.output);
-            done.sort_unstable();
-            done.dedup();
-            for v in done {
-                if last_use[v] == i {
-                    free.push(of_value[v]);
-                }
-            }
-        }
+impl From<plan::SlotPlan> for Slots {
+    fn from(p: plan::SlotPlan) -> Self {
         Self {
-            of_value,
-            bufs: sizes.into_iter().map(|s| vec![0.0; s]).collect(),
+            of_value: p.of_value,
+            bufs: p.sizes.into_iter().map(|s| vec![0.0; s]).collect(),
         }
     }
-}
-
-fn copies_of(ir: &Irreps) -> Vec<IrrepCopy> {
-    ir.copies()
-        .map(|(offset, r)| IrrepCopy {
-            offset,
-            dim: r.dim(),
-            scalar: r.is_scalar(),
-        })
-        .collect()
-}
-
-/// The parity class of an irrep for packing convolutions: kernels from
-/// spherical harmonics of parity `(-1)^l` connect `0e` only to {0e, 1o, 2e…},
-/// `0o` only to {0o, 1e, 2o…}; ordering channels [0e | natural l>0 |
-/// unnatural l>0 | 0o] makes every output group read one contiguous range.
-pub(crate) fn class_keys(ir: &Irreps) -> Vec<u8> {
-    let mut keys = Vec::with_capacity(ir.dim());
-    for b in ir.blocks() {
-        let key = match (b.ir.l, b.ir.p == b.ir.sh_parity()) {
-            (0, true) => 0,
-            (_, true) => 1,
-            (0, false) => 3,
-            (_, false) => 2,
-        };
-        keys.extend(std::iter::repeat_n(key, b.dim()));
-    }
-    keys
 }
 
 /// Runs `node` with inputs read from their slots and the output slot taken out.
@@ -158,75 +85,6 @@ pub struct UNet {
     macs: f64,
 }
 
-/// One pass of the fused U-Net schedule: op `op` (an index into the graph's
-/// nodes) reading `node.inputs` and writing `node.output`. A conv whose only
-/// reader is an ELU writes the ELU's value (or the value of the channel
-/// affine that alone reads the ELU), both applied as results leave the
-/// register tile; a concat whose only reader is a conv is never built,
-/// the conv padding its operands straight into its scratch.
-#[derive(Debug, Clone)]
-struct UnetStep {
-    op: usize,
-    node: Node<UnetNode>,
-    elu: Option<f32>,
-    /// The channel affine (folded BatchNorm) node applied after the ELU.
-    affine: Option<usize>,
-}
-
-/// The fused schedule of `graph` and, per node, the last node of the step
-/// that contains it (for [`Slots::plan`]).
-fn unet_schedule(graph: &Graph<UnetNode>, keep: &[usize]) -> (Vec<UnetStep>, Vec<usize>) {
-    let nodes = &graph.nodes;
-    let sole_reader = |i: usize, want: &dyn Fn(&UnetNode) -> bool| -> bool {
-        let v = nodes[i].output;
-        nodes
-            .get(i + 1)
-            .is_some_and(|m| want(&m.kind) && m.inputs == [v])
-            && !keep.contains(&v)
-            && nodes.iter().filter(|m| m.inputs.contains(&v)).count() == 1
-    };
-    let is_conv = |k: &UnetNode| matches!(k, UnetNode::Conv { .. });
-    let is_elu = |k: &UnetNode| matches!(k, UnetNode::Elu { .. });
-    let mut steps = Vec::new();
-    let mut reads_until: Vec<usize> = (0..nodes.len()).collect();
-    let mut i = 0;
-    while i < nodes.len() {
-        let concat_folded = matches!(nodes[i].kind, UnetNode::Concat) && sole_reader(i, &is_conv);
-        let conv = if concat_folded { i + 1 } else { i };
-        let elu = match (&nodes[conv].kind, nodes.get(conv + 1).map(|n| &n.kind)) {
-            (UnetNode::Conv { .. }, Some(UnetNode::Elu { alpha }))
-                if sole_reader(conv, &is_elu) =>
-            {
-                Some(*alpha)
-            }
-            _ => None,
-        };
-        let is_affine = |k: &UnetNode| matches!(k, UnetNode::Affine { .. });
-        let affine = (elu.is_some() && sole_reader(conv + 1, &is_affine)).then_some(conv + 2);
-        let last = affine.unwrap_or(conv + usize::from(elu.is_some()));
-        steps.push(UnetStep {
-            op: conv,
-            node: Node {
-                inputs: nodes[i].inputs.clone(),
-                output: nodes[last].output,
-                kind: nodes[conv].kind.clone(),
-            },
-            elu,
-            affine,
-        });
-        for r in &mut reads_until[i..=last] {
-            *r = last;
-        }
-        i = last + 1;
-    }
-    (steps, reads_until)
-}
-
-fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
-    // Bundle::load has checked that every tensor a graph names exists.
-    b.tensor(name).map_or(&[], |t| &t.data[..])
-}
-
 impl UNet {
     /// The algorithm of every convolution: (output value, "direct" | "winograd" | "tapwise").
     pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
@@ -250,33 +108,17 @@ impl UNet {
 
     /// As [`Self::new`], with every convolution's algorithm forced (tests).
     pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
-        Self::build(
-            bundle.unet.clone(),
-            bundle.unet_logits,
-            bundle.unet_probs,
-            &|name| tensor(bundle, name),
-            algorithm,
-        )
+        Self::build(&bundle.unet, &bundle.weights, algorithm)
     }
 
     /// The U-Net of a second-stage eye model ([`crate::EyeStage`]).
     pub fn for_eye_stage(stage: &crate::EyeStage) -> Self {
-        Self::build(
-            stage.unet.clone(),
-            stage.unet_logits,
-            stage.unet_probs,
-            &|name| stage.tensor(name).map_or(&[], |t| &t.data[..]),
-            None,
-        )
+        Self::build(&stage.unet, &stage.weights, None)
     }
 
-    fn build<'a>(
-        graph: Graph<UnetNode>,
-        logits: usize,
-        probs: usize,
-        tensor: &dyn Fn(&str) -> &'a [f32],
-        algorithm: Option<Algorithm>,
-    ) -> Self {
+    fn build(net: &UnetGraph, weights: &Weights, algorithm: Option<Algorithm>) -> Self {
+        let graph = net.graph.clone();
+        let tensor = |name: &str| weights.data(name);
         let mut macs = 0.0;
         let ops = graph
             .nodes
@@ -313,23 +155,21 @@ impl UNet {
                 UnetNode::Softmax => UnetOpC::Softmax,
             })
             .collect();
-        let keep = [logits, probs];
-        let (steps, reads_until) = unet_schedule(&graph, &keep);
-        let slots = Slots::plan(&graph, &keep, &reads_until);
+        let schedule = plan::unet_schedule(&graph, &[net.logits, net.probs], CPU_FUSIONS);
         Self {
             graph,
             ops,
-            steps,
-            slots,
+            steps: schedule.steps,
+            slots: schedule.slots.into(),
             scratch: ConvOpScratch::default(),
             upsample_scratch: Vec::new(),
-            probs,
+            probs: net.probs,
             macs,
         }
     }
 
     pub fn input_dims(&self) -> [usize; 3] {
-        self.graph.values[self.graph.input].dims
+        self.graph.input_dims()
     }
 
     /// Multiply-adds issued per forward.
@@ -354,14 +194,7 @@ impl UNet {
         // With an observer every node runs on its own, so each value exists.
         let unfused: Vec<UnetStep>;
         let steps = if observe.is_some() {
-            unfused = (0..g.nodes.len())
-                .map(|i| UnetStep {
-                    op: i,
-                    node: g.nodes[i].clone(),
-                    elu: None,
-                    affine: None,
-                })
-                .collect();
+            unfused = plan::unet_unfused(g);
             &unfused
         } else {
             &self.steps
@@ -453,93 +286,6 @@ pub struct E3Cnn {
     macs_dense: f64,
 }
 
-/// One pass of the fused E3CNN schedule: op `op` reading `node.inputs` and
-/// writing `node.output`. An instance norm whose only reader is a gate is
-/// folded into it (`norm`: the norm's op): the gate reads the conv output
-/// and applies the norm's per-channel map itself.
-#[derive(Debug, Clone)]
-struct E3Step {
-    op: usize,
-    node: Node<E3Node>,
-    norm: Option<usize>,
-}
-
-fn e3_schedule(graph: &Graph<E3Node>, keep: &[usize]) -> (Vec<E3Step>, Vec<usize>) {
-    let nodes = &graph.nodes;
-    let mut steps = Vec::new();
-    let mut reads_until: Vec<usize> = (0..nodes.len()).collect();
-    let mut i = 0;
-    while i < nodes.len() {
-        let v = nodes[i].output;
-        let fold = matches!(nodes[i].kind, E3Node::Norm { .. })
-            && nodes
-                .get(i + 1)
-                .is_some_and(|m| matches!(m.kind, E3Node::Gate { .. }) && m.inputs == [v])
-            && !keep.contains(&v)
-            && nodes.iter().filter(|m| m.inputs.contains(&v)).count() == 1;
-        if fold {
-            steps.push(E3Step {
-                op: i + 1,
-                node: Node {
-                    inputs: nodes[i].inputs.clone(),
-                    output: nodes[i + 1].output,
-                    kind: nodes[i + 1].kind.clone(),
-                },
-                norm: Some(i),
-            });
-            reads_until[i] = i + 1;
-            i += 2;
-        } else {
-            steps.push(E3Step {
-                op: i,
-                node: nodes[i].clone(),
-                norm: None,
-            });
-            i += 1;
-        }
-    }
-    (steps, reads_until)
-}
-
-fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
-    let mut chans = vec![GateChan::Relu { src: 0 }; c_out];
-    for seg in segments {
-        match *seg {
-            GateSegment::Scalar {
-                act,
-                in_start,
-                out_start,
-                count,
-            } => {
-                for j in 0..count {
-                    chans[out_start + j] = match act {
-                        ScalarAct::Relu => GateChan::Relu { src: in_start + j },
-                        ScalarAct::Tanh => GateChan::Tanh { src: in_start + j },
-                    };
-                }
-            }
-            GateSegment::Gated {
-                l,
-                mul,
-                in_start,
-                gate_start,
-                out_start,
-            } => {
-                let d = 2 * l as usize + 1;
-                for u in 0..mul {
-                    for m in 0..d {
-                        chans[out_start + u * d + m] = GateChan::Gated {
-                            src: in_start + u * d + m,
-                            gate: gate_start + u,
-                        };
-                    }
-                }
-            }
-        }
-    }
-    chans
-}
-
 /// For every value of the E3CNN, which channels are exactly zero whatever
 /// the input. Parity selection makes some vanish: a `0e` input has no
 /// tensor-product path to `0o`, `1e` or `2o` outputs, and the instance norm
@@ -548,7 +294,8 @@ fn gate_chans(c_out: usize, segments: &[GateSegment]) -> Vec<GateChan> {
 /// convolution that reads such a channel can leave its weights out: in the
 /// light and paper networks that is half the input of the first block's
 /// second convolution, the largest one.
-pub(crate) fn structurally_zero(bundle: &Bundle, graph: &Graph<E3Node>) -> Vec<Vec<bool>> {
+pub(crate) fn structurally_zero(weights: &Weights, graph: &Graph<E3Node>) -> Vec<Vec<bool>> {
+    let tensor = |name: &str| weights.data(name);
     let mut zero: Vec<Vec<bool>> = graph
         .values
         .iter()
@@ -566,7 +313,7 @@ pub(crate) fn structurally_zero(bundle: &Bundle, graph: &Graph<E3Node>) -> Vec<V
                 irreps_out,
                 ..
             } => {
-                let (w, sc) = (tensor(bundle, kernel), tensor(bundle, self_connection));
+                let (w, sc) = (tensor(kernel), tensor(self_connection));
                 let (c_in, c_out, taps) = (irreps_in.dim(), irreps_out.dim(), k * k * k);
                 if w.len() != c_out * c_in * taps || sc.len() != c_out * c_in || input.len() != c_in
                 {
@@ -586,10 +333,10 @@ pub(crate) fn structurally_zero(bundle: &Bundle, graph: &Graph<E3Node>) -> Vec<V
                 }
             }
             E3Node::Norm { irreps, bias, .. } => {
-                let b = tensor(bundle, bias);
+                let b = tensor(bias);
                 let mut out = input.clone();
                 let mut ib = 0;
-                for copy in copies_of(irreps) {
+                for copy in plan::irrep_copies(irreps) {
                     if copy.scalar {
                         // A zero 0e channel is centred to 0, then gets its bias.
                         let has_bias = b.get(ib).is_none_or(|&v| v != 0.0);
@@ -603,7 +350,7 @@ pub(crate) fn structurally_zero(bundle: &Bundle, graph: &Graph<E3Node>) -> Vec<V
             }
             E3Node::Gate {
                 c_out, segments, ..
-            } => gate_chans(*c_out, segments)
+            } => plan::gate_chans(*c_out, segments)
                 .iter()
                 .map(|c| match *c {
                     GateChan::Relu { src }
@@ -625,12 +372,12 @@ pub(crate) fn structurally_zero(bundle: &Bundle, graph: &Graph<E3Node>) -> Vec<V
 
 /// [`structurally_zero`] of a bundle's E3CNN, by value name (graph order).
 pub fn structurally_zero_channels(bundle: &Bundle) -> Vec<(String, Vec<bool>)> {
-    let graph = &bundle.e3cnn;
+    let graph = &bundle.e3cnn.graph;
     graph
         .values
         .iter()
         .map(|v| v.name.clone())
-        .zip(structurally_zero(bundle, graph))
+        .zip(structurally_zero(&bundle.weights, graph))
         .collect()
 }
 
@@ -673,8 +420,13 @@ impl E3Cnn {
 
     /// As [`Self::new`], with every convolution's algorithm forced (tests).
     pub fn with_algorithm(bundle: &Bundle, algorithm: Option<Algorithm>) -> Self {
-        let graph = bundle.e3cnn.clone();
-        let zero = structurally_zero(bundle, &graph);
+        Self::build(&bundle.e3cnn, &bundle.weights, algorithm)
+    }
+
+    fn build(net: &E3Graph, weights: &Weights, algorithm: Option<Algorithm>) -> Self {
+        let graph = net.graph.clone();
+        let tensor = |name: &str| weights.data(name);
+        let zero = structurally_zero(weights, &graph);
         let (mut macs, mut macs_dense) = (0.0, 0.0);
         let ops = graph
             .nodes
@@ -688,15 +440,11 @@ impl E3Cnn {
                     irreps_out,
                     ..
                 } => {
-                    let (ki, ko) = (class_keys(irreps_in), class_keys(irreps_out));
+                    let (ki, ko) = (plan::class_keys(irreps_in), plan::class_keys(irreps_out));
                     let zero_in = &zero[n.inputs[0]];
-                    let weight =
-                        without_zero_inputs(tensor(bundle, kernel), irreps_out.dim(), zero_in);
-                    let centre = without_zero_inputs(
-                        tensor(bundle, self_connection),
-                        irreps_out.dim(),
-                        zero_in,
-                    );
+                    let weight = without_zero_inputs(tensor(kernel), irreps_out.dim(), zero_in);
+                    let centre =
+                        without_zero_inputs(tensor(self_connection), irreps_out.dim(), zero_in);
                     let conv = ConvOp::new(
                         &weight,
                         Some(&centre),
@@ -718,43 +466,25 @@ impl E3Cnn {
                     weight,
                     bias,
                 } => {
-                    let (w, b) = (tensor(bundle, weight), tensor(bundle, bias));
-                    let mut ib = 0;
-                    let copies = copies_of(irreps)
-                        .into_iter()
-                        .enumerate()
-                        .map(|(u, copy)| {
-                            let bias = copy.scalar.then(|| {
-                                ib += 1;
-                                b[ib - 1]
-                            });
-                            NormCopy {
-                                copy,
-                                weight: w[u],
-                                bias,
-                            }
-                        })
-                        .collect();
+                    let copies = plan::norm_copies(irreps, tensor(weight), tensor(bias));
                     E3OpC::Norm(copies, *eps)
                 }
                 E3Node::Gate {
                     c_out,
                     segments,
                     consts,
-                } => E3OpC::Gate(gate_chans(*c_out, segments), *consts),
-                E3Node::Pool { irreps } => E3OpC::Pool(copies_of(irreps)),
+                } => E3OpC::Gate(plan::gate_chans(*c_out, segments), *consts),
+                E3Node::Pool { irreps } => E3OpC::Pool(plan::irrep_copies(irreps)),
                 E3Node::Heads { pools, eps } => E3OpC::Heads(*pools, *eps),
             })
             .collect();
-        let keep = [bundle.e3cnn_output];
-        let (steps, reads_until) = e3_schedule(&graph, &keep);
-        let slots = Slots::plan(&graph, &keep, &reads_until);
+        let schedule = plan::e3_schedule(&graph, &[net.output], CPU_FUSIONS);
         let widest = graph.values.iter().map(|v| v.channels).max().unwrap_or(0);
         Self {
             graph,
             ops,
-            steps,
-            slots,
+            steps: schedule.steps,
+            slots: schedule.slots.into(),
             scratch: ConvOpScratch::default(),
             norm_affine: vec![(1.0, 0.0); widest],
             macs,
@@ -763,7 +493,7 @@ impl E3Cnn {
     }
 
     pub fn input_size(&self) -> usize {
-        self.graph.values[self.graph.input].dims[0]
+        self.graph.input_dims()[0]
     }
 
     /// Multiply-adds issued per forward (zero blocks skipped), and the dense count.
@@ -789,13 +519,7 @@ impl E3Cnn {
         // With an observer every node runs on its own, so each value exists.
         let unfused: Vec<E3Step>;
         let steps = if observe.is_some() {
-            unfused = (0..g.nodes.len())
-                .map(|i| E3Step {
-                    op: i,
-                    node: g.nodes[i].clone(),
-                    norm: None,
-                })
-                .collect();
+            unfused = plan::e3_unfused(g);
             &unfused
         } else {
             &self.steps

@@ -13,15 +13,14 @@
 //! bundle (the same U-Net op graph and tensor checks) plus the crop rule,
 //! and refuses it whole on any problem.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::{
-    BundleError, Tensor, load_tensors, parse_safetensors, read_manifest_head, read_weights,
+    BundleError, Tensor, Weights, load_tensors, parse_safetensors, read_manifest_head, read_weights,
 };
-use crate::graph::{self, Graph, TensorReq, UnetNode};
+use crate::graph::{self, TensorReq, UnetGraph};
 use crate::manifest::{IntensityRescale, UnetSpec};
 
 pub const FORMAT: &str = "e3pose-eye-stage";
@@ -65,10 +64,8 @@ pub struct EyeCrop {
 pub struct EyeStage {
     dir: PathBuf,
     manifest: EyeStageManifest,
-    tensors: HashMap<String, Tensor>,
-    pub(crate) unet: Graph<UnetNode>,
-    pub(crate) unet_logits: usize,
-    pub(crate) unet_probs: usize,
+    pub(crate) weights: Weights,
+    pub(crate) unet: UnetGraph,
 }
 
 fn crop_error(reason: String) -> BundleError {
@@ -99,17 +96,14 @@ impl EyeStage {
         let st = parse_safetensors(&bytes, &dir.join(&manifest.weights))?;
         let shapes = |name: &str| st.tensor(name).ok().map(|t| t.shape().to_vec());
         let mut reqs: Vec<TensorReq> = Vec::new();
-        let (unet, unet_logits, unet_probs) =
-            graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
-        let (tensors, basis) = load_tensors(&st, &reqs)?;
+        let unet = graph::build_unet(&manifest.unet, &mut reqs, &shapes)?;
+        let (weights, basis) = load_tensors(&st, &reqs)?;
         debug_assert!(basis.is_empty(), "a U-Net asks for no f64 tensors");
         Ok(Self {
             dir,
             manifest,
-            tensors,
+            weights,
             unet,
-            unet_logits,
-            unet_probs,
         })
     }
 
@@ -131,7 +125,7 @@ impl EyeStage {
 
     /// A validated tensor by name.
     pub fn tensor(&self, name: &str) -> Option<&Tensor> {
-        self.tensors.get(name)
+        self.weights.get(name)
     }
 }
 

@@ -27,6 +27,7 @@ pub use context::{AdapterPolicy, AdapterSummary, hardware_adapter, list_adapters
 
 use crate::backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use crate::bundle::Bundle;
+use crate::plan::check_input;
 use context::Context;
 use net::Program;
 
@@ -40,17 +41,6 @@ pub struct GpuBackend {
     e3_size: usize,
     classes: usize,
     out: Vec<f32>,
-}
-
-fn check_input(input: &Array3<f32>, expected: [usize; 3]) -> Result<(), KernelError> {
-    let got = [input.dim().0, input.dim().1, input.dim().2];
-    if got != expected {
-        return Err(KernelError::InputShape { expected, got });
-    }
-    if input.iter().any(|v| !v.is_finite()) {
-        return Err(KernelError::NonFiniteInput);
-    }
-    Ok(())
 }
 
 impl GpuBackend {

@@ -10,8 +10,16 @@ use crate::backend::KernelError;
 use crate::bundle::Bundle;
 use crate::gpu::context::{Context, shaders};
 use crate::gpu::conv::{ConvWeights, PackedConvGpu};
-use crate::graph::{E3Node, Graph, Node, UnetNode, ValueInfo};
-use crate::manifest::{GateSegment, HeadPool, ScalarAct};
+use crate::graph::{E3Node, UnetNode, ValueInfo};
+use crate::manifest::HeadPool;
+use crate::ops::GateChan;
+use crate::plan::{self, Fusions, SlotPlan};
+
+/// The fusions the GPU shaders implement: the conv shader's ELU epilogue.
+const GPU_FUSIONS: Fusions = Fusions {
+    conv_elu: true,
+    ..Fusions::NONE
+};
 
 /// Elementwise shaders loop over their range: this many workgroups at most.
 const MAX_GROUPS: usize = 16384;
@@ -50,70 +58,8 @@ impl std::fmt::Debug for Program {
     }
 }
 
-/// Buffer assignment by liveness: value → slot and slot sizes. `fused[i]`:
-/// node `i` writes node `i + 1`'s output, so its inputs live through `i + 1`.
-fn plan_slots<K>(g: &Graph<K>, keep: &[usize], fused: &[bool]) -> (Vec<usize>, Vec<usize>) {
-    let nv = g.values.len();
-    let mut last_use = vec![0usize; nv];
-    for (i, node) in g.nodes.iter().enumerate() {
-        last_use[node.output] = last_use[node.output].max(i);
-        let until = if fused.get(i).copied().unwrap_or(false) {
-            i + 1
-        } else {
-            i
-        };
-        for &v in &node.inputs {
-            last_use[v] = last_use[v].max(until);
-        }
-    }
-    for &v in keep {
-        last_use[v] = usize::MAX;
-    }
-    let mut of_value = vec![usize::MAX; nv];
-    let mut sizes: Vec<usize> = Vec::new();
-    let mut free: Vec<usize> = Vec::new();
-    let mut take = |len: usize, free: &mut Vec<usize>| {
-        let best = free
-            .iter()
-            .enumerate()
-            .min_by_key(|&(_, &s)| sizes[s].abs_diff(len))
-            .map(|(k, _)| k);
-        let s = match best {
-            Some(k) => free.swap_remove(k),
-            None => {
-                sizes.push(0);
-                sizes.len() - 1
-            }
-        };
-        sizes[s] = sizes[s].max(len);
-        s
-    };
-    of_value[g.input] = take(g.values[g.input].len(), &mut free);
-    for (i, node) in g.nodes.iter().enumerate() {
-        // Taken before the inputs are released: an op never writes over its inputs.
-        if of_value[node.output] == usize::MAX {
-            of_value[node.output] = take(g.values[node.output].len(), &mut free);
-        }
-        let mut done = node.inputs.clone();
-        done.push(node.output);
-        done.sort_unstable();
-        done.dedup();
-        for v in done {
-            if last_use[v] == i {
-                free.push(of_value[v]);
-            }
-        }
-    }
-    (of_value, sizes)
-}
-
 fn groups_for(items: usize) -> u32 {
     items.div_ceil(WG).clamp(1, MAX_GROUPS) as u32
-}
-
-fn tensor<'a>(b: &'a Bundle, name: &str) -> &'a [f32] {
-    // Bundle::load has checked that every tensor a graph names exists.
-    b.tensor(name).map_or(&[], |t| &t.data[..])
 }
 
 fn voxels(v: &ValueInfo) -> usize {
@@ -258,13 +204,8 @@ impl Builder<'_> {
     }
 }
 
-fn builder<'c, K>(
-    ctx: &'c mut Context,
-    g: &Graph<K>,
-    keep: &[usize],
-    fused: &[bool],
-) -> Builder<'c> {
-    let (of_value, sizes) = plan_slots(g, keep, fused);
+fn builder(ctx: &mut Context, plan: SlotPlan) -> Builder<'_> {
+    let SlotPlan { of_value, sizes } = plan;
     let slots = sizes
         .iter()
         .enumerate()
@@ -283,36 +224,18 @@ fn builder<'c, K>(
 impl Program {
     /// The U-Net. `keep_all` keeps every value readable (tests), unfused.
     pub fn unet(ctx: &mut Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
-        let g = &bundle.unet;
-        let probs = bundle.unet_probs;
+        let g = &bundle.unet.graph;
+        let probs = bundle.unet.probs;
         let keep: Vec<usize> = if keep_all {
             (0..g.values.len()).collect()
         } else {
             vec![probs]
         };
-        // A conv whose only reader is the next op, an ELU, writes the ELU's value.
-        let fuse: Vec<bool> = (0..g.nodes.len())
-            .map(|i| {
-                let n = &g.nodes[i];
-                !keep_all
-                    && matches!(n.kind, UnetNode::Conv { .. })
-                    && g.nodes.get(i + 1).is_some_and(|m| {
-                        matches!(m.kind, UnetNode::Elu { .. }) && m.inputs == [n.output]
-                    })
-                    && n.output != probs
-                    && g.nodes
-                        .iter()
-                        .filter(|m| m.inputs.contains(&n.output))
-                        .count()
-                        == 1
-            })
-            .collect();
-        let mut b = builder(ctx, g, &keep, &fuse);
-        let mut skip = false;
-        for (i, node) in g.nodes.iter().enumerate() {
-            if std::mem::take(&mut skip) {
-                continue;
-            }
+        let tensor = |name: &str| bundle.weights.data(name);
+        let schedule = plan::unet_schedule(g, &keep, GPU_FUSIONS);
+        let mut b = builder(ctx, schedule.slots);
+        for step in &schedule.steps {
+            let node = &step.node;
             let iv = &g.values[node.inputs[0]];
             let ov = &g.values[node.output];
             let (x, y) = (node.inputs[0], node.output);
@@ -324,23 +247,15 @@ impl Program {
                     c_in,
                     c_out,
                 } => {
-                    let (out, elu) =
-                        match (fuse[i], g.nodes.get(i + 1).map(|m| (&m.kind, m.output))) {
-                            (true, Some((UnetNode::Elu { alpha }, next))) => {
-                                skip = true;
-                                (next, Some(*alpha))
-                            }
-                            _ => (y, None),
-                        };
                     let w = ConvWeights {
-                        weight: tensor(bundle, weight),
+                        weight: tensor(weight),
                         self_connection: None,
-                        bias: bias.as_deref().map(|n| tensor(bundle, n)),
+                        bias: bias.as_deref().map(tensor),
                         c_out: *c_out,
                         c_in: *c_in,
                         k: *k,
                     };
-                    b.conv(w, None, x, out, iv.dims, elu)?;
+                    b.conv(w, None, x, y, iv.dims, step.elu)?;
                 }
                 UnetNode::Elu { alpha } => {
                     let n = ov.len() as u32;
@@ -354,8 +269,8 @@ impl Program {
                     )?;
                 }
                 UnetNode::Affine { scale, shift } => {
-                    let mut a = tensor(bundle, scale).to_vec();
-                    a.extend_from_slice(tensor(bundle, shift));
+                    let mut a = tensor(scale).to_vec();
+                    a.extend_from_slice(tensor(shift));
                     let ab = b.ctx.storage("affine", &a);
                     let ab = b.own(ab);
                     b.push(
@@ -416,17 +331,19 @@ impl Program {
 
     /// The E3CNN. `keep_all` keeps every value readable (tests).
     pub fn e3cnn(ctx: &mut Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
-        let g = &bundle.e3cnn;
-        let out = bundle.e3cnn_output;
+        let g = &bundle.e3cnn.graph;
+        let out = bundle.e3cnn.output;
         let keep: Vec<usize> = if keep_all {
             (0..g.values.len()).collect()
         } else {
             vec![out]
         };
-        let mut b = builder(ctx, g, &keep, &[]);
-        for node in &g.nodes {
-            let Node { inputs, output, .. } = node;
-            let (x, y) = (inputs[0], *output);
+        let tensor = |name: &str| bundle.weights.data(name);
+        let schedule = plan::e3_schedule(g, &keep, GPU_FUSIONS);
+        let mut b = builder(ctx, schedule.slots);
+        for step in &schedule.steps {
+            let node = &step.node;
+            let (x, y) = (node.inputs[0], node.output);
             let iv = &g.values[x];
             let n = voxels(iv);
             match &node.kind {
@@ -440,12 +357,12 @@ impl Program {
                     ..
                 } => {
                     // Parity classes contiguous, so a channel tile shares its zero blocks.
-                    let keys = crate::net::class_keys(irreps_out);
+                    let keys = plan::class_keys(irreps_out);
                     let mut order: Vec<usize> = (0..irreps_out.dim()).collect();
                     order.sort_by_key(|&c| keys[c]);
                     let w = ConvWeights {
-                        weight: tensor(bundle, kernel),
-                        self_connection: Some(tensor(bundle, self_connection)),
+                        weight: tensor(kernel),
+                        self_connection: Some(tensor(self_connection)),
                         bias: None,
                         c_out: irreps_out.dim(),
                         c_in: irreps_in.dim(),
@@ -459,28 +376,22 @@ impl Program {
                     weight,
                     bias,
                 } => {
-                    let (w, bs) = (tensor(bundle, weight), tensor(bundle, bias));
-                    let mut table: Vec<u32> = Vec::new();
-                    let mut ib = 0;
-                    let copies: Vec<_> = irreps.copies().collect();
-                    for (u, (offset, ir)) in copies.iter().enumerate() {
-                        let bias = if ir.is_scalar() {
-                            ib += 1;
-                            bs[ib - 1]
-                        } else {
-                            0.0
-                        };
-                        table.extend([
-                            *offset as u32,
-                            ir.dim() as u32,
-                            u32::from(ir.is_scalar()),
-                            0,
-                            w[u].to_bits(),
-                            bias.to_bits(),
-                            0,
-                            0,
-                        ]);
-                    }
+                    let copies = plan::norm_copies(irreps, tensor(weight), tensor(bias));
+                    let table: Vec<u32> = copies
+                        .iter()
+                        .flat_map(|c| {
+                            [
+                                c.copy.offset as u32,
+                                c.copy.dim as u32,
+                                u32::from(c.copy.scalar),
+                                0,
+                                c.weight.to_bits(),
+                                c.bias.unwrap_or(0.0).to_bits(),
+                                0,
+                                0,
+                            ]
+                        })
+                        .collect();
                     let nc = copies.len();
                     let nch = (n / 4096).clamp(1, 64);
                     let tb = b.ctx.storage("norm table", &table);
@@ -513,7 +424,7 @@ impl Program {
                         [vx, Some(sb), None, Some(tb)],
                         [nc.div_ceil(64) as u32, 1, 1],
                     )?;
-                    let max_dim = copies.iter().map(|(_, r)| r.dim()).max().unwrap_or(1);
+                    let max_dim = copies.iter().map(|c| c.copy.dim).max().unwrap_or(1);
                     b.push(
                         shaders::E3,
                         "",
@@ -551,9 +462,9 @@ impl Program {
                     )?;
                 }
                 E3Node::Pool { irreps } => {
-                    let table: Vec<u32> = irreps
-                        .copies()
-                        .flat_map(|(o, r)| [o as u32, r.dim() as u32, u32::from(r.is_scalar()), 0])
+                    let table: Vec<u32> = plan::irrep_copies(irreps)
+                        .iter()
+                        .flat_map(|c| [c.offset as u32, c.dim as u32, u32::from(c.scalar), 0])
                         .collect();
                     let nc = table.len() / 4;
                     let tb = b.ctx.storage("pool table", &table);
@@ -677,42 +588,15 @@ impl Program {
 }
 
 /// Per output channel of a gate: (kind 0 relu / 1 tanh / 2 gated, source, gate, 0).
-fn gate_table(c_out: usize, segments: &[GateSegment]) -> Vec<u32> {
-    let mut t = vec![[0u32; 4]; c_out];
-    for seg in segments {
-        match *seg {
-            GateSegment::Scalar {
-                act,
-                in_start,
-                out_start,
-                count,
-            } => {
-                for j in 0..count {
-                    let kind = match act {
-                        ScalarAct::Relu => 0,
-                        ScalarAct::Tanh => 1,
-                    };
-                    t[out_start + j] = [kind, (in_start + j) as u32, 0, 0];
-                }
-            }
-            GateSegment::Gated {
-                l,
-                mul,
-                in_start,
-                gate_start,
-                out_start,
-            } => {
-                let d = 2 * l as usize + 1;
-                for u in 0..mul {
-                    for m in 0..d {
-                        t[out_start + u * d + m] =
-                            [2, (in_start + u * d + m) as u32, (gate_start + u) as u32, 0];
-                    }
-                }
-            }
-        }
-    }
-    t.into_iter().flatten().collect()
+fn gate_table(c_out: usize, segments: &[crate::manifest::GateSegment]) -> Vec<u32> {
+    plan::gate_chans(c_out, segments)
+        .into_iter()
+        .flat_map(|c| match c {
+            GateChan::Relu { src } => [0, src as u32, 0, 0],
+            GateChan::Tanh { src } => [1, src as u32, 0, 0],
+            GateChan::Gated { src, gate } => [2, src as u32, gate as u32, 0],
+        })
+        .collect()
 }
 
 /// One convolution as its own program (tests against the CPU conv).
