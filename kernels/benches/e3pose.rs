@@ -14,8 +14,9 @@
 
 use std::time::Instant;
 
-use e3pose_kernels::conv::{ConvScratch, Isa, Mode, PackedConv};
-use e3pose_kernels::winograd::{Algorithm, ConvOp, ConvOpScratch};
+use e3pose_kernels::conv::{
+    Algorithm, ConvOp, ConvOpScratch, ConvScratch, ConvSpec, Isa, Mode, PackedConv,
+};
 use e3pose_kernels::{Bundle, E3Cnn, UNet};
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
@@ -125,7 +126,7 @@ fn main() {
     let w = rand_vec(ci * co * pk * pk * pk, 3);
     let x = rand_vec(ci * d.iter().product::<usize>(), 4);
     let mut y = vec![0.0f32; co * d.iter().product::<usize>()];
-    let probe = PackedConv::new(&w, None, None, co, ci, pk, None);
+    let probe = PackedConv::new(&ConvSpec::new(&w, co, ci, pk));
     let mut sc = ConvScratch::default();
     let mut ours = Series::new(
         "probe: our kernel, dense conv 60->72 k5 16^3".to_string(),
@@ -294,7 +295,7 @@ fn conv_modes(rounds: usize) {
         .map(|(name, m, isa)| {
             (
                 name.to_string(),
-                PackedConv::new(&w, None, None, co, ci, k, None)
+                PackedConv::new(&ConvSpec::new(&w, co, ci, k))
                     .with_mode(m)
                     .with_isa(isa),
             )
@@ -304,28 +305,9 @@ fn conv_modes(rounds: usize) {
             .iter()
             .map(|(m, _)| Series::new(format!("conv {ci}->{co} k{k} {d}^3 {m}"), fl))
             .collect();
-        let wino = ConvOp::new(
-            &w,
-            None,
-            None,
-            co,
-            ci,
-            k,
-            None,
-            dims,
-            Some(Algorithm::Winograd3d),
-        );
-        let wino2 = ConvOp::new(
-            &w,
-            None,
-            None,
-            co,
-            ci,
-            k,
-            None,
-            dims,
-            Some(Algorithm::Winograd2d),
-        );
+        let spec = ConvSpec::new(&w, co, ci, k);
+        let wino = ConvOp::new(&spec, dims, Some(Algorithm::Winograd3d));
+        let wino2 = ConvOp::new(&spec, dims, Some(Algorithm::Winograd2d));
         let mut ws2 = Series::new(
             format!("conv {ci}->{co} k{k} {d}^3 Winograd-2D F(2x2,{k}x{k})"),
             fl,

@@ -28,7 +28,7 @@
 //! E3CNN the channel pairs that the parity selection rules zero are never
 //! multiplied (72% of the dense work is issued), and the 5-tap convs on
 //! planes of 16² and up run as Winograd F(2×2, 5×5) in (x, y) with the same
-//! register tiles along z ([`winograd::Winograd2d`], 45 instead of 125
+//! register tiles along z ([`conv::Winograd2d`], 45 instead of 125
 //! multiply-adds per voxel and channel pair). A full 3D Winograd is there
 //! too, opt-in (memory-bound on 2 cores). Norms, gates, pools, the heads and
 //! the U-Net ops are in [`ops`]; conv+ELU pairs of the U-Net are fused. All
@@ -48,8 +48,6 @@ pub mod net;
 pub mod ops;
 pub(crate) mod plan;
 pub mod stage;
-pub mod tapwise;
-pub mod winograd;
 
 pub use backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 pub use bundle::{Bundle, BundleError, InstructionFault, Tensor};

@@ -4,12 +4,11 @@
 //! GPU shares); this backend fuses everything the plan offers.
 
 use crate::bundle::{Bundle, Weights};
-use crate::conv::Epilogue;
+use crate::conv::{Algorithm, ConvOp, ConvOpScratch, ConvSpec, Epilogue};
 use crate::graph::{E3Graph, E3Node, Graph, MAX_INPUTS, Node, UnetGraph, UnetNode, ValueInfo};
 use crate::manifest::HeadPool;
 use crate::ops::{self, GateChan, IrrepCopy, NormCopy};
 use crate::plan::{self, E3Step, Fusions, UnetStep};
-use crate::winograd::{Algorithm, ConvOp, ConvOpScratch};
 
 /// Called after every op with the value it defined.
 pub type Observer<'a> = &'a mut dyn FnMut(&ValueInfo, &[f32]);
@@ -131,17 +130,11 @@ impl UNet {
                     c_in,
                     c_out,
                 } => {
-                    let conv = ConvOp::new(
-                        tensor(weight),
-                        None,
-                        bias.as_deref().map(tensor),
-                        *c_out,
-                        *c_in,
-                        *k,
-                        None,
-                        graph.values[n.inputs[0]].dims,
-                        algorithm,
-                    );
+                    let spec = ConvSpec {
+                        bias: bias.as_deref().map(tensor),
+                        ..ConvSpec::new(tensor(weight), *c_out, *c_in, *k)
+                    };
+                    let conv = ConvOp::new(&spec, graph.values[n.inputs[0]].dims, algorithm);
                     macs += conv.macs();
                     UnetOpC::Conv(Box::new(conv))
                 }
@@ -445,17 +438,12 @@ impl E3Cnn {
                     let weight = without_zero_inputs(tensor(kernel), irreps_out.dim(), zero_in);
                     let centre =
                         without_zero_inputs(tensor(self_connection), irreps_out.dim(), zero_in);
-                    let conv = ConvOp::new(
-                        &weight,
-                        Some(&centre),
-                        None,
-                        irreps_out.dim(),
-                        irreps_in.dim(),
-                        *k,
-                        Some((&ki, &ko)),
-                        graph.values[n.inputs[0]].dims,
-                        algorithm,
-                    );
+                    let spec = ConvSpec {
+                        centre: Some(&centre),
+                        classes: Some((&ki, &ko)),
+                        ..ConvSpec::new(&weight, irreps_out.dim(), irreps_in.dim(), *k)
+                    };
+                    let conv = ConvOp::new(&spec, graph.values[n.inputs[0]].dims, algorithm);
                     macs += conv.macs();
                     macs_dense += conv.dense_macs();
                     E3OpC::Conv(Box::new(conv))

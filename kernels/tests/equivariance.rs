@@ -161,7 +161,7 @@ fn winograd_2d_and_tapwise_networks_are_equivariant_too() {
     // plans its positions per tap: permutations that move z into the plane
     // check that each still computes the same convolution.
     use e3pose_kernels::E3Cnn;
-    use e3pose_kernels::winograd::Algorithm;
+    use e3pose_kernels::conv::Algorithm;
     let bundle = Bundle::load(bundle_dir()).expect("fixture bundle loads");
     for algo in [Algorithm::Winograd2d, Algorithm::Tapwise] {
         let mut net = E3Cnn::with_algorithm(&bundle, Some(algo));

@@ -180,7 +180,7 @@ fn e3cnn_matches_golden() {
 /// tap-wise path (the default on grids of side 8 and less).
 #[test]
 fn e3cnn_matches_golden_with_winograd_and_tapwise() {
-    use e3pose_kernels::winograd::Algorithm;
+    use e3pose_kernels::conv::Algorithm;
     for (dir, golden) in fixtures() {
         eprintln!("== {}", dir.display());
         let bundle = Bundle::load(&dir).expect("golden bundle loads");

@@ -9,9 +9,9 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use e3pose_kernels::gpu::conv::{ConvWeights, TileShape};
+use e3pose_kernels::conv::{ConvOp, ConvSpec};
+use e3pose_kernels::gpu::conv::TileShape;
 use e3pose_kernels::gpu::{self, shaders};
-use e3pose_kernels::winograd::ConvOp;
 use e3pose_kernels::{
     AdapterPolicy, Backend, BackendKind, Bundle, CpuBackend, E3Cnn, Engine, GpuBackend,
     KernelError, UNet,
@@ -322,21 +322,17 @@ fn convolutions_match_cpu_across_shapes() {
         let n: usize = dims.iter().product();
         let x: Vec<f32> = noise(c_in * n, 400 + case as u64);
         let sc = (case % 2 == 0).then_some(&self_conn[..]);
-        let weights = ConvWeights {
-            weight: &w,
-            self_connection: sc,
+        let spec = ConvSpec {
+            centre: sc,
             bias: Some(&bias),
-            c_out,
-            c_in,
-            k,
+            ..ConvSpec::new(&w, c_out, c_in, k)
         };
-        let got = match gpu::conv3d_once(AdapterPolicy::Any, weights, &x, dims, elu.then_some(1.0))
-        {
+        let got = match gpu::conv3d_once(AdapterPolicy::Any, &spec, &x, dims, elu.then_some(1.0)) {
             Ok(v) => v,
             Err(e) if !adapter_required(&e) => return,
             Err(e) => panic!("{e}"),
         };
-        let op = ConvOp::new(&w, sc, Some(&bias), c_out, c_in, k, None, dims, None);
+        let op = ConvOp::new(&spec, dims, None);
         let mut want = vec![0.0f32; c_out * n];
         let mut scratch = Default::default();
         op.forward_elu(&x, dims, &mut want, &mut scratch, elu.then_some(1.0));

@@ -2,11 +2,12 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use e3pose_kernels::conv::{ConvScratch, Epilogue, Isa, Mode, PackedConv};
+use e3pose_kernels::conv::{
+    ConvScratch, ConvSpec, Epilogue, Isa, Mode, PackedConv, TapConv, TapScratch, Winograd2d,
+    Winograd2dScratch, Winograd3d, Winograd3dScratch,
+};
 use e3pose_kernels::manifest::HeadPool;
 use e3pose_kernels::ops::{self, GateChan, IrrepCopy, NormCopy};
-use e3pose_kernels::tapwise::{TapConv, TapScratch};
-use e3pose_kernels::winograd::{Winograd2d, Winograd2dScratch, WinogradConv, WinogradScratch};
 
 struct Rng(u64);
 impl Rng {
@@ -145,18 +146,17 @@ fn check_conv(
     let cases = [Isa::Avx512, Isa::Avx2, Isa::Generic]
         .into_iter()
         .flat_map(|i| [(i, Mode::Direct), (i, Mode::Packed)]);
+    let spec = ConvSpec {
+        weight: &w,
+        centre: Some(&centre_z),
+        bias: bias.then_some(&b[..]),
+        c_out: co,
+        c_in: ci,
+        k,
+        classes: Some((&ki, &ko)),
+    };
     for (isa, mode) in cases {
-        let conv = PackedConv::new(
-            &w,
-            Some(&centre_z),
-            bias.then_some(&b[..]),
-            co,
-            ci,
-            k,
-            Some((&ki, &ko)),
-        )
-        .with_isa(isa)
-        .with_mode(mode);
+        let conv = PackedConv::new(&spec).with_isa(isa).with_mode(mode);
         if zero_blocks && co >= 48 {
             // Groups of 12 rows align with the classes: only allowed pairs are issued.
             assert!(
@@ -174,19 +174,9 @@ fn check_conv(
             "conv {ci}->{co} k{k} {d:?} {isa:?} {mode:?}: rel err {e:.2e}"
         );
         if mode == Mode::Direct && d.iter().all(|v| v % 2 == 0) && (k == 3 || k == 5) {
-            let wino = WinogradConv::new(
-                &w,
-                Some(&centre_z),
-                bias.then_some(&b[..]),
-                co,
-                ci,
-                k,
-                conv.in_order().to_vec(),
-                &conv.group_plan(),
-            )
-            .with_isa(isa);
+            let wino = Winograd3d::new(&spec).with_isa(isa);
             let mut wout = vec![f32::NAN; co * n];
-            let mut ws = WinogradScratch::default();
+            let mut ws = Winograd3dScratch::default();
             wino.forward(&x, d, &mut wout, &mut ws);
             let e = max_rel(&wout, &want);
             eprintln!("winograd {ci}->{co} k{k} {d:?} {isa:?}: rel err {e:.2e}");
@@ -196,17 +186,7 @@ fn check_conv(
             );
         }
         if mode == Mode::Direct && Winograd2d::supports(d) && (k == 3 || k == 5) {
-            let w2 = Winograd2d::new(
-                &w,
-                Some(&centre_z),
-                bias.then_some(&b[..]),
-                co,
-                ci,
-                k,
-                conv.in_order().to_vec(),
-                &conv.group_plan(),
-            )
-            .with_isa(isa);
+            let w2 = Winograd2d::new(&spec).with_isa(isa);
             let mut wout = vec![f32::NAN; co * n];
             let mut ws = Winograd2dScratch::default();
             w2.forward(&x, d, &mut wout, &mut ws);
@@ -218,18 +198,7 @@ fn check_conv(
             );
         }
         if mode == Mode::Direct {
-            let tap = TapConv::new(
-                &w,
-                Some(&centre_z),
-                bias.then_some(&b[..]),
-                co,
-                ci,
-                k,
-                Some((&ki, &ko)),
-                d,
-                conv.in_order().to_vec(),
-            )
-            .with_isa(isa);
+            let tap = TapConv::new(&spec, d).with_isa(isa);
             let mut ts = TapScratch::default();
             // Split as a U-Net concat would be: the parts are read in place.
             let cut = (ci / 2) * n;
@@ -276,7 +245,7 @@ fn tapwise_conv_issues_only_taps_that_reach_the_grid() {
     let mut rng = Rng(41);
     let w = rng.vec(co * ci * k * k * k);
     let x = rng.vec(ci * 64);
-    let tap = TapConv::new(&w, None, None, co, ci, k, None, d, (0..ci).collect());
+    let tap = TapConv::new(&ConvSpec::new(&w, co, ci, k), d);
     let dense = co * ci * 125 * 64;
     let ratio = tap.macs() as f64 / dense as f64;
     assert!((0.343..0.36).contains(&ratio), "issued {ratio:.3} of dense");
@@ -684,9 +653,11 @@ fn conv_skips_taps_that_are_zero_for_every_channel_pair() {
     let want = naive_conv(&x, &w, Some(&b), ci, co, k, d);
     for isa in [Isa::Avx512, Isa::Avx2, Isa::Generic] {
         for mode in [Mode::Direct, Mode::Packed] {
-            let conv = PackedConv::new(&w, None, Some(&b), co, ci, k, None)
-                .with_mode(mode)
-                .with_isa(isa);
+            let spec = ConvSpec {
+                bias: Some(&b),
+                ..ConvSpec::new(&w, co, ci, k)
+            };
+            let conv = PackedConv::new(&spec).with_mode(mode).with_isa(isa);
             assert_eq!(conv.live_taps(), taps - dead.len());
             let mut out = vec![0.0; co * n];
             conv.forward(&x, d, &mut out, &mut ConvScratch::default());

@@ -8,6 +8,8 @@
 //! channel's weights is one contiguous read, and 4 output channels load as
 //! one vec4. An E3CNN self-connection is added to the kernel's centre tap.
 
+use crate::conv::ConvSpec;
+
 /// Workgroup memory the conv shader may use (the WebGPU default limit).
 const SHARED_FLOATS: usize = 16384 / 4;
 pub const NO_CHANNEL: u32 = u32::MAX;
@@ -84,42 +86,34 @@ pub struct PackedConvGpu {
     pub macs_per_voxel: usize,
 }
 
-/// The conv's inputs: `weight` `[c_out, c_in, k, k, k]`, optional
-/// self-connection `[c_out, c_in]` and bias `[c_out]`.
-#[derive(Debug, Clone, Copy)]
-pub struct ConvWeights<'a> {
-    pub weight: &'a [f32],
-    pub self_connection: Option<&'a [f32]>,
-    pub bias: Option<&'a [f32]>,
-    pub c_out: usize,
-    pub c_in: usize,
-    pub k: usize,
-}
-
 impl PackedConvGpu {
-    /// Packs `w` for inputs of `dims`; `order` is the output channel order
-    /// of the tiles (identity when `None`).
-    pub fn new(w: ConvWeights<'_>, order: Option<&[usize]>, dims: [usize; 3]) -> Self {
-        let ConvWeights {
+    /// Packs the conv of `spec` for inputs of `dims`. Output channels fill
+    /// the tiles in the order of the spec's output classes (stable; the
+    /// identity without classes), so a tile never mixes parity classes.
+    pub fn new(spec: &ConvSpec<'_>, dims: [usize; 3]) -> Self {
+        let ConvSpec {
             weight,
-            self_connection,
+            centre,
             bias,
             c_out,
             c_in,
             k,
-        } = w;
+            classes,
+        } = *spec;
         let k3 = k * k * k;
-        let centre = (k / 2) * k * k + (k / 2) * k + k / 2;
+        let centre_tap = spec.centre_tap();
         let mut dense = weight.to_vec();
-        if let Some(s) = self_connection {
+        if let Some(s) = centre {
             for co in 0..c_out {
                 for ci in 0..c_in {
-                    dense[(co * c_in + ci) * k3 + centre] += s[co * c_in + ci];
+                    dense[(co * c_in + ci) * k3 + centre_tap] += s[co * c_in + ci];
                 }
             }
         }
-        let identity: Vec<usize> = (0..c_out).collect();
-        let order = order.unwrap_or(&identity);
+        let mut order: Vec<usize> = (0..c_out).collect();
+        if let Some((_, ko)) = classes {
+            order.sort_by_key(|&c| ko[c]);
+        }
         let shape = TileShape::choose(k, c_out, dims);
         let tco = shape.tco;
         let ntiles = c_out.div_ceil(tco);
@@ -211,34 +205,18 @@ mod tests {
         let mut w = vec![0.0f32; 2 * 2 * 27];
         w[27] = 1.0; // co 0, ci 1
         w[2 * 27 + 5] = 2.0; // co 1, ci 0
-        let p = PackedConvGpu::new(
-            ConvWeights {
-                weight: &w,
-                self_connection: None,
-                bias: None,
-                c_out: 2,
-                c_in: 2,
-                k,
-            },
-            Some(&[1, 0]),
-            [8, 8, 8],
-        );
+        // Output 1 first: its class key is the smaller.
+        let classes: (&[u8], &[u8]) = (&[0, 0], &[1, 0]);
+        let spec = ConvSpec {
+            classes: Some(classes),
+            ..ConvSpec::new(&w, 2, 2, k)
+        };
+        let p = PackedConvGpu::new(&spec, [8, 8, 8]);
         assert_eq!(p.tiles.len(), 1);
         assert_eq!(p.macs_per_voxel, 2 * 2 * 27);
         assert_eq!(&p.comap[..3], &[1, 0, NO_CHANNEL]);
         // A tile of output 0 alone would list input 1 only.
-        let solo = PackedConvGpu::new(
-            ConvWeights {
-                weight: &w[..54],
-                self_connection: None,
-                bias: None,
-                c_out: 1,
-                c_in: 2,
-                k,
-            },
-            None,
-            [8, 8, 8],
-        );
+        let solo = PackedConvGpu::new(&ConvSpec::new(&w[..54], 1, 2, k), [8, 8, 8]);
         assert_eq!(solo.macs_per_voxel, 27);
         assert_eq!(solo.cis[0], 1);
     }

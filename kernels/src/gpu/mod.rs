@@ -112,13 +112,13 @@ impl GpuBackend {
 /// `input` is `[c_in, X, Y, Z]`, the result `[c_out, X, Y, Z]`.
 pub fn conv3d_once(
     policy: AdapterPolicy,
-    weights: conv::ConvWeights<'_>,
+    spec: &crate::conv::ConvSpec<'_>,
     input: &[f32],
     dims: [usize; 3],
     elu: Option<f32>,
 ) -> Result<Vec<f32>, KernelError> {
     let mut ctx = Context::new(policy)?;
-    let out = net::conv_once(&mut ctx, weights, input, dims, elu)?;
+    let out = net::conv_once(&mut ctx, spec, input, dims, elu)?;
     ctx.check()?;
     Ok(out)
 }

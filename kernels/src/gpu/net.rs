@@ -8,8 +8,9 @@ use std::collections::HashMap;
 
 use crate::backend::KernelError;
 use crate::bundle::Bundle;
+use crate::conv::ConvSpec;
 use crate::gpu::context::{Context, shaders};
-use crate::gpu::conv::{ConvWeights, PackedConvGpu};
+use crate::gpu::conv::PackedConvGpu;
 use crate::graph::{E3Node, UnetNode, ValueInfo};
 use crate::manifest::HeadPool;
 use crate::ops::GateChan;
@@ -124,14 +125,13 @@ impl Builder<'_> {
 
     fn conv(
         &mut self,
-        w: ConvWeights<'_>,
-        order: Option<&[usize]>,
+        spec: &ConvSpec<'_>,
         input: usize,
         output: usize,
         dims: [usize; 3],
         elu: Option<f32>,
     ) -> Result<(), KernelError> {
-        let p = PackedConvGpu::new(w, order, dims);
+        let p = PackedConvGpu::new(spec, dims);
         let s = p.shape;
         let tiles = [
             dims[0].div_ceil(s.tx),
@@ -247,15 +247,11 @@ impl Program {
                     c_in,
                     c_out,
                 } => {
-                    let w = ConvWeights {
-                        weight: tensor(weight),
-                        self_connection: None,
+                    let spec = ConvSpec {
                         bias: bias.as_deref().map(tensor),
-                        c_out: *c_out,
-                        c_in: *c_in,
-                        k: *k,
+                        ..ConvSpec::new(tensor(weight), *c_out, *c_in, *k)
                     };
-                    b.conv(w, None, x, y, iv.dims, step.elu)?;
+                    b.conv(&spec, x, y, iv.dims, step.elu)?;
                 }
                 UnetNode::Elu { alpha } => {
                     let n = ov.len() as u32;
@@ -357,18 +353,13 @@ impl Program {
                     ..
                 } => {
                     // Parity classes contiguous, so a channel tile shares its zero blocks.
-                    let keys = plan::class_keys(irreps_out);
-                    let mut order: Vec<usize> = (0..irreps_out.dim()).collect();
-                    order.sort_by_key(|&c| keys[c]);
-                    let w = ConvWeights {
-                        weight: tensor(kernel),
-                        self_connection: Some(tensor(self_connection)),
-                        bias: None,
-                        c_out: irreps_out.dim(),
-                        c_in: irreps_in.dim(),
-                        k: *k,
+                    let (ki, ko) = (plan::class_keys(irreps_in), plan::class_keys(irreps_out));
+                    let spec = ConvSpec {
+                        centre: Some(tensor(self_connection)),
+                        classes: Some((&ki, &ko)),
+                        ..ConvSpec::new(tensor(kernel), irreps_out.dim(), irreps_in.dim(), *k)
                     };
-                    b.conv(w, Some(&order), x, y, iv.dims, None)?;
+                    b.conv(&spec, x, y, iv.dims, None)?;
                 }
                 E3Node::Norm {
                     irreps,
@@ -602,7 +593,7 @@ fn gate_table(c_out: usize, segments: &[crate::manifest::GateSegment]) -> Vec<u3
 /// One convolution as its own program (tests against the CPU conv).
 pub(crate) fn conv_once(
     ctx: &mut Context,
-    w: ConvWeights<'_>,
+    spec: &ConvSpec<'_>,
     input: &[f32],
     dims: [usize; 3],
     elu: Option<f32>,
@@ -610,12 +601,12 @@ pub(crate) fn conv_once(
     let values = vec![
         ValueInfo {
             name: "input".into(),
-            channels: w.c_in,
+            channels: spec.c_in,
             dims,
         },
         ValueInfo {
             name: "output".into(),
-            channels: w.c_out,
+            channels: spec.c_out,
             dims,
         },
     ];
@@ -631,7 +622,7 @@ pub(crate) fn conv_once(
         of_value: vec![0, 1],
         macs: 0.0,
     };
-    b.conv(w, None, 0, 1, dims, elu)?;
+    b.conv(spec, 0, 1, dims, elu)?;
     let program = b.finish(values, 0, 1, false)?;
     let mut out = Vec::new();
     program.run(ctx, input, &mut out)?;

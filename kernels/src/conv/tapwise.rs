@@ -1,9 +1,9 @@
 //! Tap-by-tap convolution for small grids (the E3CNN's 4³ level; see
-//! [`crate::winograd::TAPWISE_MAX_SIDE`] for where it is the default).
+//! [`super::TAPWISE_MAX_SIDE`] for where it is the default).
 //!
 //! On a 4³ grid a 5³ kernel reads the zero padding in 66% of its (tap,
 //! position) pairs, on 8³ in 39%, and the strip-based paths of
-//! [`crate::conv`] multiply those zeros: a strip of 32 positions almost
+//! [`super::PackedConv`] multiply those zeros: a strip of 32 positions almost
 //! always holds one position that needs every tap. Here the GEMM runs once
 //! per tap over only the output positions whose input lies inside the grid:
 //!
@@ -11,14 +11,16 @@
 //!
 //! with M = the positions of `P_t` (tiles of 12/8/4 rows), N = output
 //! channels (lanes of [`NR`], grouped within the irreps' parity classes so
-//! the zero blocks are skipped as in [`crate::conv`]), K = the group's input
+//! the zero blocks are skipped as in the strip path), K = the group's input
 //! channel range. The accumulators live channels-last (`[position][lane]`),
 //! so a tile's rows are contiguous vectors; every pair issued is a real one.
 
 use rayon::prelude::*;
 
-use crate::conv::{
-    Epilogue, Isa, NR, check_io, microkernel_packed, microkernel8_pub, tile_heights, weight_at,
+use super::ConvSpec;
+use super::microkernel::{
+    Epilogue, Isa, NR, check_io, isa_dispatch, order_by, tile_heights, tile_packed, weight_at,
+    with_mr,
 };
 
 /// Up to `NR` output channels of one parity class, computed together.
@@ -80,25 +82,21 @@ pub struct TapScratch {
 }
 
 impl TapConv {
-    /// Same arguments as [`crate::conv::PackedConv::new`], plus the grid the
-    /// op will run on and the channel order of the input (`in_order`, as the
-    /// direct path chose it).
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        weight: &[f32],
-        centre: Option<&[f32]>,
-        bias: Option<&[f32]>,
-        c_out: usize,
-        c_in: usize,
-        k: usize,
-        classes: Option<(&[u8], &[u8])>,
-        dims: [usize; 3],
-        in_order: Vec<usize>,
-    ) -> Self {
+    /// The spec's convolution planned for inputs of `dims`; the input
+    /// channels are visited in the strip path's order (by input class).
+    pub fn new(spec: &ConvSpec<'_>, dims: [usize; 3]) -> Self {
+        let ConvSpec {
+            c_out,
+            c_in,
+            k,
+            classes,
+            ..
+        } = *spec;
         let all_taps = k * k * k;
-        assert_eq!(weight.len(), c_out * c_in * all_taps, "weight size");
-        assert_eq!(in_order.len(), c_in, "input order size");
-        let w = weight_at(weight, centre, c_in, k);
+        assert_eq!(spec.weight.len(), c_out * c_in * all_taps, "weight size");
+        let in_order: Vec<usize> =
+            classes.map_or_else(|| (0..c_in).collect(), |(ki, _)| order_by(ki));
+        let w = weight_at(spec);
         // Taps that reach at least one position, with a non-zero weight
         // (one pass in storage order: a scan per tap strides through memory).
         let mut nonzero_tap = vec![false; all_taps];
@@ -193,7 +191,7 @@ impl TapConv {
             groups,
             taps,
             tiles,
-            bias: bias.map_or_else(|| vec![0.0; c_out], <[f32]>::to_vec),
+            bias: spec.bias_or_zero(),
             isa: Isa::detect(),
             macs_issued,
         }
@@ -256,7 +254,7 @@ impl TapConv {
             .enumerate()
             .for_each(|(t, ts)| {
                 let planes = (x_n * t / n_threads, x_n * (t + 1) / n_threads);
-                self.run_thread(planes, xcat, n, ts);
+                run_thread(self, planes, xcat, n, ts);
             });
         let threads = &scratch.threads[..n_threads];
         let plane = n / x_n;
@@ -273,27 +271,17 @@ impl TapConv {
             }
         });
     }
-
-    #[allow(unsafe_code)]
-    fn run_thread(&self, planes: (usize, usize), xcat: &[f32], n: usize, ts: &mut TapThread) {
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: entered only after runtime detection of avx512f and
-            // fma on this CPU; the function is otherwise safe code.
-            Isa::Avx512
-                if std::is_x86_feature_detected!("avx512f")
-                    && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_thread_avx512(self, planes, xcat, n, ts) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above, for avx2 and fma.
-            Isa::Avx2
-                if std::is_x86_feature_detected!("avx2")
-                    && std::is_x86_feature_detected!("fma") =>
-            unsafe { run_thread_avx2(self, planes, xcat, n, ts) },
-            _ => run_thread_body::<false>(self, planes, xcat, n, ts),
-        }
-    }
 }
+
+isa_dispatch!(
+    fn run_thread(
+        c: &TapConv,
+        planes: (usize, usize),
+        xcat: &[f32],
+        n: usize,
+        ts: &mut TapThread,
+    ) isa c.isa => run_thread_body
+);
 
 /// The input range (positions in `in_order`) that output channels `chans` read.
 fn lane_range(chans: &[usize], in_order: &[usize], pair_live: &[bool]) -> (usize, usize) {
@@ -376,30 +364,6 @@ fn tap_rows(dims: [usize; 3], d: [isize; 3]) -> TapRows {
     rows
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-fn run_thread_avx512(
-    c: &TapConv,
-    planes: (usize, usize),
-    xcat: &[f32],
-    n: usize,
-    ts: &mut TapThread,
-) {
-    run_thread_body::<true>(c, planes, xcat, n, ts);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn run_thread_avx2(
-    c: &TapConv,
-    planes: (usize, usize),
-    xcat: &[f32],
-    n: usize,
-    ts: &mut TapThread,
-) {
-    run_thread_body::<true>(c, planes, xcat, n, ts);
-}
-
 #[inline(always)]
 fn run_thread_body<const FMA: bool>(
     c: &TapConv,
@@ -460,11 +424,7 @@ fn run_thread_body<const FMA: bool>(
                 let out_rows = &rows.out[r0..r0 + real];
                 let a = &ts.apack[at + (g.ci0 - lo) * mr..at + (g.ci1 - lo) * mr];
                 let acc = &mut ts.acc[..];
-                match mr {
-                    4 => tile::<FMA, 4>(a, b, acc, out_rows, p0, lanes, col),
-                    8 => tile::<FMA, 8>(a, b, acc, out_rows, p0, lanes, col),
-                    _ => tile::<FMA, 12>(a, b, acc, out_rows, p0, lanes, col),
-                }
+                with_mr!(mr, MR => tile::<FMA, MR>(a, b, acc, out_rows, p0, lanes, col));
                 at += kr * mr;
                 r0 += real;
             }
@@ -494,11 +454,7 @@ fn tile<const FMA: bool, const MR: usize>(
             *row = *src;
         }
     }
-    if MR == 8 {
-        microkernel8_pub::<FMA>(a, |k| b.get(k * NR..(k + 1) * NR), &mut acc[..]);
-    } else {
-        microkernel_packed::<FMA, MR>(a, b, &mut acc);
-    }
+    tile_packed::<FMA, MR>(a, b, &mut acc);
     for (row, &p) in acc.iter().zip(out_rows) {
         let p = p - p0;
         if let Some(Ok(dst)) = acc_buf
