@@ -1,9 +1,16 @@
-//! The one interface every compute backend implements.
+//! The one interface every compute backend implements, and why a network
+//! could not run ([`KernelError`]).
+
+use std::time::Duration;
 
 use ndarray::{Array3, Array4};
 use thiserror::Error;
 
-/// Why a network could not run.
+use crate::gpu::{AdapterPolicy, AdapterSummary};
+
+/// Why a network could not run. The input variants ([`Self::InputShape`],
+/// [`Self::NonFiniteInput`]) are the caller's; [`Self::is_input_error`]
+/// tells them from a backend failure, which a fallback may answer instead.
 #[derive(Debug, Error)]
 pub enum KernelError {
     #[error("input has shape {got:?}, the network expects {expected:?}")]
@@ -15,11 +22,89 @@ pub enum KernelError {
     NonFiniteInput,
     #[error("model bundle is invalid: {0}")]
     Bundle(#[from] crate::bundle::BundleError),
+    /// No Vulkan adapter that `policy` allows; `seen` lists every adapter
+    /// there is, best first.
+    #[error("{}", no_adapter_message(.seen))]
+    NoAdapter {
+        policy: AdapterPolicy,
+        seen: Vec<AdapterSummary>,
+    },
+    /// The adapter was there but refused to open a device.
+    #[error("cannot open {adapter}: {message}")]
+    OpenDevice {
+        adapter: Box<AdapterSummary>,
+        message: String,
+    },
+    /// A compute shader entry point failed validation or compilation.
+    #[error("shader {entry} does not compile: {message}")]
+    ShaderCompile {
+        entry: &'static str,
+        message: String,
+    },
+    /// A convolution of `dims` needs more workgroups than one dispatch allows.
+    #[error("a {dims:?} convolution needs more workgroups than a dispatch allows ({limit})")]
+    DispatchLimit { dims: [usize; 3], limit: usize },
+    /// The device reported an error (validation, out of memory) while the
+    /// network was built or run.
+    #[error("the GPU reported an error: {message}")]
+    DeviceFault { message: String },
+    /// The device was lost (driver reset, GPU unplugged, destroyed).
+    #[error("device lost ({reason}): {message}")]
+    DeviceLost { reason: String, message: String },
+    /// The device did not finish a run within this time.
+    #[error("the GPU did not finish a run within {0:?}")]
+    Timeout(Duration),
+    /// Waiting for the device failed for another reason than a timeout.
+    #[error("waiting for the GPU: {message}")]
+    Wait { message: String },
+    /// Mapping or reading the results back to the host failed.
+    #[error("reading results back from the GPU: {message}")]
+    Readback { message: String },
+    /// A network produced an output of the wrong size (a backend bug).
+    #[error("the {net} returned {got} values, expected {expected}")]
+    OutputSize {
+        net: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    /// Intermediate values were asked of a GPU program that reuses buffers.
+    #[error("this GPU program reuses buffers; build it with every value kept")]
+    ValuesNotKept,
+    /// A worker thread could not be started.
+    #[error("cannot spawn thread {name}: {source}")]
+    ThreadSpawn {
+        name: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A failure reported by a caller outside the kernels, named by the
+    /// component (`backend`) that failed. The kernels never return it; the
+    /// server's worker pool builds it when a worker thread cannot be
+    /// spawned (`server/src/worker.rs`), until it moves to
+    /// [`Self::ThreadSpawn`].
     #[error("backend {backend} failed: {reason}")]
     Device {
         backend: &'static str,
         reason: String,
     },
+}
+
+impl KernelError {
+    /// Whether the input was at fault (not the backend).
+    pub fn is_input_error(&self) -> bool {
+        matches!(self, Self::InputShape { .. } | Self::NonFiniteInput)
+    }
+}
+
+fn no_adapter_message(seen: &[AdapterSummary]) -> String {
+    if seen.is_empty() {
+        "no Vulkan adapter found (install a Vulkan driver; for the software rasteriser, \
+         Debian's mesa-vulkan-drivers)"
+            .to_owned()
+    } else {
+        let seen: Vec<String> = seen.iter().map(ToString::to_string).collect();
+        format!("no hardware GPU adapter among: {}", seen.join("; "))
+    }
 }
 
 /// Per-class softmax probabilities, shape `[classes, X, Y, Z]`

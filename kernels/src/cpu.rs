@@ -65,12 +65,17 @@ impl Backend for CpuBackend {
         check_input(input, dims)?;
         let x = input.as_standard_layout();
         let probs = self.unet.forward(x.as_slice().unwrap_or_default(), None);
+        let expected = self.classes * dims.iter().product::<usize>();
+        if probs.len() != expected {
+            return Err(KernelError::OutputSize {
+                net: "U-Net",
+                expected,
+                got: probs.len(),
+            });
+        }
         let probabilities =
             Array4::from_shape_vec((self.classes, dims[0], dims[1], dims[2]), probs.to_vec())
-                .map_err(|e| KernelError::Device {
-                    backend: "cpu",
-                    reason: e.to_string(),
-                })?;
+                .expect("the length was checked");
         Ok(Segmentation { probabilities })
     }
 
@@ -118,9 +123,7 @@ impl GpuWithFallback {
         if let Some(gpu) = self.gpu.as_deref_mut() {
             let reason = match std::panic::catch_unwind(AssertUnwindSafe(|| on_gpu(gpu))) {
                 Ok(Ok(v)) => return Ok(v),
-                Ok(Err(e @ (KernelError::InputShape { .. } | KernelError::NonFiniteInput))) => {
-                    return Err(e);
-                }
+                Ok(Err(e)) if e.is_input_error() => return Err(e),
                 Ok(Err(e)) => e.to_string(),
                 Err(p) => format!(
                     "the GPU path panicked: {}",

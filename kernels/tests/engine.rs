@@ -78,10 +78,13 @@ fn hardware_only_gpu_engine_runs_or_is_refused_with_a_reason() {
             assert_eq!(e.kind(), BackendKind::Gpu);
         }
         None => match got {
-            Err(KernelError::Device {
-                backend: "gpu",
-                reason,
-            }) => {
+            Err(
+                e @ KernelError::NoAdapter {
+                    policy: e3pose_kernels::AdapterPolicy::HardwareOnly,
+                    ..
+                },
+            ) => {
+                let reason = e.to_string();
                 assert!(reason.starts_with("no "), "{reason}");
             }
             other => panic!("expected a refusal, got {other:?}"),

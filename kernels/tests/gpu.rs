@@ -28,7 +28,7 @@ fn tiny() -> Bundle {
 /// The adapter is required unless a developer explicitly says there is none;
 /// any other error fails the test with its own message.
 fn adapter_required(e: &KernelError) -> bool {
-    let missing = e.to_string().contains("no Vulkan adapter");
+    let missing = matches!(e, KernelError::NoAdapter { seen, .. } if seen.is_empty());
     if !missing {
         panic!("GPU backend error: {e}");
     }
@@ -153,9 +153,9 @@ fn every_shader_validates_with_naga() {
 fn adapters_are_listed_best_first() {
     let list = gpu::list_adapters();
     if list.is_empty()
-        && !adapter_required(&KernelError::Device {
-            backend: "gpu",
-            reason: "no adapter listed".into(),
+        && !adapter_required(&KernelError::NoAdapter {
+            policy: AdapterPolicy::Any,
+            seen: Vec::new(),
         })
     {
         return;

@@ -141,10 +141,19 @@ pub fn hardware_adapter() -> Option<AdapterSummary> {
     list_adapters().into_iter().find(|a| !a.software)
 }
 
-fn device_error(reason: impl Into<String>) -> KernelError {
-    KernelError::Device {
-        backend: "gpu",
-        reason: reason.into(),
+/// A device failure seen by a wgpu callback, kept until the next check.
+#[derive(Debug, Clone)]
+enum Fault {
+    Error(String),
+    Lost { reason: String, message: String },
+}
+
+impl From<Fault> for KernelError {
+    fn from(f: Fault) -> Self {
+        match f {
+            Fault::Error(message) => KernelError::DeviceFault { message },
+            Fault::Lost { reason, message } => KernelError::DeviceLost { reason, message },
+        }
     }
 }
 
@@ -161,7 +170,7 @@ pub(crate) struct Context {
     modules: HashMap<String, wgpu::ShaderModule>,
     pipelines: HashMap<(String, &'static str), wgpu::ComputePipeline>,
     /// First uncaptured device error or loss since the last check.
-    fault: Arc<Mutex<Option<String>>>,
+    fault: Arc<Mutex<Option<Fault>>>,
     /// A 16-byte buffer bound where a shader declares a table it does not read.
     pub dummy: wgpu::Buffer,
 }
@@ -179,22 +188,14 @@ impl Context {
     pub fn new(policy: AdapterPolicy) -> Result<Self, KernelError> {
         let instance = instance();
         let adapters = sorted_adapters(&instance);
-        let seen: Vec<String> = adapters
+        let seen: Vec<AdapterSummary> = adapters
             .iter()
-            .map(|a| AdapterSummary::of(&a.get_info()).to_string())
+            .map(|a| AdapterSummary::of(&a.get_info()))
             .collect();
         let adapter = adapters
             .into_iter()
             .find(|a| policy == AdapterPolicy::Any || rank(&a.get_info()) < 4)
-            .ok_or_else(|| {
-                device_error(if seen.is_empty() {
-                    "no Vulkan adapter found (install a Vulkan driver; for the software \
-                     rasteriser, Debian's mesa-vulkan-drivers)"
-                        .to_owned()
-                } else {
-                    format!("no hardware GPU adapter among: {}", seen.join("; "))
-                })
-            })?;
+            .ok_or(KernelError::NoAdapter { policy, seen })?;
         let summary = AdapterSummary::of(&adapter.get_info());
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("e3pose"),
@@ -202,13 +203,16 @@ impl Context {
             required_limits: adapter.limits(),
             ..Default::default()
         }))
-        .map_err(|e| device_error(format!("cannot open {summary}: {e}")))?;
-        let fault: Arc<Mutex<Option<String>>> = Arc::default();
+        .map_err(|e| KernelError::OpenDevice {
+            adapter: Box::new(summary.clone()),
+            message: e.to_string(),
+        })?;
+        let fault: Arc<Mutex<Option<Fault>>> = Arc::default();
         {
             let fault = fault.clone();
             device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
                 if let Ok(mut f) = fault.lock() {
-                    f.get_or_insert_with(|| e.to_string());
+                    f.get_or_insert_with(|| Fault::Error(e.to_string()));
                 }
             }));
         }
@@ -216,7 +220,10 @@ impl Context {
             let fault = fault.clone();
             device.set_device_lost_callback(move |reason, msg| {
                 if let Ok(mut f) = fault.lock() {
-                    f.get_or_insert_with(|| format!("device lost ({reason:?}): {msg}"));
+                    f.get_or_insert_with(|| Fault::Lost {
+                        reason: format!("{reason:?}"),
+                        message: msg,
+                    });
                 }
             });
         }
@@ -267,7 +274,7 @@ impl Context {
     pub fn check(&self) -> Result<(), KernelError> {
         let taken = self.fault.lock().ok().and_then(|mut f| f.take());
         match taken {
-            Some(e) => Err(device_error(e)),
+            Some(f) => Err(f.into()),
             None => Ok(()),
         }
     }
@@ -311,9 +318,10 @@ impl Context {
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
             self.modules.remove(&text);
-            return Err(device_error(format!(
-                "shader {entry} does not compile: {e}"
-            )));
+            return Err(KernelError::ShaderCompile {
+                entry,
+                message: e.to_string(),
+            });
         }
         self.pipelines.insert(key, pipeline.clone());
         Ok(pipeline)
@@ -406,18 +414,33 @@ impl Context {
                 submission_index: Some(index),
                 timeout: Some(RUN_TIMEOUT),
             })
-            .map_err(|e| device_error(format!("waiting for the GPU: {e}")))?;
+            .map_err(|e| match e {
+                wgpu::PollError::Timeout => KernelError::Timeout(RUN_TIMEOUT),
+                other => KernelError::Wait {
+                    message: other.to_string(),
+                },
+            })?;
         self.check()?;
         let status = mapped.lock().ok().and_then(|mut m| m.take());
         match status {
             Some(Ok(())) => {}
-            Some(Err(e)) => return Err(device_error(format!("reading results back: {e}"))),
-            None => return Err(device_error("the GPU never finished the readback")),
+            Some(Err(e)) => {
+                return Err(KernelError::Readback {
+                    message: e.to_string(),
+                });
+            }
+            None => {
+                return Err(KernelError::Readback {
+                    message: "the GPU never finished the readback".to_owned(),
+                });
+            }
         }
         {
-            let view = staging
-                .get_mapped_range(..(4 * len) as u64)
-                .map_err(|e| device_error(format!("reading results back: {e}")))?;
+            let view = staging.get_mapped_range(..(4 * len) as u64).map_err(|e| {
+                KernelError::Readback {
+                    message: e.to_string(),
+                }
+            })?;
             out.clear();
             out.extend(
                 view.chunks_exact(4)

@@ -6,8 +6,10 @@
 //! values whose lifetimes do not overlap. A call uploads the input, records
 //! the whole network into one compute pass, submits once and reads back only
 //! what the pipeline needs (the U-Net's probabilities, the E3CNN's 9 pooled
-//! values). Device errors and device loss come back as
-//! [`KernelError::Device`]; [`crate::Engine`] then carries on with the CPU.
+//! values). Device errors and device loss come back as their own
+//! [`KernelError`] variants ([`KernelError::DeviceFault`],
+//! [`KernelError::DeviceLost`], [`KernelError::Timeout`], …);
+//! [`crate::Engine`] then carries on with the CPU.
 //!
 //! Convolutions ([`conv`]) are direct, tiled in workgroup memory (a halo'd
 //! input block and the weights of a chunk of input channels per stage),
@@ -146,11 +148,16 @@ impl Backend for GpuBackend {
         self.unet
             .run(&self.ctx, x.as_slice().unwrap_or_default(), &mut self.out)?;
         let [a, b, c] = self.unet_dims;
+        let expected = self.classes * a * b * c;
+        if self.out.len() != expected {
+            return Err(KernelError::OutputSize {
+                net: "U-Net",
+                expected,
+                got: self.out.len(),
+            });
+        }
         let probabilities = Array4::from_shape_vec((self.classes, a, b, c), self.out.clone())
-            .map_err(|e| KernelError::Device {
-                backend: "gpu",
-                reason: e.to_string(),
-            })?;
+            .expect("the length was checked");
         Ok(Segmentation { probabilities })
     }
 
@@ -161,9 +168,10 @@ impl Backend for GpuBackend {
             .run(&self.ctx, x.as_slice().unwrap_or_default(), &mut self.out)?;
         let o = &self.out;
         if o.len() != 9 {
-            return Err(KernelError::Device {
-                backend: "gpu",
-                reason: format!("the E3CNN returned {} values, expected 9", o.len()),
+            return Err(KernelError::OutputSize {
+                net: "E3CNN",
+                expected: 9,
+                got: o.len(),
             });
         }
         Ok(RawAxes {

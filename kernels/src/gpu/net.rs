@@ -26,6 +26,8 @@ const GPU_FUSIONS: Fusions = Fusions {
 const MAX_GROUPS: usize = 16384;
 /// Threads per workgroup of the non-conv shaders.
 const WG: usize = 256;
+/// Most workgroups along one dimension of a dispatch (the WebGPU limit).
+const MAX_DISPATCH: usize = 65535;
 
 struct Dispatch {
     pipeline: wgpu::ComputePipeline,
@@ -139,12 +141,10 @@ impl Builder<'_> {
             dims[2].div_ceil(s.tz),
         ];
         let spatial = tiles[0] * tiles[1] * tiles[2];
-        if spatial > 65535 || p.tiles.len() > 65535 {
-            return Err(KernelError::Device {
-                backend: "gpu",
-                reason: format!(
-                    "a {dims:?} convolution needs more workgroups than a dispatch allows"
-                ),
+        if spatial > MAX_DISPATCH || p.tiles.len() > MAX_DISPATCH {
+            return Err(KernelError::DispatchLimit {
+                dims,
+                limit: MAX_DISPATCH,
             });
         }
         self.macs += p.macs_per_voxel as f64 * dims.iter().product::<usize>() as f64;
@@ -547,10 +547,7 @@ impl Program {
         input: &[f32],
     ) -> Result<HashMap<String, Vec<f32>>, KernelError> {
         if !self.keep_all {
-            return Err(KernelError::Device {
-                backend: "gpu",
-                reason: "this program reuses buffers; build it with keep_all".into(),
-            });
+            return Err(KernelError::ValuesNotKept);
         }
         let mut out = Vec::new();
         self.run(ctx, input, &mut out)?;
