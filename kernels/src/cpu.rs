@@ -9,6 +9,7 @@ use crate::bundle::Bundle;
 use crate::conv::Isa;
 use crate::gpu::{AdapterPolicy, AdapterSummary, GpuBackend};
 use crate::net::{E3Cnn, UNet};
+use crate::plan::check_input;
 
 /// Both networks compiled for the CPU, with their buffers.
 #[derive(Debug, Clone)]
@@ -17,17 +18,6 @@ pub struct CpuBackend {
     e3cnn: E3Cnn,
     classes: usize,
     isa: Isa,
-}
-
-fn check_input(input: &Array3<f32>, expected: [usize; 3]) -> Result<(), KernelError> {
-    let got = [input.dim().0, input.dim().1, input.dim().2];
-    if got != expected {
-        return Err(KernelError::InputShape { expected, got });
-    }
-    if input.iter().any(|v| !v.is_finite()) {
-        return Err(KernelError::NonFiniteInput);
-    }
-    Ok(())
 }
 
 impl CpuBackend {
@@ -75,12 +65,17 @@ impl Backend for CpuBackend {
         check_input(input, dims)?;
         let x = input.as_standard_layout();
         let probs = self.unet.forward(x.as_slice().unwrap_or_default(), None);
+        let expected = self.classes * dims.iter().product::<usize>();
+        if probs.len() != expected {
+            return Err(KernelError::OutputSize {
+                net: "U-Net",
+                expected,
+                got: probs.len(),
+            });
+        }
         let probabilities =
             Array4::from_shape_vec((self.classes, dims[0], dims[1], dims[2]), probs.to_vec())
-                .map_err(|e| KernelError::Device {
-                    backend: "cpu",
-                    reason: e.to_string(),
-                })?;
+                .expect("the length was checked");
         Ok(Segmentation { probabilities })
     }
 
@@ -128,9 +123,7 @@ impl GpuWithFallback {
         if let Some(gpu) = self.gpu.as_deref_mut() {
             let reason = match std::panic::catch_unwind(AssertUnwindSafe(|| on_gpu(gpu))) {
                 Ok(Ok(v)) => return Ok(v),
-                Ok(Err(e @ (KernelError::InputShape { .. } | KernelError::NonFiniteInput))) => {
-                    return Err(e);
-                }
+                Ok(Err(e)) if e.is_input_error() => return Err(e),
                 Ok(Err(e)) => e.to_string(),
                 Err(p) => format!(
                     "the GPU path panicked: {}",

@@ -6,8 +6,10 @@
 //! values whose lifetimes do not overlap. A call uploads the input, records
 //! the whole network into one compute pass, submits once and reads back only
 //! what the pipeline needs (the U-Net's probabilities, the E3CNN's 9 pooled
-//! values). Device errors and device loss come back as
-//! [`KernelError::Device`]; [`crate::Engine`] then carries on with the CPU.
+//! values). Device errors and device loss come back as their own
+//! [`KernelError`] variants ([`KernelError::DeviceFault`],
+//! [`KernelError::DeviceLost`], [`KernelError::Timeout`], …);
+//! [`crate::Engine`] then carries on with the CPU.
 //!
 //! Convolutions ([`conv`]) are direct, tiled in workgroup memory (a halo'd
 //! input block and the weights of a chunk of input channels per stage),
@@ -27,6 +29,7 @@ pub use context::{AdapterPolicy, AdapterSummary, hardware_adapter, list_adapters
 
 use crate::backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use crate::bundle::Bundle;
+use crate::plan::check_input;
 use context::Context;
 use net::Program;
 
@@ -40,17 +43,6 @@ pub struct GpuBackend {
     e3_size: usize,
     classes: usize,
     out: Vec<f32>,
-}
-
-fn check_input(input: &Array3<f32>, expected: [usize; 3]) -> Result<(), KernelError> {
-    let got = [input.dim().0, input.dim().1, input.dim().2];
-    if got != expected {
-        return Err(KernelError::InputShape { expected, got });
-    }
-    if input.iter().any(|v| !v.is_finite()) {
-        return Err(KernelError::NonFiniteInput);
-    }
-    Ok(())
 }
 
 impl GpuBackend {
@@ -122,13 +114,13 @@ impl GpuBackend {
 /// `input` is `[c_in, X, Y, Z]`, the result `[c_out, X, Y, Z]`.
 pub fn conv3d_once(
     policy: AdapterPolicy,
-    weights: conv::ConvWeights<'_>,
+    spec: &crate::conv::ConvSpec<'_>,
     input: &[f32],
     dims: [usize; 3],
     elu: Option<f32>,
 ) -> Result<Vec<f32>, KernelError> {
     let mut ctx = Context::new(policy)?;
-    let out = net::conv_once(&mut ctx, weights, input, dims, elu)?;
+    let out = net::conv_once(&mut ctx, spec, input, dims, elu)?;
     ctx.check()?;
     Ok(out)
 }
@@ -156,11 +148,16 @@ impl Backend for GpuBackend {
         self.unet
             .run(&self.ctx, x.as_slice().unwrap_or_default(), &mut self.out)?;
         let [a, b, c] = self.unet_dims;
+        let expected = self.classes * a * b * c;
+        if self.out.len() != expected {
+            return Err(KernelError::OutputSize {
+                net: "U-Net",
+                expected,
+                got: self.out.len(),
+            });
+        }
         let probabilities = Array4::from_shape_vec((self.classes, a, b, c), self.out.clone())
-            .map_err(|e| KernelError::Device {
-                backend: "gpu",
-                reason: e.to_string(),
-            })?;
+            .expect("the length was checked");
         Ok(Segmentation { probabilities })
     }
 
@@ -171,9 +168,10 @@ impl Backend for GpuBackend {
             .run(&self.ctx, x.as_slice().unwrap_or_default(), &mut self.out)?;
         let o = &self.out;
         if o.len() != 9 {
-            return Err(KernelError::Device {
-                backend: "gpu",
-                reason: format!("the E3CNN returned {} values, expected 9", o.len()),
+            return Err(KernelError::OutputSize {
+                net: "E3CNN",
+                expected: 9,
+                got: o.len(),
             });
         }
         Ok(RawAxes {
