@@ -77,16 +77,6 @@ pub enum KernelError {
         #[source]
         source: std::io::Error,
     },
-    /// A failure reported by a caller outside the kernels, named by the
-    /// component (`backend`) that failed. The kernels never return it; the
-    /// server's worker pool builds it when a worker thread cannot be
-    /// spawned (`server/src/worker.rs`), until it moves to
-    /// [`Self::ThreadSpawn`].
-    #[error("backend {backend} failed: {reason}")]
-    Device {
-        backend: &'static str,
-        reason: String,
-    },
 }
 
 impl KernelError {

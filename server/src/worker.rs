@@ -136,13 +136,11 @@ impl WorkerPool {
             .enumerate()
             .map(|(i, backend)| {
                 let shared = shared.clone();
+                let name = format!("e3pose-worker-{i}");
                 std::thread::Builder::new()
-                    .name(format!("e3pose-worker-{i}"))
+                    .name(name.clone())
                     .spawn(move || worker_loop(&shared, backend))
-                    .map_err(|e| e3pose_kernels::KernelError::Device {
-                        backend: "worker",
-                        reason: format!("cannot spawn worker thread: {e}"),
-                    })
+                    .map_err(|source| e3pose_kernels::KernelError::ThreadSpawn { name, source })
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
