@@ -1,7 +1,7 @@
 """Fit and check the per-navigator confidence of a bundle (``confidence.json``).
 
 The Rust pipeline computes the confidence *signals* of every estimate
-(``server/src/confidence.rs``: the spread of rotated E3CNN views, the output
+(``engine/src/confidence.rs``: the spread of rotated E3CNN views, the output
 norms, the orthogonality residual, where the eyes are against where the pose
 puts them, the brain volume). This module turns them into two calibrated
 probabilities, P(rotation error > 30°) and P(> 15°), with logistic models, and

@@ -56,8 +56,8 @@ def test_features_follow_the_rust_names_and_logs():
     assert v["eyes_found"] == 1.0 and v["eye_direction_error_deg"] == 12.0
     assert v["log_brain_volume_ml"] == pytest.approx(math.log(150.0))
     assert v["brain_axis_angle_x_elongation"] == pytest.approx(10.0)
-    # The names are the Rust enum's (server/src/confidence.rs, serde snake_case).
-    rust = (conf.Path(__file__).resolve().parents[2] / "server/src/confidence.rs").read_text()
+    # The names are the Rust enum's (engine/src/confidence.rs, serde snake_case).
+    rust = (conf.Path(__file__).resolve().parents[2] / "engine/src/confidence.rs").read_text()
     for name in conf.FEATURES:
         camel = "".join(part.capitalize() for part in name.split("_"))
         assert f"Feature::{camel}" in rust, name
