@@ -44,8 +44,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 
 from e3pose_train import reference  # noqa: E402
-from e3pose_train.bundle import (TORCH_STATE, _e3cnn_ops_and_weights, _unet_ops_and_weights,  # noqa: E402
-                                 load_bundle, load_torch_models)
+from e3pose_train.bundle import (  # noqa: E402
+    TORCH_STATE,
+    _e3cnn_ops_and_weights,
+    _unet_ops_and_weights,
+    load_bundle,
+    load_torch_models,
+)
 from e3pose_train.e3cnn import E3CNN, E3CNNConfig  # noqa: E402
 from e3pose_train.unet import UNet, UNetConfig  # noqa: E402
 

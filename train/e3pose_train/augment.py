@@ -29,7 +29,7 @@ class IntensityAug:
     p_noise: float = 0.8
 
     @staticmethod
-    def unet() -> "IntensityAug":
+    def unet() -> IntensityAug:
         return IntensityAug(log_gamma=(-0.8, 0.0))
 
 

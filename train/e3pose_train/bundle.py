@@ -26,11 +26,11 @@ import torch
 from e3nn import o3
 from e3nn.math import soft_one_hot_linspace
 from safetensors import safe_open
-from safetensors.torch import save_file, load_file
+from safetensors.torch import load_file, save_file
 
 from . import __version__
-from .e3cnn import E3CNN, E3CNNConfig, OUTPUT_IRREPS, HEAD_NAMES, UNIT_EPS, act_constants
-from .unet import UNet, UNetConfig, CLASSES, BN_EPS, UPSAMPLE_ALIGN_CORNERS, SKIP_CONCAT_ORDER
+from .e3cnn import E3CNN, E3CNNConfig, HEAD_NAMES, OUTPUT_IRREPS, UNIT_EPS, act_constants
+from .unet import BN_EPS, CLASSES, SKIP_CONCAT_ORDER, UNet, UNetConfig, UPSAMPLE_ALIGN_CORNERS
 
 FORMAT = "e3pose-bundle"
 VERSION = 2                 # what the exporter writes by default
@@ -411,7 +411,7 @@ def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str
             "data": data,
             "git_commit": commit,
             "git_dirty": dirty,
-            "date": date or _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
+            "date": date or _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
             "exporter": f"e3pose_train {__version__}, torch {torch.__version__.split('+')[0]}, "
                         f"e3nn {__import__('e3nn').__version__}",
             "metrics": metrics,

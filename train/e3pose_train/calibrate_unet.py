@@ -25,6 +25,7 @@ from .loop import load_model_state
 from .train_unet import CALIBRATION_SOURCES, GridAug, calibration_views, evaluate_views, unet_view
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
 
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, type=Path)

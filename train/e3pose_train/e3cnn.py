@@ -25,14 +25,14 @@ from __future__ import annotations
 
 import contextlib
 from collections import OrderedDict
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
-from torch import nn
 from e3nn import o3
 from e3nn.math import soft_one_hot_linspace
 from e3nn.nn import BatchNorm, Gate
+from torch import nn
 
 OUTPUT_IRREPS = "1x1e+2x1o"
 # The "no pseudovector" ablation: e_x regressed as a vector (training only; not exportable).
@@ -77,22 +77,22 @@ class E3CNNConfig:
         return len(self.hidden)
 
     @staticmethod
-    def scaled(grid: int, levels: int, base: tuple[int, ...]) -> "E3CNNConfig":
+    def scaled(grid: int, levels: int, base: tuple[int, ...]) -> E3CNNConfig:
         hidden = [hidden_irreps(*[b * 2**n for b in base]) for n in range(levels)]
         return E3CNNConfig(input_grid=[grid] * 3, hidden=hidden)
 
     @staticmethod
-    def paper() -> "E3CNNConfig":
+    def paper() -> E3CNNConfig:
         """64^3, 5 levels, (8,8,4,4,2,2) * 2^n."""
         return E3CNNConfig.scaled(64, 5, (8, 8, 4, 4, 2, 2))
 
     @staticmethod
-    def light() -> "E3CNNConfig":
+    def light() -> E3CNNConfig:
         """32^3, 4 levels, half the paper multiplicities."""
         return E3CNNConfig.scaled(32, 4, (4, 4, 2, 2, 1, 1))
 
     @staticmethod
-    def tiny() -> "E3CNNConfig":
+    def tiny() -> E3CNNConfig:
         """Golden-fixture size: 12^3, 2 levels, every irrep type, e/o multiplicities
         deliberately unequal so a swapped block shows up."""
         return E3CNNConfig(
@@ -397,7 +397,7 @@ class E3CNN(nn.Module):
         """``[B, 1, X, Y, Z]`` -> pooled vectors ``[B, 3, 3]`` (rows e_x, e_y, e_z)."""
         return self._run(x)
 
-    def forward_values(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+    def forward_values(self, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
         v: OrderedDict[str, torch.Tensor] = OrderedDict()
         v["input"] = x
         self._run(x, v)

@@ -28,8 +28,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from .bundle import MANIFEST_RULE_NAMES
-from .data import (BRAIN, Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
-                   sample_trilinear)
+from .data import BRAIN, Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax, sample_trilinear
 from .e3cnn import rotation_from_vectors
 from .loop import load_model_state
 from .train_e3cnn import build_model, rotation_cross

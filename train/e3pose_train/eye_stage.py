@@ -62,7 +62,7 @@ def export_eye_stage(out_dir, unet: UNet, model_id: str, *, spacing_mm: float, e
             "data": data,
             "git_commit": commit,
             "git_dirty": dirty,
-            "date": date or _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
+            "date": date or _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
             "exporter": f"e3pose_train {__version__}, torch {torch.__version__.split('+')[0]}",
             "metrics": metrics,
             "training": training,

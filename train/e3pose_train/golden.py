@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from .bundle import export_bundle, clone_e3cnn, VERSION
+from .bundle import VERSION, clone_e3cnn, export_bundle
 from .e3cnn import E3CNN, E3CNNConfig, rotation_from_vectors
 from .unet import UNet, UNetConfig, randomize_batchnorm
 

@@ -65,7 +65,7 @@ def maxpool2(x: torch.Tensor) -> torch.Tensor:
     return x.reshape(B, C, X // 2, 2, Y // 2, 2, Z // 2, 2).amax(dim=(3, 5, 7))
 
 
-def run_unet(manifest: dict, W: dict, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+def run_unet(manifest: dict, W: dict, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
     dt = x.dtype
     w = lambda name: W[name].to(dt)  # noqa: E731
     v: OrderedDict[str, torch.Tensor] = OrderedDict(input=x)
@@ -250,7 +250,7 @@ def heads(x, op):
     return torch.stack(rows, dim=1)
 
 
-def run_e3cnn(manifest: dict, W: dict, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+def run_e3cnn(manifest: dict, W: dict, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
     if any(op["type"] == "e3conv" and "kernel" not in op for op in manifest["e3cnn"]["ops"]):
         manifest, W = with_dense_kernels(manifest, W)  # per call: for speed, convert once beforehand
     e = manifest["e3cnn"]

@@ -60,11 +60,10 @@ from safetensors.torch import save_file
 
 from .bundle import clone_e3cnn, load_bundle
 from .data import BRAIN, load_split, read_rows
-from .evaluate import (Pipeline, axis_errors_deg, geodesic_deg, handedness, load_models, right_handed)
+from .evaluate import Pipeline, axis_errors_deg, geodesic_deg, handedness, load_models, right_handed
 from .golden import _head_margin, _pool_margin
 from .train_unet import GridAug, dice_scores, unet_view
 from .unet import UNet
-
 
 
 def golden_unet_keep(levels: int) -> tuple[str, ...]:

@@ -26,10 +26,19 @@ from torch import nn
 from tqdm import tqdm
 
 from .augment import IntensityAug, apply_intensity, band_factor, random_unit_vector
-from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
-                   random_rotation, sample_trilinear, uniform)
-from .loop import Run, load_init, lr_schedule
+from .data import (
+    Sample,
+    antialias_sigma,
+    centred_points,
+    gaussian_smooth,
+    load_split,
+    minmax,
+    random_rotation,
+    sample_trilinear,
+    uniform,
+)
 from .e3cnn import ABLATION_VECTOR_IRREPS, E3CNN, E3CNNConfig, rotation_from_vectors
+from .loop import Run, load_init, lr_schedule
 
 CROP_FRACTION = 0.6
 
@@ -49,7 +58,7 @@ class CropAug:
     intensity: IntensityAug | None = None
 
     @staticmethod
-    def none(rotate: bool = True) -> "CropAug":
+    def none(rotate: bool = True) -> CropAug:
         """Evaluation crops: a random orientation but no other change."""
         return CropAug(rotate=rotate, centre_jitter_mm=0.0, extent_jitter=0.0, p_low_res=0.0, p_band=0.0)
 

@@ -42,8 +42,19 @@ import torch
 from tqdm import tqdm
 
 from .augment import IntensityAug, apply_intensity
-from .data import (EYES, Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax,
-                   random_rotation, sample_nearest, sample_trilinear, uniform)
+from .data import (
+    EYES,
+    Sample,
+    antialias_sigma,
+    centred_points,
+    gaussian_smooth,
+    load_split,
+    minmax,
+    random_rotation,
+    sample_nearest,
+    sample_trilinear,
+    uniform,
+)
 from .loop import Run, lr_schedule
 from .train_unet import load_init, segmentation_step
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
@@ -64,7 +75,7 @@ class EyeViewAug:
     intensity: IntensityAug | None = field(default_factory=IntensityAug.unet)
 
     @staticmethod
-    def validation(centre_jitter_mm: float) -> "EyeViewAug":
+    def validation(centre_jitter_mm: float) -> EyeViewAug:
         """The pipeline's crop, about a centre as far off as the first stage's."""
         return EyeViewAug(rotate=False, centre_jitter_mm=centre_jitter_mm, scale=(1.0, 1.0), p_flip=0.0,
                           p_low_res=0.0, intensity=None)

@@ -34,10 +34,20 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from .augment import IntensityAug, apply_intensity
-from .data import (Sample, antialias_sigma, centred_points, gaussian_smooth, load_split, minmax, random_rotation,
-                   sample_nearest, sample_trilinear, uniform)
 from . import loop
+from .augment import IntensityAug, apply_intensity
+from .data import (
+    Sample,
+    antialias_sigma,
+    centred_points,
+    gaussian_smooth,
+    load_split,
+    minmax,
+    random_rotation,
+    sample_nearest,
+    sample_trilinear,
+    uniform,
+)
 from .loop import Run, lr_schedule
 from .unet import UNet, UNetConfig, recalibrate_batchnorm
 
@@ -56,7 +66,7 @@ class GridAug:
     intensity: IntensityAug | None = None
 
     @staticmethod
-    def none() -> "GridAug":
+    def none() -> GridAug:
         return GridAug(rotate=False, translate_mm=0.0, scale=(1.0, 1.0), p_flip=0.0, p_low_res=0.0)
 
 

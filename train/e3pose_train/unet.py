@@ -15,7 +15,7 @@ Tensors are ``[B, C, X, Y, Z]``.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -45,15 +45,15 @@ class UNetConfig:
             raise ValueError(f"input grid {self.input_grid} must be divisible by {div}")
 
     @staticmethod
-    def paper(grid: int = 128) -> "UNetConfig":
+    def paper(grid: int = 128) -> UNetConfig:
         return UNetConfig(levels=4, features=[16, 32, 64, 128], input_grid=[grid] * 3)
 
     @staticmethod
-    def light(grid: int = 128) -> "UNetConfig":
+    def light(grid: int = 128) -> UNetConfig:
         return UNetConfig(levels=4, features=[8, 16, 32, 64], input_grid=[grid] * 3)
 
     @staticmethod
-    def tiny(grid: int = 16) -> "UNetConfig":
+    def tiny(grid: int = 16) -> UNetConfig:
         return UNetConfig(levels=2, features=[4, 8], input_grid=[grid] * 3)
 
     def to_dict(self) -> dict:
@@ -101,7 +101,7 @@ class UNet(nn.Module):
         self.dec = nn.ModuleList([ConvBlock(f[n] + f[n + 1], f[n]) for n in range(L - 1)])
         self.head = nn.Conv3d(f[0], config.classes, 1)
 
-    def forward_values(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+    def forward_values(self, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
         """All named intermediate values (names as in BUNDLE.md section 4.2)."""
         v: OrderedDict[str, torch.Tensor] = OrderedDict()
         v["input"] = x

@@ -7,9 +7,9 @@ import torch
 TRAIN = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(TRAIN))
 
+from e3pose_train.bundle import clone_e3cnn, export_bundle, load_bundle  # noqa: E402
 from e3pose_train.e3cnn import E3CNN, E3CNNConfig  # noqa: E402
 from e3pose_train.unet import UNet, UNetConfig, randomize_batchnorm  # noqa: E402
-from e3pose_train.bundle import export_bundle, load_bundle, clone_e3cnn  # noqa: E402
 
 torch.set_num_threads(min(2, torch.get_num_threads()))
 

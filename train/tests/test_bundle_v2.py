@@ -15,8 +15,14 @@ from safetensors.torch import load_file, save_file
 
 from conftest import rel_err
 from e3pose_train import reference as ref
-from e3pose_train.bundle import (BundleError, _e3cnn_ops_and_weights, angular_basis, clone_e3cnn,
-                                 export_bundle, load_bundle)
+from e3pose_train.bundle import (
+    BundleError,
+    _e3cnn_ops_and_weights,
+    angular_basis,
+    clone_e3cnn,
+    export_bundle,
+    load_bundle,
+)
 from e3pose_train.e3cnn import E3CNN, E3CNNConfig
 from e3pose_train.unet import UNet, UNetConfig
 from test_golden import TINY, TINY_V1

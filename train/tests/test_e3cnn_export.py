@@ -12,7 +12,7 @@ from e3nn.nn import BatchNorm
 from conftest import rel_err
 from e3pose_train import reference as ref
 from e3pose_train.bundle import gate_segments
-from e3pose_train.e3cnn import VoxelConv, make_gate, equivariant_max_pool, output_heads, rotation_from_vectors
+from e3pose_train.e3cnn import VoxelConv, equivariant_max_pool, make_gate, output_heads, rotation_from_vectors
 
 ALL_IRREPS = "2x0e+1x0o+1x1e+2x1o+1x2e+1x2o"
 

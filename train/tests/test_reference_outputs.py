@@ -8,11 +8,10 @@ import numpy as np
 import torch
 from safetensors import safe_open
 
+from conftest import TRAIN
 from e3pose_train.bundle import export_bundle
 from e3pose_train.evaluate import geodesic_deg
 from e3pose_train.reference_outputs import main
-
-from conftest import TRAIN
 
 FIXTURE = TRAIN.parent / "server" / "tests" / "fixtures" / "heldout-6mm"
 FRAMES = ["sim000001", "sim000094"]

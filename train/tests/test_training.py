@@ -20,8 +20,14 @@ from scipy import ndimage
 
 from e3pose_train import data as D
 from e3pose_train.augment import IntensityAug, apply_intensity, band_factor, bias_field
-from e3pose_train.train_e3cnn import (CropAug, axis_errors_deg, rotation_cross, rotation_crop,
-                                      rotation_loss, rotation_svd)
+from e3pose_train.train_e3cnn import (
+    CropAug,
+    axis_errors_deg,
+    rotation_crop,
+    rotation_cross,
+    rotation_loss,
+    rotation_svd,
+)
 from e3pose_train.train_unet import GridAug, segmentation_loss, unet_view
 
 REPO = Path(__file__).resolve().parents[2]
@@ -280,8 +286,8 @@ def test_e3cnn_fine_tune_starts_from_init_and_refuses_a_mismatch(heads, tmp_path
 
 
 def test_a_front_back_flip_is_the_true_head_turned_about_e_z():
-    from e3pose_train.evaluate import HALF_TURN_Z, is_front_back_flip
     from e3pose_train.data import random_rotation
+    from e3pose_train.evaluate import HALF_TURN_Z, is_front_back_flip
     gen = torch.Generator().manual_seed(3)
     for _ in range(8):
         truth = random_rotation(gen).double()

@@ -10,9 +10,14 @@ from safetensors.torch import load_file, save_file
 
 from conftest import rel_err
 from e3pose_train import reference as ref
-from e3pose_train.bundle import BundleError, expected_shapes, load_bundle, load_torch_models, FORMAT, VERSION
-from e3pose_train.unet import (UNet, UNetConfig, batchnorm_layers_in_forward_order, randomize_batchnorm,
-                               recalibrate_batchnorm)
+from e3pose_train.bundle import BundleError, FORMAT, VERSION, expected_shapes, load_bundle, load_torch_models
+from e3pose_train.unet import (
+    UNet,
+    UNetConfig,
+    batchnorm_layers_in_forward_order,
+    randomize_batchnorm,
+    recalibrate_batchnorm,
+)
 
 
 def test_unet_shapes_and_softmax():
