@@ -74,8 +74,10 @@ def default_preprocessing(unet_cfg: UNetConfig, e3_cfg: E3CNNConfig, *, unet_gri
 def git_info(path: str | os.PathLike | None = None) -> tuple[str, bool]:
     path = str(path or Path(__file__).resolve().parent)
     try:
-        commit = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "-C", path, "status", "--porcelain"], capture_output=True, text=True, check=True).stdout.strip())
+        commit = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"],
+                                capture_output=True, text=True, check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "-C", path, "status", "--porcelain"],
+                                    capture_output=True, text=True, check=True).stdout.strip())
         return commit, dirty
     except (OSError, subprocess.CalledProcessError):
         return "unknown", False
@@ -470,7 +472,8 @@ def check_instructions(op: dict, sh_lmax: int) -> int:
             raise BundleError(f"e3conv {name!r} instruction {n}: i_in, l_sh, i_out must be integers")
         if not 0 <= i < len(ir_in) or not 0 <= o < len(ir_out):
             raise BundleError(f"e3conv {name!r} instruction {n}: block index out of range "
-                              f"(i_in {i} of {len(ir_in)} irreps_in blocks, i_out {o} of {len(ir_out)} irreps_out blocks)")
+                              f"(i_in {i} of {len(ir_in)} irreps_in blocks, "
+                              f"i_out {o} of {len(ir_out)} irreps_out blocks)")
         if not 0 <= l_sh <= sh_lmax:
             raise BundleError(f"e3conv {name!r} instruction {n}: l_sh {l_sh} outside 0..{sh_lmax}")
         (mi, a), (mo, c) = ir_in[i], ir_out[o]

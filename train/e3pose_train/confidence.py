@@ -172,7 +172,7 @@ def auroc(score: np.ndarray, positive: np.ndarray) -> float:
 def model_json(names, mean, scale, intercept, weights) -> dict:
     return {"intercept": intercept, "terms": [
         {"feature": n, "mean": float(m), "scale": float(s), "weight": float(w)}
-        for n, m, s, w in zip(names, mean, scale, weights)]}
+        for n, m, s, w in zip(names, mean, scale, weights, strict=True)]}
 
 
 def predict(model: dict, x: np.ndarray) -> np.ndarray:
@@ -238,7 +238,7 @@ def fit(args) -> None:
         models[key] = model_json(names, mean, scale, b, w)
         p = predict(models[key], x)
         print(f"{key}: {int((err > cut).sum())} of {len(err)} positive; calibration AUROC {auroc(p, err > cut):.3f}")
-        for n, wi in sorted(zip(names, w), key=lambda t: -abs(t[1])):
+        for n, wi in sorted(zip(names, w, strict=True), key=lambda t: -abs(t[1])):
             print(f"    {n:26s} {wi:+.3f}")
     p30 = predict(models["miss_30"], x)
     t, counts = choose_threshold(p30, err, args.max_false_flag)
@@ -252,17 +252,18 @@ def fit(args) -> None:
         "max_miss_probability": t,
         "provenance": (f"fitted by e3pose_train.confidence on {len(rows)} simulated navigators of the "
                        f"training family ({', '.join(str(Path(d).name) for d, _ in args.set)}); "
-                       f"signals {', '.join(names)}; L2 {args.l2}; threshold: every calibration error > 30° flagged unless that "
-                       f"flags > {args.max_false_flag:.0%} of errors < 15°; at it {counts}"),
+                       f"signals {', '.join(names)}; L2 {args.l2}; threshold: every calibration error > 30° "
+                       f"flagged unless that flags > {args.max_false_flag:.0%} of errors < 15°; at it {counts}"),
     }
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")
     if args.table:
         with open(args.table, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["set", "frame_id", "rotation_error_deg", "flip", *FEATURES, "p_error_over_30", "p_error_over_15"])
+            w.writerow(["set", "frame_id", "rotation_error_deg", "flip", *FEATURES,
+                        "p_error_over_30", "p_error_over_15"])
             p15 = predict(models["miss_15"], x)
-            for r, a, b in zip(rows, p30, p15):
+            for r, a, b in zip(rows, p30, p15, strict=True):
                 w.writerow([r["set"], r["frame_id"], f"{r['rotation_error_deg']:.3f}", int(r["flip"]),
                             *(f"{v:.6g}" for v in r["features"]), f"{a:.4f}", f"{b:.4f}"])
         print(f"wrote {args.table}")
@@ -303,7 +304,7 @@ def cv(args) -> None:
 def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> list[dict]:
     edges = np.linspace(0.0, 1.0, bins + 1)
     out = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         sel = (p >= lo) & ((p < hi) if hi < 1.0 else (p <= hi))
         if sel.any():
             out.append({"lo": float(lo), "hi": float(hi), "n": int(sel.sum()),

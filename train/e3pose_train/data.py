@@ -197,7 +197,8 @@ def sample_nearest(vol: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return torch.where(inside, out, torch.zeros((), dtype=out.dtype))
 
 
-def centred_points(n: int, centre_idx: torch.Tensor, step_vox: float, rotation: torch.Tensor | None = None) -> torch.Tensor:
+def centred_points(n: int, centre_idx: torch.Tensor, step_vox: float,
+                   rotation: torch.Tensor | None = None) -> torch.Tensor:
     """Index-space points of an ``n³`` grid of step ``step_vox`` (source voxels)
     centred at ``centre_idx``, its axes the columns of ``rotation`` (identity:
     aligned with the source, as ``Grid::centred`` with the source's direction)."""

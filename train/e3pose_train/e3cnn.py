@@ -224,7 +224,7 @@ class VoxelConv(nn.Module):
         for so in self.irreps_out.slices():
             cols = [blocks.get((so.start, si.start)) for si in self.irreps_in.slices()]
             cols = [c if c is not None else self.weight.new_zeros(so.stop - so.start, si.stop - si.start, k, k, k)
-                    for c, si in zip(cols, self.irreps_in.slices())]
+                    for c, si in zip(cols, self.irreps_in.slices(), strict=True)]
             rows.append(torch.cat(cols, dim=1))
         return torch.cat(rows, dim=0)
 
@@ -433,7 +433,7 @@ def act_constants() -> dict[str, float]:
     """e3nn's normalize2mom constants for the activations used by the gates."""
     g = make_gate("1x0e+1x0o+1x1e")
     c = {}
-    for name, a in zip(("relu", "tanh"), g.act_scalars.acts):
+    for name, a in zip(("relu", "tanh"), g.act_scalars.acts, strict=True):
         c[name] = 1.0 if a._is_id else float(a.cst)
     a = g.act_gates.acts[0]
     c["sigmoid"] = 1.0 if a._is_id else float(a.cst)

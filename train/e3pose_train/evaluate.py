@@ -199,14 +199,16 @@ def main(argv=None):
     ap.add_argument("--limit", type=int)
     ap.add_argument("--threads", type=int)
     ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--compare-only", type=Path, help="per_volume.json of an earlier run: only compare --rust-json with it")
+    ap.add_argument("--compare-only", type=Path,
+                    help="per_volume.json of an earlier run: only compare --rust-json with it")
     args = ap.parse_args(argv)
     if args.compare_only:
         if not args.rust_json:
             raise SystemExit("--compare-only needs --rust-json")
         text = "\n".join(compare_rust(json.loads(args.compare_only.read_text()), args))
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "rust_vs_python.md").write_text("# Rust `e3pose estimate` against the Python evaluation\n\n" + text + "\n")
+        header = "# Rust `e3pose estimate` against the Python evaluation\n\n"
+        (args.out / "rust_vs_python.md").write_text(header + text + "\n")
         print(text)
         return
     if not args.bundle and not (args.unet and args.e3cnn):
@@ -301,8 +303,8 @@ def report(rows, args, ablations):
               f"brain Dice below 0.5 (the U-Net's mask is off, so the crop is too); "
               f"{sum(r['dice_brain'] < 0.5 for r in ok)} of the {len(ok)} volumes do. "
               "`segmentation.png` shows the lowest-Dice volumes.", ""]
-    lines += [f"## Per GA bin (default model, {args.rule} rule)", "", "| GA weeks | n | rotation ° | translation mm | AAD mm |",
-              "|---|---|---|---|---|"]
+    lines += [f"## Per GA bin (default model, {args.rule} rule)", "",
+              "| GA weeks | n | rotation ° | translation mm | AAD mm |", "|---|---|---|---|---|"]
     for lo, hi in GA_BINS:
         b = [r for r in ok if lo <= r["ga_weeks"] < hi]
         lines.append(f"| {lo}–{min(hi, 38):.0f} | {len(b)} | {fmt(summary([r['rot_err_deg[default]'] for r in b]))} | "

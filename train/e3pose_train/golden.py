@@ -132,7 +132,8 @@ def _write_readme(out_dir: Path, name: str, values, seed: int, margin: float) ->
         "",
         f"## `{name}/`",
         "",
-        f"A complete bundle, format version {VERSION} (`manifest.json`, `weights.safetensors`, `torch_state.safetensors`) with",
+        (f"A complete bundle, format version {VERSION} (`manifest.json`, `weights.safetensors`, "
+         "`torch_state.safetensors`) with"),
         "random weights: U-Net 2 levels, features 4/8, 16^3 input, BatchNorm with random",
         "running statistics; E3CNN 2 levels on 12^3, hidden `" + "`, `".join(E3CNNConfig.tiny().hidden) + "`",
         "(every irrep type 0e, 0o, 1e, 1o, 2e, 2o; pool between levels; gate, norm, output heads).",

@@ -242,7 +242,8 @@ def main(argv=None):
         "model_id": manifest["model_id"],
         "data": args.data.name,
         "rotation_rule": rule,
-        "computed_in": "float32 PyTorch/e3nn, as `evaluate --bundle` (raw_axes_f64: the float64 E3CNN on the same crop)",
+        "computed_in": "float32 PyTorch/e3nn, as `evaluate --bundle` "
+                       "(raw_axes_f64: the float64 E3CNN on the same crop)",
         "frames_note": "rotation_index: columns e_x, e_y, e_z in voxel-index axes (row-major lists); "
                        "raw_axes: E3CNN rows before orthonormalisation, component k along index axis k",
         "frames": frames,

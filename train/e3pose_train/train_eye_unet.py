@@ -145,7 +145,8 @@ def evaluate_eye_views(model: UNet, views, spacing_mm: float, threshold: float =
         if not sel:
             return {"n": 0}
         hit = [r for r in sel if r["centroid_mm"] is not None]
-        med = (lambda k: statistics.median(r[k] for r in hit if r[k] is not None) if hit else None)
+        def med(k):
+            return statistics.median(r[k] for r in hit if r[k] is not None) if hit else None
         return {"n": len(sel), "found": len(hit), "dice_eyes_mean": statistics.fmean(r["dice"] for r in sel),
                 "peak_median": statistics.median(r["peak"] for r in sel),
                 "voxels_median": statistics.median(r["voxels"] for r in sel),

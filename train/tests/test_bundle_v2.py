@@ -43,7 +43,7 @@ def test_compact_assembly_equals_e3nn_dense_kernels_f64(config):
     ops = _conv_ops(section)
     convs = list(e3d.convs())
     assert len(ops) == len(convs) == 2 * e3.config.levels + 1
-    for op, conv in zip(ops, convs):
+    for op, conv in zip(ops, convs, strict=True):
         with torch.no_grad():
             want = conv.kernel()
         got = ref.assemble_kernel(op, W)
@@ -67,7 +67,8 @@ def test_assembly_is_sensitive_to_each_part():
     bad_pw = json.loads(json.dumps(op))
     bad_pw["instructions"][0]["path_weight"] *= 1.01
     bad_order = json.loads(json.dumps(op))
-    bad_order["instructions"][0], bad_order["instructions"][1] = bad_order["instructions"][1], bad_order["instructions"][0]
+    ins = bad_order["instructions"]
+    ins[0], ins[1] = ins[1], ins[0]
     Wt = dict(W)
     name = "e3cnn.basis.angular.1.1.1"
     Wt[name] = W[name].transpose(0, 1).contiguous()
@@ -92,7 +93,7 @@ def test_v1_and_v2_fixtures_hold_the_same_dense_kernels():
     m1, W1 = load_bundle(TINY_V1)
     assert (m1["version"], m2["version"]) == (1, 2)
     dm, dW = ref.with_dense_kernels(m2, W2)
-    for op1, op2 in zip(_conv_ops(m1["e3cnn"]), _conv_ops(dm["e3cnn"])):
+    for op1, op2 in zip(_conv_ops(m1["e3cnn"]), _conv_ops(dm["e3cnn"]), strict=True):
         k1, k2 = W1[op1["kernel"]], dW[op2["kernel"]]
         assert k2.dtype == torch.float32
         # both are the float64 kernel rounded once: equal to one f32 ulp (noise-level entries aside)

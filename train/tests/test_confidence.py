@@ -50,7 +50,7 @@ def test_features_follow_the_rust_names_and_logs():
                "min_vector_norm": 0.2, "orthogonality_residual": 0.1, "eyes_found": True,
                "eye_direction_error_deg": 12.0, "brain_volume_ml": 150.0,
                "brain_axis_angle_deg": 20.0, "brain_elongation": 1.5}
-    v = dict(zip(conf.FEATURES, (conf.feature_value(signals, n) for n in conf.FEATURES)))
+    v = dict(zip(conf.FEATURES, (conf.feature_value(signals, n) for n in conf.FEATURES), strict=True))
     assert v["log_norm_ex"] == pytest.approx(math.log(2.0))
     assert v["log_min_vector_norm"] == pytest.approx(math.log(0.2))
     assert v["eyes_found"] == 1.0 and v["eye_direction_error_deg"] == 12.0

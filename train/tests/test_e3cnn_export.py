@@ -37,8 +37,8 @@ def test_nonzero_blocks_cover_kernel_and_rest_is_zero():
     with torch.no_grad():
         K, S = conv.kernel(), conv.self_connection_matrix()
     nz = {tuple(p) for p in conv.nonzero_blocks()}
-    offs_in = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_in.slices(), conv.irreps_in)]
-    offs_out = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_out.slices(), conv.irreps_out)]
+    offs_in = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_in.slices(), conv.irreps_in, strict=True)]
+    offs_out = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_out.slices(), conv.irreps_out, strict=True)]
     n_zero = 0
     for ji, (si, _) in enumerate(offs_in):
         for jo, (so, _) in enumerate(offs_out):

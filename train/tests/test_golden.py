@@ -87,7 +87,8 @@ def test_regeneration_is_reproducible(tmp_path):
     d = golden.generate(tmp_path)
     for new_dir, old_dir, files in ((d, TINY, ("weights.safetensors", "golden.safetensors")),
                                     (tmp_path / "tiny-v1", TINY_V1, ("weights.safetensors",))):
-        assert json.loads((new_dir / "manifest.json").read_text()) == json.loads((old_dir / "manifest.json").read_text())
+        new_manifest = json.loads((new_dir / "manifest.json").read_text())
+        assert new_manifest == json.loads((old_dir / "manifest.json").read_text())
         for f in files:
             new, old = load_file(str(new_dir / f)), load_file(str(old_dir / f))
             assert set(new) == set(old)

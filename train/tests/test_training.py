@@ -327,7 +327,7 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path, monkeypatch)
     # resuming continues from the checkpoint, not from zero
     train_e3cnn.main(["--data", str(heads), "--out", str(tmp_path / "e3"), "--config", "tiny", "--steps", "4",
                       "--val-every", "2", "--val-n", "1", "--resume"])
-    log = [json.loads(l) for l in (tmp_path / "e3" / "metrics.jsonl").read_text().splitlines()]
+    log = [json.loads(line) for line in (tmp_path / "e3" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4]
     assert "val" in log[1] and math.isfinite(log[1]["val"]["svd_mean"])
 
