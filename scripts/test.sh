@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The project's whole test suite: Rust (nextest), then the Python side
-# (PyTorch + e3nn: exporter, equivariance, golden fixtures) and the interop
-# tests against independent peers (grpcio, mcap).
+# The project's whole test suite: the Python lint (ruff), Rust (nextest), then
+# the Python side (PyTorch + e3nn: exporter, equivariance, golden fixtures)
+# and the interop tests against independent peers (grpcio, mcap).
 # The Python venv is .venv unless E3POSE_VENV names another.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -41,6 +41,9 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/python" -m pip install --quiet --no-cache-dir --disable-pip-version-check \
   -r train/requirements.txt -r tests/interop/requirements.txt
+# Lint the Python side first: it takes seconds and fails fast (the rules are
+# in train/pyproject.toml).
+"$venv/bin/python" -m ruff check train
 # nextest also builds the e3pose binary that the interop tests start.
 cargo nextest run --workspace --no-fail-fast
 # The networks again on the AVX2 and the portable code paths (a laptop
