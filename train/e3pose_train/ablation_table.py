@@ -4,9 +4,12 @@ signed-rank test of each arm against the full randomisation.
 
     python -m e3pose_train.ablation_table docs/generalisation/ablation-harmonic/per_volume.json
 """
-import json, sys
+import json
+import sys
+
 import numpy as np
 from scipy.stats import wilcoxon
+
 rows = json.load(open(sys.argv[1]))
 names = ["default", "full400", "nocontrast400", "rigidneck400"]
 err = {n: np.array([r.get(f"rot_err_deg[{n}]", np.nan) for r in rows], float) for n in names}
@@ -17,7 +20,9 @@ print("| arm | mean | median | > 30° | flips | vs full (better on / p) |")
 print("|---|---|---|---|---|---|")
 for n in names:
     e = err[n][ok]
-    line = f"| {n} | {e.mean():.1f} | {np.median(e):.1f} | {(e > 30).sum()} ({100 * (e > 30).mean():.0f}%) | {flip[n][ok].sum()} ({100 * flip[n][ok].mean():.1f}%) |"
+    over, flips = (e > 30), flip[n][ok]
+    line = (f"| {n} | {e.mean():.1f} | {np.median(e):.1f} | {over.sum()} ({100 * over.mean():.0f}%) "
+            f"| {flips.sum()} ({100 * flips.mean():.1f}%) |")
     if n != "full400":
         f = err["full400"][ok]
         p = wilcoxon(e, f).pvalue

@@ -26,11 +26,11 @@ import torch
 from e3nn import o3
 from e3nn.math import soft_one_hot_linspace
 from safetensors import safe_open
-from safetensors.torch import save_file, load_file
+from safetensors.torch import load_file, save_file
 
 from . import __version__
-from .e3cnn import E3CNN, E3CNNConfig, OUTPUT_IRREPS, HEAD_NAMES, UNIT_EPS, act_constants
-from .unet import UNet, UNetConfig, CLASSES, BN_EPS, UPSAMPLE_ALIGN_CORNERS, SKIP_CONCAT_ORDER
+from .e3cnn import E3CNN, E3CNNConfig, HEAD_NAMES, OUTPUT_IRREPS, UNIT_EPS, act_constants
+from .unet import BN_EPS, CLASSES, SKIP_CONCAT_ORDER, UNet, UNetConfig, UPSAMPLE_ALIGN_CORNERS
 
 FORMAT = "e3pose-bundle"
 VERSION = 2                 # what the exporter writes by default
@@ -74,8 +74,10 @@ def default_preprocessing(unet_cfg: UNetConfig, e3_cfg: E3CNNConfig, *, unet_gri
 def git_info(path: str | os.PathLike | None = None) -> tuple[str, bool]:
     path = str(path or Path(__file__).resolve().parent)
     try:
-        commit = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "-C", path, "status", "--porcelain"], capture_output=True, text=True, check=True).stdout.strip())
+        commit = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"],
+                                capture_output=True, text=True, check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "-C", path, "status", "--porcelain"],
+                                    capture_output=True, text=True, check=True).stdout.strip())
         return commit, dirty
     except (OSError, subprocess.CalledProcessError):
         return "unknown", False
@@ -411,7 +413,7 @@ def export_bundle(out_dir, unet: UNet, e3cnn: E3CNN, model_id: str, *, data: str
             "data": data,
             "git_commit": commit,
             "git_dirty": dirty,
-            "date": date or _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
+            "date": date or _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
             "exporter": f"e3pose_train {__version__}, torch {torch.__version__.split('+')[0]}, "
                         f"e3nn {__import__('e3nn').__version__}",
             "metrics": metrics,
@@ -470,7 +472,8 @@ def check_instructions(op: dict, sh_lmax: int) -> int:
             raise BundleError(f"e3conv {name!r} instruction {n}: i_in, l_sh, i_out must be integers")
         if not 0 <= i < len(ir_in) or not 0 <= o < len(ir_out):
             raise BundleError(f"e3conv {name!r} instruction {n}: block index out of range "
-                              f"(i_in {i} of {len(ir_in)} irreps_in blocks, i_out {o} of {len(ir_out)} irreps_out blocks)")
+                              f"(i_in {i} of {len(ir_in)} irreps_in blocks, "
+                              f"i_out {o} of {len(ir_out)} irreps_out blocks)")
         if not 0 <= l_sh <= sh_lmax:
             raise BundleError(f"e3conv {name!r} instruction {n}: l_sh {l_sh} outside 0..{sh_lmax}")
         (mi, a), (mo, c) = ir_in[i], ir_out[o]

@@ -60,11 +60,10 @@ from safetensors.torch import save_file
 
 from .bundle import clone_e3cnn, load_bundle
 from .data import BRAIN, load_split, read_rows
-from .evaluate import (Pipeline, axis_errors_deg, geodesic_deg, handedness, load_models, right_handed)
+from .evaluate import Pipeline, axis_errors_deg, geodesic_deg, handedness, load_models, right_handed
 from .golden import _head_margin, _pool_margin
 from .train_unet import GridAug, dice_scores, unet_view
 from .unet import UNet
-
 
 
 def golden_unet_keep(levels: int) -> tuple[str, ...]:
@@ -243,7 +242,8 @@ def main(argv=None):
         "model_id": manifest["model_id"],
         "data": args.data.name,
         "rotation_rule": rule,
-        "computed_in": "float32 PyTorch/e3nn, as `evaluate --bundle` (raw_axes_f64: the float64 E3CNN on the same crop)",
+        "computed_in": "float32 PyTorch/e3nn, as `evaluate --bundle` "
+                       "(raw_axes_f64: the float64 E3CNN on the same crop)",
         "frames_note": "rotation_index: columns e_x, e_y, e_z in voxel-index axes (row-major lists); "
                        "raw_axes: E3CNN rows before orthonormalisation, component k along index axis k",
         "frames": frames,

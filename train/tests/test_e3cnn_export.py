@@ -12,7 +12,7 @@ from e3nn.nn import BatchNorm
 from conftest import rel_err
 from e3pose_train import reference as ref
 from e3pose_train.bundle import gate_segments
-from e3pose_train.e3cnn import VoxelConv, make_gate, equivariant_max_pool, output_heads, rotation_from_vectors
+from e3pose_train.e3cnn import VoxelConv, equivariant_max_pool, make_gate, output_heads, rotation_from_vectors
 
 ALL_IRREPS = "2x0e+1x0o+1x1e+2x1o+1x2e+1x2o"
 
@@ -37,8 +37,8 @@ def test_nonzero_blocks_cover_kernel_and_rest_is_zero():
     with torch.no_grad():
         K, S = conv.kernel(), conv.self_connection_matrix()
     nz = {tuple(p) for p in conv.nonzero_blocks()}
-    offs_in = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_in.slices(), conv.irreps_in)]
-    offs_out = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_out.slices(), conv.irreps_out)]
+    offs_in = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_in.slices(), conv.irreps_in, strict=True)]
+    offs_out = [(o, m * ir.dim) for o, (m, ir) in zip(conv.irreps_out.slices(), conv.irreps_out, strict=True)]
     n_zero = 0
     for ji, (si, _) in enumerate(offs_in):
         for jo, (so, _) in enumerate(offs_out):
