@@ -349,7 +349,10 @@ pub fn generate_sample(
     };
     let phantom_seed = derive_seed(spec.seed, index as u64, 1);
     let phantom = Phantom::sample_with(ga, phantom_seed, &options)?;
-    let pose = phantom.random_pose(&mut rng);
+    // Rendered at the construction frame, labelled as the annotation rule
+    // reads the rendered head (they differ only for randomised anatomy).
+    let rendered_pose = phantom.random_pose(&mut rng);
+    let pose = phantom.annotated_pose(&rendered_pose)?;
     let kind = if uniform(&mut rng, 0.0, 1.0) < spec.research_fraction {
         VolumeKind::Research
     } else {
@@ -406,7 +409,7 @@ pub fn generate_sample(
             let magnitude = uniform(&mut rng, lo, hi);
             let bias = BiasField::random_for_grid(&mut rng, &grid, magnitude)?;
             let spin = if uniform(&mut rng, 0.0, 1.0) < 0.8 {
-                let plane = random_previous_slice(&phantom, &pose, &mut rng);
+                let plane = random_previous_slice(&phantom, &rendered_pose, &mut rng);
                 let (lo, hi) = pick((2.5, 4.5), (2.0, 6.0));
                 let thickness = uniform(&mut rng, lo, hi);
                 let (lo, hi) = pick((0.3, 3.0), (0.15, 4.0));
@@ -431,7 +434,7 @@ pub fn generate_sample(
     };
     let acq = acquire(
         &phantom,
-        &pose,
+        &rendered_pose,
         &grid,
         &artifacts,
         &RenderOptions::default(),

@@ -1,9 +1,10 @@
 //! Domain-randomised anatomy (`AnatomyRange::Randomised`): wide variation,
 //! yet the head frame is still where the pose says it is.
 
+use e3pose_client_sim::annotation::head_frame_from_landmarks;
 use e3pose_client_sim::phantom::{AnatomyRange, LABEL_BRAIN, LABEL_EYES};
 use e3pose_client_sim::{Phantom, PhantomOptions, Tissue};
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point3, Rotation3, Vector3};
 
 fn randomised(ga: f64, seed: u64) -> Phantom {
     let options = PhantomOptions {
@@ -154,5 +155,67 @@ fn the_rigid_neck_ablation_keeps_the_head_and_stiffens_only_the_neck() {
     assert!(
         moved >= 8,
         "articulation moved the body in only {moved} of 16"
+    );
+}
+
+/// Centre of the eye label near `centre` (head frame), sampled every `h` mm.
+fn eye_centroid(p: &Phantom, centre: &Point3<f64>, h: f64) -> Point3<f64> {
+    let reach = p.eye_radius_mm() + 4.0;
+    let ext = (reach / h).ceil() as i64;
+    let (mut sum, mut n) = (Vector3::zeros(), 0usize);
+    for i in -ext..=ext {
+        for j in -ext..=ext {
+            for k in -ext..=ext {
+                let q = centre + Vector3::new(i as f64, j as f64, k as f64) * h;
+                if p.fetal_tissue(&q).map(|t| t.label()) == Some(LABEL_EYES) {
+                    sum += q.coords;
+                    n += 1;
+                }
+            }
+        }
+    }
+    assert!(n > 0, "no eye voxels near {centre}");
+    Point3::from(sum / n as f64)
+}
+
+#[test]
+fn the_label_is_the_frame_the_annotation_rule_measures_on_the_rendered_head() {
+    let mut moved = 0;
+    for (ga, seed) in [(24.0, 7), (30.0, 11), (35.0, 19), (27.0, 23)] {
+        let p = randomised(ga, seed);
+        // Measured as an annotator would: centres of mass of the rendered labels.
+        let brain = brain_samples(&p, 1.5);
+        let com = Point3::from(brain.iter().sum::<Vector3<f64>>() / brain.len() as f64);
+        let [l, r] = p.rendered_eye_centres();
+        let (l, r) = (eye_centroid(&p, &l, 0.5), eye_centroid(&p, &r, 0.5));
+        let measured = head_frame_from_landmarks(&com, &l, &r).expect("well posed");
+        let label = p.annotation_offset().expect("annotates");
+        let err = label.angle_to(&measured.rotation).to_degrees();
+        assert!(
+            err < 1.5,
+            "label {err:.2}° from the measured frame (GA {ga}, seed {seed})"
+        );
+        // The construction frame is off by the eyes' depression away from 25°.
+        let construction_err = measured.rotation.angle().to_degrees();
+        if construction_err > 3.0 {
+            moved += 1;
+            assert!(
+                err < construction_err / 2.0,
+                "{err:.2}° vs {construction_err:.2}°"
+            );
+        }
+    }
+    assert!(
+        moved >= 2,
+        "only {moved} of 4 phantoms had eyes away from 25°"
+    );
+}
+
+#[test]
+fn typical_anatomy_is_labelled_at_its_construction_frame() {
+    let p = Phantom::sample_with(30.0, 5, &PhantomOptions::default()).expect("valid phantom");
+    assert_eq!(
+        p.annotation_offset().expect("annotates"),
+        Rotation3::identity()
     );
 }

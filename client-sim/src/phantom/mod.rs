@@ -443,6 +443,53 @@ impl Phantom {
         [Point3::from(e[0]), Point3::from(e[1])]
     }
 
+    /// Eye centres of the fetus as rendered (after the random deformation),
+    /// in the head frame, [left, right]. Without a deformation these are
+    /// [`Phantom::eye_centres`].
+    pub fn rendered_eye_centres(&self) -> [Point3<f64>; 2] {
+        self.eye_centres().map(|e| match &self.deformation {
+            // `deformed` maps a rendered point to the undeformed anatomy;
+            // its displacement is a contraction, so the fixed point converges.
+            Some(d) => {
+                let mut h = e.coords;
+                for _ in 0..32 {
+                    h = e.coords - (d.apply(&h) - h);
+                }
+                Point3::from(h)
+            }
+            None => e,
+        })
+    }
+
+    /// The head frame that the E(3)-Pose annotation rule measures on this
+    /// phantom (brain centre of mass, eye centres), as a rotation of the
+    /// construction frame: a head rendered at `pose` is annotated at
+    /// `pose.rotation * annotation_offset()`.
+    ///
+    /// Typical anatomy puts the eyes exactly 25° below e_y and is not
+    /// deformed, so the offset is the identity. Randomised anatomy moves the
+    /// eyes (depression 25° ± 8°) and deforms the head; an annotator's frame
+    /// then follows the eyes, and so must a training label, or the network is
+    /// asked for a direction that nothing in the image shows.
+    pub fn annotation_offset(&self) -> Result<Rotation3<f64>, SimError> {
+        if !self.options.anatomy.is_randomised() && self.deformation.is_none() {
+            return Ok(Rotation3::identity());
+        }
+        let [left, right] = self.rendered_eye_centres();
+        crate::annotation::head_frame_from_landmarks(&Point3::origin(), &left, &right)
+            .map(|frame| frame.rotation)
+            .map_err(|e| SimError::param("anatomy", format!("the annotation rule failed: {e}")))
+    }
+
+    /// `pose` (the construction frame, as rendered) as the annotation rule
+    /// labels it: the same origin, the rotation of [`Phantom::annotation_offset`].
+    pub fn annotated_pose(&self, pose: &Pose) -> Result<Pose, SimError> {
+        Ok(Pose::new(
+            pose.rotation * self.annotation_offset()?,
+            pose.translation,
+        ))
+    }
+
     /// Unit direction from the head origin to the trunk, in the head frame.
     pub fn body_direction(&self) -> Vector3<f64> {
         self.fetus.body_direction_head()
