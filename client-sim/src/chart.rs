@@ -1,17 +1,340 @@
-//! Plain line charts and histograms as PNG (the simulator's own font), for
-//! a scan's trajectory and a soak run's latency distribution.
+//! Charts as PNG, drawn with plotters' bitmap backend in DejaVu Sans: a
+//! scan's trajectory panels, a soak run's latency histogram, scatter plots
+//! and line charts with error bars. [`crate::study_chart`] draws the
+//! coverage maps with the same helpers, [`crate::preview`] its captions.
+//!
+//! The font bytes come compiled in (the `dejavu` crate) and plotters reads
+//! them through `ab_glyph`, so drawing needs no system font library.
+//! Every chart is rendered into an [`RgbImage`] (written with
+//! [`RgbImage::write_png`]); legends sit outside the plotting area, so they
+//! never hide data.
 
-use crate::font::{draw_text, text_width};
+use std::error::Error;
+use std::sync::OnceLock;
+
+use plotters::coord::Shift;
+use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint, Ranged};
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+use crate::SimError;
 use crate::preview::RgbImage;
 
-pub const BLUE: [u8; 3] = [40, 110, 220];
-pub const ORANGE: [u8; 3] = [235, 130, 30];
-pub const GREEN: [u8; 3] = [40, 160, 70];
-pub const RED: [u8; 3] = [210, 40, 40];
-pub const GREY: [u8; 3] = [150, 150, 150];
-pub(crate) const INK: [u8; 3] = [20, 20, 20];
-pub(crate) const PAPER: [u8; 3] = [255, 255, 255];
-pub(crate) const GRID: [u8; 3] = [225, 225, 225];
+pub const BLUE: [u8; 3] = [31, 119, 180];
+pub const ORANGE: [u8; 3] = [230, 115, 0];
+pub const GREEN: [u8; 3] = [44, 160, 44];
+pub const RED: [u8; 3] = [214, 39, 40];
+pub const GREY: [u8; 3] = [127, 127, 127];
+pub(crate) const INK: [u8; 3] = [25, 25, 25];
+const CAPTION_INK: [u8; 3] = [90, 90, 90];
+const GRID: [u8; 3] = [225, 225, 225];
+
+/// Width of every chart (pixels).
+pub const WIDTH: usize = 1200;
+
+/// Pixel heights of the text.
+pub(crate) const TITLE_PX: f64 = 26.0;
+pub(crate) const PANEL_TITLE_PX: f64 = 21.0;
+pub(crate) const AXIS_PX: f64 = 19.0;
+pub(crate) const TICK_PX: f64 = 16.0;
+pub(crate) const LEGEND_PX: f64 = 17.0;
+pub(crate) const CAPTION_PX: f64 = 15.0;
+
+/// The family name the embedded fonts are registered under.
+const FAMILY: &str = "sans-serif";
+
+pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+pub(crate) type Drawn = Result<(), Box<dyn Error>>;
+
+/// Registers DejaVu Sans (regular and bold) with plotters, once.
+fn fonts() -> Result<(), SimError> {
+    static LOADED: OnceLock<bool> = OnceLock::new();
+    let ok = *LOADED.get_or_init(|| {
+        plotters::style::register_font(FAMILY, FontStyle::Normal, dejavu::sans::regular()).is_ok()
+            && plotters::style::register_font(FAMILY, FontStyle::Bold, dejavu::sans::bold()).is_ok()
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(SimError::Chart(
+            "the embedded DejaVu Sans font did not load".into(),
+        ))
+    }
+}
+
+pub(crate) fn rgb(c: [u8; 3]) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+/// Text `px` pixels high in `color`, anchored at its top left.
+pub(crate) fn text_style(px: f64, color: [u8; 3]) -> TextStyle<'static> {
+    TextStyle {
+        font: (FAMILY, px).into_font(),
+        color: rgb(color).to_backend_color(),
+        pos: Pos::new(HPos::Left, VPos::Top),
+    }
+}
+
+/// Bold text, anchored at its top left.
+pub(crate) fn bold_style(px: f64, color: [u8; 3]) -> TextStyle<'static> {
+    TextStyle {
+        font: (FAMILY, px, FontStyle::Bold).into_font(),
+        color: rgb(color).to_backend_color(),
+        pos: Pos::new(HPos::Left, VPos::Top),
+    }
+}
+
+/// Width in pixels of `s` in the regular font at `px`.
+pub(crate) fn text_width(s: &str, px: f64) -> Result<usize, SimError> {
+    fonts()?;
+    let (w, _) = (FAMILY, px)
+        .into_font()
+        .box_size(s)
+        .map_err(|e| SimError::Chart(format!("measuring text: {e}")))?;
+    Ok(w as usize)
+}
+
+/// Draws on a white `width` × `height` picture.
+pub(crate) fn render(
+    width: usize,
+    height: usize,
+    draw: impl FnOnce(&Area<'_>) -> Drawn,
+) -> Result<RgbImage, SimError> {
+    let mut img = RgbImage::new(width, height);
+    img.data.fill(255);
+    draw_on(&mut img, draw)?;
+    Ok(img)
+}
+
+/// Draws over an existing picture (e.g. captions on a montage).
+pub(crate) fn draw_on(
+    img: &mut RgbImage,
+    draw: impl FnOnce(&Area<'_>) -> Drawn,
+) -> Result<(), SimError> {
+    fonts()?;
+    let (w, h) = (img.width as u32, img.height as u32);
+    let root = BitMapBackend::with_buffer(&mut img.data, (w, h)).into_drawing_area();
+    draw(&root).map_err(|e| SimError::Chart(e.to_string()))?;
+    root.present().map_err(|e| SimError::Chart(e.to_string()))?;
+    Ok(())
+}
+
+/// Height of the band [`titled`] takes.
+pub(crate) const TITLE_H: i32 = 54;
+
+/// Draws `title` centred in a band at the top of `area`; returns the rest.
+/// (Plotters' ab_glyph text sits about a quarter of its size above a
+/// top anchor, so the band leaves room above the glyphs.)
+pub(crate) fn titled<'a>(area: &Area<'a>, title: &str) -> Result<Area<'a>, Box<dyn Error>> {
+    let w = area.dim_in_pixel().0 as i32;
+    area.draw_text(
+        title,
+        &bold_style(TITLE_PX, INK).pos(Pos::new(HPos::Center, VPos::Top)),
+        (w / 2, 16),
+    )?;
+    Ok(area.split_vertically(TITLE_H).1)
+}
+
+/// Tick labels: integers without decimals, others with as few as needed.
+pub(crate) fn tick_label(v: f64) -> String {
+    let v = v + 0.0; // no "-0"
+    if (v - v.round()).abs() < 1e-9 {
+        format!("{v:.0}")
+    } else if (v * 10.0 - (v * 10.0).round()).abs() < 1e-6 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+/// Plotters' own round tick positions over [lo, hi], at most about `n`.
+fn round_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    RangedCoordf64::from(lo..hi).key_points(n)
+}
+
+/// An f64 axis with its ticks (and grid lines) at given values (plotters'
+/// `WithKeyPoints` gives an f64 axis no label formatter).
+#[derive(Debug, Clone)]
+pub(crate) struct Ticked {
+    range: std::ops::Range<f64>,
+    ticks: Vec<f64>,
+}
+
+impl Ticked {
+    pub(crate) fn new(lo: f64, hi: f64, ticks: Vec<f64>) -> Self {
+        Ticked {
+            range: lo..hi,
+            ticks,
+        }
+    }
+}
+
+impl Ranged for Ticked {
+    type FormatOption = DefaultFormatting;
+    type ValueType = f64;
+
+    fn map(&self, value: &f64, limit: (i32, i32)) -> i32 {
+        RangedCoordf64::from(self.range.clone()).map(value, limit)
+    }
+
+    fn key_points<H: KeyPointHint>(&self, hint: H) -> Vec<f64> {
+        if hint.weight().allow_light_points() {
+            Vec::new()
+        } else {
+            self.ticks.clone()
+        }
+    }
+
+    fn range(&self) -> std::ops::Range<f64> {
+        self.range.clone()
+    }
+}
+
+/// A legend entry's swatch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Swatch {
+    /// A line (dashed or not) with a dot in the middle.
+    Line { dashed: bool, dot: bool },
+    /// A dot only.
+    Dot,
+    /// A filled square.
+    Square,
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct LegendEntry {
+    pub name: String,
+    pub color: [u8; 3],
+    pub swatch: Swatch,
+}
+
+const SWATCH_W: i32 = 40;
+const LEGEND_ROW: i32 = 26;
+
+/// Draws a swatch centred vertically on `y`, from `x` to `x + SWATCH_W`.
+fn swatch(area: &Area<'_>, e: &LegendEntry, x: i32, y: i32) -> Drawn {
+    let c = rgb(e.color);
+    match e.swatch {
+        Swatch::Line { dashed, dot } => {
+            if dashed {
+                for k in 0..3 {
+                    let a = x + k * 15;
+                    area.draw(&PathElement::new(
+                        vec![(a, y), ((a + 9).min(x + SWATCH_W), y)],
+                        c.stroke_width(3),
+                    ))?;
+                }
+            } else {
+                area.draw(&PathElement::new(
+                    vec![(x, y), (x + SWATCH_W, y)],
+                    c.stroke_width(3),
+                ))?;
+            }
+            if dot {
+                area.draw(&Circle::new((x + SWATCH_W / 2, y), 5, c.filled()))?;
+            }
+        }
+        Swatch::Dot => area.draw(&Circle::new((x + SWATCH_W / 2, y), 6, c.filled()))?,
+        Swatch::Square => {
+            area.draw(&Rectangle::new(
+                [(x + 8, y - 10), (x + 30, y + 10)],
+                c.filled(),
+            ))?;
+            area.draw(&Rectangle::new(
+                [(x + 8, y - 10), (x + 30, y + 10)],
+                rgb(INK).stroke_width(1),
+            ))?;
+        }
+    }
+    Ok(())
+}
+
+/// Legend entries laid out in rows across `width` pixels: the entries of
+/// each row (as many as fit).
+fn legend_rows(entries: &[LegendEntry], width: usize) -> Result<Vec<Vec<usize>>, SimError> {
+    let mut rows: Vec<Vec<usize>> = vec![Vec::new()];
+    let mut x = 0usize;
+    for (i, e) in entries.iter().enumerate() {
+        let w = SWATCH_W as usize + 10 + text_width(&e.name, LEGEND_PX)? + 30;
+        if x + w > width && rows.last().is_some_and(|r| !r.is_empty()) {
+            rows.push(Vec::new());
+            x = 0;
+        }
+        if let Some(r) = rows.last_mut() {
+            r.push(i);
+        }
+        x += w;
+    }
+    Ok(rows)
+}
+
+/// Draws entries in the rows of [`legend_rows`], starting at (`x`, `y`).
+fn draw_legend_rows(
+    area: &Area<'_>,
+    entries: &[LegendEntry],
+    rows: &[Vec<usize>],
+    (x0, y0): (i32, i32),
+) -> Drawn {
+    let style = text_style(LEGEND_PX, INK);
+    for (r, row) in rows.iter().enumerate() {
+        let y = y0 + r as i32 * LEGEND_ROW + LEGEND_ROW / 2;
+        let mut x = x0;
+        for &i in row {
+            let e = &entries[i];
+            swatch(area, e, x, y)?;
+            area.draw_text(
+                &e.name,
+                &style.pos(Pos::new(HPos::Left, VPos::Center)),
+                (x + SWATCH_W + 10, y),
+            )?;
+            x += SWATCH_W + 10 + text_width(&e.name, LEGEND_PX)? as i32 + 30;
+        }
+    }
+    Ok(())
+}
+
+/// A legend stacked top to bottom from (`x`, `y`).
+pub(crate) fn legend_column(area: &Area<'_>, entries: &[LegendEntry], (x, y): (i32, i32)) -> Drawn {
+    let rows: Vec<Vec<usize>> = (0..entries.len()).map(|i| vec![i]).collect();
+    draw_legend_rows(area, entries, &rows, (x, y))
+}
+
+/// `v` padded by `pad` of its span on each side (a unit span when it has none).
+fn padded((lo, hi): (f64, f64), pad: f64) -> (f64, f64) {
+    if !(lo.is_finite() && hi.is_finite()) {
+        return (0.0, 1.0);
+    }
+    if hi > lo {
+        let p = (hi - lo) * pad;
+        (lo - p, hi + p)
+    } else {
+        (lo - 1.0, hi + 1.0)
+    }
+}
+
+fn extent(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        })
+}
+
+/// A y range over `values` with 5 % headroom, from 0 when all are positive.
+fn y_extent(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = extent(values);
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let lo = lo.min(0.0);
+    let hi = if hi > lo { hi } else { lo + 1.0 };
+    let span = hi - lo;
+    (
+        if lo < 0.0 { lo - 0.05 * span } else { lo },
+        hi + 0.05 * span,
+    )
+}
 
 /// One line of a panel; `None` leaves a gap.
 #[derive(Debug, Clone)]
@@ -21,232 +344,133 @@ pub struct Series {
     pub values: Vec<Option<f64>>,
 }
 
-/// One chart: x is the sample index, y the series' values.
+/// One chart of [`panels`]: x is the sample index, y the series' values.
 #[derive(Debug, Clone)]
 pub struct Panel {
     pub title: String,
+    /// The y axis: quantity and unit, e.g. "angle (°)".
+    pub y_label: String,
     pub series: Vec<Series>,
-    /// A horizontal reference line (value, label), e.g. a budget.
+    /// A horizontal reference line (value, legend name), e.g. a budget.
     pub reference: Option<(f64, String)>,
 }
 
-const W: usize = 900;
-const H: usize = 210;
-const LEFT: usize = 70;
-const RIGHT: usize = 20;
-const TOP: usize = 30;
-const BOTTOM: usize = 28;
+const PANEL_H: usize = 290;
+const LEGEND_COLUMN_W: i32 = 230;
 
-pub(crate) fn fill(img: &mut RgbImage, c: [u8; 3]) {
-    for px in img.data.chunks_exact_mut(3) {
-        px.copy_from_slice(&c);
-    }
-}
-
-pub(crate) fn text(img: &mut RgbImage, s: &str, x: usize, y: usize, c: [u8; 3]) {
-    draw_text(s, x, y, 1, |px, py| img.put(px, py, c));
-}
-
-/// Bresenham with a 2-pixel pen.
-fn line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: [u8; 3]) {
-    let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-    let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-    let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-    loop {
-        for (ox, oy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-            if x + ox >= 0 && y + oy >= 0 {
-                img.put((x + ox) as usize, (y + oy) as usize, c);
-            }
-        }
-        if x == x1 && y == y1 {
-            break;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y += sy;
-        }
-    }
-}
-
-fn hline_dashed(img: &mut RgbImage, x0: usize, x1: usize, y: usize, c: [u8; 3]) {
-    for x in (x0..x1).filter(|x| (x / 6) % 2 == 0) {
-        img.put(x, y, c);
-        img.put(x, y + 1, c);
-    }
-}
-
-fn vline_dashed(img: &mut RgbImage, x: usize, y0: usize, y1: usize, c: [u8; 3]) {
-    for y in (y0..y1).filter(|y| (y / 6) % 2 == 0) {
-        img.put(x, y, c);
-        img.put(x + 1, y, c);
-    }
-}
-
-/// A round step (1, 2 or 5 × 10ⁿ) giving about `ticks` intervals over `span`.
-pub(crate) fn nice_step(span: f64, ticks: f64) -> f64 {
-    let raw = (span / ticks).max(1e-12);
-    let mag = 10f64.powf(raw.log10().floor());
-    let f = raw / mag;
-    mag * if f <= 1.0 {
-        1.0
-    } else if f <= 2.0 {
-        2.0
-    } else if f <= 5.0 {
-        5.0
-    } else {
-        10.0
-    }
-}
-
-pub(crate) fn label(v: f64, step: f64) -> String {
-    if step >= 1.0 {
-        format!("{v:.0}")
-    } else if step >= 0.1 {
-        format!("{v:.1}")
-    } else {
-        format!("{v:.2}")
-    }
-}
-
-/// The left and bottom axes of a plot area.
-fn frame(img: &mut RgbImage, (x0, x1, y0, y1): (usize, usize, usize, usize)) {
-    for y in y0..=y1 {
-        img.put(x0, y, INK);
-    }
-    for x in x0..=x1 {
-        img.put(x, y1, INK);
-    }
-}
-
-/// A 4-pixel tick down from row `y` at column `x`, its label centred
-/// `label_gap` pixels below the row.
-pub(crate) fn x_tick(img: &mut RgbImage, x: usize, y: usize, s: &str, label_gap: usize) {
-    for yy in y..y + 4 {
-        img.put(x, yy, INK);
-    }
-    text(
-        img,
-        s,
-        x.saturating_sub(text_width(s, 1) / 2),
-        y + label_gap,
-        INK,
-    );
-}
-
-fn draw_panel(img: &mut RgbImage, p: &Panel, y_off: usize) {
-    let n = p.series.iter().map(|s| s.values.len()).max().unwrap_or(0);
-    let values = p
-        .series
-        .iter()
-        .flat_map(|s| s.values.iter().flatten())
-        .copied()
-        .chain(p.reference.as_ref().map(|r| r.0))
-        .filter(|v| v.is_finite());
-    let (lo, hi) = values.fold((0.0f64, f64::NEG_INFINITY), |(a, b), v| {
-        (a.min(v), b.max(v))
-    });
-    let hi = if hi.is_finite() && hi > lo {
-        hi
-    } else {
-        lo + 1.0
-    };
-    let step = nice_step(hi - lo, 4.0);
-    let (lo, hi) = ((lo / step).floor() * step, (hi / step).ceil() * step);
-    let (x0, x1) = (LEFT, W - RIGHT);
-    let (y0, y1) = (y_off + TOP, y_off + H - BOTTOM);
-    let px = |i: usize| -> i64 {
-        if n <= 1 {
-            x0 as i64
-        } else {
-            (x0 as f64 + i as f64 / (n - 1) as f64 * (x1 - x0) as f64).round() as i64
-        }
-    };
-    let py =
-        |v: f64| -> i64 { (y1 as f64 - (v - lo) / (hi - lo) * (y1 - y0) as f64).round() as i64 };
-    y_grid(img, (x0, x1), (lo, hi, step), py);
-    frame(img, (x0, x1, y0, y1));
-    let xstep = nice_step(n.max(2) as f64 - 1.0, 8.0).max(1.0) as usize;
-    for i in (0..n).step_by(xstep) {
-        let s = i.to_string();
-        text(
-            img,
-            &s,
-            (px(i) as usize).saturating_sub(text_width(&s, 1) / 2),
-            y1 + 6,
-            INK,
-        );
-    }
-    text(img, &p.title, x0, y_off + 8, INK);
-    let mut lx = x0 + text_width(&p.title, 1) + 24;
-    for s in &p.series {
-        for x in lx..lx + 16 {
-            img.put(x, y_off + 10, s.color);
-            img.put(x, y_off + 11, s.color);
-        }
-        text(img, &s.name, lx + 20, y_off + 8, s.color);
-        lx += 20 + text_width(&s.name, 1) + 24;
-    }
-    if let Some((v, name)) = &p.reference {
-        let y = py(*v).max(0) as usize;
-        hline_dashed(img, x0, x1, y, RED);
-        text(
-            img,
-            name,
-            x1.saturating_sub(text_width(name, 1)),
-            y.saturating_sub(10),
-            RED,
-        );
-    }
-    for s in &p.series {
-        let mut last: Option<(i64, i64)> = None;
-        for (i, v) in s.values.iter().enumerate() {
-            match v.filter(|v| v.is_finite()) {
-                Some(v) => {
-                    let pt = (px(i), py(v));
-                    match last {
-                        Some(l) => line(img, l, pt, s.color),
-                        None => line(img, pt, pt, s.color),
-                    }
-                    // a dot marks each sample
-                    for d in [(-1, -1), (2, -1), (-1, 2), (2, 2)] {
-                        line(img, pt, (pt.0 + d.0, pt.1 + d.1), s.color);
-                    }
-                    last = Some(pt);
+/// Consecutive runs of finite values of a series, as (index, value).
+fn runs(values: &[Option<f64>]) -> Vec<Vec<(f64, f64)>> {
+    let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut cur = Vec::new();
+    for (i, v) in values.iter().enumerate() {
+        match v.filter(|v| v.is_finite()) {
+            Some(v) => cur.push((i as f64, v)),
+            None => {
+                if !cur.is_empty() {
+                    out.push(std::mem::take(&mut cur));
                 }
-                None => last = None,
             }
         }
     }
-}
-
-/// Panels stacked top to bottom, with a caption line under them.
-pub fn panels(ps: &[Panel], caption: &str) -> RgbImage {
-    let mut img = RgbImage::new(W, H * ps.len() + 24);
-    fill(&mut img, PAPER);
-    for (i, p) in ps.iter().enumerate() {
-        draw_panel(&mut img, p, i * H);
+    if !cur.is_empty() {
+        out.push(cur);
     }
-    text(&mut img, caption, LEFT, H * ps.len() + 6, GREY);
-    img
+    out
 }
 
-/// A histogram of `values` over [0, max(values, marker)] with `bins` bars,
-/// a dashed vertical marker (e.g. the latency budget), title and caption.
+fn draw_panel(area: &Area<'_>, p: &Panel, x_label: &str) -> Drawn {
+    let n = p.series.iter().map(|s| s.values.len()).max().unwrap_or(0);
+    let (plot, side) = area.split_horizontally(area.dim_in_pixel().0 as i32 - LEGEND_COLUMN_W);
+    let (ylo, yhi) = y_extent(
+        p.series
+            .iter()
+            .flat_map(|s| s.values.iter().flatten().copied())
+            .chain(p.reference.as_ref().map(|r| r.0)),
+    );
+    let xhi = (n.max(2) - 1) as f64;
+    let mut chart = ChartBuilder::on(&plot)
+        .caption(&p.title, bold_style(PANEL_TITLE_PX, INK))
+        .margin_top(14)
+        .margin_left(16)
+        .margin_right(16)
+        .x_label_area_size(52)
+        .y_label_area_size(86)
+        .build_cartesian_2d(-0.5..xhi + 0.5, ylo..yhi)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(TRANSPARENT)
+        .bold_line_style(rgb(GRID))
+        .x_labels(12)
+        .y_labels(6)
+        .x_label_formatter(&|v| tick_label(*v))
+        .y_label_formatter(&|v| tick_label(*v))
+        .label_style(text_style(TICK_PX, INK))
+        .axis_desc_style(text_style(AXIS_PX, INK))
+        .x_desc(x_label)
+        .y_desc(&p.y_label)
+        .draw()?;
+    let mut legend = Vec::new();
+    if let Some((v, name)) = &p.reference {
+        chart.draw_series(DashedLineSeries::new(
+            [(-0.5, *v), (xhi + 0.5, *v)],
+            10,
+            6,
+            rgb(RED).stroke_width(2),
+        ))?;
+        legend.push(LegendEntry {
+            name: name.clone(),
+            color: RED,
+            swatch: Swatch::Line {
+                dashed: true,
+                dot: false,
+            },
+        });
+    }
+    for s in &p.series {
+        let c = rgb(s.color);
+        for run in runs(&s.values) {
+            chart.draw_series(LineSeries::new(run.iter().copied(), c.stroke_width(2)))?;
+            chart.draw_series(run.iter().map(|&pt| Circle::new(pt, 4, c.filled())))?;
+        }
+        legend.push(LegendEntry {
+            name: s.name.clone(),
+            color: s.color,
+            swatch: Swatch::Line {
+                dashed: false,
+                dot: true,
+            },
+        });
+    }
+    legend_column(&side, &legend, (6, 40))
+}
+
+/// Panels stacked top to bottom (x: the sample index, named `x_label`),
+/// with a caption line under them.
+pub fn panels(ps: &[Panel], x_label: &str, caption: &str) -> Result<RgbImage, SimError> {
+    let caption_h = 34;
+    render(WIDTH, PANEL_H * ps.len().max(1) + caption_h, |root| {
+        let (body, foot) = root.split_vertically((PANEL_H * ps.len().max(1)) as i32);
+        for (area, p) in body.split_evenly((ps.len().max(1), 1)).iter().zip(ps) {
+            draw_panel(area, p, x_label)?;
+        }
+        foot.draw_text(caption, &text_style(CAPTION_PX, CAPTION_INK), (16, 8))?;
+        Ok(())
+    })
+}
+
+/// A histogram of `values` (called `name` in the legend) over
+/// [0, max(values, marker) + 5 %] with `bins` bars and a dashed vertical
+/// marker (e.g. the latency budget). `x_label` names the values and their
+/// unit; the y axis counts per bin.
 pub fn histogram(
     values: &[f64],
+    name: &str,
     bins: usize,
     marker: Option<(f64, &str)>,
     title: &str,
     x_label: &str,
-) -> RgbImage {
-    let (w, h) = (W, 360);
-    let mut img = RgbImage::new(w, h);
-    fill(&mut img, PAPER);
+) -> Result<RgbImage, SimError> {
     let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
     let top = finite
         .iter()
@@ -256,98 +480,91 @@ pub fn histogram(
         * 1.05;
     let top = if top > 0.0 { top } else { 1.0 };
     let bins = bins.max(1);
+    let width = top / bins as f64;
     let mut counts = vec![0usize; bins];
     for v in &finite {
-        let b = ((v.max(0.0) / top) * bins as f64) as usize;
+        let b = (v.max(0.0) / width) as usize;
         counts[b.min(bins - 1)] += 1;
     }
     let peak = counts.iter().copied().max().unwrap_or(0).max(1);
-    let (x0, x1, y0, y1) = (LEFT, w - RIGHT, TOP + 10, h - BOTTOM - 10);
-    let bar = (x1 - x0) as f64 / bins as f64;
-    for (i, &c) in counts.iter().enumerate() {
-        let bh = (c as f64 / peak as f64 * (y1 - y0) as f64).round() as usize;
-        let xa = x0 + (i as f64 * bar).round() as usize;
-        let xb = (x0 + ((i + 1) as f64 * bar).round() as usize).saturating_sub(1);
-        for x in xa..xb.max(xa + 1) {
-            for y in (y1 - bh)..y1 {
-                img.put(x, y, BLUE);
-            }
+    render(WIDTH, 700, |root| {
+        let root = titled(root, title)?;
+        let (plot, side) = root.split_horizontally(WIDTH as i32 - LEGEND_COLUMN_W - 20);
+        let mut chart = ChartBuilder::on(&plot)
+            .margin(16)
+            .x_label_area_size(56)
+            .y_label_area_size(90)
+            .build_cartesian_2d(0.0..top, 0.0..peak as f64 * 1.08)?;
+        let y_desc = format!("count per {} bin", with_unit(width, x_label));
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .light_line_style(TRANSPARENT)
+            .bold_line_style(rgb(GRID))
+            .x_labels(12)
+            .y_labels(8)
+            .x_label_formatter(&|v| tick_label(*v))
+            .y_label_formatter(&|v| tick_label(*v))
+            .label_style(text_style(TICK_PX, INK))
+            .axis_desc_style(text_style(AXIS_PX, INK))
+            .x_desc(x_label)
+            .y_desc(y_desc)
+            .draw()?;
+        let bar = rgb(BLUE);
+        chart.draw_series(
+            counts
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| **c > 0)
+                .map(|(i, &c)| {
+                    let mut r = Rectangle::new(
+                        [(i as f64 * width, 0.0), ((i + 1) as f64 * width, c as f64)],
+                        bar.filled(),
+                    );
+                    r.set_margin(0, 0, 0, 1);
+                    r
+                }),
+        )?;
+        let mut legend = vec![LegendEntry {
+            name: format!("{name} (n = {})", finite.len()),
+            color: BLUE,
+            swatch: Swatch::Square,
+        }];
+        if let Some((v, name)) = marker {
+            chart.draw_series(DashedLineSeries::new(
+                [(v, 0.0), (v, peak as f64 * 1.08)],
+                10,
+                6,
+                rgb(RED).stroke_width(2),
+            ))?;
+            legend.push(LegendEntry {
+                name: name.to_string(),
+                color: RED,
+                swatch: Swatch::Line {
+                    dashed: true,
+                    dot: false,
+                },
+            });
         }
-    }
-    frame(&mut img, (x0, x1, y0, y1));
-    let step = nice_step(top, 8.0);
-    let mut t = 0.0;
-    while t <= top {
-        let x = x0 + (t / top * (x1 - x0) as f64).round() as usize;
-        x_tick(&mut img, x, y1, &label(t, step), 6);
-        t += step;
-    }
-    let peak_s = peak.to_string();
-    text(
-        &mut img,
-        &peak_s,
-        LEFT.saturating_sub(6 + text_width(&peak_s, 1)),
-        y0,
-        INK,
-    );
-    text(&mut img, "0", LEFT - 12, y1 - 3, INK);
-    text(&mut img, "COUNT", 4, y0 + 14, INK);
-    if let Some((v, name)) = marker {
-        let x = x0 + (v / top * (x1 - x0) as f64).round() as usize;
-        vline_dashed(&mut img, x, y0, y1, RED);
-        let tw = text_width(name, 1);
-        let tx = if x + 6 + tw < w {
-            x + 6
-        } else {
-            x.saturating_sub(6 + tw)
-        };
-        text(&mut img, name, tx, y0, RED);
-    }
-    draw_text(title, x0, 10, 2, |px, py| img.put(px, py, INK));
-    text(
-        &mut img,
-        x_label,
-        x1.saturating_sub(text_width(x_label, 1)),
-        h - 14,
-        INK,
-    );
-    img
+        legend_column(&side, &legend, (6, 30))
+    })
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn steps_are_round() {
-        assert_eq!(nice_step(10.0, 4.0), 5.0);
-        assert_eq!(nice_step(1000.0, 8.0), 200.0);
-        assert_eq!(nice_step(0.3, 4.0), 0.1);
-    }
-
-    #[test]
-    fn charts_draw_their_series_and_markers() {
-        let p = Panel {
-            title: "T".into(),
-            series: vec![Series {
-                name: "A".into(),
-                color: GREEN,
-                values: vec![Some(1.0), None, Some(3.0), Some(2.0)],
-            }],
-            reference: Some((2.5, "REF".into())),
-        };
-        let img = panels(&[p], "CAPTION");
-        let has = |c: [u8; 3]| img.data.chunks_exact(3).any(|px| px == c);
-        assert!(has(GREEN) && has(RED));
-        let h = histogram(
-            &[100.0, 200.0, 250.0, f64::NAN],
-            20,
-            Some((1000.0, "1 S")),
-            "L",
-            "MS",
-        );
-        let has = |c: [u8; 3]| h.data.chunks_exact(3).any(|px| px == c);
-        assert!(has(BLUE) && has(RED));
+/// "12.5 ms" from a bin width and an axis label ending in "(unit)".
+fn with_unit(width: f64, x_label: &str) -> String {
+    let unit = x_label
+        .rsplit_once('(')
+        .and_then(|(_, u)| u.strip_suffix(')'))
+        .unwrap_or("");
+    let w = if width >= 10.0 {
+        format!("{width:.0}")
+    } else {
+        format!("{width:.2}")
+    };
+    if unit.is_empty() {
+        w
+    } else {
+        format!("{w} {unit}")
     }
 }
 
@@ -359,104 +576,57 @@ pub struct PointSet {
     pub points: Vec<(f64, f64)>,
 }
 
-fn axis_range(values: impl Iterator<Item = f64>, from_zero: bool) -> (f64, f64, f64) {
-    let (lo, hi) = values
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        });
-    let (lo, hi) = if lo.is_finite() {
-        (if from_zero { lo.min(0.0) } else { lo }, hi)
-    } else {
-        (0.0, 1.0)
-    };
-    let hi = if hi > lo { hi } else { lo + 1.0 };
-    let step = nice_step(hi - lo, 6.0);
-    ((lo / step).floor() * step, (hi / step).ceil() * step, step)
-}
-
-/// Horizontal grid lines with their value labels left of the plot, at every
-/// `step` from `lo` to `hi`; `py` maps a value to its pixel row.
-fn y_grid(
-    img: &mut RgbImage,
-    (x0, x1): (usize, usize),
-    (lo, hi, step): (f64, f64, f64),
-    py: impl Fn(f64) -> i64,
-) {
-    let mut t = lo;
-    while t <= hi + step * 1e-6 {
-        let y = py(t).max(0) as usize;
-        for x in x0..x1 {
-            img.put(x, y, GRID);
-        }
-        let s = label(t, step);
-        text(
-            img,
-            &s,
-            x0.saturating_sub(6 + text_width(&s, 1)),
-            y.saturating_sub(3),
-            INK,
-        );
-        t += step;
-    }
-}
-
-/// A scatter plot with labelled axes (the y axis starts at 0) and a legend.
-pub fn scatter(sets: &[PointSet], title: &str, x_label: &str, y_label: &str) -> RgbImage {
-    let (w, h) = (W, 420);
-    let mut img = RgbImage::new(w, h);
-    fill(&mut img, PAPER);
-    let (x0, x1, y0, y1) = (LEFT + 14, w - RIGHT, TOP + 10, h - BOTTOM - 22);
-    let (xlo, xhi, xstep) = axis_range(
-        sets.iter().flat_map(|s| s.points.iter().map(|p| p.0)),
-        false,
+/// A scatter plot with labelled axes (units in the labels; the y axis
+/// starts at 0) and a legend beside it.
+pub fn scatter(
+    sets: &[PointSet],
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+) -> Result<RgbImage, SimError> {
+    let (xlo, xhi) = padded(
+        extent(sets.iter().flat_map(|s| s.points.iter().map(|p| p.0))),
+        0.04,
     );
-    let (ylo, yhi, ystep) =
-        axis_range(sets.iter().flat_map(|s| s.points.iter().map(|p| p.1)), true);
-    let px = |x: f64| (x0 as f64 + (x - xlo) / (xhi - xlo) * (x1 - x0) as f64).round() as i64;
-    let py = |y: f64| (y1 as f64 - (y - ylo) / (yhi - ylo) * (y1 - y0) as f64).round() as i64;
-    y_grid(&mut img, (x0, x1), (ylo, yhi, ystep), py);
-    let mut t = xlo;
-    while t <= xhi + xstep * 1e-6 {
-        x_tick(&mut img, px(t).max(0) as usize, y1, &label(t, xstep), 7);
-        t += xstep;
-    }
-    frame(&mut img, (x0, x1, y0, y1));
-    text(
-        &mut img,
-        x_label,
-        (x0 + x1) / 2 - text_width(x_label, 1) / 2,
-        y1 + 20,
-        INK,
-    );
-    // The y label stands above the axis (the font has no rotated glyphs).
-    text(&mut img, y_label, 8, y0.saturating_sub(14), INK);
-    text(&mut img, title, x0, 6, INK);
-    let mut lx = x0 + text_width(title, 1) + 30;
-    for s in sets {
-        for (dx, dy) in disc() {
-            img.put((lx as i64 + 4 + dx) as usize, (10 + dy) as usize, s.color);
+    let (ylo, yhi) = y_extent(sets.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
+    render(WIDTH, 800, |root| {
+        let root = titled(root, title)?;
+        let (plot, side) = root.split_horizontally(WIDTH as i32 - LEGEND_COLUMN_W);
+        let mut chart = ChartBuilder::on(&plot)
+            .margin(16)
+            .x_label_area_size(56)
+            .y_label_area_size(86)
+            .build_cartesian_2d(xlo..xhi, ylo..yhi)?;
+        chart
+            .configure_mesh()
+            .light_line_style(TRANSPARENT)
+            .bold_line_style(rgb(GRID))
+            .x_labels(12)
+            .y_labels(10)
+            .x_label_formatter(&|v| tick_label(*v))
+            .y_label_formatter(&|v| tick_label(*v))
+            .label_style(text_style(TICK_PX, INK))
+            .axis_desc_style(text_style(AXIS_PX, INK))
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .draw()?;
+        let mut legend = Vec::new();
+        for s in sets {
+            let c = rgb(s.color);
+            chart.draw_series(
+                s.points
+                    .iter()
+                    .filter(|(x, y)| x.is_finite() && y.is_finite())
+                    .map(|&p| Circle::new(p, 6, c.mix(0.85).filled())),
+            )?;
+            legend.push(LegendEntry {
+                name: format!("{} (n = {})", s.name, s.points.len()),
+                color: s.color,
+                swatch: Swatch::Dot,
+            });
         }
-        text(&mut img, &s.name, lx + 12, 6, s.color);
-        lx += 12 + text_width(&s.name, 1) + 24;
-        for &(x, y) in &s.points {
-            if x.is_finite() && y.is_finite() {
-                for (dx, dy) in disc() {
-                    let (a, b) = (px(x) + dx, py(y) + dy);
-                    if a >= 0 && b >= 0 {
-                        img.put(a as usize, b as usize, s.color);
-                    }
-                }
-            }
-        }
-    }
-    img
-}
-
-fn disc() -> impl Iterator<Item = (i64, i64)> {
-    (-3i64..=3)
-        .flat_map(|dx| (-3i64..=3).map(move |dy| (dx, dy)))
-        .filter(|(dx, dy)| dx * dx + dy * dy <= 9)
+        legend_column(&side, &legend, (6, 30))
+    })
 }
 
 /// One line of a [`line_chart`]: points joined in order of x. A point is
@@ -471,221 +641,258 @@ pub struct Line {
 }
 
 /// A line chart with numeric x: labelled axes (units in the labels), a
-/// legend over the plot, optional named x ticks and a fixed y range.
+/// legend under the plot, optional named x ticks and a fixed y range.
 #[derive(Debug, Clone, Default)]
 pub struct LineChart {
     pub title: String,
     pub x_label: String,
     pub y_label: String,
+    /// Under the legend; one line per `\n`.
     pub caption: String,
     /// Tick positions and their labels; empty: round numbers over the data.
     pub x_ticks: Vec<(f64, String)>,
     /// y axis range; `None`: from 0 to the data's (and error bars') top.
     pub y_range: Option<(f64, f64)>,
+    /// y ticks at the multiples of this step; `None`: round numbers.
+    pub y_step: Option<f64>,
     pub lines: Vec<Line>,
 }
 
-/// Bresenham with a 2-pixel pen, drawn only on alternate 6-pixel runs when dashed.
-fn segment(img: &mut RgbImage, a: (i64, i64), b: (i64, i64), c: [u8; 3], dashed: bool) {
-    let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
-    let (sx, sy) = (
-        if a.0 < b.0 { 1 } else { -1 },
-        if a.1 < b.1 { 1 } else { -1 },
-    );
-    let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
-    let mut step = 0usize;
-    loop {
-        if !dashed || (step / 6).is_multiple_of(2) {
-            for (ox, oy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                if x + ox >= 0 && y + oy >= 0 {
-                    img.put((x + ox) as usize, (y + oy) as usize, c);
-                }
-            }
-        }
-        if x == b.0 && y == b.1 {
-            break;
-        }
-        step += 1;
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y += sy;
-        }
-    }
-}
-
-/// Draws a [`LineChart`]. Lines are nudged apart by a few pixels in x so
-/// that error bars at the same x stay readable.
-pub fn line_chart(chart: &LineChart) -> RgbImage {
-    let w = W;
-    // legend rows: as many entries per row as fit
-    let (x0, x1) = (LEFT + 14, w - RIGHT);
-    let mut rows: Vec<Vec<usize>> = vec![Vec::new()];
-    let mut lx = x0;
-    for (i, l) in chart.lines.iter().enumerate() {
-        let wd = 26 + text_width(&l.name, 1) + 18;
-        if lx + wd > x1 && !rows.last().is_some_and(|r| r.is_empty()) {
-            rows.push(Vec::new());
-            lx = x0;
-        }
-        if let Some(r) = rows.last_mut() {
-            r.push(i);
-        }
-        lx += wd;
-    }
-    let legend_h = rows.len() * 14;
-    let top = 26 + legend_h + 8;
-    let h = top + 330 + 60;
-    let mut img = RgbImage::new(w, h);
-    fill(&mut img, PAPER);
-    let (y0, y1) = (top, h - 60);
-    let xs = chart
+/// Draws a [`LineChart`]. Lines are nudged apart a little in x so that
+/// error bars at the same x stay readable; error bars are clipped to the
+/// y range.
+pub fn line_chart(c: &LineChart) -> Result<RgbImage, SimError> {
+    let entries: Vec<LegendEntry> = c
         .lines
         .iter()
-        .flat_map(|l| l.points.iter().map(|p| p.0))
-        .chain(chart.x_ticks.iter().map(|t| t.0));
-    let (xlo, xhi) = xs
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        });
-    let (xlo, xhi) = if xlo.is_finite() && xhi > xlo {
-        (xlo, xhi)
-    } else if xlo.is_finite() {
-        (xlo - 1.0, xlo + 1.0)
+        .map(|l| LegendEntry {
+            name: l.name.clone(),
+            color: l.color,
+            swatch: Swatch::Line {
+                dashed: l.dashed,
+                dot: true,
+            },
+        })
+        .collect();
+    let rows = if entries.is_empty() {
+        Vec::new()
     } else {
-        (0.0, 1.0)
+        legend_rows(&entries, WIDTH - 120)?
     };
-    let pad = (xhi - xlo) * 0.04;
-    let (xlo, xhi) = (xlo - pad, xhi + pad);
-    let (ylo, yhi, ystep) = match chart.y_range {
-        Some((a, b)) if a.is_finite() && b.is_finite() && b > a => (a, b, nice_step(b - a, 6.0)),
-        _ => axis_range(
-            chart.lines.iter().flat_map(|l| {
-                l.points
-                    .iter()
-                    .filter_map(|p| p.1.map(|y| y + p.2.unwrap_or(0.0).max(0.0)))
-            }),
-            true,
+    let caption_lines: Vec<&str> = c.caption.lines().collect();
+    let legend_h = rows.len() * LEGEND_ROW as usize + 16;
+    let caption_h = caption_lines.len() * 22 + 12;
+    let plot_h = 640;
+    let height = plot_h + legend_h + caption_h;
+    let (xlo, xhi) = padded(
+        extent(
+            c.lines
+                .iter()
+                .flat_map(|l| l.points.iter().map(|p| p.0))
+                .chain(c.x_ticks.iter().map(|t| t.0)),
         ),
-    };
-    let px = |x: f64| (x0 as f64 + (x - xlo) / (xhi - xlo) * (x1 - x0) as f64).round() as i64;
-    let py = |y: f64| {
-        let y = y.clamp(ylo, yhi);
-        (y1 as f64 - (y - ylo) / (yhi - ylo) * (y1 - y0) as f64).round() as i64
-    };
-    y_grid(&mut img, (x0, x1), (ylo, yhi, ystep), py);
-    let ticks: Vec<(f64, String)> = if chart.x_ticks.is_empty() {
-        let step = nice_step(xhi - xlo, 8.0);
-        let mut v = Vec::new();
-        let mut t = (xlo / step).ceil() * step;
-        while t <= xhi {
-            // + 0.0 turns a -0 (from ceil of a small negative) into 0
-            v.push((t, label(t + 0.0, step)));
-            t += step;
-        }
-        v
-    } else {
-        chart.x_ticks.clone()
-    };
-    for (t, s) in &ticks {
-        x_tick(&mut img, px(*t).max(0) as usize, y1, s, 7);
-    }
-    frame(&mut img, (x0, x1, y0, y1));
-    text(
-        &mut img,
-        &chart.x_label,
-        (x0 + x1) / 2 - text_width(&chart.x_label, 1) / 2,
-        y1 + 22,
-        INK,
+        0.04,
     );
-    text(&mut img, &chart.y_label, 8, y0.saturating_sub(12), INK);
-    draw_text(&chart.title, x0, 6, 1, |a, b| img.put(a, b, INK));
-    for (r, row) in rows.iter().enumerate() {
-        let mut lx = x0;
-        let ly = 24 + r * 14;
-        for &i in row {
-            let l = &chart.lines[i];
-            segment(
-                &mut img,
-                (lx as i64, ly as i64 + 3),
-                (lx as i64 + 20, ly as i64 + 3),
-                l.color,
-                false,
-            );
-            if l.dashed {
-                // a gap in the middle of the legend swatch marks a dashed line
-                for x in lx + 8..lx + 13 {
-                    for y in ly + 2..ly + 6 {
-                        img.put(x, y, PAPER);
-                    }
-                }
+    let (ylo, yhi) = match c.y_range {
+        Some((a, b)) if a.is_finite() && b.is_finite() && b > a => (a, b),
+        _ => y_extent(c.lines.iter().flat_map(|l| {
+            l.points
+                .iter()
+                .filter_map(|p| p.1.map(|y| y + p.2.unwrap_or(0.0).max(0.0)))
+        })),
+    };
+    let y_ticks: Vec<f64> = match c.y_step {
+        Some(s) if s > 0.0 && s.is_finite() => {
+            let mut t = (ylo / s).ceil() * s;
+            let mut v = Vec::new();
+            while t <= yhi + 1e-9 * s && v.len() < 100 {
+                v.push(t);
+                t += s;
             }
-            text(&mut img, &l.name, lx + 26, ly, l.color);
-            lx += 26 + text_width(&l.name, 1) + 18;
+            v
         }
-    }
-    let n = chart.lines.len() as f64;
-    for (i, l) in chart.lines.iter().enumerate() {
-        let nudge = ((i as f64 - (n - 1.0) / 2.0) * 3.0).round() as i64;
-        let mut pts: Vec<&(f64, Option<f64>, Option<f64>)> =
-            l.points.iter().filter(|p| p.0.is_finite()).collect();
-        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut last: Option<(i64, i64)> = None;
-        for p in pts {
-            let Some(y) = p.1.filter(|y| y.is_finite()) else {
-                last = None;
-                continue;
-            };
-            let pt = (px(p.0) + nudge, py(y));
-            if let Some(e) = p.2.filter(|e| e.is_finite() && *e > 0.0) {
-                let (a, b) = (py(y - e), py(y + e));
-                for yy in b.min(a)..=b.max(a) {
-                    if yy >= 0 && pt.0 >= 0 {
-                        img.put(pt.0 as usize, yy as usize, l.color);
-                    }
+        _ => Vec::new(),
+    };
+    render(WIDTH, height, |root| {
+        let (top, bottom) = root.split_vertically(plot_h as i32);
+        let top = titled(&top, &c.title)?;
+        let named: Vec<(f64, String)> = c.x_ticks.clone();
+        let label_x = |v: &f64| {
+            named
+                .iter()
+                .find(|t| (t.0 - v).abs() < 1e-9 * (1.0 + v.abs()))
+                .map_or_else(|| tick_label(*v), |t| t.1.clone())
+        };
+        let x_keys = if named.is_empty() {
+            round_ticks(xlo, xhi, 12)
+        } else {
+            named.iter().map(|t| t.0).collect()
+        };
+        let y_keys = if y_ticks.is_empty() {
+            round_ticks(ylo, yhi, 10)
+        } else {
+            y_ticks.clone()
+        };
+        let mut chart = ChartBuilder::on(&top)
+            .margin(16)
+            .margin_right(30)
+            .x_label_area_size(56)
+            .y_label_area_size(86)
+            .build_cartesian_2d(Ticked::new(xlo, xhi, x_keys), Ticked::new(ylo, yhi, y_keys))?;
+        chart
+            .configure_mesh()
+            .light_line_style(TRANSPARENT)
+            .bold_line_style(rgb(GRID))
+            .disable_x_mesh()
+            .x_label_formatter(&label_x)
+            .y_label_formatter(&|v| tick_label(*v))
+            .label_style(text_style(TICK_PX, INK))
+            .axis_desc_style(text_style(AXIS_PX, INK))
+            .x_desc(&c.x_label)
+            .y_desc(&c.y_label)
+            .draw()?;
+        let n = c.lines.len() as f64;
+        let nudge_step = (xhi - xlo) * 0.005;
+        let clamp = |y: f64| y.clamp(ylo, yhi);
+        for (i, l) in c.lines.iter().enumerate() {
+            let colour = rgb(l.color);
+            let nudge = (i as f64 - (n - 1.0) / 2.0) * nudge_step;
+            let mut pts: Vec<&(f64, Option<f64>, Option<f64>)> =
+                l.points.iter().filter(|p| p.0.is_finite()).collect();
+            pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let values: Vec<Option<f64>> =
+                pts.iter().map(|p| p.1.filter(|y| y.is_finite())).collect();
+            // error bars under the lines
+            chart.draw_series(pts.iter().filter_map(|p| {
+                let y = p.1.filter(|y| y.is_finite())?;
+                let e = p.2.filter(|e| e.is_finite() && *e > 0.0)?;
+                Some(ErrorBar::new_vertical(
+                    p.0 + nudge,
+                    clamp(y - e),
+                    clamp(y),
+                    clamp(y + e),
+                    colour.mix(0.7).stroke_width(1),
+                    10,
+                ))
+            }))?;
+            for run in runs(&values) {
+                let xy: Vec<(f64, f64)> = run
+                    .iter()
+                    .map(|&(k, y)| (pts[k as usize].0 + nudge, clamp(y)))
+                    .collect();
+                if l.dashed {
+                    chart.draw_series(DashedLineSeries::new(
+                        xy.iter().copied(),
+                        12,
+                        7,
+                        colour.stroke_width(3),
+                    ))?;
+                } else {
+                    chart
+                        .draw_series(LineSeries::new(xy.iter().copied(), colour.stroke_width(3)))?;
                 }
-                for cap in [a, b] {
-                    for xx in pt.0 - 3..=pt.0 + 3 {
-                        if xx >= 0 && cap >= 0 {
-                            img.put(xx as usize, cap as usize, l.color);
-                        }
-                    }
-                }
+                chart.draw_series(xy.iter().map(|&p| Circle::new(p, 5, colour.filled())))?;
             }
-            if let Some(prev) = last {
-                segment(&mut img, prev, pt, l.color, l.dashed);
-            }
-            for (dx, dy) in disc() {
-                let (a, b) = (pt.0 + dx, pt.1 + dy);
-                if a >= 0 && b >= 0 {
-                    img.put(a as usize, b as usize, l.color);
-                }
-            }
-            last = Some(pt);
         }
-    }
-    text(&mut img, &chart.caption, x0, h - 14, GREY);
-    img
+        let (legend, foot) = bottom.split_vertically(legend_h as i32);
+        draw_legend_rows(&legend, &entries, &rows, (102, 4))?;
+        let style = text_style(CAPTION_PX, CAPTION_INK);
+        for (k, line) in caption_lines.iter().enumerate() {
+            foot.draw_text(line, &style, (102, 4 + 22 * k as i32))?;
+        }
+        Ok(())
+    })
 }
 
 #[cfg(test)]
-mod line_chart_tests {
+mod tests {
     use super::*;
+
+    fn count(img: &RgbImage, c: [u8; 3]) -> usize {
+        img.data.chunks_exact(3).filter(|px| *px == c).count()
+    }
+
+    /// Pixels that are not white: ink of any kind.
+    fn inked(img: &RgbImage) -> usize {
+        img.data
+            .chunks_exact(3)
+            .filter(|px| *px != [255, 255, 255])
+            .count()
+    }
+
+    #[test]
+    fn tick_labels_drop_needless_decimals() {
+        assert_eq!(tick_label(3.0), "3");
+        assert_eq!(tick_label(-0.0), "0");
+        assert_eq!(tick_label(2.5), "2.5");
+        assert_eq!(tick_label(0.25), "0.25");
+        assert_eq!(with_unit(17.5, "round-trip latency (ms)"), "18 ms");
+        assert_eq!(with_unit(0.5, "size"), "0.50");
+    }
+
+    #[test]
+    fn text_is_drawn_with_the_embedded_font() {
+        let w = text_width("Rotation error (°)", 20.0).expect("font");
+        assert!(w > 100 && w < 300, "{w}");
+        let img = render(300, 60, |a| {
+            a.draw_text("Axis (mm) ±°", &text_style(20.0, INK), (5, 5))?;
+            Ok(())
+        })
+        .expect("render");
+        // antialiased glyphs: some full ink, some grey edges
+        assert!(count(&img, INK) > 20);
+        assert!(inked(&img) > count(&img, INK));
+    }
+
+    #[test]
+    fn charts_draw_their_series_and_markers() {
+        let p = Panel {
+            title: "T".into(),
+            y_label: "Y (°)".into(),
+            series: vec![Series {
+                name: "A".into(),
+                color: GREEN,
+                values: vec![Some(1.0), None, Some(3.0), Some(2.0)],
+            }],
+            reference: Some((2.5, "REF".into())),
+        };
+        let img = panels(&[p], "slice", "CAPTION").expect("panels");
+        assert_eq!((img.width, img.height), (WIDTH, PANEL_H + 34));
+        assert!(count(&img, GREEN) > 50 && count(&img, RED) > 50);
+        let h = histogram(
+            &[100.0, 200.0, 250.0, f64::NAN],
+            "replies",
+            20,
+            Some((1000.0, "1 s budget")),
+            "L",
+            "latency (ms)",
+        )
+        .expect("histogram");
+        assert!(count(&h, BLUE) > 500 && count(&h, RED) > 50);
+        let s = scatter(
+            &[PointSet {
+                name: "P".into(),
+                color: ORANGE,
+                points: vec![(20.0, 3.0), (30.0, 5.0), (f64::NAN, 1.0)],
+            }],
+            "S",
+            "x (weeks)",
+            "y (°)",
+        )
+        .expect("scatter");
+        assert!(count(&s, ORANGE) > 50);
+    }
 
     #[test]
     fn line_chart_draws_lines_legend_and_gaps() {
         let chart = LineChart {
             title: "T".into(),
-            x_label: "X (MM)".into(),
+            x_label: "X (mm)".into(),
             y_label: "Y (°)".into(),
-            caption: "C".into(),
+            caption: "C\nD".into(),
             x_ticks: vec![(3.0, "3".into()), (8.0, "8".into())],
             y_range: None,
+            y_step: None,
             lines: vec![
                 Line {
                     name: "A".into(),
@@ -705,11 +912,19 @@ mod line_chart_tests {
                 },
             ],
         };
-        let img = line_chart(&chart);
-        let count = |c: [u8; 3]| img.data.chunks_exact(3).filter(|px| *px == c).count();
-        assert!(count(GREEN) > 50 && count(ORANGE) > 50);
+        let img = line_chart(&chart).expect("chart");
+        assert!(count(&img, GREEN) > 50 && count(&img, ORANGE) > 50);
         // no line for an empty chart, but no panic either
-        let empty = line_chart(&LineChart::default());
-        assert!(!empty.data.chunks_exact(3).any(|px| px == GREEN));
+        let empty = line_chart(&LineChart::default()).expect("empty chart");
+        assert_eq!(count(&empty, GREEN), 0);
+        assert!(inked(&empty) > 0, "axes are drawn");
+        // a fixed range with round steps
+        let fixed = line_chart(&LineChart {
+            y_range: Some((0.0, 180.0)),
+            y_step: Some(30.0),
+            ..chart
+        })
+        .expect("fixed range");
+        assert!(count(&fixed, GREEN) > 50);
     }
 }

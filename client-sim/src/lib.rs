@@ -27,7 +27,8 @@
 //!   (over a [`link::PoseLink`]), scored against motion-blind prescriptions.
 //! - [`soak`]: many concurrent scanners at TR cadence, latency and reply books.
 //! - [`link`], [`stats`], [`chart`]: the gRPC link (messages encoded by
-//!   `e3pose_proto::convert`), percentiles and the reply ledger, PNG charts.
+//!   `e3pose_proto::convert`), percentiles and the reply ledger, PNG charts
+//!   (plotters, with an embedded DejaVu Sans).
 //!
 //! A simulated session, navigator by navigator:
 //!
@@ -62,7 +63,6 @@ pub mod bridge_link;
 pub mod chart;
 pub mod cli_security;
 pub mod dataset;
-mod font;
 pub mod harmonic;
 pub mod link;
 pub mod motion;
@@ -117,6 +117,8 @@ pub enum SimError {
     },
     #[error("PNG encoding failed: {0}")]
     Png(String),
+    #[error("drawing a chart failed: {0}")]
+    Chart(String),
 }
 
 impl SimError {

@@ -177,6 +177,10 @@ fn window(slices: &[&Slice]) -> f32 {
 }
 
 const BRAIN: [f32; 3] = [255.0, 50.0, 40.0];
+/// The montage's background and caption text (DejaVu Sans, through plotters).
+const BACKGROUND: [u8; 3] = [24, 24, 32];
+const CAPTION_INK: [u8; 3] = [235, 235, 215];
+const CAPTION_PX: f64 = 20.0;
 const EYES: [f32; 3] = [40.0, 255.0, 60.0];
 
 fn to_rgb(s: &Slice, hi: f32, overlay: bool) -> RgbImage {
@@ -369,14 +373,14 @@ pub fn montage(
     let ga = phantom.biometry.ga_weeks;
     let captions = [
         format!(
-            "PHANTOM {hp} MM, FETAL HEAD FRAME: SAGITTAL (4 MM OFF MIDLINE), CORONAL, AXIAL, AXIAL AT THE EYES. GA {ga:.1} WEEKS"
+            "Phantom at {hp} mm in the fetal head frame: sagittal (4 mm off the midline), coronal, axial, axial through the eyes. GA {ga:.1} weeks"
         ),
-        "SAME, LABELS: BRAIN (RED), EYES (GREEN)".to_string(),
+        "The same with the labels: brain (red), eyes (green)".to_string(),
         format!(
-            "PHANTOM {f} MM ON THE NAVIGATOR PLANES THROUGH THE HEAD (IJ, IK, JK), WHOLE FIELD OF VIEW"
+            "Phantom at {f} mm on the navigator's planes through the head (ij, ik, jk), whole field of view"
         ),
         format!(
-            "NAVIGATOR {:.0} MM (NOISE SNR {:.0}, BIAS, SPIN HISTORY), LABELS",
+            "Navigator at {:.0} mm (noise SNR {:.0}, bias field, spin history), with labels",
             sp[0],
             if nav.noise_sigma > 0.0 {
                 nav.reference_signal / nav.noise_sigma
@@ -392,19 +396,17 @@ pub fn montage(
         coarse.iter().map(|s| to_rgb(s, cw, true)).collect(),
     ];
     let gap = 6;
-    let caption_h = 7 * 2 + 8;
+    let caption_h = 34;
+    let mut caption_w = 0;
+    for c in &captions {
+        caption_w = caption_w.max(crate::chart::text_width(c, CAPTION_PX)? + 2 * gap);
+    }
     let width = rows
         .iter()
         .map(|r| r.iter().map(|t| t.width + gap).sum::<usize>())
         .max()
         .unwrap_or(0)
-        .max(
-            captions
-                .iter()
-                .map(|c| crate::font::text_width(c, 2) + gap)
-                .max()
-                .unwrap_or(0),
-        )
+        .max(caption_w)
         + gap;
     let height = rows
         .iter()
@@ -413,13 +415,12 @@ pub fn montage(
         + gap;
     let mut out = RgbImage::new(width, height);
     for px in out.data.chunks_mut(3) {
-        px.copy_from_slice(&[24, 24, 32]);
+        px.copy_from_slice(&BACKGROUND);
     }
     let mut y = gap;
+    let mut caption_at = Vec::with_capacity(captions.len());
     for (r, caption) in rows.iter().zip(&captions) {
-        crate::font::draw_text(caption, gap, y + 4, 2, |x, yy| {
-            out.put(x, yy, [230, 230, 210])
-        });
+        caption_at.push((caption.as_str(), (gap + 2) as i32, (y + 6) as i32));
         y += caption_h;
         let mut x = gap;
         let rh = r.iter().map(|t| t.height).max().unwrap_or(0);
@@ -429,6 +430,13 @@ pub fn montage(
         }
         y += rh + gap;
     }
+    crate::chart::draw_on(&mut out, |area| {
+        let style = crate::chart::text_style(CAPTION_PX, CAPTION_INK);
+        for &(text, x, y) in &caption_at {
+            area.draw_text(text, &style, (x, y))?;
+        }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -478,4 +486,40 @@ pub fn tissue_map(
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{ArtifactSpec, NavigatorSpec, acquire_navigator};
+
+    #[test]
+    fn montage_captions_are_drawn_in_the_embedded_font() {
+        let phantom = Phantom::sample(30.0, 1).expect("phantom");
+        let pose = phantom.rest_pose();
+        let spec = NavigatorSpec::new(Point3::from(pose.translation));
+        let nav =
+            acquire_navigator(&phantom, &pose, &spec, &ArtifactSpec::none(), 1).expect("navigator");
+        let options = MontageOptions {
+            fine_mm: 3.0,
+            head_pixel_mm: 2.0,
+            head_fov_mm: 60.0,
+        };
+        let img = montage(&phantom, &nav, &options).expect("montage");
+        // the small tiles leave the longest caption to set the width
+        let widest = crate::chart::text_width(
+            "The same with the labels: brain (red), eyes (green)",
+            CAPTION_PX,
+        )
+        .expect("font");
+        assert!(img.width > widest, "{} <= {widest}", img.width);
+        // the first caption's band: glyphs in full ink and antialiased edges
+        let band = &img.data[6 * img.width * 3..36 * img.width * 3];
+        let ink = band.chunks_exact(3).filter(|p| *p == CAPTION_INK).count();
+        let edges = band
+            .chunks_exact(3)
+            .filter(|p| *p != CAPTION_INK && *p != BACKGROUND)
+            .count();
+        assert!(ink > 100 && edges > 100, "{ink} full, {edges} edge pixels");
+    }
 }

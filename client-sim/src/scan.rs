@@ -649,7 +649,7 @@ where
             .map_err(|e| SimError::param("report", e.to_string()))?;
         std::fs::write(&json, text).map_err(|e| SimError::io(&json, e))?;
         let png = dir.join("trajectory.png");
-        trajectory_chart(&study.stacks[0]).write_png(&png)?;
+        trajectory_chart(&study.stacks[0])?.write_png(&png)?;
         writeln!(out, "wrote {} and {}", json.display(), png.display()).map_err(io)?;
     }
     Ok(study)
@@ -664,7 +664,7 @@ pub struct StudyReport {
 
 /// The trajectory picture: head motion and pose error, obliqueness and offset
 /// (closed loop against motion-blind), and latency against the 1 s budget.
-pub fn trajectory_chart(report: &ScanReport) -> crate::preview::RgbImage {
+pub fn trajectory_chart(report: &ScanReport) -> Result<crate::preview::RgbImage, SimError> {
     use crate::chart::{BLUE, GREEN, GREY, ORANGE, Panel, Series, panels};
     let col = |f: &dyn Fn(&SliceRecord) -> Option<f64>| -> Vec<Option<f64>> {
         report.slices.iter().map(f).collect()
@@ -676,33 +676,37 @@ pub fn trajectory_chart(report: &ScanReport) -> crate::preview::RgbImage {
     };
     let ps = [
         Panel {
-            title: "HEAD ROTATION SINCE SLICE 0 AND POSE ERROR (DEG)".into(),
+            title: "Head rotation since slice 0, and pose error".into(),
+            y_label: "angle (°)".into(),
             series: vec![
-                series("TRUE MOTION", GREY, col(&|r| Some(r.motion_deg))),
-                series("POSE ERROR", GREEN, col(&|r| r.pose_error_deg)),
+                series("true motion", GREY, col(&|r| Some(r.motion_deg))),
+                series("pose error", GREEN, col(&|r| r.pose_error_deg)),
             ],
             reference: None,
         },
         Panel {
-            title: "SLICE OBLIQUENESS VS TARGET (DEG)".into(),
+            title: "Slice obliqueness against the target".into(),
+            y_label: "obliqueness (°)".into(),
             series: vec![
-                series("CLOSED LOOP", BLUE, col(&|r| r.obliqueness_deg)),
-                series("MOTION-BLIND", ORANGE, col(&|r| r.blind_obliqueness_deg)),
+                series("closed loop", BLUE, col(&|r| r.obliqueness_deg)),
+                series("motion-blind", ORANGE, col(&|r| r.blind_obliqueness_deg)),
             ],
             reference: None,
         },
         Panel {
-            title: "SLICE OFFSET VS TARGET (MM)".into(),
+            title: "Slice offset from the target".into(),
+            y_label: "offset (mm)".into(),
             series: vec![
-                series("CLOSED LOOP", BLUE, col(&|r| r.offset_mm)),
-                series("MOTION-BLIND", ORANGE, col(&|r| r.blind_offset_mm)),
+                series("closed loop", BLUE, col(&|r| r.offset_mm)),
+                series("motion-blind", ORANGE, col(&|r| r.blind_offset_mm)),
             ],
             reference: None,
         },
         Panel {
-            title: "LATENCY (MS)".into(),
-            series: vec![series("ROUND TRIP", GREEN, col(&|r| Some(r.latency_ms)))],
-            reference: Some((crate::soak::BUDGET_MS, "1 S BUDGET".into())),
+            title: "Round-trip latency".into(),
+            y_label: "latency (ms)".into(),
+            series: vec![series("round trip", GREEN, col(&|r| Some(r.latency_ms)))],
+            reference: Some((crate::soak::BUDGET_MS, "1 s budget".into())),
         },
     ];
     let statuses: Vec<String> = report
@@ -713,11 +717,12 @@ pub fn trajectory_chart(report: &ScanReport) -> crate::preview::RgbImage {
         .collect();
     panels(
         &ps,
+        "slice index",
         &format!(
-            "X: SLICE INDEX.  MODEL {}  SEED {}  STATUS {}",
+            "Model {}, seed {}; statuses: {}",
             report.model_id,
             report.seed,
-            statuses.join(" ")
+            statuses.join(", ")
         ),
     )
 }

@@ -1,10 +1,17 @@
 //! Pictures of the slice-prescription study: coverage maps (E(3)-Pose beside
-//! motion-blind) and obliqueness against gestational age.
+//! motion-blind) and obliqueness against gestational age, drawn with
+//! plotters ([`crate::chart`]).
 
+use plotters::prelude::*;
+use plotters::style::colors::colormaps::ViridisRGB;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+use crate::SimError;
 use crate::chart::{
-    BLUE, INK, ORANGE, PAPER, PointSet, fill, label, nice_step, scatter, text, x_tick,
+    AXIS_PX, Area, BLUE, Drawn, INK, LegendEntry, ORANGE, PANEL_TITLE_PX, PointSet, Swatch,
+    TICK_PX, TITLE_PX, WIDTH, bold_style, legend_column, render, rgb, scatter, text_style,
+    tick_label,
 };
-use crate::font::text_width;
 use crate::preview::RgbImage;
 use crate::study::{BRAIN_GRID_MM, CoverageMap, StackResult};
 
@@ -12,29 +19,23 @@ use crate::study::{BRAIN_GRID_MM, CoverageMap, StackResult};
 const ZERO_COVERAGE: [u8; 3] = [220, 30, 30];
 /// Grid voxels outside the brain.
 const OUTSIDE_BRAIN: [u8; 3] = [200, 200, 200];
-/// Screen pixels per mm.
-const ZOOM: usize = 3;
-
-/// Viridis-like ramp, 0..=1.
-fn ramp(t: f64) -> [u8; 3] {
-    const STOPS: [[f64; 3]; 5] = [
-        [68.0, 1.0, 84.0],
-        [59.0, 82.0, 139.0],
-        [33.0, 145.0, 140.0],
-        [94.0, 201.0, 98.0],
-        [253.0, 231.0, 37.0],
-    ];
-    let t = t.clamp(0.0, 1.0) * (STOPS.len() - 1) as f64;
-    let i = (t.floor() as usize).min(STOPS.len() - 2);
-    let f = t - i as f64;
-    [0, 1, 2].map(|c| (STOPS[i][c] + f * (STOPS[i + 1][c] - STOPS[i][c])).round() as u8)
-}
 
 const AXIS_NAMES: [&str; 3] = [
-    "X HEAD (MM, L TO R)",
-    "Y HEAD (MM, P TO A)",
-    "Z HEAD (MM, I TO S)",
+    "x head (mm, left → right)",
+    "y head (mm, posterior → anterior)",
+    "z head (mm, inferior → superior)",
 ];
+
+/// Layout of a coverage map (pixels).
+const TITLE_H: usize = 48;
+const HEADING_H: usize = 34;
+const Y_AREA: usize = 96;
+const X_AREA: usize = 62;
+const PANEL_GAP: usize = 40;
+const KEY_H: usize = 160;
+/// Most pixels one map panel's plot may take.
+const MAX_PLOT_W: usize = 470;
+const MAX_PLOT_H: usize = 520;
 
 /// The cut shown for a stack: the head-frame mid-plane that contains the
 /// stack normal (so slices and the gaps between them show as bands), as
@@ -47,21 +48,126 @@ fn view_axes(map: &CoverageMap) -> (usize, usize, usize) {
     }
 }
 
+/// One map panel: the voxels of `values` on the cut, mm axes.
+#[allow(clippy::too_many_arguments)]
+fn map_panel(
+    area: &Area<'_>,
+    heading: &str,
+    (ha, va): (usize, usize),
+    origin: (f64, f64),
+    (nw, nh): (usize, usize),
+    cell: &dyn Fn(usize, usize) -> [u8; 3],
+) -> Drawn {
+    let plot_w = area.dim_in_pixel().0 as i32 - Y_AREA as i32;
+    area.draw_text(
+        heading,
+        &bold_style(PANEL_TITLE_PX, INK).pos(Pos::new(HPos::Center, VPos::Top)),
+        (Y_AREA as i32 + plot_w / 2, 10),
+    )?;
+    let (_, body) = area.split_vertically(HEADING_H as i32);
+    let half = BRAIN_GRID_MM / 2.0;
+    let x = (origin.0 - half)..(origin.0 + (nw as f64 - 1.0) * BRAIN_GRID_MM + half);
+    let y = (origin.1 - half)..(origin.1 + (nh as f64 - 1.0) * BRAIN_GRID_MM + half);
+    let mut chart = ChartBuilder::on(&body)
+        .x_label_area_size(X_AREA as u32)
+        .y_label_area_size(Y_AREA as u32)
+        .build_cartesian_2d(x, y)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_labels(6)
+        .y_labels(6)
+        .x_label_formatter(&|v| tick_label(*v))
+        .y_label_formatter(&|v| tick_label(*v))
+        .label_style(text_style(TICK_PX, INK))
+        .axis_desc_style(text_style(AXIS_PX, INK))
+        .x_desc(AXIS_NAMES[ha])
+        .y_desc(AXIS_NAMES[va])
+        .draw()?;
+    chart.draw_series(
+        (0..nw)
+            .flat_map(|u| (0..nh).map(move |v| (u, v)))
+            .map(|(u, v)| {
+                let (cx, cy) = (
+                    origin.0 + u as f64 * BRAIN_GRID_MM,
+                    origin.1 + v as f64 * BRAIN_GRID_MM,
+                );
+                Rectangle::new(
+                    [(cx - half, cy - half), (cx + half, cy + half)],
+                    rgb(cell(u, v)).filled(),
+                )
+            }),
+    )?;
+    Ok(())
+}
+
+/// The colour bar of the summed PSF over [0, peak] and the two special colours.
+fn key(area: &Area<'_>, peak: f64) -> Drawn {
+    let (bar, rest) = area.split_horizontally(Y_AREA as i32 + 420);
+    let mut chart = ChartBuilder::on(&bar)
+        .margin_top(52)
+        .margin_right(20)
+        .x_label_area_size(56)
+        .y_label_area_size(Y_AREA as u32)
+        .build_cartesian_2d(0.0..peak, 0.0..1.0)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .disable_y_axis()
+        .x_labels(6)
+        .x_label_formatter(&|v| tick_label(*v))
+        .label_style(text_style(TICK_PX, INK))
+        .axis_desc_style(text_style(AXIS_PX, INK))
+        .x_desc("summed slice PSF (one slice peaks at 1)")
+        .draw()?;
+    let steps = 200;
+    chart.draw_series((0..steps).map(|i| {
+        let (a, b) = (
+            peak * i as f64 / steps as f64,
+            peak * (i + 1) as f64 / steps as f64,
+        );
+        Rectangle::new(
+            [(a, 0.0), (b, 1.0)],
+            ViridisRGB::get_color_normalized(0.5 * (a + b), 0.0, peak).filled(),
+        )
+    }))?;
+    bar.draw_text(
+        "Colour: coverage of a brain voxel",
+        &bold_style(AXIS_PX, INK),
+        (Y_AREA as i32, 26),
+    )?;
+    legend_column(
+        &rest,
+        &[
+            LegendEntry {
+                name: "no coverage (brain voxel)".into(),
+                color: ZERO_COVERAGE,
+                swatch: Swatch::Square,
+            },
+            LegendEntry {
+                name: "outside the brain".into(),
+                color: OUTSIDE_BRAIN,
+                swatch: Swatch::Square,
+            },
+        ],
+        (10, 44),
+    )
+}
+
 /// E(3)-Pose and motion-blind coverage on one mid-plane of the brain, with
 /// mm axes, a colour bar of the summed PSF and the two special colours.
-pub fn coverage_map_png(map: &CoverageMap, result: &StackResult) -> RgbImage {
+pub fn coverage_map_png(map: &CoverageMap, result: &StackResult) -> Result<RgbImage, SimError> {
     let (f, ha, va) = view_axes(map);
     let g = &map.grid;
     let fixed = g.dims[f] / 2;
-    let (nw, nh) = (g.dims[ha], g.dims[va]);
-    let (pw, ph) = (nw * ZOOM, nh * ZOOM);
-    let (left, top, gap) = (70usize, 48usize, 70usize);
-    let legend_h = 90;
-    // Wide enough for the title and the legend even for a small brain.
-    let width = (left + 2 * pw + gap + 30).max(780);
-    let height = top + ph + 50 + legend_h;
-    let mut img = RgbImage::new(width, height);
-    fill(&mut img, PAPER);
+    let (nw, nh) = (g.dims[ha].max(1), g.dims[va].max(1));
+    // Square voxels, whole pixels each.
+    let zoom = (MAX_PLOT_W / nw).min(MAX_PLOT_H / nh).max(1);
+    let (pw, ph) = (nw * zoom, nh * zoom);
+    let panel_w = Y_AREA + pw;
+    let panel_h = HEADING_H + ph + X_AREA;
+    let width = (2 * panel_w + PANEL_GAP + 40).max(WIDTH);
+    let height = TITLE_H + panel_h + KEY_H;
     let at = |u: usize, v: usize| {
         let mut idx = [0usize; 3];
         idx[f] = fixed;
@@ -69,152 +175,64 @@ pub fn coverage_map_png(map: &CoverageMap, result: &StackResult) -> RgbImage {
         idx[va] = v;
         (idx[0] * g.dims[1] + idx[1]) * g.dims[2] + idx[2]
     };
-    let peak = (0..nw)
-        .flat_map(|u| (0..nh).map(move |v| (u, v)))
+    let cells = g.dims[ha] * g.dims[va];
+    let peak = (0..g.dims[ha])
+        .flat_map(|u| (0..g.dims[va]).map(move |v| (u, v)))
         .map(|(u, v)| map.e3pose[at(u, v)].max(map.blind[at(u, v)]))
         .fold(0.0f64, f64::max);
     let peak = if peak > 0.0 { peak } else { 1.0 };
     let fixed_mm = g.origin[f] + fixed as f64 * BRAIN_GRID_MM;
-    let fixed_name = ["X", "Y", "Z"][f];
-    text(
-        &mut img,
-        &format!(
-            "STACK {} ({}, GA {:.1} WEEKS, SEED {}), HEAD-FRAME CUT AT {} = {:.0} MM",
-            result.index,
-            result.orientation.to_uppercase(),
-            result.ga_weeks,
-            result.seed,
-            fixed_name,
-            fixed_mm
-        ),
-        left,
-        8,
-        INK,
+    let title = format!(
+        "Stack {} ({}, GA {:.1} weeks, seed {}): head-frame cut at {} = {} mm",
+        result.index,
+        result.orientation,
+        result.ga_weeks,
+        result.seed,
+        ["x", "y", "z"][f],
+        tick_label(fixed_mm)
     );
-    for (panel, (name, values, gap_frac)) in [
-        ("E3POSE", &map.e3pose, result.e3pose.coverage_gap),
-        ("MOTION-BLIND", &map.blind, result.motion_blind.coverage_gap),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let x0 = left + panel * (pw + gap);
-        text(
-            &mut img,
-            &format!("{name}: GAP {:.1} PCT OF BRAIN", 100.0 * gap_frac),
-            x0,
-            top - 16,
-            INK,
-        );
-        for u in 0..nw {
-            for v in 0..nh {
+    render(width, height, |root| {
+        root.draw_text(&title, &bold_style(TITLE_PX, INK), (20, 12))?;
+        let (_, body) = root.split_vertically(TITLE_H as i32);
+        let (maps, key_area) = body.split_vertically(panel_h as i32);
+        let left_pad = (width - (2 * panel_w + PANEL_GAP)) / 2;
+        for (panel, (name, values, gap_frac)) in [
+            ("E(3)-Pose", &map.e3pose, result.e3pose.coverage_gap),
+            ("Motion-blind", &map.blind, result.motion_blind.coverage_gap),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let x0 = (left_pad + panel * (panel_w + PANEL_GAP)) as i32;
+            let (_, right) = maps.split_horizontally(x0);
+            let (area, _) = right.split_horizontally(panel_w as i32);
+            let cell = |u: usize, v: usize| {
                 let i = at(u, v);
-                let c = if !g.inside[i] {
+                if cells == 0 || !g.inside[i] {
                     OUTSIDE_BRAIN
                 } else if values[i] <= 0.0 {
                     ZERO_COVERAGE
                 } else {
-                    ramp(values[i] / peak)
-                };
-                // Vertical axis increases upwards.
-                let y0 = top + (nh - 1 - v) * ZOOM;
-                for dy in 0..ZOOM {
-                    for dx in 0..ZOOM {
-                        img.put(x0 + u * ZOOM + dx, y0 + dy, c);
-                    }
+                    let c = ViridisRGB::get_color_normalized(values[i], 0.0, peak);
+                    [c.0, c.1, c.2]
                 }
-            }
+            };
+            map_panel(
+                &area,
+                &format!("{name}: gap {:.1} % of the brain", 100.0 * gap_frac),
+                (ha, va),
+                (g.origin[ha], g.origin[va]),
+                (g.dims[ha], g.dims[va]),
+                &cell,
+            )?;
         }
-        // Axes with mm ticks.
-        let (xb, yb) = (x0, top + ph);
-        for x in xb..xb + pw {
-            img.put(x, yb, INK);
-        }
-        for y in top..=yb {
-            img.put(xb.saturating_sub(1), y, INK);
-        }
-        let ticks = |origin: f64, n: usize| {
-            let (lo, hi) = (origin, origin + (n - 1) as f64 * BRAIN_GRID_MM);
-            let step = nice_step(hi - lo, 4.0);
-            let mut t = (lo / step).ceil() * step;
-            let mut out = Vec::new();
-            while t <= hi + 1e-9 {
-                out.push((t, ((t - lo) / BRAIN_GRID_MM).round() as usize, step));
-                t += step;
-            }
-            out
-        };
-        for (mm, u, step) in ticks(g.origin[ha], nw) {
-            x_tick(&mut img, xb + u * ZOOM + ZOOM / 2, yb, &label(mm, step), 7);
-        }
-        for (mm, v, step) in ticks(g.origin[va], nh) {
-            let y = top + (nh - 1 - v) * ZOOM + ZOOM / 2;
-            for x in xb.saturating_sub(5)..xb {
-                img.put(x, y, INK);
-            }
-            let s = label(mm, step);
-            text(
-                &mut img,
-                &s,
-                xb.saturating_sub(8 + text_width(&s, 1)),
-                y.saturating_sub(3),
-                INK,
-            );
-        }
-        let xl = AXIS_NAMES[ha];
-        text(
-            &mut img,
-            xl,
-            xb + pw / 2 - text_width(xl, 1).min(pw) / 2,
-            yb + 20,
-            INK,
-        );
-        let yl = format!("UP: {}", AXIS_NAMES[va]);
-        text(&mut img, &yl, x0, yb + 32, INK);
-    }
-    // Colour bar.
-    let (bx, by, bw, bh) = (left, top + ph + 56, 300usize, 14usize);
-    for x in 0..bw {
-        let c = ramp(x as f64 / (bw - 1) as f64);
-        for y in 0..bh {
-            img.put(bx + x, by + y, c);
-        }
-    }
-    let step = nice_step(peak, 4.0);
-    let mut t = 0.0;
-    while t <= peak + 1e-9 {
-        let x = bx + ((t / peak) * (bw - 1) as f64).round() as usize;
-        x_tick(&mut img, x, by + bh, &label(t, step), 6);
-        t += step;
-    }
-    text(
-        &mut img,
-        "SUMMED SLICE PSF (ONE SLICE PEAKS AT 1)",
-        bx,
-        by - 12,
-        INK,
-    );
-    let sx = bx + bw + 30;
-    for (k, (c, name)) in [
-        (ZERO_COVERAGE, "ZERO COVERAGE (BRAIN)"),
-        (OUTSIDE_BRAIN, "OUTSIDE BRAIN"),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let y = by - 6 + k * 20;
-        for dy in 0..12 {
-            for dx in 0..12 {
-                img.put(sx + dx, y + dy, c);
-            }
-        }
-        text(&mut img, name, sx + 18, y + 3, INK);
-    }
-    img
+        let (_, key_area) = key_area.split_horizontally(left_pad as i32);
+        key(&key_area, peak)
+    })
 }
 
 /// Mean obliqueness per stack against gestational age, both ways.
-pub fn obliqueness_scatter_png(stacks: &[StackResult]) -> RgbImage {
+pub fn obliqueness_scatter_png(stacks: &[StackResult]) -> Result<RgbImage, SimError> {
     let set = |name: &str, color, get: fn(&StackResult) -> Option<f64>| PointSet {
         name: name.into(),
         color,
@@ -225,11 +243,11 @@ pub fn obliqueness_scatter_png(stacks: &[StackResult]) -> RgbImage {
     };
     scatter(
         &[
-            set("E3POSE", BLUE, |s| s.e3pose.obliqueness_deg),
-            set("MOTION-BLIND", ORANGE, |s| s.motion_blind.obliqueness_deg),
+            set("E(3)-Pose", BLUE, |s| s.e3pose.obliqueness_deg),
+            set("Motion-blind", ORANGE, |s| s.motion_blind.obliqueness_deg),
         ],
-        "MEAN SLICE OBLIQUENESS PER STACK",
-        "GESTATIONAL AGE (WEEKS)",
-        "OBLIQUENESS (DEG)",
+        "Mean slice obliqueness per stack against gestational age",
+        "gestational age (weeks)",
+        "mean slice obliqueness (°)",
     )
 }

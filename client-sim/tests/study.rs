@@ -95,11 +95,55 @@ async fn a_small_study_scores_both_methods() {
     }
     let md = markdown(&report);
     assert!(md.contains("| coverage gap (fraction) |"), "{md}");
-    let img = coverage_map_png(&report.maps[0], &report.stacks[0]);
+    let img = coverage_map_png(&report.maps[0], &report.stacks[0]).expect("coverage map");
     assert!(img.width > 200 && img.height > 200);
     let dir = tempfile::tempdir().expect("tempdir");
-    img.write_png(&dir.path().join("map.png")).expect("png");
-    obliqueness_scatter_png(&report.stacks)
-        .write_png(&dir.path().join("scatter.png"))
-        .expect("png");
+    let map_png = dir.path().join("map.png");
+    img.write_png(&map_png).expect("png");
+    let scatter = obliqueness_scatter_png(&report.stacks).expect("scatter");
+    let scatter_png = dir.path().join("scatter.png");
+    scatter.write_png(&scatter_png).expect("png");
+    for (path, drawn) in [(&map_png, &img), (&scatter_png, &scatter)] {
+        let (w, h, pixels) = decode_rgb(path);
+        assert_eq!((w as usize, h as usize), (drawn.width, drawn.height));
+        assert_eq!(pixels, drawn.data, "{} is what was drawn", path.display());
+        // not blank: white paper, dark text and axes, and colour
+        let inked = pixels
+            .chunks_exact(3)
+            .filter(|p| *p != [255, 255, 255])
+            .count();
+        assert!(
+            inked > pixels.len() / 3 / 50,
+            "{}: {inked} inked",
+            path.display()
+        );
+        assert!(pixels.chunks_exact(3).any(|p| p.iter().all(|&c| c < 60)));
+    }
+    // the map shows colours of the summed PSF, the scatter both methods
+    let colourful = |d: &[u8]| {
+        d.chunks_exact(3)
+            .filter(|p| p.iter().max().unwrap_or(&0) - p.iter().min().unwrap_or(&0) > 80)
+            .count()
+    };
+    assert!(colourful(&img.data) > 1000);
+    for c in [
+        e3pose_client_sim::chart::BLUE,
+        e3pose_client_sim::chart::ORANGE,
+    ] {
+        assert!(scatter.data.chunks_exact(3).any(|p| p == c), "{c:?}");
+    }
+}
+
+/// An 8-bit RGB PNG's width, height and pixels.
+fn decode_rgb(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
+    let file = std::fs::File::open(path).expect("open png");
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .expect("png header");
+    let mut buf = vec![0; reader.output_buffer_size().expect("size")];
+    let info = reader.next_frame(&mut buf).expect("png frame");
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    assert_eq!(info.bit_depth, png::BitDepth::Eight);
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
 }

@@ -64,4 +64,18 @@ fn demo_runs_a_short_stack_and_keeps_its_summary_recording_and_scan_json() {
     );
     let png = std::fs::read(out.path().join("trajectory.png")).expect("trajectory.png");
     assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+    // four panels of plotters charts, not blank
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png))
+        .read_info()
+        .expect("png header");
+    let mut pixels = vec![0; reader.output_buffer_size().expect("size")];
+    let info = reader.next_frame(&mut pixels).expect("png frame");
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    assert!(info.width >= 1000 && info.height >= 4 * 250, "{info:?}");
+    pixels.truncate(info.buffer_size());
+    let inked = pixels
+        .chunks_exact(3)
+        .filter(|p| *p != [255, 255, 255])
+        .count();
+    assert!(inked > pixels.len() / 3 / 100, "trajectory.png is blank");
 }

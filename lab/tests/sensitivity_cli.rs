@@ -116,15 +116,37 @@ fn a_small_run_writes_the_report_with_the_expected_structure() {
         let seed = n["phantom_seed"].as_u64().expect("seed");
         assert!((800_000..800_002).contains(&seed));
     }
-    for png in [
+    let figures = [
         "error_vs_voxel_size.png",
         "error_vs_orientation.png",
         "error_vs_lesion_size.png",
-    ] {
+    ];
+    for png in figures {
         let bytes = std::fs::read(dir.path().join(png)).expect("figure");
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
+        let (w, h, pixels) = decode_rgb(&dir.path().join(png));
+        assert!(w >= 1000 && h >= 700, "{png}: {w}x{h}");
+        let inked = pixels
+            .chunks_exact(3)
+            .filter(|p| *p != [255, 255, 255])
+            .count();
+        assert!(inked > pixels.len() / 3 / 100, "{png} is blank");
     }
     assert!(dir.path().join("sensitivity.md").exists());
+}
+
+/// An 8-bit RGB PNG's width, height and pixels.
+fn decode_rgb(path: &std::path::Path) -> (u32, u32, Vec<u8>) {
+    let file = std::fs::File::open(path).expect("open png");
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .expect("png header");
+    let mut buf = vec![0; reader.output_buffer_size().expect("size")];
+    let info = reader.next_frame(&mut buf).expect("png frame");
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    assert_eq!(info.bit_depth, png::BitDepth::Eight);
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
 }
 
 /// With `--landmark-model` the baseline's masks come from the second bundle

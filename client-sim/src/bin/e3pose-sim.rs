@@ -506,7 +506,7 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
         let report = e3pose_client_sim::study::report_from_stacks(&config, stacks)?;
         let text = write_study_report(&args.out, &report)?;
         let scatter = args.out.join("obliqueness_vs_ga.png");
-        obliqueness_scatter_png(&report.stacks).write_png(&scatter)?;
+        obliqueness_scatter_png(&report.stacks)?.write_png(&scatter)?;
         use std::io::Write as _;
         write!(std::io::stdout(), "{text}")?;
         return Ok(());
@@ -565,11 +565,11 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     let mut pngs = Vec::new();
     for map in &report.maps {
         let path = args.out.join(format!("coverage_stack{}.png", map.stack));
-        coverage_map_png(map, &report.stacks[map.stack]).write_png(&path)?;
+        coverage_map_png(map, &report.stacks[map.stack])?.write_png(&path)?;
         pngs.push(path);
     }
     let scatter = args.out.join("obliqueness_vs_ga.png");
-    obliqueness_scatter_png(&report.stacks).write_png(&scatter)?;
+    obliqueness_scatter_png(&report.stacks)?.write_png(&scatter)?;
     pngs.push(scatter);
     use std::io::Write as _;
     let mut stdout = std::io::stdout();
@@ -920,14 +920,15 @@ fn soak(
     let png = out.join("latency.png");
     e3pose_client_sim::chart::histogram(
         &report.latencies_ms,
+        "replies",
         60,
-        Some((e3pose_client_sim::soak::BUDGET_MS, "1 S BUDGET")),
+        Some((e3pose_client_sim::soak::BUDGET_MS, "1 s budget")),
         &format!(
-            "ROUND-TRIP LATENCY, {} SESSIONS AT TR {} S",
+            "Round-trip latency of every reply, {} sessions at TR {} s",
             report.sessions, report.tr_s
         ),
-        "MS",
-    )
+        "round-trip latency (ms)",
+    )?
     .write_png(&png)?;
     use std::io::Write;
     let mut stdout = std::io::stdout();

@@ -943,10 +943,10 @@ pub fn markdown(report: &SensitivityReport) -> String {
 
 const COLOURS: [[u8; 3]; 4] = [chart::BLUE, chart::GREY, chart::ORANGE, chart::GREEN];
 const NAMES: [&str; 4] = [
-    "E(3)-POSE",
-    "MOTION-BLIND",
-    "LANDMARK (U-NET MASKS)",
-    "LANDMARK (TRUE LABELS)",
+    "E(3)-Pose",
+    "motion-blind",
+    "landmark (U-Net masks)",
+    "landmark (true labels)",
 ];
 /// Whether a method's answer depends on the navigator's intensities. Those
 /// that do not (motion-blind reads the motion model, the true-label landmark
@@ -975,7 +975,7 @@ fn lines_for(
                 (n + p.methods[m].n, f + p.methods[m].failures)
             });
             Line {
-                name: format!("{}{suffix} (FAILED {f}/{n})", NAMES[m]),
+                name: format!("{}{suffix} (failed {f}/{n})", NAMES[m]),
                 color: COLOURS[m],
                 dashed,
                 points: pts
@@ -990,7 +990,7 @@ fn lines_for(
 /// The three figures.
 pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
     let caption = format!(
-        "MEAN ± SD OVER THE NAVIGATORS THAT GAVE A ROTATION, {} PER POINT. MODEL {}",
+        "Mean ± SD over the navigators that gave a rotation, {} per point; model {}.",
         report.per_point, report.model_id
     );
     let mut voxel = lines_for(
@@ -1009,7 +1009,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         |p| p.point.voxel_mm,
         |m| READS_IMAGE[m],
         true,
-        ", NO SPIN HIST.",
+        ", no spin history",
     ));
     let orient = lines_for(
         report,
@@ -1024,7 +1024,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         .points
         .iter()
         .filter_map(|p| p.point.orientation_bin)
-        .map(|b| (0.5 * (b[0] + b[1]), format!("{:.0}-{:.0}", b[0], b[1])))
+        .map(|b| (0.5 * (b[0] + b[1]), format!("{:.0}–{:.0}", b[0], b[1])))
         .collect();
     let lesion = lines_for(
         report,
@@ -1035,31 +1035,52 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         false,
         "",
     );
+    // ticks at the values a study was run at
+    let ticks_at = |study: Study, x: fn(&PointResult) -> f64| -> Vec<(f64, String)> {
+        let mut v: Vec<f64> = report
+            .points
+            .iter()
+            .filter(|p| p.point.study == study)
+            .map(x)
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v.dedup();
+        v.into_iter().map(|t| (t, format!("{t}"))).collect()
+    };
     let chart =
-        |title: &str, x_label: &str, lines: Vec<Line>, x_ticks: Vec<(f64, String)>| LineChart {
-            title: title.into(),
-            x_label: x_label.into(),
-            y_label: "ROTATION ERROR (°)".into(),
-            caption: caption.clone(),
-            x_ticks,
-            y_range: Some((0.0, 180.0)),
-            lines,
+        |title: &str, note: &str, x_label: &str, lines: Vec<Line>, x_ticks: Vec<(f64, String)>| {
+            LineChart {
+                title: title.into(),
+                x_label: x_label.into(),
+                y_label: "rotation error (°)".into(),
+                caption: if note.is_empty() {
+                    caption.clone()
+                } else {
+                    format!("{note}\n{caption}")
+                },
+                x_ticks,
+                y_range: Some((0.0, 180.0)),
+                y_step: Some(30.0),
+                lines,
+            }
         };
     vec![
         (
             "error_vs_voxel_size.png",
             chart(
-                "ROTATION ERROR VS NAVIGATOR VOXEL SIZE (SOLID: WITH SPIN-HISTORY BAND, DASHED: WITHOUT)",
-                "NAVIGATOR VOXEL SIZE (MM, ISOTROPIC)",
+                "Rotation error against navigator voxel size",
+                "Solid: with the spin-history band of the previous slice; dashed: without (the methods that read the image).",
+                "navigator voxel size (mm, isotropic)",
                 voxel,
-                Vec::new(),
+                ticks_at(Study::VoxelSize, |p| p.point.voxel_mm),
             ),
         ),
         (
             "error_vs_orientation.png",
             chart(
-                "ROTATION ERROR VS INITIAL HEAD ORIENTATION (6 MM, SPIN-HISTORY BAND)",
-                "ROTATION ANGLE FROM THE CANONICAL ORIENTATION (°, BIN)",
+                "Rotation error against initial head orientation (6 mm, spin-history band)",
+                "",
+                "rotation angle from the canonical orientation (°, bin)",
                 orient,
                 bins,
             ),
@@ -1067,10 +1088,11 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         (
             "error_vs_lesion_size.png",
             chart(
-                "ROTATION ERROR VS ASYMMETRIC LESION DIAMETER (6 MM, SPIN-HISTORY BAND)",
-                "LESION DIAMETER REQUESTED (MM)",
+                "Rotation error against asymmetric lesion diameter (6 mm, spin-history band)",
+                "",
+                "lesion diameter requested (mm)",
                 lesion,
-                Vec::new(),
+                ticks_at(Study::Lesion, |p| p.point.lesion_mm),
             ),
         ),
     ]
@@ -1099,9 +1121,15 @@ pub fn write_outputs(
     let md = out.join("sensitivity.md");
     write(&md, markdown(report).as_bytes())?;
     written.push(md);
+    written.extend(write_figures(report, out)?);
+    Ok(written)
+}
+
+fn write_figures(report: &SensitivityReport, out: &Path) -> Result<Vec<PathBuf>, SensitivityError> {
+    let mut written = Vec::new();
     for (name, c) in charts(report) {
         let p = out.join(name);
-        chart::line_chart(&c).write_png(&p)?;
+        chart::line_chart(&c)?.write_png(&p)?;
         written.push(p);
     }
     Ok(written)
@@ -1275,7 +1303,7 @@ mod tests {
         assert_eq!(solid.len(), METHODS.len(), "{solid:?}");
         assert_eq!(dashed.len(), 2, "{dashed:?}");
         assert!(
-            dashed[0].starts_with("E(3)-POSE") && dashed[1].starts_with("LANDMARK (U-NET"),
+            dashed[0].starts_with("E(3)-Pose") && dashed[1].starts_with("landmark (U-Net"),
             "{dashed:?}"
         );
         assert!(voxel.lines.iter().all(|l| l.points.len() == 6));
