@@ -133,6 +133,29 @@ fn a_small_run_writes_the_report_with_the_expected_structure() {
         assert!(inked > pixels.len() / 3 / 100, "{png} is blank");
     }
     assert!(dir.path().join("sensitivity.md").exists());
+    // --replot draws the same figures from the JSON alone, and nothing else
+    let again = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_e3pose-lab"))
+        .args(["sensitivity", "--replot"])
+        .arg(dir.path().join("sensitivity.json"))
+        .arg("--out")
+        .arg(again.path())
+        .output()
+        .expect("run e3pose-lab");
+    assert!(
+        out.status.success(),
+        "replot failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for png in figures {
+        assert_eq!(
+            decode_rgb(&again.path().join(png)),
+            decode_rgb(&dir.path().join(png)),
+            "{png} replotted"
+        );
+    }
+    assert!(!again.path().join("sensitivity.json").exists());
+    assert!(!again.path().join("sensitivity.md").exists());
 }
 
 /// An 8-bit RGB PNG's width, height and pixels.

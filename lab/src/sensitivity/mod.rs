@@ -74,7 +74,7 @@ use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Mask, Orientation, Plane, Pose};
 use e3pose_kernels::{EyeStage, KernelError};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use e3pose_engine::eye_stage;
@@ -257,7 +257,7 @@ impl SensitivityConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Study {
     VoxelSize,
@@ -276,7 +276,7 @@ impl Study {
 }
 
 /// One point of a study: the parameters its navigators share.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Point {
     pub study: Study,
     pub voxel_mm: f64,
@@ -1123,6 +1123,116 @@ pub fn write_outputs(
     written.push(md);
     written.extend(write_figures(report, out)?);
     Ok(written)
+}
+
+/// What the figures read of a written `sensitivity.json`.
+#[derive(Debug, Deserialize)]
+struct SavedReport {
+    generator: String,
+    model_id: String,
+    landmark_model_id: String,
+    eye_stage_id: Option<String>,
+    per_point: usize,
+    base_seed: u64,
+    ga_range_weeks: [f64; 2],
+    elapsed_s: f64,
+    points: Vec<SavedPoint>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SavedPoint {
+    index: usize,
+    #[serde(flatten)]
+    point: Point,
+    label: String,
+    effective_lesion_mm_mean: Option<f64>,
+    methods: Vec<SavedMethod>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SavedMethod {
+    method: String,
+    n: usize,
+    failures: usize,
+    mean_deg: Option<f64>,
+    sd_deg: Option<f64>,
+    median_deg: Option<f64>,
+}
+
+/// The report of a written `sensitivity.json` (points and summaries; no
+/// navigators or definitions), enough to draw its figures again.
+pub fn read_report(path: &Path) -> Result<SensitivityReport, SensitivityError> {
+    let text = std::fs::read_to_string(path).map_err(|source| SensitivityError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let saved: SavedReport = serde_json::from_str(&text)?;
+    let method = |name: &str| {
+        METHODS
+            .iter()
+            .copied()
+            .find(|m| *m == name)
+            .ok_or_else(|| param("method", format!("{name:?} in {}", path.display())))
+    };
+    let points = saved
+        .points
+        .into_iter()
+        .map(|p| {
+            let methods = p
+                .methods
+                .into_iter()
+                .map(|m| {
+                    Ok(MethodSummary {
+                        method: method(&m.method)?,
+                        n: m.n,
+                        failures: m.failures,
+                        mean_deg: m.mean_deg,
+                        sd_deg: m.sd_deg,
+                        median_deg: m.median_deg,
+                    })
+                })
+                .collect::<Result<Vec<_>, SensitivityError>>()?;
+            // the figures index methods in METHODS order
+            if methods.iter().map(|m| m.method).ne(METHODS) {
+                return Err(param(
+                    "methods",
+                    format!("point {} of {} is not {METHODS:?}", p.index, path.display()),
+                ));
+            }
+            Ok(PointResult {
+                index: p.index,
+                point: p.point,
+                label: p.label,
+                effective_lesion_mm_mean: p.effective_lesion_mm_mean,
+                methods,
+            })
+        })
+        .collect::<Result<Vec<_>, SensitivityError>>()?;
+    Ok(SensitivityReport {
+        generator: saved.generator,
+        model_id: saved.model_id,
+        landmark_model_id: saved.landmark_model_id,
+        eye_stage_id: saved.eye_stage_id,
+        per_point: saved.per_point,
+        base_seed: saved.base_seed,
+        ga_range_weeks: saved.ga_range_weeks,
+        methods: METHODS.to_vec(),
+        definitions: Default::default(),
+        elapsed_s: saved.elapsed_s,
+        points,
+        navigators: Vec::new(),
+    })
+}
+
+/// Draws the figures of an earlier run's `sensitivity.json` into `out`
+/// (nothing else is written).
+pub fn replot(json: &Path, out: &Path) -> Result<Vec<PathBuf>, SensitivityError> {
+    let report = read_report(json)?;
+    std::fs::create_dir_all(out).map_err(|source| SensitivityError::Io {
+        path: out.display().to_string(),
+        source,
+    })?;
+    write_figures(&report, out)
 }
 
 fn write_figures(report: &SensitivityReport, out: &Path) -> Result<Vec<PathBuf>, SensitivityError> {

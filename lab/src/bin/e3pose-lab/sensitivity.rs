@@ -39,11 +39,26 @@ pub struct Args {
     /// Lesion diameters (mm; 0 = none) of the lesion study, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = sensitivity::LESION_SIZES_MM)]
     lesion_mm: Vec<f64>,
+    /// Run nothing: draw the three figures again from an earlier run's
+    /// sensitivity.json into --out (its JSON and markdown are left alone).
+    #[arg(long)]
+    replot: Option<PathBuf>,
 }
 
 impl Args {
     pub fn run(self) -> anyhow::Result<ExitCode> {
         init_logging("text", "warn");
+        if let Some(json) = &self.replot {
+            let written = sensitivity::replot(json, &self.out)
+                .with_context(|| format!("replotting {}", json.display()))?;
+            let mut text = String::new();
+            for w in &written {
+                text.push_str(&format!("wrote {}\n", w.display()));
+            }
+            use std::io::Write;
+            std::io::stdout().write_all(text.as_bytes())?;
+            return Ok(ExitCode::SUCCESS);
+        }
         let config = SensitivityConfig {
             per_point: self.per_point,
             base_seed: self.seed,
