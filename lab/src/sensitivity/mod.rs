@@ -74,7 +74,7 @@ use e3pose_core::metrics::rotation_error;
 use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
 use e3pose_core::{Mask, Orientation, Plane, Pose};
 use e3pose_kernels::{EyeStage, KernelError};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use e3pose_engine::eye_stage;
@@ -257,7 +257,7 @@ impl SensitivityConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Study {
     VoxelSize,
@@ -276,7 +276,7 @@ impl Study {
 }
 
 /// One point of a study: the parameters its navigators share.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Point {
     pub study: Study,
     pub voxel_mm: f64,
@@ -943,10 +943,10 @@ pub fn markdown(report: &SensitivityReport) -> String {
 
 const COLOURS: [[u8; 3]; 4] = [chart::BLUE, chart::GREY, chart::ORANGE, chart::GREEN];
 const NAMES: [&str; 4] = [
-    "E(3)-POSE",
-    "MOTION-BLIND",
-    "LANDMARK (U-NET MASKS)",
-    "LANDMARK (TRUE LABELS)",
+    "E(3)-Pose",
+    "motion-blind",
+    "landmark (U-Net masks)",
+    "landmark (true labels)",
 ];
 /// Whether a method's answer depends on the navigator's intensities. Those
 /// that do not (motion-blind reads the motion model, the true-label landmark
@@ -975,7 +975,7 @@ fn lines_for(
                 (n + p.methods[m].n, f + p.methods[m].failures)
             });
             Line {
-                name: format!("{}{suffix} (FAILED {f}/{n})", NAMES[m]),
+                name: format!("{}{suffix} (failed {f}/{n})", NAMES[m]),
                 color: COLOURS[m],
                 dashed,
                 points: pts
@@ -990,7 +990,7 @@ fn lines_for(
 /// The three figures.
 pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
     let caption = format!(
-        "MEAN ± SD OVER THE NAVIGATORS THAT GAVE A ROTATION, {} PER POINT. MODEL {}",
+        "Mean ± SD over the navigators that gave a rotation, {} per point; model {}.",
         report.per_point, report.model_id
     );
     let mut voxel = lines_for(
@@ -1009,7 +1009,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         |p| p.point.voxel_mm,
         |m| READS_IMAGE[m],
         true,
-        ", NO SPIN HIST.",
+        ", no spin history",
     ));
     let orient = lines_for(
         report,
@@ -1024,7 +1024,7 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         .points
         .iter()
         .filter_map(|p| p.point.orientation_bin)
-        .map(|b| (0.5 * (b[0] + b[1]), format!("{:.0}-{:.0}", b[0], b[1])))
+        .map(|b| (0.5 * (b[0] + b[1]), format!("{:.0}–{:.0}", b[0], b[1])))
         .collect();
     let lesion = lines_for(
         report,
@@ -1035,31 +1035,52 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         false,
         "",
     );
+    // ticks at the values a study was run at
+    let ticks_at = |study: Study, x: fn(&PointResult) -> f64| -> Vec<(f64, String)> {
+        let mut v: Vec<f64> = report
+            .points
+            .iter()
+            .filter(|p| p.point.study == study)
+            .map(x)
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v.dedup();
+        v.into_iter().map(|t| (t, format!("{t}"))).collect()
+    };
     let chart =
-        |title: &str, x_label: &str, lines: Vec<Line>, x_ticks: Vec<(f64, String)>| LineChart {
-            title: title.into(),
-            x_label: x_label.into(),
-            y_label: "ROTATION ERROR (°)".into(),
-            caption: caption.clone(),
-            x_ticks,
-            y_range: Some((0.0, 180.0)),
-            lines,
+        |title: &str, note: &str, x_label: &str, lines: Vec<Line>, x_ticks: Vec<(f64, String)>| {
+            LineChart {
+                title: title.into(),
+                x_label: x_label.into(),
+                y_label: "rotation error (°)".into(),
+                caption: if note.is_empty() {
+                    caption.clone()
+                } else {
+                    format!("{note}\n{caption}")
+                },
+                x_ticks,
+                y_range: Some((0.0, 180.0)),
+                y_step: Some(30.0),
+                lines,
+            }
         };
     vec![
         (
             "error_vs_voxel_size.png",
             chart(
-                "ROTATION ERROR VS NAVIGATOR VOXEL SIZE (SOLID: WITH SPIN-HISTORY BAND, DASHED: WITHOUT)",
-                "NAVIGATOR VOXEL SIZE (MM, ISOTROPIC)",
+                "Rotation error against navigator voxel size",
+                "Solid: with the spin-history band of the previous slice; dashed: without (the methods that read the image).",
+                "navigator voxel size (mm, isotropic)",
                 voxel,
-                Vec::new(),
+                ticks_at(Study::VoxelSize, |p| p.point.voxel_mm),
             ),
         ),
         (
             "error_vs_orientation.png",
             chart(
-                "ROTATION ERROR VS INITIAL HEAD ORIENTATION (6 MM, SPIN-HISTORY BAND)",
-                "ROTATION ANGLE FROM THE CANONICAL ORIENTATION (°, BIN)",
+                "Rotation error against initial head orientation (6 mm, spin-history band)",
+                "",
+                "rotation angle from the canonical orientation (°, bin)",
                 orient,
                 bins,
             ),
@@ -1067,10 +1088,11 @@ pub fn charts(report: &SensitivityReport) -> Vec<(&'static str, LineChart)> {
         (
             "error_vs_lesion_size.png",
             chart(
-                "ROTATION ERROR VS ASYMMETRIC LESION DIAMETER (6 MM, SPIN-HISTORY BAND)",
-                "LESION DIAMETER REQUESTED (MM)",
+                "Rotation error against asymmetric lesion diameter (6 mm, spin-history band)",
+                "",
+                "lesion diameter requested (mm)",
                 lesion,
-                Vec::new(),
+                ticks_at(Study::Lesion, |p| p.point.lesion_mm),
             ),
         ),
     ]
@@ -1099,9 +1121,125 @@ pub fn write_outputs(
     let md = out.join("sensitivity.md");
     write(&md, markdown(report).as_bytes())?;
     written.push(md);
+    written.extend(write_figures(report, out)?);
+    Ok(written)
+}
+
+/// What the figures read of a written `sensitivity.json`.
+#[derive(Debug, Deserialize)]
+struct SavedReport {
+    generator: String,
+    model_id: String,
+    landmark_model_id: String,
+    eye_stage_id: Option<String>,
+    per_point: usize,
+    base_seed: u64,
+    ga_range_weeks: [f64; 2],
+    elapsed_s: f64,
+    points: Vec<SavedPoint>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SavedPoint {
+    index: usize,
+    #[serde(flatten)]
+    point: Point,
+    label: String,
+    effective_lesion_mm_mean: Option<f64>,
+    methods: Vec<SavedMethod>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SavedMethod {
+    method: String,
+    n: usize,
+    failures: usize,
+    mean_deg: Option<f64>,
+    sd_deg: Option<f64>,
+    median_deg: Option<f64>,
+}
+
+/// The report of a written `sensitivity.json` (points and summaries; no
+/// navigators or definitions), enough to draw its figures again.
+pub fn read_report(path: &Path) -> Result<SensitivityReport, SensitivityError> {
+    let text = std::fs::read_to_string(path).map_err(|source| SensitivityError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let saved: SavedReport = serde_json::from_str(&text)?;
+    let method = |name: &str| {
+        METHODS
+            .iter()
+            .copied()
+            .find(|m| *m == name)
+            .ok_or_else(|| param("method", format!("{name:?} in {}", path.display())))
+    };
+    let points = saved
+        .points
+        .into_iter()
+        .map(|p| {
+            let methods = p
+                .methods
+                .into_iter()
+                .map(|m| {
+                    Ok(MethodSummary {
+                        method: method(&m.method)?,
+                        n: m.n,
+                        failures: m.failures,
+                        mean_deg: m.mean_deg,
+                        sd_deg: m.sd_deg,
+                        median_deg: m.median_deg,
+                    })
+                })
+                .collect::<Result<Vec<_>, SensitivityError>>()?;
+            // the figures index methods in METHODS order
+            if methods.iter().map(|m| m.method).ne(METHODS) {
+                return Err(param(
+                    "methods",
+                    format!("point {} of {} is not {METHODS:?}", p.index, path.display()),
+                ));
+            }
+            Ok(PointResult {
+                index: p.index,
+                point: p.point,
+                label: p.label,
+                effective_lesion_mm_mean: p.effective_lesion_mm_mean,
+                methods,
+            })
+        })
+        .collect::<Result<Vec<_>, SensitivityError>>()?;
+    Ok(SensitivityReport {
+        generator: saved.generator,
+        model_id: saved.model_id,
+        landmark_model_id: saved.landmark_model_id,
+        eye_stage_id: saved.eye_stage_id,
+        per_point: saved.per_point,
+        base_seed: saved.base_seed,
+        ga_range_weeks: saved.ga_range_weeks,
+        methods: METHODS.to_vec(),
+        definitions: Default::default(),
+        elapsed_s: saved.elapsed_s,
+        points,
+        navigators: Vec::new(),
+    })
+}
+
+/// Draws the figures of an earlier run's `sensitivity.json` into `out`
+/// (nothing else is written).
+pub fn replot(json: &Path, out: &Path) -> Result<Vec<PathBuf>, SensitivityError> {
+    let report = read_report(json)?;
+    std::fs::create_dir_all(out).map_err(|source| SensitivityError::Io {
+        path: out.display().to_string(),
+        source,
+    })?;
+    write_figures(&report, out)
+}
+
+fn write_figures(report: &SensitivityReport, out: &Path) -> Result<Vec<PathBuf>, SensitivityError> {
+    let mut written = Vec::new();
     for (name, c) in charts(report) {
         let p = out.join(name);
-        chart::line_chart(&c).write_png(&p)?;
+        chart::line_chart(&c)?.write_png(&p)?;
         written.push(p);
     }
     Ok(written)
@@ -1275,7 +1413,7 @@ mod tests {
         assert_eq!(solid.len(), METHODS.len(), "{solid:?}");
         assert_eq!(dashed.len(), 2, "{dashed:?}");
         assert!(
-            dashed[0].starts_with("E(3)-POSE") && dashed[1].starts_with("LANDMARK (U-NET"),
+            dashed[0].starts_with("E(3)-Pose") && dashed[1].starts_with("landmark (U-Net"),
             "{dashed:?}"
         );
         assert!(voxel.lines.iter().all(|l| l.points.len() == 6));
