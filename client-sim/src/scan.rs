@@ -153,16 +153,7 @@ impl From<&v1::StageTimings> for ServerTimings {
     }
 }
 
-/// Short status name ("OK", "LOW_CONFIDENCE", ...).
-pub fn status_name(status: i32) -> &'static str {
-    match v1::Status::try_from(status) {
-        Ok(v1::Status::Ok) => "OK",
-        Ok(v1::Status::LowConfidence) => "LOW_CONFIDENCE",
-        Ok(v1::Status::Fallback) => "FALLBACK",
-        Ok(v1::Status::Error) => "ERROR",
-        _ => "UNSPECIFIED",
-    }
-}
+pub use e3pose_proto::convert::status_name;
 
 /// What happened to one slice.
 #[derive(Debug, Clone, PartialEq, Serialize)]

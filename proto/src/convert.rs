@@ -320,6 +320,15 @@ pub fn stack_plan_from_wire(plan: &v1::StackPlan) -> Result<StackPlan, WireError
     }
 }
 
+/// A reply status as reports and logs name it ("OK", "LOW_CONFIDENCE",
+/// "FALLBACK", "ERROR"): the wire enum's name without its prefix, and
+/// "UNSPECIFIED" for a value this build does not know.
+pub fn status_name(status: i32) -> &'static str {
+    v1::Status::try_from(status).map_or("UNSPECIFIED", |s| {
+        s.as_str_name().trim_start_matches("STATUS_")
+    })
+}
+
 /// A reply's pose and plane, when it carries them (ERROR replies do not).
 pub fn prescription_geometry(p: &v1::Prescription) -> Result<Option<(Pose, Plane)>, WireError> {
     match (&p.pose, &p.next_plane) {

@@ -124,6 +124,18 @@ mod tests {
     }
 
     #[test]
+    fn every_status_has_one_name_on_both_sides_of_the_wire() {
+        for s in ReplyStatus::ALL {
+            assert_eq!(
+                e3pose_proto::convert::status_name(status_to_wire(s) as i32),
+                s.name()
+            );
+        }
+        assert_eq!(e3pose_proto::convert::status_name(0), "UNSPECIFIED");
+        assert_eq!(e3pose_proto::convert::status_name(99), "UNSPECIFIED");
+    }
+
+    #[test]
     fn tracking_modes_round_trip() {
         for m in [
             TrackingMode::Raw,
