@@ -112,7 +112,7 @@ impl Metrics {
         let pose_sources = IntCounterVec::new(
             Opts::new(
                 "pose_source_total",
-                "Replies by where their pose came from (ESTIMATE, CONFIRMED, TRACKED, PREDICTED)",
+                "Replies by where their pose came from (POSE_SOURCE_ESTIMATE, _CONFIRMED, _TRACKED, _PREDICTED)",
             ),
             &["source"],
         )

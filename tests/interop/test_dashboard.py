@@ -166,6 +166,8 @@ def test_dashboard_follows_a_live_scan(default_server, tmp_path):
         for s in stack["slices"]:
             expected[s["status"]] += 1
         assert counts == expected
+        # Where the latest pose came from, in words (not the wire enum's name).
+        assert page.text_content("#latest-source") in {"estimate", "confirmed", "tracked", "predicted"}
 
         # Every canvas has been drawn on (a blank one is a single colour).
         for c in CANVASES:

@@ -191,7 +191,7 @@
     $('latest-displacement').textContent = p ? fmt(p.displacement_mm, 1, 'mm') : '–';
     $('latest-brain').textContent = p && p.brain_volume_ml > 0 ? fmt(p.brain_volume_ml, 0, 'ml') : '–';
     $('latest-miss').textContent = p && p.p_error_over_30 != null ? fmt(100 * p.p_error_over_30, 0, '%') : '–';
-    $('latest-source').textContent = p && p.pose_source ? p.pose_source.toLowerCase() : '–';
+    $('latest-source').textContent = p && p.pose_source ? p.pose_source.replace(/^POSE_SOURCE_/, '').toLowerCase() : '–';
     $('latest-reason').textContent = p && p.reason ? p.reason : '';
     const counts = $('status-counts');
     counts.textContent = '';
