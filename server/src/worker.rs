@@ -9,10 +9,11 @@
 //! average) would overrun the reply budget, it answers it without estimating
 //! (FALLBACK or ERROR, "deadline"): a reply after the scanner's budget is of
 //! no use, and under sustained overload shedding keeps the estimated replies
-//! inside it instead of growing a backlog that makes every reply late. On a
-//! machine whose compute alone exceeds the budget, only a wait longer than
-//! the whole budget sheds, so poses still come. Every navigator gets exactly
-//! one reply.
+//! inside it instead of growing a backlog that makes every reply late. A
+//! navigator may always have waited a tenth of the budget, so a machine whose
+//! compute alone nears or passes the budget still answers with poses, late by
+//! at most that tenth beyond its compute. Every navigator gets exactly one
+//! reply.
 
 use std::collections::{HashMap, VecDeque};
 use std::panic::AssertUnwindSafe;
@@ -257,13 +258,10 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         } = job;
         let waited = enqueued.elapsed();
         let compute = Duration::from_micros(shared.compute_us.load(Ordering::Relaxed));
-        // A machine slower than the budget still answers with poses: then only
-        // a wait longer than the whole budget sheds.
-        let allowed_wait = |b: &Duration| if compute < *b { *b - compute } else { *b };
         if let Some(budget) = shared
             .settings
             .reply_budget
-            .filter(|b| waited > allowed_wait(b))
+            .filter(|b| waited > allowed_wait(*b, compute))
         {
             let why = format!(
                 "deadline: waited {} ms for a worker; with ~{} ms of compute the reply would miss the {} ms budget",
@@ -437,4 +435,31 @@ fn flag_backend_fallback(metrics: &Metrics, session: &Session, reply: &mut Reply
         reply.status = ReplyStatus::Fallback;
     }
     reply.prefix_reason(&why);
+}
+
+/// How long a navigator may have waited for a worker and still be estimated:
+/// what the budget leaves after the recent compute time, and never less than
+/// a tenth of the budget. (Allowing the whole budget once compute passes it,
+/// as before, let a reply take wait + compute, about twice the budget: at 12
+/// sessions on 2 cores 45% of replies were over 1 s, p95 2.0 s.)
+fn allowed_wait(budget: Duration, compute: Duration) -> Duration {
+    budget.saturating_sub(compute).max(budget / 10)
+}
+
+#[cfg(test)]
+mod deadline_tests {
+    use super::*;
+
+    #[test]
+    fn the_allowed_wait_is_what_the_budget_leaves_but_never_under_a_tenth() {
+        let b = Duration::from_millis(1000);
+        let ms = Duration::from_millis;
+        assert_eq!(allowed_wait(b, ms(0)), ms(1000));
+        assert_eq!(allowed_wait(b, ms(400)), ms(600));
+        assert_eq!(allowed_wait(b, ms(900)), ms(100));
+        assert_eq!(allowed_wait(b, ms(950)), ms(100));
+        // Compute past the budget: poses still come, a tenth late at most.
+        assert_eq!(allowed_wait(b, ms(1030)), ms(100));
+        assert_eq!(allowed_wait(b, ms(5000)), ms(100));
+    }
 }
