@@ -31,7 +31,10 @@ def load(data: Path, estimates: Path) -> np.ndarray:
     for rec in json.loads(estimates.read_text()):
         if rec.get("pose_voxel") is None or rec.get("confidence") is None:
             continue
-        row = truth[Path(rec["file"]).name.split(".")[0]]
+        fid = Path(rec["file"]).name.split(".")[0]
+        row = truth.get(fid)
+        if row is None:
+            raise ValueError(f"{estimates}: {fid} is not in {data / 'poses.csv'}")
         pv = np.asarray(rec["pose_voxel"], dtype=float)
         r = pv[:3, :3] / np.linalg.norm(pv[:3, :3], axis=0)
         r_true = rotation_from_euler_xyz_deg([row["rot_x"], row["rot_y"], row["rot_z"]])

@@ -472,7 +472,8 @@ impl Phantom {
     /// then follows the eyes, and so must a training label, or the network is
     /// asked for a direction that nothing in the image shows.
     pub fn annotation_offset(&self) -> Result<Rotation3<f64>, SimError> {
-        if !self.options.anatomy.is_randomised() && self.deformation.is_none() {
+        // Only randomised anatomy moves the eyes or deforms the head.
+        if !self.options.anatomy.is_randomised() {
             return Ok(Rotation3::identity());
         }
         let [left, right] = self.rendered_eye_centres();
