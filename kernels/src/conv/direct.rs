@@ -400,7 +400,7 @@ impl ThreadScratch {
 /// One group's pass over a block of strips for input channels `lo..hi`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn group_pass<const FMA: bool, const MR: usize>(
+fn group_pass<const ISA: u8, const MR: usize>(
     grp: &Group,
     lo: usize,
     hi: usize,
@@ -429,11 +429,11 @@ fn group_pass<const FMA: bool, const MR: usize>(
             Mode::Packed => {
                 let base = si * kc * NR;
                 let b = &bpack[base + (lo - cb0) * taps * NR..base + (hi - cb0) * taps * NR];
-                tile_packed::<FMA, MR>(a, b, &mut acc);
+                tile_packed::<ISA, MR>(a, b, &mut acc);
             }
             Mode::Direct => {
                 let koff = &koff[lo * taps..hi * taps];
-                tile_direct::<FMA, MR>(a, xpad, koff, st.q0, &mut acc);
+                tile_direct::<ISA, MR>(a, xpad, koff, st.q0, &mut acc);
             }
         }
         for (row, t) in acc.iter().zip(tile.chunks_exact_mut(NR)) {
@@ -445,7 +445,7 @@ fn group_pass<const FMA: bool, const MR: usize>(
 }
 
 #[inline(always)]
-fn run_part_body<const FMA: bool>(
+fn run_part_body<const ISA: u8>(
     cv: &PackedConv,
     mode: Mode,
     mut part: ArrayViewMut2<'_, f32>,
@@ -514,7 +514,7 @@ fn run_part_body<const FMA: bool>(
                 if lo >= hi {
                     continue;
                 }
-                with_mr!(grp.rows.mr, MR => group_pass::<FMA, MR>(
+                with_mr!(grp.rows.mr, MR => group_pass::<ISA, MR>(
                     grp, lo, hi, cb0, taps, block, mode, bpack, kc, xpad, koff, ctile, strip_len,
                 ));
             }

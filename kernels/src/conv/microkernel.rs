@@ -4,6 +4,13 @@
 //! the epilogue, the class-aligned row groups that map output channels onto
 //! tiles ([`RowPlan`]), the zero-padded input copy, and the split of the
 //! output planes between threads.
+//!
+//! The tile's memory layout is the same on every instruction set; how it is
+//! walked is not. AVX-512 holds a whole 12 × 32 tile in its 32 zmm
+//! registers. AVX2 has 16 ymm registers, a quarter of the bits, so it walks
+//! the same tile as sub-tiles of 6 × 16 (12 accumulators, 2 B vectors and a
+//! broadcast) or 4 × 16: the whole tile in registers would spill on every
+//! step of k.
 
 use ndarray::{ArrayViewMut2, Axis};
 use rayon::prelude::*;
@@ -14,6 +21,12 @@ use super::ConvSpec;
 pub const NR: usize = 32;
 /// Extra zeros after the padded input, so the last strips may read past it.
 pub(crate) const SLACK: usize = 2 * NR;
+
+/// The microkernels' `const ISA: u8` parameter: which instruction set a
+/// body was compiled for ([`isa_dispatch!`] picks it).
+pub(crate) const ISA_GENERIC: u8 = 0;
+pub(crate) const ISA_AVX2: u8 = 1;
+pub(crate) const ISA_AVX512: u8 = 2;
 
 /// Which instruction set the microkernel was compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,10 +65,10 @@ impl Isa {
     }
 }
 
-/// Defines `fn $name(args…)` that runs `$body::<true>(args…)` compiled for
-/// AVX-512 or AVX2 (with FMA) when the instruction set `$isa` asks for it
-/// and this CPU has it, and the portable `$body::<false>(args…)` (no fused
-/// multiply-add) otherwise. `$body` should be `#[inline(always)]`, so that
+/// Defines `fn $name(args…)` that runs `$body::<ISA_AVX512>(args…)` or
+/// `$body::<ISA_AVX2>(args…)`, compiled for that instruction set (with FMA),
+/// when the instruction set `$isa` asks for it and this CPU has it, and the
+/// portable `$body::<ISA_GENERIC>(args…)` (no fused multiply-add) otherwise. `$body` should be `#[inline(always)]`, so that
 /// it is compiled into each wrapper with the wrapper's target features.
 /// The one place the CPU backend uses `unsafe`.
 macro_rules! isa_dispatch {
@@ -67,12 +80,12 @@ macro_rules! isa_dispatch {
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx512f,avx2,fma")]
             fn avx512($($arg: $ty),*) {
-                $body::<true>($($arg),*)
+                $body::<{ $crate::conv::microkernel::ISA_AVX512 }>($($arg),*)
             }
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,fma")]
             fn avx2($($arg: $ty),*) {
-                $body::<true>($($arg),*)
+                $body::<{ $crate::conv::microkernel::ISA_AVX2 }>($($arg),*)
             }
             match $isa {
                 #[cfg(target_arch = "x86_64")]
@@ -88,7 +101,7 @@ macro_rules! isa_dispatch {
                     if std::is_x86_feature_detected!("avx2")
                         && std::is_x86_feature_detected!("fma") =>
                 unsafe { avx2($($arg),*) },
-                _ => $body::<false>($($arg),*),
+                _ => $body::<{ $crate::conv::microkernel::ISA_GENERIC }>($($arg),*),
             }
         }
     };
@@ -148,11 +161,12 @@ impl Epilogue<'_> {
     }
 }
 
-/// `c[j] += a · b[j]` over one lane vector, fused when `FMA`.
+/// `c[j] += a · b[j]` over one lane vector, fused unless the body is the
+/// portable one.
 #[inline(always)]
-pub(crate) fn fma_lanes<const FMA: bool, const N: usize>(c: &mut [f32; N], a: f32, b: &[f32; N]) {
+pub(crate) fn fma_lanes<const ISA: u8, const N: usize>(c: &mut [f32; N], a: f32, b: &[f32; N]) {
     for j in 0..N {
-        c[j] = if FMA {
+        c[j] = if ISA != ISA_GENERIC {
             a.mul_add(b[j], c[j])
         } else {
             c[j] + a * b[j]
@@ -162,7 +176,7 @@ pub(crate) fn fma_lanes<const FMA: bool, const N: usize>(c: &mut [f32; N], a: f3
 
 /// Register tile over packed B: `acc[r][j] += Σ_k a[k][r] · b[k][j]`.
 #[inline(always)]
-fn microkernel_packed<const FMA: bool, const MR: usize>(
+fn microkernel_packed<const ISA: u8, const MR: usize>(
     a: &[f32],
     b: &[f32],
     acc: &mut [[f32; NR]; MR],
@@ -173,7 +187,7 @@ fn microkernel_packed<const FMA: bool, const MR: usize>(
             continue;
         };
         for r in 0..MR {
-            fma_lanes::<FMA, NR>(&mut c[r], ak[r], bk);
+            fma_lanes::<ISA, NR>(&mut c[r], ak[r], bk);
         }
     }
     *acc = c;
@@ -182,7 +196,7 @@ fn microkernel_packed<const FMA: bool, const MR: usize>(
 /// Register tile straight from a strided source: row `k` of B is
 /// `src[koff[k] + q0 ..][..NR]`.
 #[inline(always)]
-fn microkernel_direct<const FMA: bool, const MR: usize>(
+fn microkernel_direct<const ISA: u8, const MR: usize>(
     a: &[f32],
     src: &[f32],
     koff: &[usize],
@@ -196,7 +210,7 @@ fn microkernel_direct<const FMA: bool, const MR: usize>(
             continue;
         };
         for r in 0..MR {
-            fma_lanes::<FMA, NR>(&mut c[r], ak[r], bk);
+            fma_lanes::<ISA, NR>(&mut c[r], ak[r], bk);
         }
     }
     *acc = c;
@@ -206,7 +220,7 @@ fn microkernel_direct<const FMA: bool, const MR: usize>(
 /// registers (16 zmm accumulators), while a plain 8-row array it spills.
 /// `row(k)` gives row `k` of B.
 #[inline(always)]
-fn microkernel8<'b, const FMA: bool>(
+fn microkernel8<'b, const ISA: u8>(
     a: &[f32],
     row: impl Fn(usize) -> Option<&'b [f32]>,
     acc: &mut [[f32; NR]],
@@ -225,47 +239,123 @@ fn microkernel8<'b, const FMA: bool>(
             continue;
         };
         for r in 0..4 {
-            fma_lanes::<FMA, NR>(&mut c0[r], ak[r], bk);
+            fma_lanes::<ISA, NR>(&mut c0[r], ak[r], bk);
         }
         for r in 0..4 {
-            fma_lanes::<FMA, NR>(&mut c1[r], ak[4 + r], bk);
+            fma_lanes::<ISA, NR>(&mut c1[r], ak[4 + r], bk);
         }
     }
     *lo = c0;
     *hi = c1;
 }
 
+/// Lanes of an AVX2 sub-tile: two ymm vectors.
+const NR_AVX2: usize = 16;
+
+/// `acc[R0 + r][L0 ..][..16] += Σ_k a[k][R0 + r] · row(k)[L0 ..][..16]` for
+/// `R` rows: one AVX2 sub-tile, its `2R` accumulators in registers for the
+/// whole walk along k. The offsets are constants so that every index into
+/// `acc` is one: with a run-time offset LLVM works on `acc` in memory, a
+/// load and a store around every multiply-add.
+#[inline(always)]
+fn subtile_avx2<
+    'b,
+    const MR: usize,
+    const R: usize,
+    const W: usize,
+    const R0: usize,
+    const L0: usize,
+>(
+    a: &[f32],
+    row: &impl Fn(usize) -> Option<&'b [f32]>,
+    acc: &mut [[f32; NR]; MR],
+) {
+    let mut c = [[0.0f32; W]; R];
+    for r in 0..R {
+        c[r].copy_from_slice(&acc[R0 + r][L0..L0 + W]);
+    }
+    for (k, ak) in a.chunks_exact(MR).enumerate() {
+        let Some(Ok(bk)) = row(k)
+            .and_then(|b| b.get(L0..L0 + W))
+            .map(<&[f32; W]>::try_from)
+        else {
+            continue;
+        };
+        for r in 0..R {
+            fma_lanes::<ISA_AVX2, W>(&mut c[r], ak[R0 + r], bk);
+        }
+    }
+    for r in 0..R {
+        acc[R0 + r][L0..L0 + W].copy_from_slice(&c[r]);
+    }
+}
+
+/// An `MR`-row tile on AVX2, walked as 6 × 16 sub-tiles (12 rows) or
+/// 4 × 16 ones (8 and 4 rows).
+#[inline(always)]
+fn subtiles_avx2<'b, const MR: usize>(
+    a: &[f32],
+    row: impl Fn(usize) -> Option<&'b [f32]>,
+    acc: &mut [[f32; NR]; MR],
+) {
+    const H: usize = NR_AVX2;
+    // The caller's tile is an array LLVM would otherwise split into 2·MR
+    // values kept live across all four walks, more than 16 registers hold
+    // (it then spills inside the k loop). Behind the barrier it stays in
+    // memory, read and written once per sub-tile, outside the k loop.
+    let acc = std::hint::black_box(acc);
+    match MR {
+        12 => {
+            subtile_avx2::<MR, 6, H, 0, 0>(a, &row, acc);
+            subtile_avx2::<MR, 6, H, 6, 0>(a, &row, acc);
+            subtile_avx2::<MR, 6, H, 0, H>(a, &row, acc);
+            subtile_avx2::<MR, 6, H, 6, H>(a, &row, acc);
+        }
+        8 => {
+            subtile_avx2::<MR, 4, H, 0, 0>(a, &row, acc);
+            subtile_avx2::<MR, 4, H, 4, 0>(a, &row, acc);
+            subtile_avx2::<MR, 4, H, 0, H>(a, &row, acc);
+            subtile_avx2::<MR, 4, H, 4, H>(a, &row, acc);
+        }
+        _ => {
+            subtile_avx2::<MR, 4, H, 0, 0>(a, &row, acc);
+            subtile_avx2::<MR, 4, H, 0, H>(a, &row, acc);
+        }
+    }
+}
+
 /// `acc += a · B` for an `MR`-row tile, B packed (`b[k][NR]`).
 #[inline(always)]
-pub(crate) fn tile_packed<const FMA: bool, const MR: usize>(
+pub(crate) fn tile_packed<const ISA: u8, const MR: usize>(
     a: &[f32],
     b: &[f32],
     acc: &mut [[f32; NR]; MR],
 ) {
-    if MR == 8 {
-        microkernel8::<FMA>(a, |k| b.get(k * NR..(k + 1) * NR), &mut acc[..]);
+    if ISA == ISA_AVX2 {
+        subtiles_avx2::<MR>(a, |k| b.get(k * NR..(k + 1) * NR), acc);
+    } else if MR == 8 {
+        microkernel8::<ISA>(a, |k| b.get(k * NR..(k + 1) * NR), &mut acc[..]);
     } else {
-        microkernel_packed::<FMA, MR>(a, b, acc);
+        microkernel_packed::<ISA, MR>(a, b, acc);
     }
 }
 
 /// `acc += a · B` for an `MR`-row tile, row `k` of B at `src[koff[k] + q0..]`.
 #[inline(always)]
-pub(crate) fn tile_direct<const FMA: bool, const MR: usize>(
+pub(crate) fn tile_direct<const ISA: u8, const MR: usize>(
     a: &[f32],
     src: &[f32],
     koff: &[usize],
     q0: usize,
     acc: &mut [[f32; NR]; MR],
 ) {
-    if MR == 8 {
-        microkernel8::<FMA>(
-            a,
-            |k| koff.get(k).and_then(|&o| src.get(o + q0..o + q0 + NR)),
-            &mut acc[..],
-        );
+    let row = |k: usize| koff.get(k).and_then(|&o| src.get(o + q0..o + q0 + NR));
+    if ISA == ISA_AVX2 {
+        subtiles_avx2::<MR>(a, row, acc);
+    } else if MR == 8 {
+        microkernel8::<ISA>(a, row, &mut acc[..]);
     } else {
-        microkernel_direct::<FMA, MR>(a, src, koff, q0, acc);
+        microkernel_direct::<ISA, MR>(a, src, koff, q0, acc);
     }
 }
 

@@ -365,7 +365,7 @@ fn tap_rows(dims: [usize; 3], d: [isize; 3]) -> TapRows {
 }
 
 #[inline(always)]
-fn run_thread_body<const FMA: bool>(
+fn run_thread_body<const ISA: u8>(
     c: &TapConv,
     (x0, x1): (usize, usize),
     xcat: &[f32],
@@ -424,7 +424,7 @@ fn run_thread_body<const FMA: bool>(
                 let out_rows = &rows.out[r0..r0 + real];
                 let a = &ts.apack[at + (g.ci0 - lo) * mr..at + (g.ci1 - lo) * mr];
                 let acc = &mut ts.acc[..];
-                with_mr!(mr, MR => tile::<FMA, MR>(a, b, acc, out_rows, p0, lanes, col));
+                with_mr!(mr, MR => tile::<ISA, MR>(a, b, acc, out_rows, p0, lanes, col));
                 at += kr * mr;
                 r0 += real;
             }
@@ -435,7 +435,7 @@ fn run_thread_body<const FMA: bool>(
 /// One register tile: output positions `out_rows` (≤ MR; accumulator row
 /// `p - p0`), lanes `col..col + NR`, plus `a · b`.
 #[inline(always)]
-fn tile<const FMA: bool, const MR: usize>(
+fn tile<const ISA: u8, const MR: usize>(
     a: &[f32],
     b: &[f32],
     acc_buf: &mut [f32],
@@ -454,7 +454,7 @@ fn tile<const FMA: bool, const MR: usize>(
             *row = *src;
         }
     }
-    tile_packed::<FMA, MR>(a, b, &mut acc);
+    tile_packed::<ISA, MR>(a, b, &mut acc);
     for (row, &p) in acc.iter().zip(out_rows) {
         let p = p - p0;
         if let Some(Ok(dst)) = acc_buf

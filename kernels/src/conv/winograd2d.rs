@@ -152,7 +152,7 @@ isa_dispatch!(
 );
 
 #[inline(always)]
-fn run2d_body<const FMA: bool>(
+fn run2d_body<const ISA: u8>(
     cv: &Winograd2d,
     t0: usize,
     t1: usize,
@@ -270,7 +270,7 @@ fn run2d_body<const FMA: bool>(
                     if klen > 0 {
                         with_mr!(grp.rows.mr, MR => {
                             let mut acc = [[0.0f32; NR]; MR];
-                            tile_direct::<FMA, MR>(a, src, ko, q0, &mut acc);
+                            tile_direct::<ISA, MR>(a, src, ko, q0, &mut acc);
                             tile[..MR].copy_from_slice(&acc);
                         });
                     }

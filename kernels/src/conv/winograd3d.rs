@@ -155,9 +155,9 @@ isa_dispatch!(
 
 /// `out[r][j] = Σ_k a[k][r] · b[k][j]` over a strip (fresh accumulators).
 #[inline(always)]
-fn gemm_strip<const FMA: bool, const MR: usize>(a: &[f32], b: &[f32], out: &mut [f32]) {
+fn gemm_strip<const ISA: u8, const MR: usize>(a: &[f32], b: &[f32], out: &mut [f32]) {
     let mut c = [[0.0f32; NR]; MR];
-    tile_packed::<FMA, MR>(a, b, &mut c);
+    tile_packed::<ISA, MR>(a, b, &mut c);
     for (row, o) in c.iter().zip(out.chunks_exact_mut(NR)) {
         if let Ok(o) = <&mut [f32; NR]>::try_from(o) {
             *o = *row;
@@ -177,7 +177,7 @@ struct Segment {
 }
 
 #[inline(always)]
-fn run_body<const FMA: bool>(
+fn run_body<const ISA: u8>(
     cv: &Winograd3d,
     t0: usize,
     t1: usize,
@@ -187,9 +187,9 @@ fn run_body<const FMA: bool>(
     ws: &mut WScratch,
 ) {
     if cv.core.alpha == 4 {
-        run_alpha::<FMA, 4, 64>(cv, t0, t1, dims, xpad, part, ws);
+        run_alpha::<ISA, 4, 64>(cv, t0, t1, dims, xpad, part, ws);
     } else {
-        run_alpha::<FMA, 6, 216>(cv, t0, t1, dims, xpad, part, ws);
+        run_alpha::<ISA, 6, 216>(cv, t0, t1, dims, xpad, part, ws);
     }
 }
 
@@ -210,7 +210,7 @@ fn store_lanes(buf: &mut [f32], rows: usize, row: usize, at: usize, nl: usize, v
 }
 
 #[inline(always)]
-fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
+fn run_alpha<const ISA: u8, const A: usize, const A3: usize>(
     cv: &Winograd3d,
     t0: usize,
     t1: usize,
@@ -317,7 +317,7 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
                         for xi in 0..A {
                             let mut acc = [0.0f32; L];
                             for e in 0..A {
-                                fma_lanes::<FMA, L>(&mut acc, bt[xi][e], &d[base + e * stride]);
+                                fma_lanes::<ISA, L>(&mut acc, bt[xi][e], &d[base + e * stride]);
                             }
                             tv[xi] = acc;
                         }
@@ -353,7 +353,7 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
                         continue;
                     }
                     let b = &vb[(s * cin + grp.rows.ci0) * NR..(s * cin + grp.rows.ci1) * NR];
-                    with_mr!(grp.rows.mr, MR => gemm_strip::<FMA, MR>(a, b, o));
+                    with_mr!(grp.rows.mr, MR => gemm_strip::<ISA, MR>(a, b, o));
                 }
             }
         }
@@ -388,7 +388,7 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
                         for kk in 0..M {
                             let mut acc = [0.0f32; L];
                             for c in 0..A {
-                                fma_lanes::<FMA, L>(&mut acc, at[kk][c], &d[ab * A + c]);
+                                fma_lanes::<ISA, L>(&mut acc, at[kk][c], &d[ab * A + c]);
                             }
                             s1[ab * M + kk] = acc;
                         }
@@ -399,7 +399,7 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
                             for kk in 0..M {
                                 let mut acc = [0.0f32; L];
                                 for b in 0..A {
-                                    fma_lanes::<FMA, L>(
+                                    fma_lanes::<ISA, L>(
                                         &mut acc,
                                         at[j][b],
                                         &s1[(a * A + b) * M + kk],
@@ -415,7 +415,7 @@ fn run_alpha<const FMA: bool, const A: usize, const A3: usize>(
                             let mut y = [[0.0f32; L]; M];
                             for (kk, yk) in y.iter_mut().enumerate() {
                                 for a in 0..A {
-                                    fma_lanes::<FMA, L>(yk, at[i][a], &s2[(a * M + j) * M + kk]);
+                                    fma_lanes::<ISA, L>(yk, at[i][a], &s2[(a * M + j) * M + kk]);
                                 }
                             }
                             let pos =
