@@ -359,6 +359,27 @@ impl Prescriber {
                             .to_string(),
                         Some((est.pose, PoseSource::Estimate)),
                     ),
+                    (
+                        Verdict::AgreesWithTurn {
+                            jump,
+                            why,
+                            agreed,
+                            needed,
+                            keep,
+                        },
+                        _,
+                    ) => (
+                        ReplyStatus::LowConfidence,
+                        format!(
+                            "agrees with the turn at navigator {} ({}): {agreed} of {needed} \
+                             agreeing navigators a turn over {}° needs; {}",
+                            jump.index,
+                            why.join("; "),
+                            limits.large_turn_deg,
+                            keeping(&keep, None)
+                        ),
+                        Some((keep.pose, PoseSource::Confirmed)),
+                    ),
                     (Verdict::Jump { why, keep }, _) => (
                         ReplyStatus::LowConfidence,
                         format!(
@@ -571,6 +592,93 @@ mod tests {
         // Later navigators are judged against the confirmed jump.
         let p = run(&mut s, 3, good(turned_about_ez(&confirming, 2.0)));
         assert_eq!((p.status, p.reason.as_str()), (OK, ""));
+    }
+
+    #[test]
+    fn two_flips_in_a_row_are_never_ok_and_never_the_reference() {
+        let mut s = session();
+        for k in 0..2 {
+            run(&mut s, k, good(head(k)));
+        }
+        let p = run(&mut s, 2, good(turned_about_ez(&head(2), 180.0)));
+        assert_eq!(p.status, LOW);
+        assert_follows(&s, &p, &head(1));
+        // The second flip agrees with the first: a large turn needs two.
+        let second = turned_about_ez(&head(3), 180.0);
+        let p = run(&mut s, 3, good(second));
+        assert_eq!(p.status, LOW);
+        assert_eq!(
+            p.reason,
+            "agrees with the turn at navigator 2 (rotation jump 180° > 60°): 1 of 2 agreeing \
+             navigators a turn over 120° needs; keeping the last confirmed pose (navigator 1)"
+        );
+        assert_follows(&s, &p, &head(1));
+        assert_eq!(confirmed(&s), Some((1, head(1))));
+        assert_eq!(pending(&s), Some((3, second)));
+        assert_eq!(s.reference().agreements, 1);
+        // The head again: within the limits of the confirmed pose, OK.
+        let p = run(&mut s, 4, good(head(4)));
+        assert_eq!((p.status, p.reason.as_str()), (OK, ""));
+        assert_follows(&s, &p, &head(4));
+        assert_eq!(confirmed(&s), Some((4, head(4))));
+        assert_eq!(pending(&s), None);
+        assert_eq!(s.reference().agreements, 0);
+    }
+
+    #[test]
+    fn a_large_turn_becomes_the_reference_after_two_agreeing_navigators() {
+        let mut s = session();
+        run(&mut s, 0, good(head(0)));
+        let turned = |k: u32| turned_about_ez(&head(k), 150.0);
+        assert_eq!(run(&mut s, 1, good(turned(1))).status, LOW);
+        assert_eq!(run(&mut s, 2, good(turned(2))).status, LOW);
+        assert_eq!(confirmed(&s), Some((0, head(0))));
+        let p = run(&mut s, 3, good(turned(3)));
+        assert_eq!(p.status, OK);
+        assert_eq!(
+            p.reason,
+            "confirms the jump at navigator 2 (rotation jump 150° > 60°); this pose is the new \
+             reference"
+        );
+        assert_follows(&s, &p, &turned(3));
+        assert_eq!(confirmed(&s), Some((3, turned(3))));
+        assert_eq!(s.reference().agreements, 0);
+    }
+
+    #[test]
+    fn a_large_turn_that_the_next_navigator_contradicts_starts_over() {
+        let mut s = session();
+        run(&mut s, 0, good(head(0)));
+        let turned = |k: u32| turned_about_ez(&head(k), 180.0);
+        run(&mut s, 1, good(turned(1)));
+        run(&mut s, 2, good(turned(2)));
+        assert_eq!(s.reference().agreements, 1);
+        // A third estimate, turned another way: a new pending jump, counted afresh.
+        let other = turned_about_ez(&head(3), -90.0);
+        let p = run(&mut s, 3, good(other));
+        assert_eq!(p.status, LOW);
+        assert_eq!(pending(&s), Some((3, other)));
+        assert_eq!(s.reference().agreements, 0);
+        assert_eq!(confirmed(&s), Some((0, head(0))));
+        // An implausible estimate drops the count with the pending turn.
+        run(&mut s, 4, good(turned(4)));
+        run(&mut s, 5, good(turned(5)));
+        assert_eq!(s.reference().agreements, 1);
+        run(&mut s, 6, implausible(turned(6)));
+        assert_eq!((pending(&s), s.reference().agreements), (None, 0));
+    }
+
+    #[test]
+    fn with_one_confirmation_a_large_turn_is_confirmed_like_any_jump() {
+        let limits = SafetyLimits {
+            large_turn_confirmations: 1,
+            ..SafetyLimits::default()
+        };
+        let mut s = session();
+        let mut go = |k: u32, pose: Pose| s.prescribe(k, 2.0 * k as f64, &good(pose), &limits);
+        go(0, head(0));
+        assert_eq!(go(1, turned_about_ez(&head(1), 180.0)).status, LOW);
+        assert_eq!(go(2, turned_about_ez(&head(2), 180.0)).status, OK);
     }
 
     #[test]

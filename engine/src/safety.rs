@@ -17,6 +17,7 @@
 //! | every check passes: plausible, and within the motion limit of the confirmed pose (or the session's first plausible estimate) | OK, no reason | new | new; a pending jump is dropped |
 //! | unconfirmed jump: plausible, beyond the motion limit of the confirmed pose, not confirming a pending jump | LOW_CONFIDENCE, "rotation jump 180° > 60° from the last confirmed pose (navigator 1); unconfirmed: keeping the last confirmed pose until the next navigator agrees" | confirmed | unchanged; the new pose becomes the pending jump (replacing an older one) |
 //! | jump confirmed: plausible, beyond the limit of the confirmed pose but within it of the pending jump, from a later navigator | OK, "confirms the jump at navigator 2 (rotation jump 90° > 60°); this pose is the new reference" | new (the confirming estimate) | new |
+//! | a large turn agreed with, not yet confirmed: as above, but the turn from the confirmed pose exceeds `large_turn_deg` (120°) and fewer than `large_turn_confirmations` (2) later navigators have agreed | LOW_CONFIDENCE, "agrees with the turn at navigator 2 (rotation jump 180° > 60°): 1 of 2 agreeing navigators a turn over 120° needs; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; the new pose becomes the pending turn, one more agreement counted |
 //! | implausible estimate, a confirmed pose exists | FALLBACK, "brain volume 5 ml outside 15–900 ml; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; a pending jump is dropped |
 //! | implausible estimate, no confirmed pose yet | LOW_CONFIDENCE, "…; no confirmed pose yet: sent flagged, not kept as the reference" | new, flagged | still none |
 //! | pipeline failed, a confirmed pose exists | FALLBACK, "no brain found: …; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; a pending jump is dropped |
@@ -28,9 +29,16 @@
 //! by 180° about e_z, good gives OK, OK, LOW_CONFIDENCE with the second
 //! good pose, OK; the flip is never sent and never the reference. A head
 //! that really turned is followed one navigator late: its second navigator
-//! confirms the jump. (Two flips in a row that agree with each other look
-//! exactly like a real turn and are confirmed; so is a flip that is the
-//! session's first plausible estimate, having nothing to be judged against.)
+//! confirms the jump. A turn of more than `large_turn_deg` (120°, front/back
+//! flips are 180°) needs `large_turn_confirmations` (2) agreeing navigators
+//! after it, so two flips in a row that agree with each other, which look
+//! exactly like a real turn, are not confirmed either: good, good, flip,
+//! flip, good gives OK, OK, LOW_CONFIDENCE, LOW_CONFIDENCE, OK with the
+//! reference on the head throughout. A head that really turned that far
+//! (no fetal head does within one TR; a wrong reference does) is followed
+//! two navigators late. Three flips in a row are confirmed; so is a flip
+//! that is the session's first plausible estimate, having nothing to be
+//! judged against (see `confirm_first_estimate`).
 //!
 //! A jump is confirmed only by the next navigator that reaches the pipeline:
 //! an implausible or failed estimate drops it, and a navigator answered
@@ -81,6 +89,15 @@ pub struct SafetyLimits {
     /// it is sent flagged (LOW_CONFIDENCE), and the next true estimate
     /// starts over.
     pub confirm_first_estimate: bool,
+    /// A jump whose rotation from the confirmed pose exceeds this many
+    /// degrees is a large turn (a front/back flip is 180°), which one
+    /// agreeing navigator does not confirm.
+    pub large_turn_deg: f64,
+    /// How many later navigators must agree with a large turn, each within
+    /// the motion limits of the one before, before it becomes the reference
+    /// (1: like any other jump). Two flips in a row agree with each other;
+    /// with 2, they are still not confirmed.
+    pub large_turn_confirmations: u32,
 }
 
 impl Default for SafetyLimits {
@@ -94,6 +111,8 @@ impl Default for SafetyLimits {
             max_translation_jump_mm: 30.0,
             max_miss_probability: None,
             confirm_first_estimate: false,
+            large_turn_deg: 120.0,
+            large_turn_confirmations: 2,
         }
     }
 }
@@ -193,6 +212,8 @@ pub struct Reference {
     /// A plausible estimate beyond the motion limit of the confirmed pose,
     /// waiting for the next navigator to confirm it.
     pub pending: Option<NavigatorPose>,
+    /// How many navigators have agreed with the pending large turn so far.
+    pub agreements: u32,
 }
 
 impl Reference {
@@ -204,15 +225,29 @@ impl Reference {
             Verdict::Ok | Verdict::ConfirmsJump { .. } => {
                 self.confirmed = Some(new);
                 self.pending = None;
+                self.agreements = 0;
             }
-            Verdict::Jump { .. } | Verdict::FirstUnconfirmed => self.pending = Some(new),
-            Verdict::Implausible { .. } => self.pending = None,
+            Verdict::Jump { .. } | Verdict::FirstUnconfirmed => {
+                self.pending = Some(new);
+                self.agreements = 0;
+            }
+            // The newest agreeing pose is what the next navigator is held to:
+            // the head goes on moving while a turn waits.
+            Verdict::AgreesWithTurn { agreed, .. } => {
+                self.pending = Some(new);
+                self.agreements = *agreed;
+            }
+            Verdict::Implausible { .. } => {
+                self.pending = None;
+                self.agreements = 0;
+            }
         }
     }
 
     /// The pipeline failed on a navigator: it confirms nothing.
     pub fn failed(&mut self) {
         self.pending = None;
+        self.agreements = 0;
     }
 }
 
@@ -227,6 +262,17 @@ pub enum Verdict {
     ConfirmsJump {
         jump: NavigatorPose,
         why: Vec<String>,
+    },
+    /// Beyond the motion limit of the confirmed pose `keep` (`why`) by a
+    /// large turn, within it of the pending turn `jump`, but only the
+    /// `agreed`-th of the `needed` later navigators a large turn needs: keep
+    /// sending `keep` (LOW_CONFIDENCE); the new pose becomes the pending turn.
+    AgreesWithTurn {
+        jump: NavigatorPose,
+        why: Vec<String>,
+        agreed: u32,
+        needed: u32,
+        keep: NavigatorPose,
     },
     /// Plausible, but beyond the motion limit of the confirmed pose `keep`
     /// (`why`) and confirming no pending jump: keep sending `keep`
@@ -286,7 +332,24 @@ pub fn judge(
     }
     match reference.pending {
         Some(jump) if jump.index < index && jumps(limits, &jump.pose, &est.pose).is_empty() => {
-            Verdict::ConfirmsJump { jump, why }
+            let turn = rotation_error(&confirmed.pose.rotation, &est.pose.rotation).to_degrees();
+            let needed = if turn > limits.large_turn_deg {
+                limits.large_turn_confirmations.max(1)
+            } else {
+                1
+            };
+            let agreed = reference.agreements + 1;
+            if agreed >= needed {
+                Verdict::ConfirmsJump { jump, why }
+            } else {
+                Verdict::AgreesWithTurn {
+                    jump,
+                    why,
+                    agreed,
+                    needed,
+                    keep: confirmed,
+                }
+            }
         }
         _ => Verdict::Jump {
             why,
@@ -452,6 +515,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(0, good)),
             pending: None,
+            agreements: 0,
         };
         let next = test_estimate(turned_about_ez(&good, 10.0));
         assert_eq!(judge(&limits(), &next, 1, &r), Verdict::Ok);
@@ -469,6 +533,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(1, good)),
             pending: None,
+            agreements: 0,
         };
         let e = test_estimate(turned_about_ez(&good, 90.0));
         assert_eq!(
@@ -487,6 +552,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(1, good)),
             pending: Some(at(2, jumped)),
+            agreements: 0,
         };
         let e = test_estimate(turned_about_ez(&jumped, 5.0));
         assert_eq!(
@@ -504,6 +570,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(1, good)),
             pending: Some(at(2, turned_about_ez(&good, 90.0))),
+            agreements: 0,
         };
         let e = test_estimate(turned_about_ez(&good, -90.0));
         assert!(matches!(
@@ -519,6 +586,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(1, good)),
             pending: Some(at(2, jumped)),
+            agreements: 0,
         };
         // The same navigator sent again, or an older one arriving late.
         for index in [2, 1] {
@@ -535,6 +603,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(1, good)),
             pending: Some(at(2, turned_about_ez(&good, 180.0))),
+            agreements: 0,
         };
         let e = test_estimate(turned_about_ez(&good, 3.0));
         assert_eq!(judge(&limits(), &e, 3, &r), Verdict::Ok);
@@ -546,6 +615,7 @@ mod tests {
         let r = Reference {
             confirmed: Some(at(0, good)),
             pending: None,
+            agreements: 0,
         };
         let mut e = test_estimate(good);
         e.brain_volume_ml = 5.0;

@@ -478,6 +478,18 @@ impl Config {
                 "safety.max_miss_probability {p} must lie in 0..1"
             )));
         }
+        if !(0.0..=180.0).contains(&s.large_turn_deg) {
+            return Err(ConfigError::Invalid(format!(
+                "safety.large_turn_deg {} must lie in 0..180",
+                s.large_turn_deg
+            )));
+        }
+        if !(1..=16).contains(&s.large_turn_confirmations) {
+            return Err(ConfigError::Invalid(format!(
+                "safety.large_turn_confirmations {} must lie in 1..=16",
+                s.large_turn_confirmations
+            )));
+        }
         Ok(())
     }
 }

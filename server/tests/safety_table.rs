@@ -402,6 +402,50 @@ async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_flips_in_a_row_are_not_ok_and_the_reference_stays_on_the_head() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let script = Script::new();
+    let s = plain(dir.path(), &script).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c).await;
+    let r0 = estimate(&mut c, &id, 0, &head(0)).await;
+    let r1 = estimate(&mut c, &id, 1, &head(1)).await;
+    // Good, good, two front/back flips that agree with each other, good.
+    let r2 = estimate(&mut c, &id, 2, &turned(&head(2), Vector3::z(), 180.0)).await;
+    let r3 = estimate(&mut c, &id, 3, &turned(&head(3), Vector3::z(), 180.0)).await;
+    let r4 = estimate(&mut c, &id, 4, &head(4)).await;
+    assert_eq!(
+        [r0.status, r1.status, r2.status, r3.status, r4.status],
+        [OK, OK, LOW, LOW, OK],
+        "{} / {} / {}",
+        r2.reason,
+        r3.reason,
+        r4.reason
+    );
+    assert!(
+        r3.reason
+            .starts_with("agrees with the turn at navigator 2 (rotation jump 1"),
+        "{}",
+        r3.reason
+    );
+    assert!(
+        r3.reason.ends_with(
+            "1 of 2 agreeing navigators a turn over 120° needs; keeping the last confirmed \
+             pose (navigator 1)"
+        ),
+        "{}",
+        r3.reason
+    );
+    assert_keeps(&r2, &r1);
+    assert_keeps(&r3, &r1);
+    // Had the second flip confirmed the first, navigator 4 would be a jump.
+    assert_eq!(r4.reason, "");
+    assert_reads(&r4, &head(4));
+    assert_eq!((confirmed(&s, &id), pending(&s, &id)), (Some(4), None));
+    s.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_navigator_under_a_180_degree_turned_affine_is_not_followed() {
     let dir = tempfile::tempdir().expect("tempdir");
     let script = Script::new();
