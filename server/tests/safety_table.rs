@@ -72,6 +72,22 @@ async fn plain(record_dir: &std::path::Path, script: &Arc<Script>) -> Running {
     server(record_dir, script, 0, 32).await
 }
 
+/// A server that never sheds, a client, and a session open on it (the
+/// folder must outlive the server).
+async fn plain_session() -> (
+    tempfile::TempDir,
+    Running,
+    PoseFeedbackClient<Channel>,
+    String,
+) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let script = Script::new();
+    let s = plain(dir.path(), &script).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c).await;
+    (dir, s, c, id)
+}
+
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {
     PoseFeedbackClient::connect(format!("http://{}", s.grpc_addr))
         .await
@@ -190,11 +206,7 @@ async fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_check_passing_is_ok_and_follows_the_new_pose() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let script = Script::new();
-    let s = plain(dir.path(), &script).await;
-    let mut c = client(&s).await;
-    let id = open(&mut c).await;
+    let (_dir, s, mut c, id) = plain_session().await;
     for k in 0..3 {
         let p = estimate(&mut c, &id, k, &head(k)).await;
         assert_eq!((p.status, p.reason.as_str()), (OK, ""));
@@ -206,11 +218,7 @@ async fn every_check_passing_is_ok_and_follows_the_new_pose() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_jump_is_held_back_until_the_next_navigator_confirms_it() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let script = Script::new();
-    let s = plain(dir.path(), &script).await;
-    let mut c = client(&s).await;
-    let id = open(&mut c).await;
+    let (_dir, s, mut c, id) = plain_session().await;
     let r0 = estimate(&mut c, &id, 0, &head(0)).await;
     let r1 = estimate(&mut c, &id, 1, &head(1)).await;
     assert_eq!((r0.status, r1.status), (OK, OK));
@@ -367,11 +375,7 @@ async fn a_failed_pipeline_without_a_confirmed_pose_is_an_error() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let script = Script::new();
-    let s = plain(dir.path(), &script).await;
-    let mut c = client(&s).await;
-    let id = open(&mut c).await;
+    let (_dir, s, mut c, id) = plain_session().await;
     let r0 = estimate(&mut c, &id, 0, &head(0)).await;
     let r1 = estimate(&mut c, &id, 1, &head(1)).await;
     // Good, good, the head turned 180° about its e_z (front/back), good.
@@ -403,11 +407,7 @@ async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_flips_in_a_row_are_not_ok_and_the_reference_stays_on_the_head() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let script = Script::new();
-    let s = plain(dir.path(), &script).await;
-    let mut c = client(&s).await;
-    let id = open(&mut c).await;
+    let (_dir, s, mut c, id) = plain_session().await;
     let r0 = estimate(&mut c, &id, 0, &head(0)).await;
     let r1 = estimate(&mut c, &id, 1, &head(1)).await;
     // Good, good, two front/back flips that agree with each other, good.
@@ -447,11 +447,7 @@ async fn two_flips_in_a_row_are_not_ok_and_the_reference_stays_on_the_head() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_navigator_under_a_180_degree_turned_affine_is_not_followed() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let script = Script::new();
-    let s = plain(dir.path(), &script).await;
-    let mut c = client(&s).await;
-    let id = open(&mut c).await;
+    let (_dir, s, mut c, id) = plain_session().await;
     let mut replies = Vec::new();
     for k in 0..5u32 {
         let mut volume = navigator(&oblique_grid(), &head(k));
