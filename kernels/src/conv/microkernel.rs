@@ -68,7 +68,8 @@ impl Isa {
 /// Defines `fn $name(args…)` that runs `$body::<ISA_AVX512>(args…)` or
 /// `$body::<ISA_AVX2>(args…)`, compiled for that instruction set (with FMA),
 /// when the instruction set `$isa` asks for it and this CPU has it, and the
-/// portable `$body::<ISA_GENERIC>(args…)` (no fused multiply-add) otherwise. `$body` should be `#[inline(always)]`, so that
+/// portable `$body::<ISA_GENERIC>(args…)` (no fused multiply-add) otherwise.
+/// `$body` should be `#[inline(always)]`, so that
 /// it is compiled into each wrapper with the wrapper's target features.
 /// The one place the CPU backend uses `unsafe`.
 macro_rules! isa_dispatch {
@@ -258,35 +259,28 @@ const NR_AVX2: usize = 16;
 /// `acc` is one: with a run-time offset LLVM works on `acc` in memory, a
 /// load and a store around every multiply-add.
 #[inline(always)]
-fn subtile_avx2<
-    'b,
-    const MR: usize,
-    const R: usize,
-    const W: usize,
-    const R0: usize,
-    const L0: usize,
->(
+fn subtile_avx2<'b, const MR: usize, const R: usize, const R0: usize, const L0: usize>(
     a: &[f32],
     row: &impl Fn(usize) -> Option<&'b [f32]>,
     acc: &mut [[f32; NR]; MR],
 ) {
-    let mut c = [[0.0f32; W]; R];
+    let mut c = [[0.0f32; NR_AVX2]; R];
     for r in 0..R {
-        c[r].copy_from_slice(&acc[R0 + r][L0..L0 + W]);
+        c[r].copy_from_slice(&acc[R0 + r][L0..L0 + NR_AVX2]);
     }
     for (k, ak) in a.chunks_exact(MR).enumerate() {
         let Some(Ok(bk)) = row(k)
-            .and_then(|b| b.get(L0..L0 + W))
-            .map(<&[f32; W]>::try_from)
+            .and_then(|b| b.get(L0..L0 + NR_AVX2))
+            .map(<&[f32; NR_AVX2]>::try_from)
         else {
             continue;
         };
         for r in 0..R {
-            fma_lanes::<ISA_AVX2, W>(&mut c[r], ak[R0 + r], bk);
+            fma_lanes::<ISA_AVX2, NR_AVX2>(&mut c[r], ak[R0 + r], bk);
         }
     }
     for r in 0..R {
-        acc[R0 + r][L0..L0 + W].copy_from_slice(&c[r]);
+        acc[R0 + r][L0..L0 + NR_AVX2].copy_from_slice(&c[r]);
     }
 }
 
@@ -299,6 +293,9 @@ fn subtiles_avx2<'b, const MR: usize>(
     acc: &mut [[f32; NR]; MR],
 ) {
     const H: usize = NR_AVX2;
+    // Tile heights come from `with_mr!` (4, 8, 12); any other would leave
+    // rows unwalked, so it does not compile.
+    const { assert!(MR == 4 || MR == 8 || MR == 12) };
     // The caller's tile is an array LLVM would otherwise split into 2·MR
     // values kept live across all four walks, more than 16 registers hold
     // (it then spills inside the k loop). Behind the barrier it stays in
@@ -306,20 +303,20 @@ fn subtiles_avx2<'b, const MR: usize>(
     let acc = std::hint::black_box(acc);
     match MR {
         12 => {
-            subtile_avx2::<MR, 6, H, 0, 0>(a, &row, acc);
-            subtile_avx2::<MR, 6, H, 6, 0>(a, &row, acc);
-            subtile_avx2::<MR, 6, H, 0, H>(a, &row, acc);
-            subtile_avx2::<MR, 6, H, 6, H>(a, &row, acc);
+            subtile_avx2::<MR, 6, 0, 0>(a, &row, acc);
+            subtile_avx2::<MR, 6, 6, 0>(a, &row, acc);
+            subtile_avx2::<MR, 6, 0, H>(a, &row, acc);
+            subtile_avx2::<MR, 6, 6, H>(a, &row, acc);
         }
         8 => {
-            subtile_avx2::<MR, 4, H, 0, 0>(a, &row, acc);
-            subtile_avx2::<MR, 4, H, 4, 0>(a, &row, acc);
-            subtile_avx2::<MR, 4, H, 0, H>(a, &row, acc);
-            subtile_avx2::<MR, 4, H, 4, H>(a, &row, acc);
+            subtile_avx2::<MR, 4, 0, 0>(a, &row, acc);
+            subtile_avx2::<MR, 4, 4, 0>(a, &row, acc);
+            subtile_avx2::<MR, 4, 0, H>(a, &row, acc);
+            subtile_avx2::<MR, 4, 4, H>(a, &row, acc);
         }
         _ => {
-            subtile_avx2::<MR, 4, H, 0, 0>(a, &row, acc);
-            subtile_avx2::<MR, 4, H, 0, H>(a, &row, acc);
+            subtile_avx2::<MR, 4, 0, 0>(a, &row, acc);
+            subtile_avx2::<MR, 4, 0, H>(a, &row, acc);
         }
     }
 }
