@@ -616,6 +616,7 @@ impl PoseLink for MrdLink {
                 navigators: self.sent,
                 prescriptions: self.answered,
                 recording: String::new(),
+                reacquisition: None,
             },
         };
         Ok(Closed {

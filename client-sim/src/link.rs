@@ -267,6 +267,16 @@ pub trait PoseLink: Send {
         true
     }
 
+    /// The server's coverage and re-acquisition list for the open session;
+    /// `None` where the link has no such call (the scanner bridges).
+    fn reacquisition(
+        &mut self,
+        _count: u32,
+        _last_slice: Option<v1::Plane>,
+    ) -> impl Future<Output = Result<Option<v1::ReacquisitionList>, LinkError>> + Send {
+        async { Ok(None) }
+    }
+
     fn close(&mut self) -> impl Future<Output = Result<Closed, LinkError>> + Send;
 }
 
@@ -436,7 +446,10 @@ impl PoseLink for GrpcLink {
         }
         let end = self
             .client
-            .end_session(v1::EndSessionRequest { session_id })
+            .end_session(v1::EndSessionRequest {
+                session_id,
+                ..Default::default()
+            })
             .await
             .map_err(|status| LinkError::Call {
                 call: "EndSession",
@@ -448,6 +461,28 @@ impl PoseLink for GrpcLink {
             extra_replies,
             session_id: None,
         })
+    }
+
+    async fn reacquisition(
+        &mut self,
+        count: u32,
+        last_slice: Option<v1::Plane>,
+    ) -> Result<Option<v1::ReacquisitionList>, LinkError> {
+        let session_id = self.session.clone().ok_or(LinkError::NoSession)?;
+        let list = self
+            .client
+            .reacquisition(v1::ReacquisitionRequest {
+                session_id,
+                count,
+                last_slice,
+            })
+            .await
+            .map_err(|status| LinkError::Call {
+                call: "Reacquisition",
+                status: Box::new(status),
+            })?
+            .into_inner();
+        Ok(Some(list))
     }
 }
 
@@ -520,6 +555,8 @@ pub struct FlipLink<L> {
     inner: L,
     injection: FlipInjection,
     injected: Vec<u32>,
+    /// Indices already sent.
+    seen: Vec<u32>,
 }
 
 impl<L> FlipLink<L> {
@@ -528,6 +565,7 @@ impl<L> FlipLink<L> {
             inner,
             injection,
             injected: Vec::new(),
+            seen: Vec::new(),
         }
     }
 
@@ -550,7 +588,11 @@ impl<L: PoseLink> PoseLink for FlipLink<L> {
     }
 
     async fn exchange(&mut self, navigator: v1::Navigator) -> Result<v1::Prescription, LinkError> {
-        let navigator = if self.injection.flips(navigator.index) {
+        // Only a navigator's first send is a candidate: a re-acquisition
+        // navigator of the same slice goes out as it is.
+        let first = !self.seen.contains(&navigator.index);
+        self.seen.push(navigator.index);
+        let navigator = if first && self.injection.flips(navigator.index) {
             self.injected.push(navigator.index);
             half_turned_navigator(navigator)
         } else {
@@ -565,6 +607,14 @@ impl<L: PoseLink> PoseLink for FlipLink<L> {
 
     fn carries_status(&self) -> bool {
         self.inner.carries_status()
+    }
+
+    async fn reacquisition(
+        &mut self,
+        count: u32,
+        last_slice: Option<v1::Plane>,
+    ) -> Result<Option<v1::ReacquisitionList>, LinkError> {
+        self.inner.reacquisition(count, last_slice).await
     }
 
     async fn close(&mut self) -> Result<Closed, LinkError> {

@@ -86,6 +86,8 @@ pub struct ScanConfig {
     pub label: String,
     /// How the server should follow the head (None: its configuration decides).
     pub tracking: Option<v1::Tracking>,
+    /// Slices re-acquired after the stack (0: none); see [`Reacquisition`].
+    pub reacquire: usize,
 }
 
 impl Default for ScanConfig {
@@ -106,6 +108,7 @@ impl Default for ScanConfig {
             record: None,
             label: "e3pose-sim scan".into(),
             tracking: None,
+            reacquire: 0,
         }
     }
 }
@@ -252,6 +255,34 @@ pub struct ScanReport {
     /// both ways (for coverage); not part of scan.json.
     #[serde(skip)]
     pub acquired: Vec<AcquiredSlice>,
+    /// The end-of-stack re-acquisition, when asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reacquisition: Option<Reacquisition>,
+}
+
+/// The end-of-stack re-acquisition of N slices, simulated for three rules
+/// on the same extra navigators and the same head motion: the server's list
+/// (its `Reacquisition` call), N random slices, and the N slices during
+/// which the head moved most between navigator and slice (Gagoski-like: the
+/// worst-motion slices). Navigator i after the stack (at (K + i)·TR) carries
+/// the server's i-th listed slice (a random one when the list is shorter);
+/// each rule's i-th slice is prescribed with the pose that navigator
+/// returned and acquired δ later at the head's then-pose.
+#[derive(Debug, Clone, Serialize)]
+pub struct Reacquisition {
+    pub count: usize,
+    pub listed: Vec<u32>,
+    /// The listed slices' reasons (COVERAGE_GAP, LOW_CONFIDENCE, MOTION).
+    pub reasons: Vec<String>,
+    /// The server's own estimate of the gap before and after its list.
+    pub server_gap: Option<f64>,
+    pub server_gap_after: Option<f64>,
+    pub random: Vec<u32>,
+    pub worst_motion: Vec<u32>,
+    /// The extra slices in the head frame at their acquisition time, per
+    /// rule (listed, random, worst motion); not part of scan.json.
+    #[serde(skip)]
+    pub landed: [Vec<Plane>; 3],
 }
 
 /// One slice as acquired, in the head frame at its acquisition time: the
@@ -306,7 +337,7 @@ pub fn scene(config: &ScanConfig) -> Result<(Phantom, crate::Trajectory), SimErr
     let phantom = Phantom::sample(config.ga_weeks, config.seed)?;
     let trajectory = config.motion.simulate(
         &phantom.rest_pose(),
-        config.slices + 2,
+        config.slices + 2 + config.reacquire,
         crate::rng::derive_seed(config.seed, 1, 0x5343_414e),
     )?;
     Ok((phantom, trajectory))
@@ -362,6 +393,8 @@ pub async fn run_scan<L: PoseLink>(
     let mut blind_pose: Option<Pose> = None;
     let mut records = Vec::with_capacity(config.slices);
     let mut acquired_slices = Vec::with_capacity(config.slices);
+    // True head motion between each navigator and its slice (°, mm).
+    let mut slice_motion = Vec::with_capacity(config.slices);
     let wall_start = tokio::time::Instant::now();
     for k in 0..config.slices {
         let index = k as u32;
@@ -419,6 +452,10 @@ pub async fn run_scan<L: PoseLink>(
         let blind_plane = blind_pose.map(|p| plan.slices[k].transformed(&p));
         let blind = blind_plane.map(|b| score(&b, &target));
         let head_from_world = truth_slice.inverse();
+        slice_motion.push((
+            rotation_error(&truth_slice.rotation, &truth_nav.rotation).to_degrees(),
+            (truth_slice.translation - truth_nav.translation).norm(),
+        ));
         acquired_slices.push(AcquiredSlice {
             e3pose_head: acquired.transformed(&head_from_world),
             blind_head: blind_plane
@@ -461,6 +498,18 @@ pub async fn run_scan<L: PoseLink>(
         records.push(record);
         previous_slice = Some(acquired);
     }
+    let reacquisition = if config.reacquire > 0 {
+        let stack = StackState {
+            session: &session,
+            plan: &plan,
+            phantom: &phantom,
+            trajectory: &trajectory,
+            slice_motion: &slice_motion,
+        };
+        Some(reacquire(link, config, &stack, fov_centre, previous_slice).await?)
+    } else {
+        None
+    };
     let closed = link.close().await?;
     Ok(ScanReport {
         session_id: closed.session_id.clone().unwrap_or(session),
@@ -475,6 +524,133 @@ pub async fn run_scan<L: PoseLink>(
         slices: records,
         extra_replies: closed.extra_replies.len(),
         acquired: acquired_slices,
+        reacquisition,
+    })
+}
+
+/// What the re-acquisition needs of the finished stack.
+struct StackState<'a> {
+    session: &'a str,
+    plan: &'a StackPlan,
+    phantom: &'a Arc<Phantom>,
+    trajectory: &'a crate::Trajectory,
+    slice_motion: &'a [(f64, f64)],
+}
+
+/// Asks the server which slices to re-acquire, then acquires them after the
+/// stack (see [`Reacquisition`]).
+async fn reacquire<L: PoseLink>(
+    link: &mut L,
+    config: &ScanConfig,
+    stack: &StackState<'_>,
+    mut fov_centre: Point3<f64>,
+    mut previous_slice: Option<Plane>,
+) -> Result<Reacquisition, ScanError> {
+    let k = config.slices;
+    let n = config.reacquire.min(k);
+    let list = link
+        .reacquisition(n as u32, previous_slice.as_ref().map(plane_to_wire))
+        .await?;
+    let listed: Vec<u32> = list
+        .as_ref()
+        .map(|l| {
+            l.slices
+                .iter()
+                .map(|s| s.slice_index)
+                .filter(|j| (*j as usize) < k)
+                .take(n)
+                .collect()
+        })
+        .unwrap_or_default();
+    let reasons = list
+        .as_ref()
+        .map(|l| {
+            l.slices
+                .iter()
+                .take(listed.len())
+                .map(|s| {
+                    v1::ReacquireReason::try_from(s.reason)
+                        .map_or("UNKNOWN", |r| {
+                            r.as_str_name().trim_start_matches("REACQUIRE_REASON_")
+                        })
+                        .to_string()
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    // N distinct random slices (a partial Fisher-Yates shuffle).
+    let mut rng = crate::rng::rng_from_seed(crate::rng::derive_seed(config.seed, 4, 0x5241_4e44));
+    let mut order: Vec<u32> = (0..k as u32).collect();
+    for i in 0..n {
+        let j = i + (crate::rng::uniform(&mut rng, 0.0, 1.0) * (k - i) as f64) as usize;
+        order.swap(i, j.min(k - 1));
+    }
+    let random: Vec<u32> = order[..n].to_vec();
+    let mut by_motion: Vec<u32> = (0..k as u32).collect();
+    by_motion.sort_by(|a, b| {
+        let (ma, mb) = (
+            stack.slice_motion[*a as usize],
+            stack.slice_motion[*b as usize],
+        );
+        mb.0.total_cmp(&ma.0).then(mb.1.total_cmp(&ma.1))
+    });
+    let worst_motion: Vec<u32> = by_motion[..n].to_vec();
+    let rules = [&listed, &random, &worst_motion];
+    let mut landed: [Vec<Plane>; 3] = Default::default();
+    let tr = config.motion.tr_s;
+    for (i, &fallback) in random.iter().enumerate() {
+        let index = listed.get(i).copied().unwrap_or(fallback);
+        let t_nav = (k + i) as f64 * tr;
+        let truth_nav = stack
+            .trajectory
+            .pose_at(t_nav)
+            .unwrap_or(stack.trajectory.samples[0].pose);
+        let spec = NavigatorSpec::new(fov_centre).with_voxel_mm(config.voxel_mm);
+        let artifacts = ArtifactSpec {
+            snr: config.snr,
+            ..ArtifactSpec::none()
+        };
+        let noise_seed = crate::rng::derive_seed(config.seed, 5, i as u64);
+        let ph = stack.phantom.clone();
+        let acquisition = tokio::task::spawn_blocking(move || {
+            acquire_navigator(&ph, &truth_nav, &spec, &artifacts, noise_seed)
+        })
+        .await
+        .map_err(|e| ScanError::Task(e.to_string()))??;
+        let mut navigator = navigator_from_volume(stack.session, index, t_nav, &acquisition.volume);
+        navigator.previous_slice = previous_slice.as_ref().map(plane_to_wire);
+        let reply = link.exchange(navigator).await?;
+        let geometry =
+            prescription_geometry(&reply).map_err(|source| ScanError::Reply { index, source })?;
+        if let Some(c) = &reply.next_fov_centre {
+            fov_centre = point_from_wire(&Some(*c), "next_fov_centre")
+                .map_err(|source| ScanError::Reply { index, source })?;
+        }
+        let Some((pose, _)) = geometry else {
+            continue;
+        };
+        let t_slice = t_nav + config.slice_delay_s;
+        let truth_slice = stack.trajectory.pose_at(t_slice).unwrap_or(truth_nav);
+        let head_from_world = truth_slice.inverse();
+        for (rule, slices) in rules.iter().enumerate() {
+            if let Some(j) = slices.get(i) {
+                let world = stack.plan.slices[*j as usize].transformed(&pose);
+                if rule == 0 || listed.len() <= i {
+                    previous_slice = Some(world);
+                }
+                landed[rule].push(world.transformed(&head_from_world));
+            }
+        }
+    }
+    Ok(Reacquisition {
+        count: n,
+        server_gap: list.as_ref().and_then(|l| l.coverage_gap),
+        server_gap_after: list.as_ref().and_then(|l| l.gap_after),
+        listed,
+        reasons,
+        random,
+        worst_motion,
+        landed,
     })
 }
 

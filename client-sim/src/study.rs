@@ -2,25 +2,17 @@
 //! phantoms across gestational age, each scored for E(3)-Pose prescriptions
 //! and for motion-blind ones on the same head trajectory.
 //!
-//! Per stack and method:
-//! - coverage gap: the fraction of the phantom's true brain voxels (1 mm grid
-//!   in the head frame over the brain's bounding box) where the summed slice
-//!   PSFs are exactly 0;
-//! - coverage irregularity: KL(p_C ‖ U) in nats, where p_C(v) = C(v) / Σ C
-//!   over brain voxels v, C the summed PSF, and U uniform over the brain
-//!   voxels; voxels with C = 0 contribute 0 (0 ln 0 = 0), so gaps raise it
-//!   by concentrating the mass; undefined (None) when C is 0 everywhere;
+//! Per stack and method (coverage as defined in `e3pose_core::coverage`, on
+//! the phantom's true brain at 1 mm):
+//! - coverage gap and coverage irregularity (KL against uniform);
 //! - obliqueness (°) and slice offset (mm) against the true target, the mean
 //!   over the slices scored both ways (core `obliqueness`, `slice_offset`).
 //!
-//! Slice PSF: a Gaussian along the slice normal with FWHM = the slice
-//! thickness, set to 0 where it is below [`PSF_FLOOR`] of its peak (at
-//! |d| > σ·√(2 ln 1000) ≈ 1.58 × FWHM/2), and 0 outside the slice's square
-//! in-plane FOV. Each slice sits where it was acquired relative to the moving
-//! head: the prescribed world plane taken into the head frame by the true
-//! head pose at that slice's acquisition time.
+//! Each slice sits where it was acquired relative to the moving head: the
+//! prescribed world plane taken into the head frame by the true head pose at
+//! that slice's acquisition time.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -33,8 +25,9 @@ use e3pose_core::Plane;
 use e3pose_core::geometry::Orientation;
 use e3pose_proto::v1;
 
-/// The PSF is cut where it falls below this fraction of its peak.
-pub const PSF_FLOOR: f64 = 1e-3;
+pub use e3pose_core::coverage::{
+    BrainGrid, Coverage, PSF_FLOOR, SlicePsf, add_slice, coverage, summed_psf,
+};
 
 /// Brain-grid spacing (mm).
 pub const BRAIN_GRID_MM: f64 = 1.0;
@@ -141,6 +134,9 @@ pub struct StudyConfig {
     /// Per-navigator probability of an injected half-turned affine
     /// ([`FlipInjection`]); 0: none.
     pub inject_flips: f64,
+    /// Slices re-acquired after each stack by each selection rule (0: none;
+    /// see [`crate::scan::Reacquisition`]).
+    pub reacquire: usize,
 }
 
 impl Default for StudyConfig {
@@ -161,6 +157,7 @@ impl Default for StudyConfig {
             record: None,
             arms: vec![Arm::ServerDefault],
             inject_flips: 0.0,
+            reacquire: 0,
         }
     }
 }
@@ -212,6 +209,15 @@ impl StudyConfig {
                 return Err(param("arms", format!("{} is given twice", a.name())));
             }
         }
+        if self.reacquire > self.min_slices {
+            return Err(param(
+                "reacquire",
+                format!(
+                    "{} is more than the fewest slices per stack ({})",
+                    self.reacquire, self.min_slices
+                ),
+            ));
+        }
         if !(0.0..=1.0).contains(&self.inject_flips) {
             return Err(param(
                 "inject flips",
@@ -255,7 +261,7 @@ impl StudyConfig {
         let ga = self.ga_of(n);
         let seed = self.base_seed.wrapping_add(n as u64);
         let phantom = Phantom::sample(ga, seed)?;
-        let brain = BrainGrid::of(&phantom).ok_or(StudyError::NoBrain { seed })?;
+        let brain = brain_grid(&phantom).ok_or(StudyError::NoBrain { seed })?;
         let orientation = Self::orientation_of(n);
         let normal: Vector3<f64> = orientation.rotation().matrix().column(2).into();
         let extent = brain.extent_along(&normal);
@@ -273,6 +279,7 @@ impl StudyConfig {
             pace: self.pace,
             record: self.record,
             label: format!("e3pose-sim study stack {n}"),
+            reacquire: self.reacquire,
             ..Default::default()
         };
         Ok((config, brain))
@@ -280,220 +287,17 @@ impl StudyConfig {
 }
 
 /// The phantom's true brain (label 1) on a 1 mm grid in the head frame,
-/// cropped to its bounding box.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BrainGrid {
-    /// Head-frame position (mm) of voxel [0, 0, 0].
-    pub origin: [f64; 3],
-    pub dims: [usize; 3],
-    /// Row-major [i][j][k] (k fastest): inside the brain.
-    pub inside: Vec<bool>,
-}
-
-impl BrainGrid {
-    /// Samples the phantom's brain; `None` when it has no brain voxel.
-    pub fn of(phantom: &Phantom) -> Option<BrainGrid> {
-        let r = phantom.head_radius_mm().ceil() as i64;
-        let side = (2 * r + 1) as usize;
-        Self::from_fn(
-            [-r as f64; 3],
-            [side; 3],
-            |p| matches!(phantom.fetal_tissue(&p), Some(t) if t.label() == LABEL_BRAIN),
-        )
-        .cropped()
-    }
-
-    /// A grid whose voxel v is inside when `inside(position of v)`.
-    pub fn from_fn(
-        origin: [f64; 3],
-        dims: [usize; 3],
-        inside: impl Fn(Point3<f64>) -> bool,
-    ) -> BrainGrid {
-        let mut bits = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
-        for i in 0..dims[0] {
-            for j in 0..dims[1] {
-                for k in 0..dims[2] {
-                    bits.push(inside(Point3::new(
-                        origin[0] + i as f64 * BRAIN_GRID_MM,
-                        origin[1] + j as f64 * BRAIN_GRID_MM,
-                        origin[2] + k as f64 * BRAIN_GRID_MM,
-                    )));
-                }
-            }
-        }
-        BrainGrid {
-            origin,
-            dims,
-            inside: bits,
-        }
-    }
-
-    fn index(&self, i: usize, j: usize, k: usize) -> usize {
-        (i * self.dims[1] + j) * self.dims[2] + k
-    }
-
-    /// Head-frame position of voxel [i, j, k].
-    pub fn position(&self, i: usize, j: usize, k: usize) -> Point3<f64> {
-        Point3::new(
-            self.origin[0] + i as f64 * BRAIN_GRID_MM,
-            self.origin[1] + j as f64 * BRAIN_GRID_MM,
-            self.origin[2] + k as f64 * BRAIN_GRID_MM,
-        )
-    }
-
-    /// The grid cut to the bounding box of its inside voxels; `None` if none.
-    pub fn cropped(&self) -> Option<BrainGrid> {
-        let mut lo = [usize::MAX; 3];
-        let mut hi = [0usize; 3];
-        for i in 0..self.dims[0] {
-            for j in 0..self.dims[1] {
-                for k in 0..self.dims[2] {
-                    if self.inside[self.index(i, j, k)] {
-                        for (a, v) in [i, j, k].into_iter().enumerate() {
-                            lo[a] = lo[a].min(v);
-                            hi[a] = hi[a].max(v);
-                        }
-                    }
-                }
-            }
-        }
-        if lo[0] == usize::MAX {
-            return None;
-        }
-        let dims = [0, 1, 2].map(|a| hi[a] - lo[a] + 1);
-        let origin = self.position(lo[0], lo[1], lo[2]);
-        let mut inside = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
-        for i in lo[0]..=hi[0] {
-            for j in lo[1]..=hi[1] {
-                for k in lo[2]..=hi[2] {
-                    inside.push(self.inside[self.index(i, j, k)]);
-                }
-            }
-        }
-        Some(BrainGrid {
-            origin: [origin.x, origin.y, origin.z],
-            dims,
-            inside,
-        })
-    }
-
-    pub fn brain_voxels(&self) -> usize {
-        self.inside.iter().filter(|b| **b).count()
-    }
-
-    /// Head-frame positions of the brain voxels, in grid order.
-    fn brain_points(&self) -> impl Iterator<Item = (usize, Point3<f64>)> + '_ {
-        (0..self.dims[0]).flat_map(move |i| {
-            (0..self.dims[1]).flat_map(move |j| {
-                (0..self.dims[2]).filter_map(move |k| {
-                    let idx = self.index(i, j, k);
-                    self.inside[idx].then(|| (idx, self.position(i, j, k)))
-                })
-            })
-        })
-    }
-
-    /// Extent (mm) of the brain along a unit direction, voxel widths included.
-    pub fn extent_along(&self, dir: &Vector3<f64>) -> f64 {
-        let (lo, hi) = self
-            .brain_points()
-            .map(|(_, p)| p.coords.dot(dir))
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-                (a.min(v), b.max(v))
-            });
-        if lo.is_finite() {
-            hi - lo + BRAIN_GRID_MM
-        } else {
-            0.0
-        }
-    }
-}
-
-/// The through-plane and in-plane profile of one slice.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SlicePsf {
-    pub fwhm_mm: f64,
-    /// Side of the square in-plane FOV.
-    pub fov_mm: f64,
-}
-
-impl SlicePsf {
-    fn sigma(&self) -> f64 {
-        self.fwhm_mm / (8.0 * std::f64::consts::LN_2).sqrt()
-    }
-
-    /// Distance from the slice plane beyond which the PSF is cut to 0.
-    pub fn cutoff_mm(&self) -> f64 {
-        self.sigma() * (-2.0 * PSF_FLOOR.ln()).sqrt()
-    }
-
-    /// The PSF (peak 1) at a point, for a slice plane in the same frame.
-    pub fn weight(&self, plane: &Plane, p: &Point3<f64>) -> f64 {
-        let rel = p - plane.origin();
-        let d = rel.dot(&plane.normal());
-        let half = 0.5 * self.fov_mm;
-        if d.abs() > self.cutoff_mm()
-            || rel.dot(&plane.read()).abs() > half
-            || rel.dot(&plane.phase()).abs() > half
-        {
-            return 0.0;
-        }
-        let s = self.sigma();
-        (-d * d / (2.0 * s * s)).exp()
-    }
-}
-
-/// The summed PSF of `slices` (head frame) at every grid voxel (0 outside the brain).
-pub fn summed_psf(grid: &BrainGrid, slices: &[Plane], psf: &SlicePsf) -> Vec<f64> {
-    let mut sum = vec![0.0; grid.inside.len()];
-    for (idx, p) in grid.brain_points() {
-        sum[idx] = slices.iter().map(|s| psf.weight(s, &p)).sum();
-    }
-    sum
-}
-
-/// Coverage gap and irregularity of a summed PSF over the brain.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Coverage {
-    /// Fraction of brain voxels with summed PSF 0.
-    pub gap: f64,
-    /// KL(p_C ‖ uniform) in nats; None when nothing is covered.
-    pub irregularity_kl: Option<f64>,
-}
-
-/// See the module header for the definitions.
-pub fn coverage(grid: &BrainGrid, summed: &[f64]) -> Coverage {
-    let values: Vec<f64> = grid
-        .inside
-        .iter()
-        .zip(summed)
-        .filter(|(b, _)| **b)
-        .map(|(_, v)| *v)
-        .collect();
-    let n = values.len();
-    if n == 0 {
-        return Coverage {
-            gap: 0.0,
-            irregularity_kl: None,
-        };
-    }
-    let zeros = values.iter().filter(|v| **v <= 0.0).count();
-    let total: f64 = values.iter().sum();
-    let kl = (total > 0.0).then(|| {
-        values
-            .iter()
-            .filter(|v| **v > 0.0)
-            .map(|v| {
-                let p = v / total;
-                p * (p * n as f64).ln()
-            })
-            .sum::<f64>()
-            .max(0.0)
-    });
-    Coverage {
-        gap: zeros as f64 / n as f64,
-        irregularity_kl: kl,
-    }
+/// cropped to its bounding box; `None` when it has no brain voxel.
+pub fn brain_grid(phantom: &Phantom) -> Option<BrainGrid> {
+    let r = phantom.head_radius_mm().ceil() as i64;
+    let side = (2 * r + 1) as usize;
+    BrainGrid::from_fn(
+        [-r as f64; 3],
+        BRAIN_GRID_MM,
+        [side; 3],
+        |p| matches!(phantom.fetal_tissue(&p), Some(t) if t.label() == LABEL_BRAIN),
+    )
+    .cropped()
 }
 
 /// One method's numbers on one stack.
@@ -552,6 +356,27 @@ pub struct ArmResult {
     pub slice_obliqueness_deg: Vec<Option<f64>>,
     pub session_id: String,
     pub extra_replies: usize,
+    /// The end-of-stack re-acquisition, scored on the true brain.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reacquisition: Option<ReacquisitionScore>,
+}
+
+/// The coverage gap after the stack and after each rule's re-acquisition,
+/// on the phantom's true brain.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReacquisitionScore {
+    pub count: usize,
+    pub listed: Vec<u32>,
+    pub reasons: Vec<String>,
+    pub random: Vec<u32>,
+    pub worst_motion: Vec<u32>,
+    /// The server's own estimates (its brain, its poses).
+    pub server_gap: Option<f64>,
+    pub server_gap_after: Option<f64>,
+    pub gap_none: f64,
+    pub gap_listed: f64,
+    pub gap_random: f64,
+    pub gap_worst_motion: f64,
 }
 
 /// What became of the slice after an injected flip.
@@ -609,6 +434,10 @@ pub struct StudyReport {
     /// motion-blind, then tracked and tracked + predicted against raw.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub arm_comparisons: Vec<ArmComparison>,
+    /// With re-acquisition: the first arm's coverage gap after each rule,
+    /// paired over the stacks.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub reacquisition_comparisons: Vec<ArmComparison>,
     pub stacks: Vec<StackResult>,
     #[serde(skip)]
     pub maps: Vec<CoverageMap>,
@@ -637,6 +466,8 @@ pub struct StudyDefinitions {
     pub arms: Vec<&'static str>,
     pub inject_flips: f64,
     pub injection: String,
+    pub reacquire: usize,
+    pub reacquisition: String,
 }
 
 /// A coverage map kept for the pictures (first stacks only).
@@ -709,6 +540,28 @@ pub fn score_arm(
         slice_obliqueness_deg: report.slices.iter().map(|r| r.obliqueness_deg).collect(),
         session_id: report.session_id.clone(),
         extra_replies: report.extra_replies,
+        reacquisition: report.reacquisition.as_ref().map(|r| {
+            let gap_with = |extra: &[Plane]| {
+                let mut sum = e3_sum.clone();
+                for p in extra {
+                    add_slice(brain, &mut sum, p, &psf);
+                }
+                coverage(brain, &sum).gap
+            };
+            ReacquisitionScore {
+                count: r.count,
+                listed: r.listed.clone(),
+                reasons: r.reasons.clone(),
+                random: r.random.clone(),
+                worst_motion: r.worst_motion.clone(),
+                server_gap: r.server_gap,
+                server_gap_after: r.server_gap_after,
+                gap_none: ce.gap,
+                gap_listed: gap_with(&r.landed[0]),
+                gap_random: gap_with(&r.landed[1]),
+                gap_worst_motion: gap_with(&r.landed[2]),
+            }
+        }),
     };
     let map = CoverageMap {
         stack: index,
@@ -918,6 +771,59 @@ pub fn compare_arms(
     Ok(out)
 }
 
+/// A re-acquisition rule's name and its coverage gap.
+pub type RuleGap = (&'static str, fn(&ReacquisitionScore) -> f64);
+
+/// The re-acquisition rules' coverage gaps.
+pub const REACQUISITION_RULES: [RuleGap; 4] = [
+    ("server list", |r| r.gap_listed),
+    ("random", |r| r.gap_random),
+    ("worst motion", |r| r.gap_worst_motion),
+    ("no re-acquisition", |r| r.gap_none),
+];
+
+/// The first arm's coverage gap after re-acquisition: the server's list
+/// against random, worst-motion and none, and those against none, paired
+/// over the stacks that re-acquired.
+pub fn compare_reacquisition(stacks: &[StackResult]) -> Result<Vec<ArmComparison>, StatsError> {
+    let scores: Vec<&ReacquisitionScore> = stacks
+        .iter()
+        .filter_map(|s| s.arms.first()?.reacquisition.as_ref())
+        .collect();
+    if scores.is_empty() {
+        return Ok(Vec::new());
+    }
+    let [listed, random, worst, none] = REACQUISITION_RULES;
+    let mut out = Vec::new();
+    for (a, b) in [
+        (listed, random),
+        (listed, worst),
+        (listed, none),
+        (random, none),
+        (worst, none),
+    ] {
+        let x: Vec<f64> = scores.iter().map(|r| a.1(r)).collect();
+        let y: Vec<f64> = scores.iter().map(|r| b.1(r)).collect();
+        let (xm, ym) = (mean_sd(&x), mean_sd(&y));
+        out.push(ArmComparison {
+            metric: "coverage gap after re-acquisition",
+            unit: "fraction",
+            a: a.0,
+            b: b.0,
+            n: x.len(),
+            a_mean: xm.map(|m| m.0),
+            a_sd: xm.map(|m| m.1),
+            b_mean: ym.map(|m| m.0),
+            b_sd: ym.map(|m| m.1),
+            mean_difference: Some(
+                x.iter().zip(&y).map(|(p, q)| p - q).sum::<f64>() / x.len() as f64,
+            ),
+            wilcoxon: Some(wilcoxon_signed_rank(&x, &y)?),
+        });
+    }
+    Ok(out)
+}
+
 fn definitions(c: &StudyConfig) -> StudyDefinitions {
     StudyDefinitions {
         stacks: c.stacks,
@@ -959,6 +865,17 @@ fn definitions(c: &StudyConfig) -> StudyDefinitions {
                     about the axis through its FOV centre along its third voxel axis; the \
                     voxels are unchanged, the head did not move, and the slice it prescribes \
                     is scored as acquired"
+            .into(),
+        reacquire: c.reacquire,
+        reacquisition: "after the stack, N more navigators (at (K + i) TR, the head still \
+                        moving); navigator i carries the server's i-th listed slice (its \
+                        Reacquisition call, made with the last slice's plane), and each rule's \
+                        i-th slice is prescribed with the pose that navigator returned and \
+                        acquired a slice delay later at the head's then-pose; rules: the \
+                        server's list, N distinct random slices (seeded by the stack), and the \
+                        N slices with the largest true head rotation between navigator and \
+                        slice (ties: translation); the gap is the coverage gap of the stack's \
+                        slices plus the rule's, on the phantom's true brain"
             .into(),
     }
 }
@@ -1078,6 +995,7 @@ pub fn report_from_stacks(
         definitions,
         comparisons: compare(&stacks)?,
         arm_comparisons,
+        reacquisition_comparisons: compare_reacquisition(&stacks)?,
         stacks,
         maps: Vec::new(),
     })
@@ -1085,10 +1003,6 @@ pub fn report_from_stacks(
 
 /// The markdown table (and a few lines around it).
 pub fn markdown(report: &StudyReport) -> String {
-    let ms = |m: Option<f64>, sd: Option<f64>| match (m, sd) {
-        (Some(m), Some(s)) => format!("{} ± {}", sig(m), sig(s)),
-        _ => "–".into(),
-    };
     let d = &report.definitions;
     let models: std::collections::BTreeSet<&str> =
         report.stacks.iter().map(|s| s.model_id.as_str()).collect();
@@ -1147,16 +1061,9 @@ pub fn markdown(report: &StudyReport) -> String {
             "| {} ({}) | {} | {} | {} | {} |\n",
             c.metric,
             c.unit,
-            ms(c.e3pose_mean, c.e3pose_sd),
-            ms(c.blind_mean, c.blind_sd),
-            c.wilcoxon.map_or("–".into(), |w| format!(
-                "{} ({})",
-                sig(w.p_value),
-                match w.method {
-                    crate::stats::WilcoxonMethod::Exact => "exact",
-                    crate::stats::WilcoxonMethod::Normal => "normal approx.",
-                }
-            )),
+            mean_sd_text(c.e3pose_mean, c.e3pose_sd),
+            mean_sd_text(c.blind_mean, c.blind_sd),
+            wilcoxon_text(c.wilcoxon),
             c.n
         ));
     }
@@ -1169,27 +1076,23 @@ pub fn markdown(report: &StudyReport) -> String {
              |---|---|---|---|---|---|---|---|\n",
         );
         for c in &report.arm_comparisons {
-            out.push_str(&format!(
-                "| {} ({}) | {} | {} | {} | {} | {} | {} | {} |\n",
-                c.metric,
-                c.unit,
-                c.a,
-                c.b,
-                ms(c.a_mean, c.a_sd),
-                ms(c.b_mean, c.b_sd),
-                c.mean_difference.map_or("–".into(), sig),
-                c.wilcoxon.map_or("–".into(), |w| format!(
-                    "{} ({})",
-                    sig(w.p_value),
-                    match w.method {
-                        crate::stats::WilcoxonMethod::Exact => "exact",
-                        crate::stats::WilcoxonMethod::Normal => "normal approx.",
-                    }
-                )),
-                c.n
-            ));
+            out.push_str(&comparison_row(c));
         }
         out.push_str(&arm_status_table(report));
+    }
+    if !report.reacquisition_comparisons.is_empty() {
+        out.push_str(&format!(
+            "\n## Re-acquisition of {} slices after each stack (first arm)\n\n\
+             Paired over the stacks; Δ = mean of (a − b); a negative Δ is a smaller gap \
+             for a.\n\n\
+             | metric | a | b | a mean ± sd | b mean ± sd | Δ | Wilcoxon p | n |\n\
+             |---|---|---|---|---|---|---|---|\n",
+            d.reacquire
+        ));
+        for c in &report.reacquisition_comparisons {
+            out.push_str(&comparison_row(c));
+        }
+        out.push_str(&reacquisition_reasons(report));
     }
     out.push_str(&format!(
         "\nDefinitions. PSF: {}. Coverage gap: {}. Irregularity: {}. Obliqueness: {}. \
@@ -1197,6 +1100,77 @@ pub fn markdown(report: &StudyReport) -> String {
         d.psf, d.coverage_gap, d.irregularity, d.obliqueness, d.offset, d.wilcoxon
     ));
     out
+}
+
+fn mean_sd_text(m: Option<f64>, sd: Option<f64>) -> String {
+    match (m, sd) {
+        (Some(m), Some(s)) => format!("{} ± {}", sig(m), sig(s)),
+        _ => "–".into(),
+    }
+}
+
+fn wilcoxon_text(w: Option<Wilcoxon>) -> String {
+    w.map_or("–".into(), |w| {
+        format!(
+            "{} ({})",
+            sig(w.p_value),
+            match w.method {
+                crate::stats::WilcoxonMethod::Exact => "exact",
+                crate::stats::WilcoxonMethod::Normal => "normal approx.",
+            }
+        )
+    })
+}
+
+/// One row of a paired-comparison table.
+fn comparison_row(c: &ArmComparison) -> String {
+    format!(
+        "| {} ({}) | {} | {} | {} | {} | {} | {} | {} |\n",
+        c.metric,
+        c.unit,
+        c.a,
+        c.b,
+        mean_sd_text(c.a_mean, c.a_sd),
+        mean_sd_text(c.b_mean, c.b_sd),
+        c.mean_difference.map_or("–".into(), sig),
+        wilcoxon_text(c.wilcoxon),
+        c.n
+    )
+}
+
+/// What the server listed, by reason, and how its own gap estimate compares.
+fn reacquisition_reasons(report: &StudyReport) -> String {
+    let scores: Vec<&ReacquisitionScore> = report
+        .stacks
+        .iter()
+        .filter_map(|s| s.arms.first()?.reacquisition.as_ref())
+        .collect();
+    let mut reasons = std::collections::BTreeMap::<&str, usize>::new();
+    for r in &scores {
+        for why in &r.reasons {
+            *reasons.entry(why.as_str()).or_default() += 1;
+        }
+    }
+    let listed: usize = scores.iter().map(|r| r.listed.len()).sum();
+    let asked: usize = scores.iter().map(|r| r.count).sum();
+    let est: Vec<(f64, f64)> = scores
+        .iter()
+        .filter_map(|r| Some((r.server_gap?, r.gap_none)))
+        .collect();
+    let mae = (!est.is_empty())
+        .then(|| est.iter().map(|(a, b)| (a - b).abs()).sum::<f64>() / est.len() as f64);
+    format!(
+        "\nThe server listed {listed} of the {asked} slices asked for ({}); where it listed \
+         fewer, the extra navigators carried random slices. Its own gap estimate (its brain, \
+         its poses) was known on {} stacks, {} from the true gap on average.\n",
+        reasons
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        est.len(),
+        mae.map_or("–".into(), |m| format!("{} (absolute)", sig(m)))
+    )
 }
 
 /// Per arm: the reply statuses over all navigators, the mean pose error, and
@@ -1271,78 +1245,6 @@ fn sig(v: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use e3pose_core::Pose;
-    use e3pose_core::geometry::StackPlan;
-
-    fn sphere(radius: f64) -> BrainGrid {
-        let r = radius.ceil() + 1.0;
-        let side = (2.0 * r) as usize + 1;
-        BrainGrid::from_fn([-r; 3], [side; 3], |p| p.coords.norm() <= radius)
-            .cropped()
-            .expect("sphere")
-    }
-
-    fn psf() -> SlicePsf {
-        SlicePsf {
-            fwhm_mm: 3.0,
-            fov_mm: 256.0,
-        }
-    }
-
-    #[test]
-    fn a_dense_stack_covers_a_sphere() {
-        let grid = sphere(20.0);
-        let plan = StackPlan::parallel(Orientation::Axial, 15, 3.0, 3.0).expect("plan");
-        let sum = summed_psf(&grid, &plan.slices, &psf());
-        let c = coverage(&grid, &sum);
-        assert_eq!(c.gap, 0.0);
-        assert!(c.irregularity_kl.expect("covered") > 0.0);
-    }
-
-    #[test]
-    fn a_missing_slice_leaves_a_gap() {
-        let grid = sphere(20.0);
-        let plan = StackPlan::parallel(Orientation::Axial, 15, 3.0, 3.0).expect("plan");
-        // Drop the middle three slices: a 9 mm slab at z ≈ 0 gets no PSF
-        // beyond the cutoff (≈ 2.4 mm from the neighbours' planes).
-        let mut slices = plan.slices.clone();
-        slices.drain(6..9);
-        let sum = summed_psf(&grid, &slices, &psf());
-        let c = coverage(&grid, &sum);
-        assert!(c.gap > 0.02, "{}", c.gap);
-        let dense = coverage(&grid, &summed_psf(&grid, &plan.slices, &psf()));
-        assert!(c.irregularity_kl > dense.irregularity_kl);
-        // The gap is the voxels with |z| beyond the cutoff from every plane.
-        let cut = psf().cutoff_mm();
-        let sigma = 3.0 / (8.0 * std::f64::consts::LN_2).sqrt();
-        assert!((cut - sigma * (2.0 * 1000f64.ln()).sqrt()).abs() < 1e-9);
-    }
-
-    #[test]
-    fn kl_is_zero_for_uniform_coverage() {
-        let grid = sphere(5.0);
-        let flat = vec![2.5; grid.inside.len()];
-        let c = coverage(&grid, &flat);
-        assert_eq!(c.gap, 0.0);
-        assert!(c.irregularity_kl.expect("covered").abs() < 1e-12);
-        let none = coverage(&grid, &vec![0.0; grid.inside.len()]);
-        assert_eq!((none.gap, none.irregularity_kl), (1.0, None));
-    }
-
-    #[test]
-    fn the_psf_respects_the_in_plane_fov_and_the_floor() {
-        let plane = Plane::new(Pose::identity());
-        let p = SlicePsf {
-            fwhm_mm: 3.0,
-            fov_mm: 10.0,
-        };
-        assert_eq!(p.weight(&plane, &Point3::origin()), 1.0);
-        assert!((p.weight(&plane, &Point3::new(0.0, 0.0, 1.5)) - 0.5).abs() < 1e-12);
-        assert_eq!(p.weight(&plane, &Point3::new(6.0, 0.0, 0.0)), 0.0);
-        let edge = p.cutoff_mm();
-        assert!(p.weight(&plane, &Point3::new(0.0, 0.0, edge * 0.999)) >= PSF_FLOOR * 0.99);
-        assert_eq!(p.weight(&plane, &Point3::new(0.0, 0.0, edge * 1.001)), 0.0);
-    }
 
     #[test]
     fn config_checks_give_errors() {
@@ -1392,6 +1294,7 @@ mod tests {
             slice_obliqueness_deg: Vec::new(),
             session_id: String::new(),
             extra_replies: 0,
+            reacquisition: None,
         }
     }
 

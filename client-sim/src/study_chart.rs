@@ -8,12 +8,12 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::SimError;
 use crate::chart::{
-    AXIS_PX, Area, BLUE, Drawn, INK, LegendEntry, ORANGE, PANEL_TITLE_PX, PointSet, Swatch,
+    AXIS_PX, Area, BLUE, Drawn, GREY, INK, LegendEntry, ORANGE, PANEL_TITLE_PX, PointSet, Swatch,
     TICK_PX, TITLE_PX, WIDTH, bold_style, legend_column, render, rgb, scatter, text_style,
     tick_label,
 };
 use crate::preview::RgbImage;
-use crate::study::{BRAIN_GRID_MM, CoverageMap, StackResult};
+use crate::study::{BRAIN_GRID_MM, CoverageMap, ReacquisitionScore, StackResult};
 
 /// Brain voxels with no coverage at all.
 const ZERO_COVERAGE: [u8; 3] = [220, 30, 30];
@@ -250,4 +250,38 @@ pub fn obliqueness_scatter_png(stacks: &[StackResult]) -> Result<RgbImage, SimEr
         "gestational age (weeks)",
         "mean slice obliqueness (°)",
     )
+}
+
+/// Per stack: the coverage gap each re-acquisition rule closed (percentage
+/// points) against the gap the stack left; None without re-acquisition.
+pub fn reacquisition_png(stacks: &[StackResult]) -> Result<Option<RgbImage>, SimError> {
+    let scores: Vec<&ReacquisitionScore> = stacks
+        .iter()
+        .filter_map(|s| s.arms.first()?.reacquisition.as_ref())
+        .collect();
+    if scores.is_empty() {
+        return Ok(None);
+    }
+    let set = |name: &str, color, after: fn(&ReacquisitionScore) -> f64| PointSet {
+        name: name.into(),
+        color,
+        points: scores
+            .iter()
+            .map(|r| (100.0 * r.gap_none, 100.0 * (r.gap_none - after(r))))
+            .collect(),
+    };
+    scatter(
+        &[
+            set("server list", BLUE, |r| r.gap_listed),
+            set("worst motion", ORANGE, |r| r.gap_worst_motion),
+            set("random", GREY, |r| r.gap_random),
+        ],
+        &format!(
+            "Coverage gap closed by re-acquiring {} slices per stack",
+            scores[0].count
+        ),
+        "coverage gap after the stack (% of the brain)",
+        "gap closed by the re-acquired slices (percentage points)",
+    )
+    .map(Some)
 }

@@ -14,6 +14,7 @@
 //! - A slice [`Plane`] is an SE(3) frame: origin = slice centre, columns read, phase, normal.
 
 pub mod axes;
+pub mod coverage;
 pub mod geometry;
 pub mod mask;
 pub mod metrics;

@@ -5,6 +5,7 @@
 //! runtime: the daemon (`e3pose-server`) and the tools build on it.
 
 pub mod confidence;
+pub mod coverage;
 pub mod eye_stage;
 pub mod model;
 pub mod pipeline;

@@ -6,15 +6,17 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use e3pose_core::StackPlan;
 use e3pose_core::nalgebra::Point3;
+use e3pose_core::{Plane, StackPlan};
+use e3pose_engine::coverage::CoverageConfig;
 use e3pose_engine::prescription::TrackingMode;
 use e3pose_engine::tracking::TrackingConfig;
 use e3pose_proto::convert::plane_to_wire;
 use e3pose_proto::v1;
 use tokio::sync::oneshot;
 
-use crate::convert::{tracking_mode_from_wire, tracking_mode_to_wire};
+use crate::convert::{reacquisition_to_wire, tracking_mode_from_wire, tracking_mode_to_wire};
+use crate::coverage::QueryError;
 use crate::observers::{Exchange, Observers};
 use crate::recorder::{Recorder, unix_now_ns};
 use crate::session::{Session, Sessions};
@@ -27,6 +29,24 @@ pub struct RecordingSettings {
     /// Record sessions that do not say otherwise.
     pub by_default: bool,
     pub fsync: crate::recorder::Fsync,
+}
+
+/// What the scanner says at the end of a session.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SessionEnd {
+    /// Slices the re-acquisition list may name (0: the configured default).
+    pub reacquire_count: usize,
+    /// Where the last slice was acquired (world), when known.
+    pub last_slice: Option<Plane>,
+}
+
+/// A session that was ended.
+#[derive(Debug)]
+pub struct EndedSession {
+    pub session: Arc<Session>,
+    pub recording: Option<PathBuf>,
+    /// None when coverage is off or the observer could not answer.
+    pub reacquisition: Option<v1::ReacquisitionList>,
 }
 
 /// Why a session could not be opened.
@@ -52,6 +72,8 @@ pub struct App {
     pub recording: RecordingSettings,
     /// How sessions follow the head unless they ask otherwise.
     pub tracking: TrackingConfig,
+    /// Coverage and re-acquisition (`enabled = false`: none).
+    pub coverage: CoverageConfig,
 }
 
 impl App {
@@ -92,6 +114,7 @@ impl App {
                 Exchange::Answered {
                     navigator: &job.navigator,
                     reply: &reply,
+                    estimate: None,
                 },
             );
             let _ = job.reply.send(Ok(reply));
@@ -145,16 +168,21 @@ impl App {
             .and_then(|o| o.tracking)
             .and_then(tracking_mode_from_wire)
             .unwrap_or_else(|| TrackingMode::configured(&self.tracking));
-        let session = Arc::new(
-            Session::new(
-                id.clone(),
-                plan,
-                self.model_id.clone(),
-                recorder,
-                fov_centre,
-            )
-            .with_tracking(mode, &self.tracking),
-        );
+        let mut session = Session::new(
+            id.clone(),
+            plan,
+            self.model_id.clone(),
+            recorder,
+            fov_centre,
+        )
+        .with_tracking(mode, &self.tracking);
+        if self.coverage.enabled {
+            session = session.with_coverage(CoverageConfig {
+                slice_delay_s: self.tracking.slice_delay_s,
+                ..self.coverage
+            });
+        }
+        let session = Arc::new(session);
         if claimed {
             session.claim();
         }
@@ -179,13 +207,41 @@ impl App {
         Ok(session)
     }
 
-    /// Removes a session and closes its recording (off the async threads:
-    /// closing waits for the writer).
-    pub async fn end_session(
+    /// The session's coverage and the slices to re-acquire, recorded.
+    pub async fn reacquisition(
         &self,
-        id: &str,
-        why: &str,
-    ) -> Option<(Arc<Session>, Option<PathBuf>)> {
+        session: &Arc<Session>,
+        count: usize,
+        last_slice: Option<Plane>,
+    ) -> Result<v1::ReacquisitionList, QueryError> {
+        let list = self
+            .observers
+            .coverage
+            .query(session, count, last_slice)
+            .await?;
+        let wire = reacquisition_to_wire(&session.id, &list, unix_now_ns() as f64 * 1e-9);
+        session.record(|r| r.reacquisition(&wire));
+        Ok(wire)
+    }
+
+    /// Removes a session, answers its final re-acquisition list (recorded
+    /// before the recording closes) and closes its recording (off the async
+    /// threads: closing waits for the writer).
+    pub async fn end_session(&self, id: &str, why: &str, end: SessionEnd) -> Option<EndedSession> {
+        // The list first, while the session is still open: once it is out
+        // of `sessions`, a shutdown would not close its recording.
+        let open = self.sessions.get(id)?;
+        let reacquisition = match self
+            .reacquisition(&open, end.reacquire_count, end.last_slice)
+            .await
+        {
+            Ok(list) => Some(list),
+            Err(QueryError::Disabled) => None,
+            Err(e) => {
+                tracing::warn!(session = %id, error = %e, "no re-acquisition list at the end of the session");
+                None
+            }
+        };
         let session = self.sessions.remove(id)?;
         self.observers
             .metrics
@@ -198,7 +254,11 @@ impl App {
             .ok()
             .flatten();
         tracing::info!(session = %id, "session ended");
-        Some((session, recording))
+        Some(EndedSession {
+            session,
+            recording,
+            reacquisition,
+        })
     }
 
     /// Closes every open session's recording (server shutdown).

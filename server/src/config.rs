@@ -37,6 +37,7 @@ pub struct Config {
     pub recording: RecordingConfig,
     pub safety: SafetyLimits,
     pub tracking: e3pose_engine::tracking::TrackingConfig,
+    pub coverage: e3pose_engine::coverage::CoverageConfig,
     pub logging: LoggingConfig,
     pub erti: ErtiConfig,
     pub mrd: MrdConfig,
@@ -471,6 +472,9 @@ impl Config {
         if let Some(why) = self.tracking.problems().into_iter().next() {
             return Err(ConfigError::Invalid(why));
         }
+        if let Some(why) = self.coverage.problems().into_iter().next() {
+            return Err(ConfigError::Invalid(format!("coverage.{why}")));
+        }
         if let Some(p) = s.max_miss_probability
             && !(0.0..=1.0).contains(&p)
         {
@@ -517,6 +521,31 @@ mod tests {
             ],
             [15000, 15001, 9002]
         );
+    }
+
+    #[test]
+    fn coverage_keys_are_checked_by_name() {
+        let c = Config::from_toml("[coverage]\ngrid_mm = 0.5\nmask_navigators = 2\n", "t")
+            .expect("valid");
+        assert_eq!((c.coverage.grid_mm, c.coverage.mask_navigators), (0.5, 2));
+        for (toml, name) in [
+            ("[coverage]\ngrid_mm = 0\n", "coverage.grid_mm"),
+            (
+                "[coverage]\nmask_navigators = 0\n",
+                "coverage.mask_navigators",
+            ),
+            (
+                "[coverage]\ndefault_count = 100\n",
+                "coverage.default_count",
+            ),
+            ("[coverage]\nmotion_deg = -1\n", "coverage.motion_deg"),
+        ] {
+            let e = Config::from_toml(toml, "t").expect_err(toml);
+            assert!(e.to_string().contains(name), "{toml}: {e}");
+        }
+        // The slice delay is [tracking]'s, not a coverage key.
+        let e = Config::from_toml("[coverage]\nslice_delay_s = 1.0\n", "t").expect_err("unknown");
+        assert!(e.to_string().contains("slice_delay_s"), "{e}");
     }
 
     #[test]

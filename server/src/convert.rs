@@ -4,6 +4,7 @@
 //! session's tracking option, and the reply as a `Prescription`.
 
 use e3pose_core::Volume;
+use e3pose_engine::coverage::{ReacquireReason, ReacquisitionList};
 use e3pose_engine::pipeline::MAX_AXIS_SKEW;
 use e3pose_engine::prescription::{PoseSource, Reply, ReplyStatus, ReplyTimings, TrackingMode};
 use e3pose_proto::convert::{NavigatorLimits, WireError, plane_to_wire, point3, pose_to_wire};
@@ -98,6 +99,44 @@ pub fn prescription_to_wire(session_id: &str, model_id: &str, reply: &Reply) -> 
         p.p_error_over_15 = e.p_error_over_15;
     }
     p
+}
+
+pub fn reacquire_reason_to_wire(reason: ReacquireReason) -> v1::ReacquireReason {
+    match reason {
+        ReacquireReason::CoverageGap => v1::ReacquireReason::CoverageGap,
+        ReacquireReason::LowConfidence => v1::ReacquireReason::LowConfidence,
+        ReacquireReason::Motion => v1::ReacquireReason::Motion,
+        ReacquireReason::Misplaced => v1::ReacquireReason::Misplaced,
+    }
+}
+
+pub fn reacquisition_to_wire(
+    session_id: &str,
+    list: &ReacquisitionList,
+    unix_s: f64,
+) -> v1::ReacquisitionList {
+    v1::ReacquisitionList {
+        session_id: session_id.to_string(),
+        coverage_gap: list.coverage_gap,
+        gap_after: list.gap_after,
+        brain_voxels: list.brain_voxels as u32,
+        grid_mm: list.grid_mm,
+        slices_acquired: list.slices_acquired as u32,
+        slices: list
+            .slices
+            .iter()
+            .map(|s| v1::SliceToReacquire {
+                slice_index: s.slice_index,
+                reason: reacquire_reason_to_wire(s.reason) as i32,
+                restores_fraction: s.restores_fraction,
+                motion_deg: s.motion_deg,
+                motion_mm: s.motion_mm,
+                misplaced_mm: s.misplaced_mm,
+            })
+            .collect(),
+        note: list.note.clone(),
+        unix_s,
+    }
 }
 
 #[cfg(test)]

@@ -13,12 +13,14 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::app::{App, OpenError};
+use crate::app::{App, OpenError, SessionEnd};
 use crate::convert::prescription_to_wire;
+use crate::coverage::QueryError;
 use crate::session::Session;
 use crate::worker::JobResult;
+use e3pose_core::Plane;
 use e3pose_engine::prescription::Reply;
-use e3pose_proto::convert::{WireError, plane_to_wire, stack_plan_from_wire};
+use e3pose_proto::convert::{WireError, plane_from_wire, plane_to_wire, stack_plan_from_wire};
 
 #[derive(Debug, Clone)]
 pub struct Service {
@@ -27,6 +29,13 @@ pub struct Service {
 
 fn invalid(e: WireError) -> Status {
     Status::invalid_argument(e.to_string())
+}
+
+/// The optional `last_slice` of an end or re-acquisition request.
+fn last_slice(p: Option<&v1::Plane>) -> Result<Option<Plane>, Status> {
+    p.map(|p| plane_from_wire(p, "last_slice"))
+        .transpose()
+        .map_err(invalid)
 }
 
 impl Service {
@@ -90,20 +99,45 @@ impl PoseFeedback for Service {
         &self,
         request: Request<v1::EndSessionRequest>,
     ) -> Result<Response<v1::EndSessionResponse>, Status> {
-        let id = request.into_inner().session_id;
-        let (session, recording) = self
+        let req = request.into_inner();
+        let end = SessionEnd {
+            reacquire_count: req.reacquire_count as usize,
+            last_slice: last_slice(req.last_slice.as_ref())?,
+        };
+        let id = req.session_id;
+        let ended = self
             .state
-            .end_session(&id, "ended by client")
+            .end_session(&id, "ended by client", end)
             .await
             .ok_or_else(|| Status::not_found(format!("unknown session {id:?}")))?;
-        let counts = session.counts();
+        let counts = ended.session.counts();
         Ok(Response::new(v1::EndSessionResponse {
             navigators: counts.navigators,
             prescriptions: counts.prescriptions,
-            recording: recording
+            recording: ended
+                .recording
                 .map(|p| p.display().to_string())
                 .unwrap_or_default(),
+            reacquisition: ended.reacquisition,
         }))
+    }
+
+    async fn reacquisition(
+        &self,
+        request: Request<v1::ReacquisitionRequest>,
+    ) -> Result<Response<v1::ReacquisitionList>, Status> {
+        let req = request.into_inner();
+        let last = last_slice(req.last_slice.as_ref())?;
+        let session = self.session(&req.session_id)?;
+        match self
+            .state
+            .reacquisition(&session, req.count as usize, last)
+            .await
+        {
+            Ok(list) => Ok(Response::new(list)),
+            Err(e @ QueryError::Disabled) => Err(Status::failed_precondition(e.to_string())),
+            Err(e) => Err(Status::unavailable(e.to_string())),
+        }
     }
 
     async fn estimate(

@@ -11,6 +11,7 @@ pub mod check;
 pub mod cli;
 pub mod config;
 pub mod convert;
+pub mod coverage;
 pub mod dashboard;
 pub mod estimate;
 pub mod grpc;

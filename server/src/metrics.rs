@@ -27,6 +27,10 @@ pub struct Metrics {
     pub miss_probability: Histogram,
     /// Replies by where their pose came from (estimate, confirmed, tracked, predicted).
     pub pose_sources: IntCounterVec,
+    /// Navigators the coverage observer could not take (its queue was full).
+    pub coverage_missed: IntCounter,
+    /// Coverage observer work per job ("observe", "query").
+    pub coverage_seconds: HistogramVec,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -117,6 +121,20 @@ impl Metrics {
             &["source"],
         )
         .expect("static metric");
+        let coverage_missed = IntCounter::new(
+            "coverage_missed_total",
+            "Navigators the coverage observer could not take (queue full); their slices are missing from the coverage estimate",
+        )
+        .expect("static metric");
+        let coverage_seconds = HistogramVec::new(
+            HistogramOpts::new(
+                "coverage_seconds",
+                "Coverage observer time per job, off the worker threads (observe, query)",
+            )
+            .buckets(BUCKETS.to_vec()),
+            &["job"],
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -132,6 +150,8 @@ impl Metrics {
             Box::new(backend_fallbacks.clone()),
             Box::new(miss_probability.clone()),
             Box::new(pose_sources.clone()),
+            Box::new(coverage_missed.clone()),
+            Box::new(coverage_seconds.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -151,6 +171,8 @@ impl Metrics {
             backend_fallbacks,
             miss_probability,
             pose_sources,
+            coverage_missed,
+            coverage_seconds,
         }
     }
 

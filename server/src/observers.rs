@@ -1,13 +1,17 @@
 //! What watches the exchanges: the metrics, the live dashboard, each
 //! session's counters and its recording. Every interface and the worker pool
 //! publish one [`Exchange`] per navigator to [`Observers::publish`], so the
-//! bookkeeping is written once.
+//! bookkeeping is written once. The coverage observer works on its own thread.
 
+use std::sync::Arc;
+
+use e3pose_engine::pipeline::PoseEstimate;
 use e3pose_engine::prescription::{Reply, ReplyStatus};
 use e3pose_proto::convert::WireError;
 use e3pose_proto::v1;
 
 use crate::convert::{pose_source_to_wire, prescription_to_wire, status_to_wire};
+use crate::coverage::CoverageObserver;
 use crate::dashboard::Dashboard;
 use crate::metrics::Metrics;
 use crate::recorder::unix_now_ns;
@@ -21,6 +25,8 @@ pub enum Exchange<'a> {
     Answered {
         navigator: &'a v1::Navigator,
         reply: &'a Reply,
+        /// The pipeline's estimate behind the reply, when it ran.
+        estimate: Option<&'a PoseEstimate>,
     },
     /// Refused before estimation: the navigator could not be decoded.
     Invalid {
@@ -35,17 +41,31 @@ pub enum Exchange<'a> {
 pub struct Observers {
     pub metrics: Metrics,
     pub dashboard: Dashboard,
+    pub coverage: CoverageObserver,
 }
 
 impl Observers {
-    pub fn new(metrics: Metrics, dashboard: Dashboard) -> Self {
-        Self { metrics, dashboard }
+    /// Starts the coverage observer's thread.
+    pub fn new(metrics: Metrics, dashboard: Dashboard) -> std::io::Result<Self> {
+        let coverage = CoverageObserver::spawn(metrics.clone(), dashboard.clone())?;
+        Ok(Self {
+            metrics,
+            dashboard,
+            coverage,
+        })
     }
 
     /// Counts, shows and records one exchange of `session`.
-    pub fn publish(&self, session: &Session, exchange: Exchange<'_>) {
+    pub fn publish(&self, session: &Arc<Session>, exchange: Exchange<'_>) {
         match exchange {
-            Exchange::Answered { navigator, reply } => self.answered(session, navigator, reply),
+            Exchange::Answered {
+                navigator,
+                reply,
+                estimate,
+            } => {
+                self.answered(session, navigator, reply);
+                self.coverage.observe(session, navigator, reply, estimate);
+            }
             Exchange::Invalid { navigator, error } => self.invalid(session, navigator, error),
         }
     }

@@ -38,7 +38,7 @@ pub enum RecorderError {
 }
 
 /// Topics and their message types, in channel-id order.
-pub const TOPICS: [(&str, &str); 8] = [
+pub const TOPICS: [(&str, &str); 9] = [
     ("/session", "e3pose.v1.SessionStarted"),
     ("/navigator", "e3pose.v1.Navigator"),
     ("/prescription", "e3pose.v1.Prescription"),
@@ -49,6 +49,8 @@ pub const TOPICS: [(&str, &str); 8] = [
     ("/navigator_centre_slice", "foxglove.RawImage"),
     // Scanner bridge exchanges (ERTI pings, MRD control messages).
     ("/bridge", "e3pose.v1.BridgeExchange"),
+    // Coverage and the slices to re-acquire, at each query and at the end.
+    ("/reacquisition", "e3pose.v1.ReacquisitionList"),
 ];
 
 #[derive(Debug, Clone, Copy)]
@@ -61,6 +63,7 @@ enum Topic {
     HeadPose = 5,
     CentreSlice = 6,
     Bridge = 7,
+    Reacquisition = 8,
 }
 
 #[derive(Debug)]
@@ -362,6 +365,10 @@ impl Recorder {
 
     pub fn bridge(&self, msg: &v1::BridgeExchange) {
         self.send(Topic::Bridge, msg, true);
+    }
+
+    pub fn reacquisition(&self, msg: &v1::ReacquisitionList) {
+        self.send(Topic::Reacquisition, msg, true);
     }
 
     pub fn error(&self, msg: &v1::RecordedError) {

@@ -82,7 +82,7 @@ pub async fn start_secured(
         0 => 1000.0,
         ms => ms as f64,
     });
-    let observers = Observers::new(metrics.clone(), dashboard);
+    let observers = Observers::new(metrics.clone(), dashboard)?;
     let pool = tokio::task::spawn_blocking({
         let observers = observers.clone();
         move || WorkerPool::start(model, settings, observers)
@@ -114,6 +114,7 @@ pub async fn start_secured(
             fsync: config.recording.fsync,
         },
         tracking: config.tracking.clone(),
+        coverage: config.coverage,
     });
 
     // The bridges bind first: once the gRPC port accepts, every port does.

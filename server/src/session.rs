@@ -12,6 +12,7 @@ use e3pose_core::nalgebra::Point3;
 use parking_lot::Mutex;
 
 use crate::recorder::Recorder;
+use e3pose_engine::coverage::{CoverageConfig, SessionCoverage};
 use e3pose_engine::pipeline::{PipelineError, PoseEstimate};
 use e3pose_engine::prescription::{Prescriber, Reply, ReplyStatus, TrackingMode};
 use e3pose_engine::safety::{Reference, SafetyLimits};
@@ -39,6 +40,12 @@ pub struct Session {
     pub opened: u64,
     /// Taken by a scanner bridge (ERTI series, MRD connection).
     claimed: AtomicBool,
+    /// Where the slices landed and what to re-acquire (None: coverage off);
+    /// updated by the coverage observer's thread only.
+    pub coverage: Option<Mutex<SessionCoverage>>,
+    /// The brain still wants trusted masks (mirrors the coverage state, so
+    /// the workers copy a mask only when it will be used).
+    wants_brain: AtomicBool,
 }
 
 static OPENED: AtomicU64 = AtomicU64::new(0);
@@ -66,7 +73,24 @@ impl Session {
             errors: AtomicU32::new(0),
             opened: OPENED.fetch_add(1, Ordering::Relaxed),
             claimed: AtomicBool::new(false),
+            coverage: None,
+            wants_brain: AtomicBool::new(false),
         }
+    }
+
+    /// Keeps coverage for this session (off unless called).
+    pub fn with_coverage(mut self, config: CoverageConfig) -> Self {
+        self.coverage = Some(Mutex::new(SessionCoverage::new(config, self.plan.clone())));
+        self.wants_brain = AtomicBool::new(true);
+        self
+    }
+
+    pub fn wants_brain(&self) -> bool {
+        self.wants_brain.load(Ordering::Relaxed)
+    }
+
+    pub fn set_wants_brain(&self, wants: bool) {
+        self.wants_brain.store(wants, Ordering::Relaxed);
     }
 
     /// Marks the session as a bridge's; false if another already had it.

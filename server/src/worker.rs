@@ -175,6 +175,7 @@ impl WorkerPool {
                 Exchange::Answered {
                     navigator: &old.navigator,
                     reply: &reply,
+                    estimate: None,
                 },
             );
             let _ = old.reply.send(Ok(reply));
@@ -276,6 +277,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                 Exchange::Answered {
                     navigator: &navigator,
                     reply: &p,
+                    estimate: None,
                 },
             );
             let _ = reply.send(Ok(p));
@@ -314,6 +316,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
                     Exchange::Answered {
                         navigator: &navigator,
                         reply: &p,
+                        estimate: None,
                     },
                 );
                 (Ok(p), None)
@@ -332,7 +335,7 @@ fn process(
     shared: &Shared,
     backend: &mut dyn Backend,
     eyes: Option<&mut EyeSegmenter>,
-    session: &Session,
+    session: &Arc<Session>,
     navigator: &v1::Navigator,
     enqueued: Instant,
 ) -> (JobResult, Option<SliceJob>) {
@@ -410,6 +413,7 @@ fn process(
         Exchange::Answered {
             navigator,
             reply: &reply,
+            estimate: outcome.as_ref().ok(),
         },
     );
     // Only a watched dashboard takes the navigator (moved, not copied);

@@ -458,7 +458,10 @@ async fn a_grpc_session_can_lend_its_plan_to_the_bridge() {
     })
     .await;
     let end = g
-        .end_session(v1::EndSessionRequest { session_id: id })
+        .end_session(v1::EndSessionRequest {
+            session_id: id,
+            ..Default::default()
+        })
         .await
         .expect("end")
         .into_inner();

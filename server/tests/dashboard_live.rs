@@ -384,7 +384,7 @@ fn nobody_watching_means_no_dashboard_work() {
     let mut pool = WorkerPool::start(
         oracle(),
         settings,
-        Observers::new(Metrics::new(), dashboard.clone()),
+        Observers::new(Metrics::new(), dashboard.clone()).expect("coverage thread"),
     )
     .expect("pool");
     let plan = StackPlan::parallel(Orientation::Axial, 4, 3.0, 3.0).expect("plan");

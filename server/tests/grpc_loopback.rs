@@ -131,6 +131,7 @@ async fn a_streamed_session_gets_one_prescription_per_navigator() {
     let end = c
         .end_session(v1::EndSessionRequest {
             session_id: id.clone(),
+            ..Default::default()
         })
         .await
         .expect("end")
@@ -265,6 +266,7 @@ async fn bad_input_is_refused_with_a_reason_while_a_healthy_session_keeps_going(
     let end = c
         .end_session(v1::EndSessionRequest {
             session_id: victim.clone(),
+            ..Default::default()
         })
         .await
         .expect("end")
@@ -334,6 +336,7 @@ async fn the_session_cap_refuses_the_next_session_and_the_open_ones_are_still_se
     // Closing one makes room for exactly one more.
     c.end_session(v1::EndSessionRequest {
         session_id: open_ids[0].clone(),
+        ..Default::default()
     })
     .await
     .expect("end");

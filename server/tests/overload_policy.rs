@@ -126,7 +126,7 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
     let mut pool = WorkerPool::start(
         model,
         settings,
-        Observers::new(Metrics::new(), Dashboard::default()),
+        Observers::new(Metrics::new(), Dashboard::default()).expect("coverage thread"),
     )
     .expect("pool");
     let (a, b, c) = (session("a"), session("b"), session("c"));
@@ -201,7 +201,7 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     let mut pool = WorkerPool::start(
         model,
         settings,
-        Observers::new(Metrics::new(), Dashboard::default()),
+        Observers::new(Metrics::new(), Dashboard::default()).expect("coverage thread"),
     )
     .expect("pool");
     let (a, b) = (session("a"), session("b"));

@@ -440,6 +440,11 @@ struct StudyArgs {
     /// turned by 180° about its FOV centre (an injected outlier; seeded).
     #[arg(long, default_value_t = 0.0)]
     inject_flips: f64,
+    /// After each stack, re-acquire this many slices by three rules (the
+    /// server's re-acquisition list, random, worst motion) and compare the
+    /// coverage gaps (0: no re-acquisition).
+    #[arg(long, default_value_t = 0)]
+    reacquire: usize,
     /// Run nothing: rebuild study.json, study.md and the obliqueness scatter
     /// (no coverage maps) from a study's stacks.partial.jsonl, with the
     /// other flags as that study was run.
@@ -464,7 +469,9 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     use e3pose_client_sim::link::GrpcLink;
     use e3pose_client_sim::scan::Pace;
     use e3pose_client_sim::study::{StudyConfig, StudyProgress, run_slice_study_with};
-    use e3pose_client_sim::study_chart::{coverage_map_png, obliqueness_scatter_png};
+    use e3pose_client_sim::study_chart::{
+        coverage_map_png, obliqueness_scatter_png, reacquisition_png,
+    };
     let config = StudyConfig {
         stacks: args.stacks,
         base_seed: args.seed,
@@ -485,6 +492,7 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
         max_slices: args.max_slices,
         arms: args.arms.clone(),
         inject_flips: args.inject_flips,
+        reacquire: args.reacquire,
         ..Default::default()
     };
     config.validate()?;
@@ -507,6 +515,9 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
         let text = write_study_report(&args.out, &report)?;
         let scatter = args.out.join("obliqueness_vs_ga.png");
         obliqueness_scatter_png(&report.stacks)?.write_png(&scatter)?;
+        if let Some(png) = reacquisition_png(&report.stacks)? {
+            png.write_png(&args.out.join("reacquisition.png"))?;
+        }
         use std::io::Write as _;
         write!(std::io::stdout(), "{text}")?;
         return Ok(());
@@ -571,6 +582,11 @@ fn study(server: &GrpcTarget, args: &StudyArgs) -> Result<()> {
     let scatter = args.out.join("obliqueness_vs_ga.png");
     obliqueness_scatter_png(&report.stacks)?.write_png(&scatter)?;
     pngs.push(scatter);
+    if let Some(png) = reacquisition_png(&report.stacks)? {
+        let path = args.out.join("reacquisition.png");
+        png.write_png(&path)?;
+        pngs.push(path);
+    }
     use std::io::Write as _;
     let mut stdout = std::io::stdout();
     write!(stdout, "{text}")?;

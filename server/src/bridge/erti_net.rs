@@ -121,7 +121,11 @@ impl Erti {
             && p.owned
         {
             self.app
-                .end_session(&p.session.id, "the next ERTI series started")
+                .end_session(
+                    &p.session.id,
+                    "the next ERTI series started",
+                    crate::app::SessionEnd::default(),
+                )
                 .await;
         }
         Ok((session, 0))

@@ -304,7 +304,9 @@ async fn connection(mrd: Arc<Mrd>, stream: TcpStream, peer: SocketAddr) {
         } else {
             "MRD connection ended"
         };
-        mrd.app.end_session(&session.id, why).await;
+        mrd.app
+            .end_session(&session.id, why, crate::app::SessionEnd::default())
+            .await;
     }
 }
 

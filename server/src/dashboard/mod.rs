@@ -25,6 +25,7 @@ use serde::Serialize;
 use tokio::sync::broadcast;
 
 use crate::recorder::unix_now_ns;
+use e3pose_engine::coverage::{CoverageView, ReacquisitionList};
 use e3pose_engine::pipeline::PoseEstimate;
 use e3pose_engine::prescription::Reply;
 use snapshot::MaskOnGrid;
@@ -130,6 +131,8 @@ struct Trace {
     counts: StatusCounts,
     /// The newest "slices" event, for a browser that connects later.
     slices: Option<Arc<Event>>,
+    /// The newest "coverage" event, likewise.
+    coverage: Option<Arc<Event>>,
 }
 
 #[derive(Debug, Serialize)]
@@ -153,6 +156,26 @@ struct SlicesEvent<'a> {
     status: &'static str,
     #[serde(flatten)]
     snapshot: &'a snapshot::Snapshot,
+}
+
+#[derive(Debug, Serialize)]
+struct ListedSlice {
+    slice_index: u32,
+    reason: &'static str,
+    restores_fraction: f64,
+    misplaced_mm: Option<f64>,
+}
+
+#[derive(Debug, Serialize)]
+struct CoverageEvent<'a> {
+    session: &'a str,
+    index: u32,
+    coverage_gap: Option<f64>,
+    gap_after: Option<f64>,
+    slices_acquired: usize,
+    listed: Vec<ListedSlice>,
+    note: &'a str,
+    view: &'a CoverageView,
 }
 
 /// A session as the picker lists it.
@@ -414,6 +437,52 @@ impl Dashboard {
         }
     }
 
+    /// The session's coverage map and re-acquisition list after navigator
+    /// `index` (from the coverage observer's thread): kept for browsers that
+    /// connect later, and sent to those watching.
+    pub fn coverage(
+        &self,
+        session: &str,
+        index: u32,
+        view: &CoverageView,
+        list: &ReacquisitionList,
+    ) {
+        let event = CoverageEvent {
+            session,
+            index,
+            coverage_gap: list.coverage_gap,
+            gap_after: list.gap_after,
+            slices_acquired: list.slices_acquired,
+            listed: list
+                .slices
+                .iter()
+                .map(|s| ListedSlice {
+                    slice_index: s.slice_index,
+                    reason: crate::convert::reacquire_reason_to_wire(s.reason).as_str_name(),
+                    restores_fraction: s.restores_fraction,
+                    misplaced_mm: s.misplaced_mm,
+                })
+                .collect(),
+            note: &list.note,
+            view,
+        };
+        let json = match serde_json::to_string(&event) {
+            Ok(json) => json,
+            Err(e) => {
+                tracing::warn!(error = %e, "coverage event not serialisable");
+                return;
+            }
+        };
+        let event = Arc::new(Event {
+            kind: "coverage",
+            json,
+        });
+        trace_mut(&mut self.hub.traces.lock(), session).coverage = Some(event.clone());
+        if self.is_watched() {
+            self.hub.broadcast(event);
+        }
+    }
+
     /// Newest first.
     pub fn sessions(&self) -> Vec<SessionSummary> {
         let traces = self.hub.traces.lock();
@@ -442,8 +511,9 @@ impl Dashboard {
         })
         .ok()?;
         let slices = t.slices.as_ref().map_or("null", |e| e.json.as_str());
+        let coverage = t.coverage.as_ref().map_or("null", |e| e.json.as_str());
         Some(format!(
-            "{{\"budget_ms\":{},\"trace\":{trace},\"slices\":{slices}}}",
+            "{{\"budget_ms\":{},\"trace\":{trace},\"slices\":{slices},\"coverage\":{coverage}}}",
             self.hub.budget_ms
         ))
     }
@@ -466,6 +536,7 @@ fn trace_mut<'a>(traces: &'a mut VecDeque<Trace>, id: &str) -> &'a mut Trace {
                 points: VecDeque::with_capacity(64),
                 counts: StatusCounts::default(),
                 slices: None,
+                coverage: None,
             });
             let last = traces.len() - 1;
             &mut traces[last]

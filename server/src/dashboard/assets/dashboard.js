@@ -19,7 +19,7 @@
   const CHART_POINTS = 200;
 
   const state = {
-    follow: true, session: null, points: [], counts: null, slices: null,
+    follow: true, session: null, points: [], counts: null, slices: null, coverage: null,
     budget: 1000, loading: false, queued: [], known: new Set(),
   };
   const $ = (id) => document.getElementById(id);
@@ -68,6 +68,7 @@
       state.points = s.trace.points;
       state.counts = s.trace.counts;
       state.slices = s.slices;
+      state.coverage = s.coverage;
     } finally {
       state.loading = false;
     }
@@ -161,7 +162,9 @@
     }
     if (state.loading) { state.queued.push(ev); return; }
     apply(ev);
-    if (ev.kind === 'exchange') { renderLatest(); renderCharts(); } else renderViews();
+    if (ev.kind === 'exchange') { renderLatest(); renderCharts(); }
+    else if (ev.kind === 'coverage') renderCoverage();
+    else renderViews();
   }
 
   function apply(ev) {
@@ -170,11 +173,76 @@
       state.counts = ev.data.counts;
     } else if (ev.kind === 'slices') {
       state.slices = ev.data;
+    } else if (ev.kind === 'coverage') {
+      state.coverage = ev.data;
     }
   }
 
   // ---- rendering -------------------------------------------------------
-  function renderAll() { renderLatest(); renderViews(); renderCharts(); }
+  function renderAll() { renderLatest(); renderViews(); renderCharts(); renderCoverage(); }
+
+  const REASON_TEXT = {
+    REACQUIRE_REASON_COVERAGE_GAP: 'fills a coverage gap',
+    REACQUIRE_REASON_LOW_CONFIDENCE: 'prescribed on low confidence',
+    REACQUIRE_REASON_MOTION: 'head moved before it',
+    REACQUIRE_REASON_MISPLACED: 'landed off its planned place',
+  };
+
+  function renderCoverage() {
+    const cov = state.coverage;
+    const canvas = $('coverage-map');
+    const ctx = canvas.getContext('2d');
+    ctx.fillStyle = '#000';
+    ctx.fillRect(0, 0, canvas.width, canvas.height);
+    const list = $('coverage-list');
+    list.replaceChildren();
+    $('coverage-index').textContent = cov ? String(cov.index) : '–';
+    $('coverage-note').textContent = cov ? cov.note : '';
+    if (!cov || !cov.view) {
+      $('coverage-gap').textContent = 'no trusted brain yet';
+      return;
+    }
+    const v = cov.view;
+    $('coverage-gap').textContent = cov.coverage_gap == null ? 'gap unknown'
+      : `${(100 * cov.coverage_gap).toFixed(1)}% of the brain uncovered, ${cov.slices_acquired} slices placed`;
+    const scale = Math.min((canvas.width - 60) / v.cols, (canvas.height - 20) / v.rows);
+    const x0 = 50, y0 = 10;
+    for (let r = 0; r < v.rows; r++) {
+      for (let c = 0; c < v.cols; c++) {
+        const u = v.uncovered[r * v.cols + c];
+        if (u < 0) continue;
+        ctx.fillStyle = u > 0 ? `rgb(${Math.round(120 + 135 * u)},40,40)` : '#3a6b45';
+        ctx.fillRect(x0 + c * scale, y0 + r * scale, Math.ceil(scale), Math.ceil(scale));
+      }
+    }
+    const listed = new Set(cov.listed.map((s) => s.slice_index));
+    ctx.font = '11px sans-serif';
+    ctx.textAlign = 'right';
+    v.planned_mm.forEach((mm, k) => {
+      const y = y0 + ((mm - v.normal_origin_mm) / v.cell_mm) * scale;
+      if (y < y0 || y > y0 + v.rows * scale) return;
+      ctx.strokeStyle = listed.has(k) ? '#4aa3ff' : '#8b95a3';
+      ctx.lineWidth = listed.has(k) ? 2 : 1;
+      ctx.beginPath();
+      ctx.moveTo(x0 - (listed.has(k) ? 30 : 8), y);
+      ctx.lineTo(listed.has(k) ? x0 + v.cols * scale : x0, y);
+      ctx.stroke();
+      if (listed.has(k)) { ctx.fillStyle = '#4aa3ff'; ctx.fillText(String(k), x0 - 32, y + 4); }
+    });
+    for (const s of cov.listed) {
+      const li = document.createElement('li');
+      const why = REASON_TEXT[s.reason] || s.reason;
+      li.textContent = `slice ${s.slice_index}: ${why}` +
+        (s.restores_fraction > 0 ? ` (${(100 * s.restores_fraction).toFixed(1)}% of the brain)` : '') +
+        (s.misplaced_mm != null && s.restores_fraction === 0 ? ` (${s.misplaced_mm.toFixed(1)} mm)` : '');
+      list.appendChild(li);
+    }
+    if (!cov.listed.length) {
+      const li = document.createElement('li');
+      li.textContent = 'nothing to re-acquire';
+      list.appendChild(li);
+    }
+  }
 
   function fmt(v, digits, unit) { return v == null ? '–' : `${v.toFixed(digits)}${unit === '°' ? '' : ' '}${unit}`; }
 
