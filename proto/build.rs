@@ -4,10 +4,9 @@
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = [
-        "proto/e3pose/v1/e3pose.proto",
-        "proto/foxglove/schemas.proto",
-    ];
+    // The Foxglove schemas recordings also carry come from the `foxglove`
+    // crate (e3pose-server), not from here.
+    let protos = ["proto/e3pose/v1/e3pose.proto"];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

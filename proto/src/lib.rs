@@ -8,12 +8,6 @@ pub mod v1 {
     tonic::include_proto!("e3pose.v1");
 }
 
-/// Foxglove well-known schemas (written to recordings for Foxglove Studio).
-pub mod foxglove {
-    #![allow(clippy::all, missing_debug_implementations)]
-    tonic::include_proto!("foxglove");
-}
-
 /// The FileDescriptorSet of every e3pose .proto file (encoded).
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/e3pose_descriptor.bin"));

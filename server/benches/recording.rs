@@ -2,10 +2,13 @@
 //!
 //! Each exchange is what the daemon records for one navigator: the navigator
 //! (54 × 54 × 20 float voxels, the simulator's 6 mm navigator, noisy so zstd
-//! cannot shrink it to nothing), the Foxglove pose and centre slice, and the
-//! prescription that closes the chunk. Two times per exchange:
+//! cannot shrink it to nothing) and the prescription (with a pose) that
+//! closes the chunk; the writer thread adds the Foxglove views of the
+//! exchange (pose, frame, scene, centre slice, navigator VoxelGrid). Two
+//! times per exchange:
 //!
-//! - **send**: what the reply path pays (encode and queue);
+//! - **send**: what the reply path pays (encode and queue; the views cost
+//!   it nothing);
 //! - **written**: the writer thread's time, from the first send of a burst of
 //!   exchanges until `close` has joined the thread, divided by the exchanges
 //!   (compression, writes and, with `fsync = "exchange"`, one `fdatasync`
@@ -25,8 +28,8 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use e3pose_proto::{foxglove, v1};
-use e3pose_server::recorder::{Fsync, Recorder, RecorderHooks, foxglove_pose};
+use e3pose_proto::v1;
+use e3pose_server::recorder::{Fsync, Recorder, RecorderHooks};
 
 const DIMS: [u32; 3] = [54, 54, 20];
 
@@ -76,7 +79,7 @@ fn navigator_voxels() -> Vec<u8> {
     out
 }
 
-fn messages() -> (v1::Navigator, foxglove::RawImage, v1::Prescription) {
+fn messages() -> (v1::Navigator, v1::Prescription) {
     let navigator = v1::Navigator {
         session_id: "bench".into(),
         index: 0,
@@ -89,22 +92,16 @@ fn messages() -> (v1::Navigator, foxglove::RawImage, v1::Prescription) {
         ],
         previous_slice: None,
     };
-    let slice = foxglove::RawImage {
-        timestamp: None,
-        frame_id: "lps".into(),
-        width: DIMS[0],
-        height: DIMS[1],
-        encoding: "32FC1".into(),
-        step: 4 * DIMS[0],
-        data: navigator.voxels[..(4 * DIMS[0] * DIMS[1]) as usize].to_vec(),
-    };
     let prescription = v1::Prescription {
         session_id: "bench".into(),
         status: v1::Status::Ok as i32,
         reason: "pose passed every check".into(),
+        pose: Some(e3pose_proto::convert::pose_to_wire(
+            &e3pose_core::Pose::identity(),
+        )),
         ..Default::default()
     };
-    (navigator, slice, prescription)
+    (navigator, prescription)
 }
 
 struct Sample {
@@ -114,20 +111,18 @@ struct Sample {
 }
 
 fn record_once(args: &Args, fsync: Fsync, rep: usize) -> Sample {
-    let (navigator, slice, prescription) = messages();
+    let (navigator, prescription) = messages();
     let dir = tempfile::tempdir_in(&args.dir).expect("a temporary directory in --dir");
     let hooks = RecorderHooks::unregistered(fsync);
     let dropped = hooks.dropped.clone();
     let recorder =
         Recorder::create(dir.path(), &format!("bench-{rep}"), hooks).expect("recording created");
     let path = recorder.path().to_path_buf();
-    let pose = foxglove_pose(&e3pose_core::Pose::identity(), 0);
     let start = Instant::now();
     let mut send = Duration::ZERO;
     for _ in 0..args.exchanges {
         let t = Instant::now();
         recorder.navigator(&navigator);
-        recorder.foxglove_views(&pose, &slice);
         recorder.prescription(&prescription);
         send += t.elapsed();
     }

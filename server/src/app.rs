@@ -170,6 +170,9 @@ impl App {
                 slice_delay_s: self.tracking.slice_delay_s,
             })
         });
+        if let Some(live) = &self.observers.live {
+            live.session_started(&id, session.plan.slices.clone(), session.plan.thickness_mm);
+        }
         slot.fill(session.clone());
         self.observers
             .metrics
@@ -191,6 +194,9 @@ impl App {
             .metrics
             .sessions_open
             .set(self.sessions.len() as i64);
+        if let Some(live) = &self.observers.live {
+            live.session_ended(id);
+        }
         let s = session.clone();
         let why = why.to_string();
         let recording = tokio::task::spawn_blocking(move || close_session(&s, &why))
@@ -204,6 +210,9 @@ impl App {
     /// Closes every open session's recording (server shutdown).
     pub fn close_all_sessions(&self, why: &str) {
         for s in self.sessions.drain() {
+            if let Some(live) = &self.observers.live {
+                live.session_ended(&s.id);
+            }
             close_session(&s, why);
         }
         self.observers.metrics.sessions_open.set(0);

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::config::Config;
-use crate::security::{Security, TokenOrigin, wildcard_exposure};
+use crate::security::{Security, TokenOrigin, live_view_exposure, wildcard_exposure};
 use e3pose_engine::model::{BackendRequest, Model, load_model};
 use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
 use e3pose_engine::safety::implausibilities;
@@ -457,13 +457,25 @@ pub fn listeners(config: &Config) -> Vec<(&'static str, SocketAddr)> {
     if config.mrd.enabled {
         v.push(("mrd.listen", config.mrd.listen));
     }
+    if config.foxglove.live {
+        v.push(("foxglove.live_bind", config.foxglove.live_bind));
+    }
     v
+}
+
+/// Why listener `name` at `addr` is open wider than the runbook allows.
+fn exposure(name: &str, addr: SocketAddr, token_required: bool) -> Option<String> {
+    if name == "foxglove.live_bind" {
+        live_view_exposure(addr)
+    } else {
+        wildcard_exposure(name, addr, token_required)
+    }
 }
 
 fn ports(r: &mut Report<'_>, config: &Config, token_required: bool) -> std::io::Result<()> {
     for (name, addr) in listeners(config) {
         match std::net::TcpListener::bind(addr) {
-            Ok(_) => match wildcard_exposure(name, addr, token_required) {
+            Ok(_) => match exposure(name, addr, token_required) {
                 Some(why) => r.item(
                     Verdict::Warn,
                     &format!("port {name}"),
@@ -579,6 +591,58 @@ mod tests {
                 "mrd.listen"
             ]
         );
+        c.foxglove.live = true;
+        let last = listeners(&c).last().copied();
+        assert_eq!(last, Some(("foxglove.live_bind", c.foxglove.live_bind)));
+    }
+
+    #[test]
+    fn a_live_view_beyond_loopback_is_flagged_even_with_a_token() {
+        let at = |s: &str| s.parse::<SocketAddr>().expect("address");
+        assert_eq!(
+            exposure("foxglove.live_bind", at("127.0.0.1:8765"), false),
+            None
+        );
+        assert_eq!(exposure("foxglove.live_bind", at("[::1]:8765"), true), None);
+        for a in ["10.0.0.5:8765", "0.0.0.0:8765", "[::]:8765"] {
+            let why = exposure("foxglove.live_bind", at(a), true).expect("flagged");
+            assert!(why.contains("no authentication"), "{why}");
+        }
+        // The other listeners keep their own rule (a wildcard with a token is fine).
+        assert_eq!(exposure("listen.grpc", at("0.0.0.0:50051"), true), None);
+    }
+
+    #[test]
+    fn check_warns_about_a_remote_live_view_and_passes_a_loopback_one() {
+        let mut c = Config::default();
+        c.listen.grpc = "127.0.0.1:0".parse().expect("addr");
+        c.listen.http = "127.0.0.1:0".parse().expect("addr");
+        c.foxglove.live = true;
+        c.foxglove.allow_remote = true;
+        let mut run = |bind: &str| {
+            c.foxglove.live_bind = bind.parse().expect("addr");
+            let mut out = Vec::new();
+            let mut r = Report {
+                out: &mut out,
+                failed: 0,
+                skipped: 0,
+                passed: 0,
+                warned: 0,
+            };
+            ports(&mut r, &c, false).expect("report");
+            let warned = r.warned;
+            (warned, String::from_utf8(out).expect("utf-8"))
+        };
+        let (warned, text) = run("0.0.0.0:0");
+        assert_eq!(warned, 1, "{text}");
+        assert!(
+            text.lines()
+                .any(|l| l.starts_with("WARN  port foxglove.live_bind") && l.contains("SSH tunnel")),
+            "{text}"
+        );
+        let (warned, text) = run("127.0.0.1:0");
+        assert_eq!(warned, 0, "{text}");
+        assert!(text.contains("PASS  port foxglove.live_bind"), "{text}");
     }
 
     #[cfg(unix)]

@@ -42,6 +42,33 @@ pub struct Config {
     pub mrd: MrdConfig,
     pub auth: AuthConfig,
     pub tls: TlsConfig,
+    pub foxglove: FoxgloveConfig,
+}
+
+/// The optional live Foxglove view: a Foxglove WebSocket server streaming
+/// each exchange's views (the navigator grid, planes, head frame, mask) and
+/// prescriptions. It has no bearer token and no TLS, and what it streams
+/// holds patient images: loopback only unless `allow_remote` says otherwise.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FoxgloveConfig {
+    /// Serve the live view (off by default).
+    pub live: bool,
+    /// Where the WebSocket server listens (loopback by default).
+    pub live_bind: SocketAddr,
+    /// Accept a `live_bind` that is not a loopback address (`e3pose check`
+    /// still warns about it; see deploy/RUNBOOK.md).
+    pub allow_remote: bool,
+}
+
+impl Default for FoxgloveConfig {
+    fn default() -> Self {
+        Self {
+            live: false,
+            live_bind: SocketAddr::from(([127, 0, 0, 1], 8765)),
+            allow_remote: false,
+        }
+    }
 }
 
 /// The optional bearer token that every gRPC call and every HTTP route but
@@ -462,6 +489,16 @@ impl Config {
                 "auth.token_file, tls.cert_file and tls.key_file must not be empty paths (leave the key out instead)".into(),
             ));
         }
+        let f = &self.foxglove;
+        if f.live && !f.live_bind.ip().is_loopback() && !f.allow_remote {
+            return Err(ConfigError::Invalid(format!(
+                "foxglove.live_bind {} is not a loopback address: the live view has no \
+                 authentication or TLS and streams navigator images; keep it on 127.0.0.1 \
+                 (reach it through an SSH tunnel), or set foxglove.allow_remote = true \
+                 (deploy/RUNBOOK.md)",
+                f.live_bind
+            )));
+        }
         let s = &self.safety;
         if s.min_brain_ml.partial_cmp(&s.max_brain_ml) != Some(std::cmp::Ordering::Less) {
             return Err(ConfigError::Invalid(
@@ -568,6 +605,43 @@ mod tests {
             Config::from_toml("[workers]\nthreads = 0\n", "t"),
             Err(ConfigError::Invalid(_))
         ));
+    }
+}
+
+#[cfg(test)]
+mod foxglove_live {
+    use super::*;
+
+    #[test]
+    fn the_live_view_is_off_and_on_loopback_by_default() {
+        let c = Config::default();
+        assert!(!c.foxglove.live && !c.foxglove.allow_remote);
+        assert!(c.foxglove.live_bind.ip().is_loopback());
+        assert_eq!(c.foxglove.live_bind.port(), 8765);
+    }
+
+    #[test]
+    fn a_live_view_beyond_loopback_is_refused_unless_allowed() {
+        let on = |bind: &str, extra: &str| {
+            Config::from_toml(
+                &format!("[foxglove]\nlive = true\nlive_bind = \"{bind}\"\n{extra}"),
+                "t",
+            )
+        };
+        on("127.0.0.1:8765", "").expect("loopback is fine");
+        on("[::1]:8765", "").expect("IPv6 loopback is fine");
+        for bind in ["0.0.0.0:8765", "10.1.2.3:8765", "[::]:8765"] {
+            let e = on(bind, "").expect_err("non-loopback refused").to_string();
+            assert!(
+                e.contains("foxglove.live_bind") && e.contains("allow_remote"),
+                "{e}"
+            );
+            on(bind, "allow_remote = true").expect("allowed explicitly");
+        }
+        // Off, the address is not looked at.
+        Config::from_toml("[foxglove]\nlive_bind = \"0.0.0.0:8765\"\n", "t")
+            .expect("unused bind is fine");
+        assert!(Config::from_toml("[foxglove]\nlive_port = 1\n", "t").is_err());
     }
 }
 

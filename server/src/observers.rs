@@ -1,17 +1,24 @@
 //! What watches the exchanges: the metrics, the live dashboard, each
-//! session's counters and its recording. Every interface and the worker pool
+//! session's counters and its recording, and the optional live Foxglove
+//! view. Every interface and the worker pool
 //! publish one [`Exchange`] per navigator to [`Observers::publish`], so the
 //! bookkeeping is written once.
 
+use std::sync::Arc;
+
+use bytes::Bytes;
 use e3pose_engine::prescription::{Reply, ReplyStatus};
 use e3pose_proto::convert::WireError;
 use e3pose_proto::v1;
+use prost::Message;
 
 use crate::convert::{pose_source_to_wire, prescription_to_wire, status_to_wire};
 use crate::dashboard::Dashboard;
+use crate::live::LiveView;
 use crate::metrics::Metrics;
 use crate::recorder::unix_now_ns;
 use crate::session::Session;
+use crate::views::MaskView;
 
 /// One navigator's exchange.
 #[derive(Debug, Clone, Copy)]
@@ -35,11 +42,44 @@ pub enum Exchange<'a> {
 pub struct Observers {
     pub metrics: Metrics,
     pub dashboard: Dashboard,
+    /// The live Foxglove view, when `[foxglove] live` is on.
+    pub live: Option<LiveView>,
 }
 
 impl Observers {
     pub fn new(metrics: Metrics, dashboard: Dashboard) -> Self {
-        Self { metrics, dashboard }
+        Self {
+            metrics,
+            dashboard,
+            live: None,
+        }
+    }
+
+    pub fn with_live(mut self, live: Option<LiveView>) -> Self {
+        self.live = live;
+        self
+    }
+
+    /// The live view, while a Foxglove client watches it.
+    fn watched_live(&self) -> Option<&LiveView> {
+        self.live.as_ref().filter(|l| l.watched())
+    }
+
+    /// Whether anything takes `session`'s brain masks (its recording, or a
+    /// watched live view): only then is a mask handed over.
+    pub fn wants_brain_mask(&self, session: &Session) -> bool {
+        let mut recorded = false;
+        session.record(|r| recorded = r.accepting());
+        recorded || self.watched_live().is_some()
+    }
+
+    /// A navigator's brain mask, once its reply has gone out.
+    pub fn brain_mask(&self, session: &Session, view: MaskView) {
+        let view = Arc::new(view);
+        session.record(|r| r.brain_mask(view.clone()));
+        if let Some(live) = self.watched_live() {
+            live.brain_mask(&session.id, view);
+        }
     }
 
     /// Counts, shows and records one exchange of `session`.
@@ -65,10 +105,23 @@ impl Observers {
         }
         session.note_reply(reply);
         self.dashboard.exchange(&session.id, reply);
+        // The navigator is encoded once, for the recording and the live view.
+        let mut encoded: Option<Bytes> = None;
+        let mut encode = || {
+            encoded
+                .get_or_insert_with(|| Bytes::from(navigator.encode_to_vec()))
+                .clone()
+        };
+        let wire = prescription_to_wire(&session.id, &session.model_id, reply);
         session.record(|r| {
-            r.navigator(navigator);
-            r.prescription(&prescription_to_wire(&session.id, &session.model_id, reply));
+            if r.accepting() {
+                r.navigator_encoded(encode());
+            }
+            r.prescription(&wire);
         });
+        if let Some(live) = self.watched_live() {
+            live.exchange(&session.id, Some(encode()), wire);
+        }
         if reply.status != ReplyStatus::Ok {
             tracing::info!(session = %session.id, index = reply.index, status = reply.status.name(), reason = %reply.reason, "non-OK prescription");
         }

@@ -8,6 +8,12 @@
 //! disk) stops that recording, never the server: it is logged, counted in
 //! `/metrics` and `/readyz`, and every later reply of the session says that
 //! it was not recorded.
+//!
+//! Beside the e3pose.v1 topics, every recording carries the Foxglove views of
+//! its exchanges ([`crate::views`]: the navigator as a VoxelGrid, the head
+//! frame, the slice planes, the brain mask), in the official Foxglove
+//! schemas. The writer thread builds them from the v1 messages it was
+//! handed, so they cost the workers nothing.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -18,12 +24,15 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::thread::JoinHandle;
 use std::time::{SystemTime, UNIX_EPOCH};
 
+use bytes::Bytes;
 use crossbeam_channel::{Sender, TrySendError, bounded};
-use e3pose_proto::{FILE_DESCRIPTOR_SET, foxglove, v1};
+use e3pose_proto::{FILE_DESCRIPTOR_SET, v1};
 use parking_lot::Mutex;
 use prost::Message;
 use serde::Deserialize;
 use thiserror::Error;
+
+use crate::views::{MaskView, SessionViews, View, ViewTopic, mask_grid};
 
 #[derive(Debug, Error)]
 pub enum RecorderError {
@@ -37,41 +46,52 @@ pub enum RecorderError {
     Mcap(#[from] mcap::McapError),
 }
 
-/// Topics and their message types, in channel-id order.
-pub const TOPICS: [(&str, &str); 8] = [
+/// The e3pose.v1 topics and their message types, in channel-id order; the
+/// Foxglove views ([`ViewTopic::ALL`]) follow them.
+pub const TOPICS: [(&str, &str); 6] = [
     ("/session", "e3pose.v1.SessionStarted"),
     ("/navigator", "e3pose.v1.Navigator"),
     ("/prescription", "e3pose.v1.Prescription"),
     ("/error", "e3pose.v1.RecordedError"),
     ("/session_end", "e3pose.v1.SessionEnded"),
-    // Foxglove well-known schemas, for viewing a session in Foxglove Studio.
-    ("/head_pose", "foxglove.PoseInFrame"),
-    ("/navigator_centre_slice", "foxglove.RawImage"),
     // Scanner bridge exchanges (ERTI pings, MRD control messages).
     ("/bridge", "e3pose.v1.BridgeExchange"),
 ];
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Topic {
     Session = 0,
     Navigator = 1,
     Prescription = 2,
     Error = 3,
     End = 4,
-    HeadPose = 5,
-    CentreSlice = 6,
-    Bridge = 7,
+    Bridge = 5,
 }
 
 #[derive(Debug)]
 enum Entry {
     Message {
         topic: Topic,
-        bytes: Vec<u8>,
+        bytes: Bytes,
         log_time_ns: u64,
         /// Finish the chunk after this message (end of an exchange).
         flush: bool,
     },
+    /// A navigator's brain mask, drawn by the writer as a VoxelGrid.
+    BrainMask {
+        view: Arc<MaskView>,
+        log_time_ns: u64,
+    },
+}
+
+impl Entry {
+    /// What the entry holds in memory while it waits, bytes.
+    fn queued_len(&self) -> usize {
+        match self {
+            Entry::Message { bytes, .. } => bytes.len(),
+            Entry::BrainMask { view, .. } => view.grid.len(),
+        }
+    }
 }
 
 /// When a recording's writes are forced to the disk.
@@ -233,6 +253,17 @@ impl Recorder {
             let schema = writer.add_schema(ty, "protobuf", FILE_DESCRIPTOR_SET)?;
             channels.push(writer.add_channel(schema, topic, "protobuf", &BTreeMap::new())?);
         }
+        let mut view_channels = Vec::with_capacity(ViewTopic::ALL.len());
+        for view in ViewTopic::ALL {
+            let s = view.schema();
+            let schema = writer.add_schema(&s.name, &s.encoding, &s.data)?;
+            view_channels.push(writer.add_channel(
+                schema,
+                view.name(),
+                "protobuf",
+                &BTreeMap::new(),
+            )?);
+        }
         writer.flush()?;
         let (tx, rx) = bounded::<Entry>(QUEUE_CAPACITY);
         let thread_path = path.clone();
@@ -245,31 +276,87 @@ impl Recorder {
             .name(format!("mcap-{}", &session_id[..session_id.len().min(8)]))
             .spawn(move || {
                 let mut sequence = 0u32;
-                let mut write = |writer: &mut mcap::Writer<BufWriter<W>>, e: Entry| -> Result<(), mcap::McapError> {
-                    let Entry::Message {
-                        topic,
-                        bytes,
-                        log_time_ns,
-                        flush,
-                    } = e;
+                let mut views = SessionViews::new();
+                // A brain mask waits for the next flushing message (or the
+                // close), so that between exchanges no chunk is left open: a
+                // crash then cuts the file at a chunk boundary.
+                let mut held: Option<(View, u64)> = None;
+                let mut put = |writer: &mut mcap::Writer<BufWriter<W>>,
+                               channel_id: u16,
+                               bytes: &[u8],
+                               log_time_ns: u64|
+                 -> Result<(), mcap::McapError> {
                     sequence = sequence.wrapping_add(1);
                     writer.write_to_known_channel(
                         &mcap::records::MessageHeader {
-                            channel_id: channels[topic as usize],
+                            channel_id,
                             sequence,
                             log_time: log_time_ns,
                             publish_time: log_time_ns,
                         },
-                        &bytes,
-                    )?;
-                    if flush {
-                        writer.flush()?;
+                        bytes,
+                    )
+                };
+                let mut write = |writer: &mut mcap::Writer<BufWriter<W>>,
+                                 e: Entry|
+                 -> Result<(), mcap::McapError> {
+                    let mut put_view = |writer: &mut mcap::Writer<BufWriter<W>>,
+                                        v: &View,
+                                        t: u64|
+                     -> Result<(), mcap::McapError> {
+                        put(writer, view_channels[v.topic().index()], &v.encode(), t)
+                    };
+                    match e {
+                        Entry::Message {
+                            topic,
+                            bytes,
+                            log_time_ns,
+                            flush,
+                        } => {
+                            // The views of an exchange go before its
+                            // prescription closes the chunk. Every message
+                            // here was encoded by this process.
+                            match topic {
+                                Topic::Session => {
+                                    if let Ok(s) = v1::SessionStarted::decode(&bytes[..]) {
+                                        views.started(&s);
+                                    }
+                                }
+                                Topic::Navigator => {
+                                    if let Ok(n) = v1::Navigator::decode(&bytes[..]) {
+                                        views.navigator(n);
+                                    }
+                                }
+                                Topic::Prescription => {
+                                    if let Ok(p) = v1::Prescription::decode(&bytes[..]) {
+                                        for v in views.prescription(&p, log_time_ns) {
+                                            put_view(writer, &v, log_time_ns)?;
+                                        }
+                                    }
+                                }
+                                _ => {}
+                            }
+                            if flush && let Some((v, t)) = held.take() {
+                                put_view(writer, &v, t)?;
+                            }
+                            put(writer, channels[topic as usize], &bytes, log_time_ns)?;
+                            if flush {
+                                writer.flush()?;
+                            }
+                        }
+                        Entry::BrainMask { view, log_time_ns } => {
+                            if let Some(g) = mask_grid(&view.grid, &view.mask, log_time_ns)
+                                && let Some((v, t)) = held.replace((View::BrainMask(g), log_time_ns))
+                            {
+                                // Two masks with no exchange between them: the older goes now.
+                                put_view(writer, &v, t)?;
+                            }
+                        }
                     }
                     Ok(())
                 };
                 for entry in rx.iter() {
-                    let Entry::Message { bytes, .. } = &entry;
-                    writer_bytes.fetch_sub(bytes.len(), Ordering::Relaxed);
+                    writer_bytes.fetch_sub(entry.queued_len(), Ordering::Relaxed);
                     if let Err(e) = write(&mut writer, entry) {
                         tracing::error!(path = %thread_path.display(), error = %e, "recording write failed; recording stops");
                         failures.inc();
@@ -277,11 +364,15 @@ impl Recorder {
                         // What was queued before the failure was seen is taken
                         // off and dropped; `send` queues nothing more.
                         for entry in rx.iter() {
-                            let Entry::Message { bytes, .. } = &entry;
-                            writer_bytes.fetch_sub(bytes.len(), Ordering::Relaxed);
+                            writer_bytes.fetch_sub(entry.queued_len(), Ordering::Relaxed);
                         }
                         return;
                     }
+                }
+                if let Some((v, t)) = held.take()
+                    && let Err(e) = put(&mut writer, view_channels[v.topic().index()], &v.encode(), t)
+                {
+                    tracing::error!(path = %thread_path.display(), error = %e, "writing the last brain mask failed");
                 }
                 if let Err(e) = writer.finish() {
                     tracing::error!(path = %thread_path.display(), error = %e, "closing recording failed");
@@ -307,26 +398,41 @@ impl Recorder {
         &self.path
     }
 
+    /// Whether the recording still takes messages (no write has failed).
+    pub fn accepting(&self) -> bool {
+        self.tx.is_some() && self.failure.lock().is_none()
+    }
+
     fn send(&self, topic: Topic, msg: &impl Message, flush: bool) {
-        let Some(tx) = &self.tx else { return };
         // A stopped recording takes nothing more: no navigator is encoded
         // only to be thrown away by the writer.
+        if !self.accepting() {
+            return;
+        }
+        self.send_bytes(topic, Bytes::from(msg.encode_to_vec()), flush);
+    }
+
+    fn send_bytes(&self, topic: Topic, bytes: Bytes, flush: bool) {
+        self.enqueue(Entry::Message {
+            topic,
+            bytes,
+            log_time_ns: unix_now_ns(),
+            flush,
+        });
+    }
+
+    fn enqueue(&self, entry: Entry) {
+        let Some(tx) = &self.tx else { return };
         if self.failure.lock().is_some() {
             return;
         }
-        let len = msg.encoded_len();
+        let len = entry.queued_len();
         if self.queued_bytes.fetch_add(len, Ordering::Relaxed) + len > QUEUE_BYTES {
             self.queued_bytes.fetch_sub(len, Ordering::Relaxed);
             self.dropped.inc();
             tracing::warn!(path = %self.path.display(), "recording backlog over {} MiB; message dropped", QUEUE_BYTES >> 20);
             return;
         }
-        let entry = Entry::Message {
-            topic,
-            bytes: msg.encode_to_vec(),
-            log_time_ns: unix_now_ns(),
-            flush,
-        };
         match tx.try_send(entry) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
@@ -353,11 +459,18 @@ impl Recorder {
         self.send(Topic::Prescription, msg, true);
     }
 
-    /// The pose a prescription follows, and the navigator's centre slice, in
-    /// Foxglove's schemas (written before the prescription closes the chunk).
-    pub fn foxglove_views(&self, pose: &foxglove::PoseInFrame, slice: &foxglove::RawImage) {
-        self.send(Topic::HeadPose, pose, false);
-        self.send(Topic::CentreSlice, slice, false);
+    /// A navigator already encoded (shared with the live view, so it is
+    /// encoded once).
+    pub fn navigator_encoded(&self, bytes: Bytes) {
+        self.send_bytes(Topic::Navigator, bytes, false);
+    }
+
+    /// A navigator's brain mask; the writer draws it (`/brain_mask`).
+    pub fn brain_mask(&self, view: Arc<MaskView>) {
+        self.enqueue(Entry::BrainMask {
+            view,
+            log_time_ns: unix_now_ns(),
+        });
     }
 
     pub fn bridge(&self, msg: &v1::BridgeExchange) {
@@ -387,58 +500,6 @@ impl Recorder {
 impl Drop for Recorder {
     fn drop(&mut self) {
         self.shutdown();
-    }
-}
-
-/// A head pose as a Foxglove PoseInFrame in the "lps" frame (mm).
-pub fn foxglove_pose(pose: &e3pose_core::Pose, unix_ns: u64) -> foxglove::PoseInFrame {
-    let q = e3pose_core::nalgebra::UnitQuaternion::from_rotation_matrix(&pose.rotation);
-    let t = pose.translation;
-    foxglove::PoseInFrame {
-        timestamp: Some(timestamp(unix_ns)),
-        frame_id: "lps".into(),
-        pose: Some(foxglove::Pose {
-            position: Some(foxglove::Vector3 {
-                x: t.x,
-                y: t.y,
-                z: t.z,
-            }),
-            orientation: Some(foxglove::Quaternion {
-                x: q.i,
-                y: q.j,
-                z: q.k,
-                w: q.w,
-            }),
-        }),
-    }
-}
-
-/// The central k-slice of a volume as a 32-bit float Foxglove RawImage
-/// (columns i, rows j).
-pub fn foxglove_centre_slice(volume: &e3pose_core::Volume, unix_ns: u64) -> foxglove::RawImage {
-    let [ni, nj, nk] = volume.dims();
-    let k = nk / 2;
-    let mut data = Vec::with_capacity(4 * ni * nj);
-    for j in 0..nj {
-        for i in 0..ni {
-            data.extend_from_slice(&volume.data()[[i, j, k]].to_le_bytes());
-        }
-    }
-    foxglove::RawImage {
-        timestamp: Some(timestamp(unix_ns)),
-        frame_id: "navigator".into(),
-        width: ni as u32,
-        height: nj as u32,
-        encoding: "32FC1".into(),
-        step: 4 * ni as u32,
-        data,
-    }
-}
-
-fn timestamp(unix_ns: u64) -> prost_types::Timestamp {
-    prost_types::Timestamp {
-        seconds: (unix_ns / 1_000_000_000) as i64,
-        nanos: (unix_ns % 1_000_000_000) as i32,
     }
 }
 

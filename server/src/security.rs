@@ -340,6 +340,24 @@ pub fn wildcard_exposure(listener: &str, addr: SocketAddr, token_required: bool)
     }
 }
 
+/// Why the live Foxglove view at `addr` is open wider than the runbook
+/// allows, or `None`. It has no token and no TLS, and streams navigator
+/// images: any address but loopback exposes them to whoever reaches it.
+pub fn live_view_exposure(addr: SocketAddr) -> Option<String> {
+    if addr.ip().is_loopback() {
+        return None;
+    }
+    let reach = if addr.ip().is_unspecified() {
+        "binds every interface"
+    } else {
+        "is not loopback"
+    };
+    Some(format!(
+        "{reach}, and the Foxglove live view has no authentication or TLS: any host that \
+         reaches it can watch the navigators (patient images); bind 127.0.0.1 and use an SSH tunnel"
+    ))
+}
+
 /// The gRPC side of the token check, as a tonic interceptor layered over
 /// every service (PoseFeedback, health, reflection).
 #[derive(Debug, Clone)]

@@ -32,6 +32,8 @@ pub struct Running {
     pub erti_addrs: Option<(SocketAddr, SocketAddr)>,
     /// MRD port, when `[mrd]` is enabled.
     pub mrd_addr: Option<SocketAddr>,
+    /// The live Foxglove view's WebSocket port, when `[foxglove] live` is on.
+    pub live_addr: Option<SocketAddr>,
     pub state: Arc<App>,
     stop: tokio::sync::watch::Sender<bool>,
     task: tokio::task::JoinHandle<anyhow::Result<()>>,
@@ -82,7 +84,17 @@ pub async fn start_secured(
         0 => 1000.0,
         ms => ms as f64,
     });
-    let observers = Observers::new(metrics.clone(), dashboard);
+    let live = if config.foxglove.live {
+        let live = crate::live::LiveView::start(config.foxglove.live_bind).await?;
+        if let Some(why) = crate::security::live_view_exposure(live.addr()) {
+            tracing::warn!(addr = %live.addr(), "Foxglove live view {why}");
+        }
+        Some(live)
+    } else {
+        None
+    };
+    let live_addr = live.as_ref().map(|l| l.addr());
+    let observers = Observers::new(metrics.clone(), dashboard).with_live(live);
     let pool = tokio::task::spawn_blocking({
         let observers = observers.clone();
         move || WorkerPool::start(model, settings, observers)
@@ -228,6 +240,9 @@ pub async fn start_secured(
                 pool.shutdown();
             }
             st.close_all_sessions("server shutdown");
+            if let Some(live) = &st.observers.live {
+                live.stop();
+            }
         })
         .await?;
         tracing::info!("server stopped");
@@ -240,6 +255,7 @@ pub async fn start_secured(
         http_addr,
         erti_addrs,
         mrd_addr,
+        live_addr,
         state,
         stop,
         task,

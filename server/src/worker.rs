@@ -31,8 +31,8 @@ use crate::convert::navigator_volume;
 use crate::dashboard::SliceJob;
 use crate::metrics::Metrics;
 use crate::observers::{Exchange, Observers};
-use crate::recorder::unix_now_ns;
 use crate::session::Session;
+use crate::views::MaskView;
 use e3pose_engine::eye_stage::EyeSegmenter;
 use e3pose_engine::model::Model;
 use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
@@ -321,13 +321,38 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         };
         // The requester may have gone (stream closed); the reply is recorded anyway.
         let _ = reply.send(result);
-        // The dashboard's drawing starts only once the reply is on its way.
+        // The brain mask's views and the dashboard's drawing start only
+        // once the reply is on its way.
         if let Some(job) = slices {
-            shared.observers.dashboard.offer_slices(job);
+            aftermath(shared, &session, job);
         }
     }
 }
 
+/// What is left of an estimated navigator once its reply is sent: the
+/// brain mask goes to the recording and the live view (when either takes
+/// it), the navigator and its estimate to a watched dashboard.
+fn aftermath(shared: &Shared, session: &Session, job: SliceJob) {
+    let observers = &shared.observers;
+    if let Some(e) = &job.estimate
+        && observers.wants_brain_mask(session)
+    {
+        observers.brain_mask(
+            session,
+            MaskView {
+                index: job.index,
+                grid: e.unet_grid.clone(),
+                mask: e.brain_mask.clone(),
+            },
+        );
+    }
+    if observers.dashboard.wants_slices() {
+        observers.dashboard.offer_slices(job);
+    }
+}
+
+/// Estimates one navigator. Besides the reply, it gives back the navigator
+/// and its estimate for [`aftermath`], which runs after the reply is sent.
 fn process(
     shared: &Shared,
     backend: &mut dyn Backend,
@@ -396,15 +421,6 @@ fn process(
         total: Duration::from_secs_f64(total),
     });
     let pose = reply.pose();
-    if let Some(pose) = pose {
-        session.record(|r| {
-            let now = unix_now_ns();
-            r.foxglove_views(
-                &crate::recorder::foxglove_pose(&pose, now),
-                &crate::recorder::foxglove_centre_slice(&volume, now),
-            );
-        });
-    }
     shared.observers.publish(
         session,
         Exchange::Answered {
@@ -412,17 +428,17 @@ fn process(
             reply: &reply,
         },
     );
-    // Only a watched dashboard takes the navigator (moved, not copied);
-    // otherwise it is freed here as before.
-    let slices = shared.observers.dashboard.wants_slices().then(|| SliceJob {
+    // Moved, not copied: a watched dashboard takes it after the reply,
+    // otherwise it is freed there.
+    let slices = SliceJob {
         session: session.id.clone(),
         index: reply.index,
         status: reply.status.name(),
         volume,
         estimate: outcome.ok(),
         pose,
-    });
-    (Ok(reply), slices)
+    };
+    (Ok(reply), Some(slices))
 }
 
 /// The GPU failed while estimating this navigator and the CPU answered it:
