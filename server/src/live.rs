@@ -27,6 +27,10 @@ use crate::views::{MaskView, SessionViews, View, ViewTopic, mask_grid};
 
 /// Exchanges that may wait for the live thread; beyond this they are dropped.
 pub const LIVE_QUEUE: usize = 16;
+/// Messages the WebSocket server holds for one slow client before it drops
+/// the oldest (about ten exchanges; the SDK's default, 1024, could hold
+/// gigabytes of voxel grids).
+pub const CLIENT_BACKLOG: usize = 64;
 
 #[derive(Debug, Error)]
 pub enum LiveError {
@@ -129,6 +133,7 @@ impl LiveView {
         let server = foxglove::WebSocketServer::new()
             .name(concat!("e3pose ", env!("CARGO_PKG_VERSION")))
             .bind(addr.ip().to_string(), addr.port())
+            .message_backlog_size(CLIENT_BACKLOG)
             .context(&ctx)
             .start()
             .await?;

@@ -33,9 +33,10 @@ use crate::metrics::Metrics;
 use crate::observers::{Exchange, Observers};
 use crate::session::Session;
 use crate::views::MaskView;
+use e3pose_core::Volume;
 use e3pose_engine::eye_stage::EyeSegmenter;
 use e3pose_engine::model::Model;
-use e3pose_engine::pipeline::{StageTimings, estimate_pose_with_eyes};
+use e3pose_engine::pipeline::{PoseEstimate, StageTimings, estimate_pose_with_eyes};
 use e3pose_engine::prescription::{Reply, ReplyStatus, ReplyTimings};
 use e3pose_engine::safety::SafetyLimits;
 use e3pose_proto::convert::WireError;
@@ -296,7 +297,7 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         let old = shared.compute_us.load(Ordering::Relaxed);
         let avg = if old == 0 { took } else { (4 * old + took) / 5 };
         shared.compute_us.store(avg, Ordering::Relaxed);
-        let (result, slices) = match run {
+        let (result, leftover) = match run {
             Ok(r) => r,
             Err(_) => {
                 tracing::error!(session = %session.id, index = navigator.index, "worker panicked; rebuilding its backend");
@@ -323,31 +324,47 @@ fn worker_loop(shared: &Shared, mut backend: Box<dyn Backend>) {
         let _ = reply.send(result);
         // The brain mask's views and the dashboard's drawing start only
         // once the reply is on its way.
-        if let Some(job) = slices {
-            aftermath(shared, &session, job);
+        if let Some(left) = leftover {
+            aftermath(shared, &session, left);
         }
     }
 }
 
-/// What is left of an estimated navigator once its reply is sent: the
-/// brain mask goes to the recording and the live view (when either takes
-/// it), the navigator and its estimate to a watched dashboard.
-fn aftermath(shared: &Shared, session: &Session, job: SliceJob) {
+/// What is left of an estimated navigator once its reply is sent.
+struct Leftover {
+    index: u32,
+    status: &'static str,
+    volume: Volume,
+    estimate: Option<PoseEstimate>,
+    pose: Option<e3pose_core::Pose>,
+}
+
+/// After the reply: the brain mask goes to the recording and the live view
+/// (when either takes it), the navigator and its estimate to a watched
+/// dashboard; otherwise they are freed here.
+fn aftermath(shared: &Shared, session: &Session, left: Leftover) {
     let observers = &shared.observers;
-    if let Some(e) = &job.estimate
+    if let Some(e) = &left.estimate
         && observers.wants_brain_mask(session)
     {
         observers.brain_mask(
             session,
             MaskView {
-                index: job.index,
+                index: left.index,
                 grid: e.unet_grid.clone(),
                 mask: e.brain_mask.clone(),
             },
         );
     }
     if observers.dashboard.wants_slices() {
-        observers.dashboard.offer_slices(job);
+        observers.dashboard.offer_slices(SliceJob {
+            session: session.id.clone(),
+            index: left.index,
+            status: left.status,
+            volume: left.volume,
+            estimate: left.estimate,
+            pose: left.pose,
+        });
     }
 }
 
@@ -360,7 +377,7 @@ fn process(
     session: &Session,
     navigator: &v1::Navigator,
     enqueued: Instant,
-) -> (JobResult, Option<SliceJob>) {
+) -> (JobResult, Option<Leftover>) {
     let queue_s = enqueued.elapsed().as_secs_f64();
     let t0 = Instant::now();
     let volume = match navigator_volume(navigator, shared.settings.max_voxels) {
@@ -428,17 +445,15 @@ fn process(
             reply: &reply,
         },
     );
-    // Moved, not copied: a watched dashboard takes it after the reply,
-    // otherwise it is freed there.
-    let slices = SliceJob {
-        session: session.id.clone(),
+    // Moved, not copied: what the aftermath needs, after the reply.
+    let left = Leftover {
         index: reply.index,
         status: reply.status.name(),
         volume,
         estimate: outcome.ok(),
         pose,
     };
-    (Ok(reply), Some(slices))
+    (Ok(reply), Some(left))
 }
 
 /// The GPU failed while estimating this navigator and the CPU answered it:
