@@ -360,3 +360,69 @@ fn a_world_readable_token_file_fails() {
         "the token is never printed"
     );
 }
+
+/// The Foxglove live view has no authentication: `e3pose check` lists its
+/// port only when it is on, passes it on loopback, warns about any other
+/// address even with a token, and a non-loopback bind without
+/// `allow_remote` stops the check at the config.
+#[test]
+fn a_live_view_beyond_loopback_is_a_warning_even_with_a_token() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let model = default_model();
+    let cfg = tmp.path().join("e3pose.toml");
+    let cfg_arg = cfg.display().to_string();
+    let args = [
+        "--config",
+        &cfg_arg,
+        "--model",
+        &model,
+        "--backend",
+        "cpu",
+        "--budget-ms",
+        "600000",
+        "--min-free-mib",
+        "1",
+    ];
+    let token = [("E3POSE_TOKEN", "live-view-test-token-5b2c9a")];
+    let write = |text: &str| std::fs::write(&cfg, text).expect("write config");
+
+    write("[foxglove]\nlive = true\nlive_bind = \"127.0.0.1:0\"\n");
+    let local = check(tmp.path(), &args, &token);
+    assert!(local.ok, "{}", local.stdout);
+    assert_eq!(
+        local.verdict("port foxglove.live_bind"),
+        "PASS",
+        "{}",
+        local.stdout
+    );
+
+    write("[foxglove]\nlive = true\nlive_bind = \"0.0.0.0:0\"\nallow_remote = true\n");
+    let open = check(tmp.path(), &args, &token);
+    assert!(open.ok, "a warning failed the check:\n{}", open.stdout);
+    assert_eq!(
+        open.verdict("port foxglove.live_bind"),
+        "WARN",
+        "{}",
+        open.stdout
+    );
+    let line = open.line("port foxglove.live_bind");
+    assert!(
+        line.contains("no authentication") && line.contains("SSH tunnel"),
+        "{line}"
+    );
+
+    write("[foxglove]\nlive = true\nlive_bind = \"0.0.0.0:0\"\n");
+    let refused = check(tmp.path(), &args, &token);
+    assert!(!refused.ok);
+    assert_eq!(refused.verdict("config"), "FAIL", "{}", refused.stdout);
+    assert!(
+        refused.line("config").contains("allow_remote"),
+        "{}",
+        refused.stdout
+    );
+
+    write("[foxglove]\nlive = false\nlive_bind = \"0.0.0.0:0\"\n");
+    let off = check(tmp.path(), &args, &token);
+    assert!(off.ok, "{}", off.stdout);
+    assert!(!off.stdout.contains("foxglove.live_bind"), "{}", off.stdout);
+}
