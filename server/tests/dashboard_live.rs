@@ -164,6 +164,9 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
 struct Sse {
     http: Http,
     text: String,
+    /// "coverage" events seen by [`Sse::next_in_order`], which skips them:
+    /// they come from the coverage thread, in no fixed order with the rest.
+    coverage: Vec<Value>,
 }
 
 impl Sse {
@@ -187,6 +190,17 @@ impl Sse {
             }
             let c = self.http.chunk().await.expect("the stream stays open");
             self.text.push_str(std::str::from_utf8(&c).expect("utf-8"));
+        }
+    }
+
+    async fn next_in_order(&mut self) -> (String, Value) {
+        loop {
+            let (k, v) = self.next().await;
+            if k == "coverage" {
+                self.coverage.push(v);
+            } else {
+                return (k, v);
+            }
         }
     }
 
@@ -265,6 +279,7 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
     let mut sse = Sse {
         http,
         text: String::new(),
+        coverage: Vec::new(),
     };
     let hello = sse.next_of("hello").await;
     assert_eq!(hello["budget_ms"], 1000.0);
@@ -275,7 +290,7 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
         let reply = c.estimate(nav).await.expect("estimate").into_inner();
         assert_eq!(reply.status, v1::Status::Ok as i32, "{}", reply.reason);
         // Exactly one exchange event for this navigator, with its numbers.
-        let (kind, ev) = sse.next().await;
+        let (kind, ev) = sse.next_in_order().await;
         assert_eq!(kind, "exchange", "{ev}");
         assert_eq!(ev["session"], id.as_str());
         let p = &ev["point"];
@@ -291,7 +306,7 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
             "{from_first}"
         );
         // Then its drawing: three views of the declared size, mask outline drawn.
-        let (kind, sl) = sse.next().await;
+        let (kind, sl) = sse.next_in_order().await;
         assert_eq!(kind, "slices", "{sl}");
         assert_eq!(
             (sl["session"].as_str(), sl["index"].as_u64()),
@@ -328,6 +343,31 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
             assert_eq!(v["axes_px"].as_array().map(Vec::len), Some(3));
         }
     }
+    // One coverage event per navigator, in order, the last one kept for
+    // browsers that connect later.
+    while sse.coverage.len() < N as usize {
+        let (kind, ev) = sse.next().await;
+        if kind == "coverage" {
+            sse.coverage.push(ev);
+        }
+    }
+    let indices: Vec<u64> = sse
+        .coverage
+        .iter()
+        .filter_map(|c| c["index"].as_u64())
+        .collect();
+    assert_eq!(indices, (0..N as u64).collect::<Vec<_>>());
+    let last = &sse.coverage[N as usize - 1];
+    assert_eq!(last["slices_acquired"], N);
+    let view = &last["view"];
+    let cells = view["uncovered"].as_array().expect("cells").len() as u64;
+    assert_eq!(
+        Some(cells),
+        view["rows"]
+            .as_u64()
+            .zip(view["cols"].as_u64())
+            .map(|(r, c)| r * c)
+    );
     let sessions = Http::get(s.http_addr, "/dashboard/api/sessions").await;
     let v: Value = serde_json::from_str(&sessions.body().await).expect("json");
     let listed = &v["sessions"][0];
@@ -347,11 +387,12 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
         .collect();
     assert_eq!(idx, [0, 1, 2]);
     assert_eq!(v["slices"]["index"], N - 1);
+    assert_eq!(v["coverage"]["index"], N - 1);
     assert_eq!(
         s.state.observers.dashboard.stats(),
         DashboardStats {
             slices_built: N as u64,
-            events_sent: 2 * N as u64,
+            events_sent: 3 * N as u64,
             slices_dropped: 0
         }
     );

@@ -173,6 +173,22 @@ def test_dashboard_follows_a_live_scan(default_server, tmp_path):
         for c in CANVASES:
             assert _distinct_colours(page, c) > 8, f"{c} looks blank"
 
+        # The coverage panel follows the server's coverage of this session:
+        # with a trusted brain it shows a map and a list (or says there is
+        # nothing to re-acquire); without one it says so.
+        with urllib.request.urlopen(f"{base}/dashboard/api/session/{stack['session_id']}") as r:
+            coverage = json.load(r)["coverage"]
+        if coverage is not None and coverage["view"] is not None:
+            page.wait_for_function(
+                f"() => document.getElementById('coverage-index').textContent === '{coverage['index']}'",
+                timeout=120_000)
+            assert "uncovered" in page.text_content("#coverage-gap")
+            assert _distinct_colours(page, "coverage-map") > 2, "the coverage map looks blank"
+            items = page.eval_on_selector_all("#coverage-list li", "els => els.map((e) => e.textContent)")
+            assert items and all(t.startswith("slice ") or t == "nothing to re-acquire" for t in items), items
+        else:
+            assert page.text_content("#coverage-gap") == "no trusted brain yet"
+
         # The server's own trace holds the same indices.
         with urllib.request.urlopen(f"{base}/dashboard/api/session/{stack['session_id']}") as r:
             trace = json.load(r)["trace"]
