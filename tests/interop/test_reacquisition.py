@@ -2,10 +2,9 @@
 client calls Reacquisition during the stack and reads the list EndSession
 returns, and the Python mcap readers decode every /reacquisition record."""
 import grpc
+from conftest import Server
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
-
-from conftest import Server
 from test_grpc_mcap import SPACING, THICKNESS, constant_calibration, navigator
 
 SLICES = 6
