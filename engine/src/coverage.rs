@@ -660,12 +660,20 @@ mod tests {
         }
     }
 
-    fn still_session(pose: Pose) -> SessionCoverage {
+    /// A ball brain at [`moved_pose`] and its 8 navigators, each observation
+    /// as `edit` leaves it (dropped when it returns false).
+    fn session_where(
+        mut edit: impl FnMut(u32, &mut NavigatorObservation) -> bool,
+    ) -> SessionCoverage {
+        let pose = moved_pose();
         let plan = plan();
         let mut c = SessionCoverage::new(CoverageConfig::default(), plan.clone());
         c.add_brain(&ball_evidence(pose));
         for k in 0..8 {
-            c.observe(observation(k, &pose, &plan));
+            let mut o = observation(k, &pose, &plan);
+            if edit(k, &mut o) {
+                c.observe(o);
+            }
         }
         c
     }
@@ -679,7 +687,7 @@ mod tests {
 
     #[test]
     fn a_still_head_with_every_slice_in_place_has_no_gap_and_nothing_restores() {
-        let list = still_session(moved_pose()).reacquisition(3, None);
+        let list = session_where(|_, _| true).reacquisition(3, None);
         assert_eq!(list.slices_acquired, 8);
         assert_eq!(list.coverage_gap, Some(0.0), "{list:?}");
         assert!(list.brain_voxels > 3000, "{}", list.brain_voxels);
@@ -688,14 +696,7 @@ mod tests {
 
     #[test]
     fn a_missing_slice_is_found_and_ranked_first() {
-        let pose = moved_pose();
-        let plan = plan();
-        let mut c = SessionCoverage::new(CoverageConfig::default(), plan.clone());
-        c.add_brain(&ball_evidence(pose));
-        for k in (0..8).filter(|k| *k != 3) {
-            c.observe(observation(k, &pose, &plan));
-        }
-        let list = c.reacquisition(2, None);
+        let list = session_where(|k, _| k != 3).reacquisition(2, None);
         assert!(list.coverage_gap.expect("brain") > 0.02, "{list:?}");
         assert_eq!(list.slices[0].slice_index, 3);
         assert_eq!(list.slices[0].reason, ReacquireReason::CoverageGap);
@@ -744,36 +745,27 @@ mod tests {
 
     #[test]
     fn the_reported_plane_of_the_previous_slice_overrides_the_prescription() {
-        let pose = moved_pose();
-        let plan = plan();
-        let mut c = SessionCoverage::new(CoverageConfig::default(), plan.clone());
-        c.add_brain(&ball_evidence(pose));
-        for k in 0..8 {
-            let mut o = observation(k, &pose, &plan);
+        let (pose, plan) = (moved_pose(), plan());
+        let c = session_where(|k, o| {
             if k == 4 {
                 // The scanner says slice 3 went where slice 7 should be.
                 o.previous_slice = Some(plan.slices[7].transformed(&pose));
             }
-            c.observe(o);
-        }
+            true
+        });
         let list = c.reacquisition(1, None);
         assert_eq!(list.slices[0].slice_index, 3, "{list:?}");
     }
 
     #[test]
     fn untrusted_prescriptions_then_large_motion_fill_the_list_after_the_gaps() {
-        let pose = moved_pose();
-        let plan = plan();
-        let mut c = SessionCoverage::new(CoverageConfig::default(), plan.clone());
-        c.add_brain(&ball_evidence(pose));
-        for k in 0..8 {
-            let mut o = observation(k, &pose, &plan);
+        let c = session_where(|k, o| {
             if k == 6 {
                 o.untrusted_reply = true;
                 o.trusted_pose = None;
             }
-            c.observe(o);
-        }
+            true
+        });
         let list = c.reacquisition(2, None);
         assert_eq!(list.coverage_gap, Some(0.0));
         assert_eq!(list.slices.len(), 1, "{list:?}");
@@ -783,14 +775,7 @@ mod tests {
 
     #[test]
     fn the_view_along_the_stack_shows_the_missing_slice_as_an_uncovered_band() {
-        let pose = moved_pose();
-        let plan = plan();
-        let mut c = SessionCoverage::new(CoverageConfig::default(), plan.clone());
-        c.add_brain(&ball_evidence(pose));
-        for k in (0..8).filter(|k| *k != 3) {
-            c.observe(observation(k, &pose, &plan));
-        }
-        let v = c.view(None).expect("a brain");
+        let v = session_where(|k, _| k != 3).view(None).expect("a brain");
         assert_eq!(v.uncovered.len(), v.rows * v.cols);
         assert_eq!(v.planned_mm.len(), 8);
         // The rows at slice 3's depth are uncovered across the brain, the

@@ -11,7 +11,7 @@ use e3pose_proto::convert::{navigator_from_volume, plane_to_wire};
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::serve::{Running, start};
+use e3pose_server::serve::Running;
 use tonic::Code;
 use tonic::transport::Channel;
 
@@ -23,17 +23,11 @@ const SPACING_MM: f64 = 6.0;
 const MISSING: u32 = 3;
 
 async fn server(record_dir: &std::path::Path, adjust: impl FnOnce(&mut Config)) -> Running {
-    let mut cfg = Config::default();
-    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
-    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
-    cfg.recording.dir = record_dir.to_path_buf();
-    cfg.recording.enabled = true;
-    cfg.workers.threads = 2;
-    adjust(&mut cfg);
-    cfg.validate().expect("a valid test configuration");
-    start(&cfg, support::oracle_model())
-        .await
-        .expect("server starts")
+    support::oracle_server(record_dir, |cfg| {
+        cfg.recording.enabled = true;
+        adjust(cfg);
+    })
+    .await
 }
 
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {

@@ -13,7 +13,7 @@ use e3pose_proto::convert::{navigator_from_volume, plane_from_wire, pose_from_wi
 use e3pose_proto::v1;
 use e3pose_proto::v1::pose_feedback_client::PoseFeedbackClient;
 use e3pose_server::config::Config;
-use e3pose_server::serve::{Running, start};
+use e3pose_server::serve::Running;
 use support::navigator;
 use tonic::Code;
 use tonic::transport::Channel;
@@ -29,16 +29,7 @@ async fn server(record_dir: &std::path::Path, max_message_mib: usize) -> Running
 
 /// The oracle server on loopback, `adjust` applied to its configuration.
 async fn server_with(record_dir: &std::path::Path, adjust: impl FnOnce(&mut Config)) -> Running {
-    let mut cfg = Config::default();
-    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
-    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
-    cfg.recording.dir = record_dir.to_path_buf();
-    cfg.workers.threads = 2;
-    adjust(&mut cfg);
-    cfg.validate().expect("a valid test configuration");
-    start(&cfg, support::oracle_model())
-        .await
-        .expect("server starts")
+    support::oracle_server(record_dir, adjust).await
 }
 
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {

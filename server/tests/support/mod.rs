@@ -323,6 +323,24 @@ pub async fn scripted_server(
         .expect("server starts")
 }
 
+/// The oracle server on loopback ports (chosen by the OS), two workers,
+/// recording into `record_dir`, `adjust` applied to its configuration last.
+pub async fn oracle_server(
+    record_dir: &std::path::Path,
+    adjust: impl FnOnce(&mut e3pose_server::config::Config),
+) -> e3pose_server::serve::Running {
+    let mut cfg = e3pose_server::config::Config::default();
+    cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
+    cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
+    cfg.recording.dir = record_dir.to_path_buf();
+    cfg.workers.threads = 2;
+    adjust(&mut cfg);
+    cfg.validate().expect("a valid test configuration");
+    e3pose_server::serve::start(&cfg, oracle_model())
+        .await
+        .expect("server starts")
+}
+
 /// The oracle backend as a model ("oracle-test", [`config`]'s preprocessing).
 pub fn oracle_model() -> e3pose_engine::model::Model {
     e3pose_engine::model::Model {
