@@ -372,23 +372,43 @@ impl SessionCoverage {
         }
     }
 
-    /// The summed PSF of the acquired slices on the estimated brain.
-    pub fn summed(&self, last_slice: Option<&Plane>) -> Option<Vec<f64>> {
-        let brain = self.brain()?;
+    /// The summed PSF of `landed` on the estimated brain.
+    fn summed(&self, brain: &BrainGrid, landed: &[LandedSlice]) -> Vec<f64> {
         let psf = self.psf();
         let mut sum = vec![0.0; brain.inside.len()];
-        for s in self.landed(last_slice) {
+        for s in landed {
             add_slice(brain, &mut sum, &s.plane_head, &psf);
         }
-        Some(sum)
+        sum
     }
 
     /// The coverage seen along the stack (None before a brain is known).
     pub fn view(&self, last_slice: Option<&Plane>) -> Option<CoverageView> {
         let brain = self.brain()?;
+        self.view_of(brain, &self.summed(brain, &self.landed(last_slice)))
+    }
+
+    /// The list and the view together, each slice placed and summed once
+    /// (what the live dashboard takes after every navigator).
+    pub fn snapshot(
+        &self,
+        count: usize,
+        last_slice: Option<&Plane>,
+    ) -> (ReacquisitionList, Option<CoverageView>) {
+        let landed = self.landed(last_slice);
+        let Some(brain) = self.brain() else {
+            return (self.list(count, &landed, None), None);
+        };
+        let sum = self.summed(brain, &landed);
+        (
+            self.list(count, &landed, Some((brain, &sum))),
+            self.view_of(brain, &sum),
+        )
+    }
+
+    fn view_of(&self, brain: &BrainGrid, sum: &[f64]) -> Option<CoverageView> {
         let first = self.plan.slices.first()?;
         let (n, u) = (first.normal(), first.read());
-        let sum = self.summed(last_slice)?;
         let cell = brain.spacing_mm;
         let points: Vec<(f64, f64, bool)> = brain
             .brain_points()
@@ -434,12 +454,24 @@ impl SessionCoverage {
 
     /// Ranks up to `count` (0: the configured default) slices to re-acquire.
     pub fn reacquisition(&self, count: usize, last_slice: Option<&Plane>) -> ReacquisitionList {
+        let landed = self.landed(last_slice);
+        let brain = self.brain();
+        let sum = brain.map(|b| self.summed(b, &landed));
+        self.list(count, &landed, brain.zip(sum.as_deref()))
+    }
+
+    /// The list for `landed`, whose summed PSF on the brain is `covered`.
+    fn list(
+        &self,
+        count: usize,
+        landed: &[LandedSlice],
+        covered: Option<(&BrainGrid, &[f64])>,
+    ) -> ReacquisitionList {
         let count = if count == 0 {
             self.config.default_count
         } else {
             count.min(self.plan.len())
         };
-        let landed = self.landed(last_slice);
         let mut notes = Vec::new();
         if self.missed > 0 {
             notes.push(format!(
@@ -447,7 +479,7 @@ impl SessionCoverage {
                 self.missed
             ));
         }
-        let Some(brain) = self.brain() else {
+        let Some((brain, sum)) = covered else {
             notes.push("no trusted brain mask yet: coverage unknown".to_string());
             return ReacquisitionList {
                 coverage_gap: None,
@@ -455,22 +487,19 @@ impl SessionCoverage {
                 brain_voxels: 0,
                 grid_mm: self.config.grid_mm,
                 slices_acquired: landed.len(),
-                slices: self.flagged(&landed, count, &[], DEFAULT_BRAIN_RADIUS_MM),
+                slices: self.flagged(landed, count, &[], DEFAULT_BRAIN_RADIUS_MM),
                 note: notes.join("; "),
             };
         };
         let psf = self.psf();
-        let mut sum = vec![0.0; brain.inside.len()];
-        for s in &landed {
-            add_slice(brain, &mut sum, &s.plane_head, &psf);
-        }
+        let radius = brain_radius(brain);
         let n_brain = brain.brain_voxels();
-        let gap = coverage(brain, &sum).gap;
+        let gap = coverage(brain, sum).gap;
         // Which gap voxels each planned slice would cover.
         let mut uncovered: Vec<bool> = brain
             .inside
             .iter()
-            .zip(&sum)
+            .zip(sum)
             .map(|(b, v)| *b && *v <= 0.0)
             .collect();
         let reach: Vec<Vec<usize>> = self
@@ -510,14 +539,13 @@ impl SessionCoverage {
                     self.plan
                         .slices
                         .get(j)
-                        .map(|p| misplacement_mm(&s.plane_head, p, brain_radius(brain)))
+                        .map(|p| misplacement_mm(&s.plane_head, p, radius))
                 }),
             });
         }
         let gap_after = uncovered.iter().filter(|u| **u).count() as f64 / n_brain.max(1) as f64;
         let rest = count - picked.len();
-        let radius = brain_radius(brain);
-        let flagged = self.flagged(&landed, rest, &picked, radius);
+        let flagged = self.flagged(landed, rest, &picked, radius);
         picked.extend(flagged);
         ReacquisitionList {
             coverage_gap: Some(gap),

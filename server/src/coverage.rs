@@ -182,8 +182,7 @@ fn run(rx: Receiver<Job>, sinks: Sinks) {
                 // The live map, with the list as it stands (the latest
                 // slice is placed as prescribed until the next navigator
                 // reports it).
-                if let Some(view) = c.view(None) {
-                    let list = c.reacquisition(0, None);
+                if let (list, Some(view)) = c.snapshot(0, None) {
                     sinks.dashboard.coverage(&session.id, index, &view, &list);
                 }
                 metrics
