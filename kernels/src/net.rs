@@ -28,6 +28,43 @@ struct Slots {
     bufs: Vec<Vec<f32>>,
 }
 
+impl Slots {
+    /// Copies the network input into its slot. Panics if it is not the
+    /// input value's length (the backends check shapes first).
+    fn load_input<K>(&mut self, g: &Graph<K>, input: &[f32]) {
+        let want = g.values[g.input].len();
+        assert_eq!(
+            input.len(),
+            want,
+            "network input has {} values, expected {want} (the backend checks shapes first)",
+            input.len()
+        );
+        let is = self.of_value[g.input];
+        self.bufs[is][..want].copy_from_slice(input);
+    }
+
+    /// The current data of value `v`.
+    fn value(&self, info: &ValueInfo, v: usize) -> &[f32] {
+        &self.bufs[self.of_value[v]][..info.len()]
+    }
+}
+
+/// The algorithm of every conv of `graph`: (output value, family name);
+/// `conv(i)` is node `i`'s conv, if it is one.
+fn conv_algorithms<'a, K>(
+    graph: &Graph<K>,
+    conv: impl Fn(usize) -> Option<&'a ConvOp>,
+) -> Vec<(String, &'static str)> {
+    graph
+        .nodes
+        .iter()
+        .enumerate()
+        .filter_map(|(i, n)| {
+            conv(i).map(|c| (graph.values[n.output].name.clone(), c.algorithm().family()))
+        })
+        .collect()
+}
+
 impl From<plan::SlotPlan> for Slots {
     fn from(p: plan::SlotPlan) -> Self {
         Self {
@@ -87,18 +124,10 @@ pub struct UNet {
 impl UNet {
     /// The algorithm of every convolution: (output value, "direct" | "winograd" | "tapwise").
     pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
-        self.graph
-            .nodes
-            .iter()
-            .zip(&self.ops)
-            .filter_map(|(n, op)| match op {
-                UnetOpC::Conv(c) => Some((
-                    self.graph.values[n.output].name.clone(),
-                    c.algorithm().family(),
-                )),
-                _ => None,
-            })
-            .collect()
+        conv_algorithms(&self.graph, |i| match &self.ops[i] {
+            UnetOpC::Conv(c) => Some(&**c),
+            _ => None,
+        })
     }
 
     pub fn new(bundle: &Bundle) -> Self {
@@ -175,15 +204,7 @@ impl UNet {
     /// `X·Y·Z` long ([`crate::CpuBackend`] checks shapes and returns errors).
     pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> &[f32] {
         let g = &self.graph;
-        let is = self.slots.of_value[g.input];
-        let want = g.values[g.input].len();
-        assert_eq!(
-            input.len(),
-            want,
-            "network input has {} values, expected {want} (the backend checks shapes first)",
-            input.len()
-        );
-        self.slots.bufs[is][..want].copy_from_slice(input);
+        self.slots.load_input(g, input);
         // With an observer every node runs on its own, so each value exists.
         let unfused: Vec<UnetStep>;
         let steps = if observe.is_some() {
@@ -244,14 +265,10 @@ impl UNet {
                 ov.len(),
             );
             if let Some(obs) = observe.as_mut() {
-                obs(
-                    ov,
-                    &self.slots.bufs[self.slots.of_value[node.output]][..ov.len()],
-                );
+                obs(ov, self.slots.value(ov, node.output));
             }
         }
-        let pv = &g.values[self.probs];
-        &self.slots.bufs[self.slots.of_value[self.probs]][..pv.len()]
+        self.slots.value(&g.values[self.probs], self.probs)
     }
 }
 
@@ -393,18 +410,10 @@ fn without_zero_inputs(weight: &[f32], c_out: usize, zero: &[bool]) -> Vec<f32> 
 impl E3Cnn {
     /// The algorithm of every convolution: (output value, "direct" | "winograd" | "tapwise").
     pub fn conv_algorithms(&self) -> Vec<(String, &'static str)> {
-        self.graph
-            .nodes
-            .iter()
-            .zip(&self.ops)
-            .filter_map(|(n, op)| match op {
-                E3OpC::Conv(c) => Some((
-                    self.graph.values[n.output].name.clone(),
-                    c.algorithm().family(),
-                )),
-                _ => None,
-            })
-            .collect()
+        conv_algorithms(&self.graph, |i| match &self.ops[i] {
+            E3OpC::Conv(c) => Some(&**c),
+            _ => None,
+        })
     }
 
     pub fn new(bundle: &Bundle) -> Self {
@@ -494,15 +503,7 @@ impl E3Cnn {
     /// `input` is not `S³` long ([`crate::CpuBackend`] checks first).
     pub fn forward(&mut self, input: &[f32], mut observe: Option<Observer<'_>>) -> [[f32; 3]; 3] {
         let g = &self.graph;
-        let is = self.slots.of_value[g.input];
-        let want = g.values[g.input].len();
-        assert_eq!(
-            input.len(),
-            want,
-            "network input has {} values, expected {want} (the backend checks shapes first)",
-            input.len()
-        );
-        self.slots.bufs[is][..want].copy_from_slice(input);
+        self.slots.load_input(g, input);
         let mut result = [[0.0f32; 3]; 3];
         // With an observer every node runs on its own, so each value exists.
         let unfused: Vec<E3Step>;
@@ -551,10 +552,7 @@ impl E3Cnn {
                 ov.len(),
             );
             if let Some(obs) = observe.as_mut() {
-                obs(
-                    ov,
-                    &self.slots.bufs[self.slots.of_value[node.output]][..ov.len()],
-                );
+                obs(ov, self.slots.value(ov, node.output));
             }
         }
         result

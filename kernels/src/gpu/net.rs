@@ -61,6 +61,16 @@ impl std::fmt::Debug for Program {
     }
 }
 
+/// The values a program keeps readable after a run: every one (`keep_all`,
+/// tests; nothing is then fused or shares a buffer) or just its output.
+fn kept(values: usize, keep_all: bool, output: usize) -> Vec<usize> {
+    if keep_all {
+        (0..values).collect()
+    } else {
+        vec![output]
+    }
+}
+
 fn groups_for(items: usize) -> u32 {
     items.div_ceil(WG).clamp(1, MAX_GROUPS) as u32
 }
@@ -226,11 +236,7 @@ impl Program {
     pub fn unet(ctx: &mut Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
         let g = &bundle.unet.graph;
         let probs = bundle.unet.probs;
-        let keep: Vec<usize> = if keep_all {
-            (0..g.values.len()).collect()
-        } else {
-            vec![probs]
-        };
+        let keep = kept(g.values.len(), keep_all, probs);
         let tensor = |name: &str| bundle.weights.data(name);
         let schedule = plan::unet_schedule(g, &keep, GPU_FUSIONS);
         let mut b = builder(ctx, schedule.slots);
@@ -329,11 +335,7 @@ impl Program {
     pub fn e3cnn(ctx: &mut Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
         let g = &bundle.e3cnn.graph;
         let out = bundle.e3cnn.output;
-        let keep: Vec<usize> = if keep_all {
-            (0..g.values.len()).collect()
-        } else {
-            vec![out]
-        };
+        let keep = kept(g.values.len(), keep_all, out);
         let tensor = |name: &str| bundle.weights.data(name);
         let schedule = plan::e3_schedule(g, &keep, GPU_FUSIONS);
         let mut b = builder(ctx, schedule.slots);
