@@ -146,9 +146,162 @@ pub struct E3cnnSpec {
     pub act_constants: ActConstants,
     pub input: String,
     pub output: String,
+    /// What the heads mean and how they become a rotation (`BUNDLE.md`
+    /// §5.4); absent or `null` means the defaults.
     #[serde(default)]
-    pub output_convention: serde_json::Value,
+    pub output_convention: OutputConvention,
     pub ops: Vec<E3Op>,
+}
+
+/// The rows the E3CNN's output heads produce, in order, and their irreps.
+pub const CONVENTION_ROWS: [&str; 3] = ["e_x", "e_y", "e_z"];
+pub const CONVENTION_ROW_IRREPS: [&str; 3] = ["1e", "1o", "1o"];
+
+/// The rule that turns the three output axes into a rotation (`BUNDLE.md`
+/// §5.4), by its manifest name; a bundle naming another is refused at load.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RotationRuleName {
+    /// `svd_pseudovector_sign`: the method's rule (the default).
+    #[default]
+    SvdPseudovectorSign,
+    /// `svd_cross_vectors`: the pseudovector row replaced by `e_y × e_z`.
+    SvdCrossVectors,
+}
+
+impl RotationRuleName {
+    pub const ALL: [Self; 2] = [Self::SvdPseudovectorSign, Self::SvdCrossVectors];
+
+    /// The name the manifest uses.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::SvdPseudovectorSign => "svd_pseudovector_sign",
+            Self::SvdCrossVectors => "svd_cross_vectors",
+        }
+    }
+}
+
+/// `e3cnn.output_convention` (`BUNDLE.md` §5.4), validated when the
+/// manifest is read: an object (or absent / `null`), whose `rows` and
+/// `row_irreps`, when given, are the heads' ([`CONVENTION_ROWS`],
+/// [`CONVENTION_ROW_IRREPS`]), and whose `rotation`, when given, is a rule
+/// this engine knows. The descriptive keys are kept as written; unknown
+/// keys are ignored.
+///
+/// Transition: it dereferences to the convention as JSON, as the field was
+/// before (`is_null`, `is_object`, `get("rotation")`), for readers not yet
+/// moved to [`Self::rotation`].
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(try_from = "serde_json::Value", into = "serde_json::Value")]
+pub struct OutputConvention {
+    /// The rotation rule (the default when the manifest names none).
+    pub rotation: RotationRuleName,
+    /// `value`, `rows`, `row_irreps`, `component_axis` as written (descriptive).
+    pub value: Option<String>,
+    pub rows: Option<Vec<String>>,
+    pub row_irreps: Option<Vec<String>>,
+    pub component_axis: Option<String>,
+    /// The convention as the manifest wrote it (`null` when absent).
+    raw: serde_json::Value,
+}
+
+/// Why an `output_convention` was refused.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConventionError(String);
+
+impl std::fmt::Display for ConventionError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "e3cnn.output_convention: {}", self.0)
+    }
+}
+
+impl std::error::Error for ConventionError {}
+
+impl TryFrom<serde_json::Value> for OutputConvention {
+    type Error = ConventionError;
+
+    fn try_from(raw: serde_json::Value) -> Result<Self, Self::Error> {
+        use serde_json::Value;
+        let fail = |why: String| Err(ConventionError(why));
+        let obj = match &raw {
+            Value::Null => return Ok(Self::default()),
+            Value::Object(o) => o,
+            other => return fail(format!("{other} is not an object")),
+        };
+        let text = |key: &str| -> Result<Option<String>, ConventionError> {
+            match obj.get(key) {
+                None | Some(Value::Null) => Ok(None),
+                Some(Value::String(s)) => Ok(Some(s.clone())),
+                Some(other) => Err(ConventionError(format!("{key} {other} is not a string"))),
+            }
+        };
+        let list = |key: &str, want: [&str; 3]| -> Result<Option<Vec<String>>, ConventionError> {
+            match obj.get(key) {
+                None | Some(Value::Null) => Ok(None),
+                Some(v) if v.as_array().is_some_and(|a| a.iter().eq(want.iter())) => {
+                    Ok(Some(want.iter().map(|s| (*s).to_owned()).collect()))
+                }
+                Some(other) => Err(ConventionError(format!(
+                    "{key} {other} differs from the heads' {want:?}"
+                ))),
+            }
+        };
+        let rotation = match obj.get("rotation") {
+            None => RotationRuleName::default(),
+            Some(Value::String(name)) => {
+                match RotationRuleName::ALL
+                    .into_iter()
+                    .find(|r| r.as_str() == name)
+                {
+                    Some(r) => r,
+                    None => {
+                        let known: Vec<&str> =
+                            RotationRuleName::ALL.iter().map(|r| r.as_str()).collect();
+                        return fail(format!(
+                            "rotation rule {name:?} is not known (known: {})",
+                            known.join(", ")
+                        ));
+                    }
+                }
+            }
+            Some(other) => return fail(format!("rotation rule {other} is not a name")),
+        };
+        Ok(Self {
+            rotation,
+            value: text("value")?,
+            rows: list("rows", CONVENTION_ROWS)?,
+            row_irreps: list("row_irreps", CONVENTION_ROW_IRREPS)?,
+            component_axis: text("component_axis")?,
+            raw,
+        })
+    }
+}
+
+impl From<OutputConvention> for serde_json::Value {
+    fn from(c: OutputConvention) -> Self {
+        c.raw
+    }
+}
+
+impl OutputConvention {
+    /// The convention as the manifest wrote it (`null` when absent).
+    pub fn as_json(&self) -> &serde_json::Value {
+        &self.raw
+    }
+}
+
+impl std::ops::Deref for OutputConvention {
+    type Target = serde_json::Value;
+
+    fn deref(&self) -> &serde_json::Value {
+        &self.raw
+    }
+}
+
+impl std::fmt::Display for OutputConvention {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.raw.fmt(f)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -290,6 +290,87 @@ fn irreps_layout_must_chain() {
     ));
 }
 
+/// `e3cnn.output_convention` is read typed: the rotation rule by name
+/// (absent, or no convention at all: the default). A convention that is not
+/// an object, names an unknown rule, or lists the heads in another order is
+/// refused at load, with a message naming it.
+#[test]
+fn output_convention_is_typed_and_checked() {
+    use e3pose_kernels::manifest::RotationRuleName;
+    type Edit<'a> = &'a dyn Fn(&mut Value);
+    let loaded = |edit: &dyn Fn(&mut Value)| {
+        let d = copy();
+        edit_manifest(d.path(), edit);
+        let b = Bundle::load(d.path()).expect("bundle loads");
+        b.manifest().e3cnn.output_convention.clone()
+    };
+    let default = RotationRuleName::SvdPseudovectorSign;
+    let shipped = loaded(&|_| {});
+    assert_eq!(shipped.rotation, default);
+    assert_eq!(
+        shipped.rows.as_deref(),
+        Some(&["e_x", "e_y", "e_z"].map(String::from)[..])
+    );
+    // The untyped view reads as the field did.
+    assert_eq!(shipped["rotation"], "svd_pseudovector_sign");
+    let cross =
+        loaded(&|v| v["e3cnn"]["output_convention"]["rotation"] = "svd_cross_vectors".into());
+    assert_eq!(cross.rotation, RotationRuleName::SvdCrossVectors);
+    let unnamed = loaded(&|v| {
+        v["e3cnn"]["output_convention"]
+            .as_object_mut()
+            .expect("object")
+            .remove("rotation");
+    });
+    assert_eq!(unnamed.rotation, default);
+    for none in [
+        &(|v: &mut Value| v["e3cnn"]["output_convention"] = Value::Null) as &dyn Fn(&mut Value),
+        &|v: &mut Value| {
+            v["e3cnn"]
+                .as_object_mut()
+                .expect("object")
+                .remove("output_convention");
+        },
+    ] {
+        let c = loaded(none);
+        assert_eq!(c.rotation, default);
+        assert!(c.is_null());
+    }
+    let refusals: [(Edit<'_>, &str); 4] = [
+        (
+            &|v| v["e3cnn"]["output_convention"] = "svd_cross_vectors".into(),
+            "not an object",
+        ),
+        (
+            &|v| v["e3cnn"]["output_convention"]["rotation"] = "svd".into(),
+            "rotation rule \"svd\" is not known",
+        ),
+        (
+            &|v| {
+                v["e3cnn"]["output_convention"]["rotation"] =
+                    serde_json::json!(["svd_cross_vectors"])
+            },
+            "is not a name",
+        ),
+        (
+            &|v| v["e3cnn"]["output_convention"]["rows"] = serde_json::json!(["e_z", "e_y", "e_x"]),
+            "rows",
+        ),
+    ];
+    for (edit, want) in refusals {
+        let d = copy();
+        edit_manifest(d.path(), edit);
+        match load_err(d.path()) {
+            BundleError::Json { source, .. } => {
+                let why = source.to_string();
+                assert!(why.contains("e3cnn.output_convention"), "{why}");
+                assert!(why.contains(want), "{why}");
+            }
+            other => panic!("expected a manifest error, got {other:?}"),
+        }
+    }
+}
+
 #[test]
 fn preprocessing_grid_must_match_the_network() {
     let d = copy();
