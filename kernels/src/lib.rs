@@ -40,6 +40,8 @@ pub mod backend;
 pub mod bundle;
 pub mod conv;
 pub mod cpu;
+pub mod engine;
+pub mod fallback;
 pub mod gpu;
 pub mod graph;
 pub mod irreps;
@@ -51,7 +53,8 @@ pub mod stage;
 
 pub use backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 pub use bundle::{Bundle, BundleError, InstructionFault, Tensor};
-pub use cpu::{CpuBackend, Engine};
+pub use cpu::CpuBackend;
+pub use engine::Engine;
 pub use gpu::{AdapterPolicy, AdapterSummary, GpuBackend};
 pub use net::{E3Cnn, UNet};
 pub use stage::{EyeCrop, EyeStage, EyeStageManifest};
