@@ -5,6 +5,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use e3pose_core::{Connectivity, RotationRule};
+use e3pose_kernels::manifest::RotationRuleName;
 use e3pose_kernels::{Backend, BackendKind, Bundle, Engine, EyeStage, KernelError};
 use thiserror::Error;
 
@@ -127,19 +128,11 @@ impl Model {
                 p.crop_fraction, p.unet_spacing_mm
             )));
         }
-        let convention = &m.e3cnn.output_convention;
-        if !(convention.is_null() || convention.is_object()) {
-            return Err(unsupported(format!(
-                "e3cnn output convention {convention} (not an object)"
-            )));
-        }
-        let rotation_rule = match convention.get("rotation") {
-            None => RotationRule::default(),
-            Some(serde_json::Value::String(name)) => RotationRule::from_manifest_name(name)
-                .ok_or_else(|| unsupported(format!("rotation rule {name:?}")))?,
-            Some(other) => {
-                return Err(unsupported(format!("rotation rule {other} (not a name)")));
-            }
+        // The manifest reader has already refused a convention that is not an
+        // object or names a rule this engine does not know.
+        let rotation_rule = match m.e3cnn.output_convention.rotation {
+            RotationRuleName::SvdPseudovectorSign => RotationRule::SvdPseudovectorSign,
+            RotationRuleName::SvdCrossVectors => RotationRule::SvdCrossVectors,
         };
         let calibration =
             Calibration::load_from_bundle(dir).map_err(|source| ModelError::Confidence {

@@ -233,17 +233,20 @@ fn the_rotation_rule_comes_from_the_manifest() {
         rule(Some("svd_cross_vectors")),
         RotationRule::SvdCrossVectors
     );
-    match with_rule(Some("svd")).1 {
-        Err(ModelError::Unsupported { what, .. }) => {
-            assert!(what.contains("rotation rule \"svd\""), "{what}")
-        }
-        other => panic!("an unknown rule must refuse the bundle, got {other:?}"),
-    }
+    // The manifest reader refuses both, naming what was wrong, before any
+    // weights are touched.
+    let refused = |loaded: Result<Model, ModelError>| match loaded {
+        Err(ModelError::Bundle { source, .. }) => source.to_string(),
+        other => panic!("the bundle must be refused, got {other:?}"),
+    };
+    let why = refused(with_rule(Some("svd")).1);
+    assert!(
+        why.contains("rotation rule \"svd\" is not known")
+            && why.contains("svd_pseudovector_sign, svd_cross_vectors"),
+        "{why}"
+    );
     // A convention that is not an object cannot name a rule: refused, not defaulted.
-    match with_manifest(&|m| m["e3cnn"]["output_convention"] = "svd_cross_vectors".into()).1 {
-        Err(ModelError::Unsupported { what, .. }) => {
-            assert!(what.contains("not an object"), "{what}")
-        }
-        other => panic!("a non-object convention must refuse the bundle, got {other:?}"),
-    }
+    let why =
+        refused(with_manifest(&|m| m["e3cnn"]["output_convention"] = "svd_cross_vectors".into()).1);
+    assert!(why.contains("is not an object"), "{why}");
 }
