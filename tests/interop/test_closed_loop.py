@@ -90,11 +90,23 @@ def test_closed_loop_scan_is_recorded_and_replays_identically(live, tmp_path, st
     stack = study["stacks"][0]
     assert [s["index"] for s in stack["slices"]] == list(range(SLICES))
     assert stack["extra_replies"] == 0
+    statuses = [s["status"] for s in stack["slices"]]
     for s in stack["slices"]:
-        assert s["status"] in ("OK", "LOW_CONFIDENCE", "FALLBACK", "ERROR")
+        assert s["status"] in ("OK", "LOW_CONFIDENCE", "FALLBACK"), statuses
         assert s["latency_ms"] > 0
         # A prescription is scored; a slice without one is not.
         assert (s["prescription"] is None) == (s["obliqueness_deg"] is None)
+    # ERROR is a reply with no pose at all (no estimate and no confirmed pose
+    # yet, an undecodable or out-of-plan navigator, an unknown session, a
+    # stopped worker): a working server never sends it on these well-formed
+    # navigators. test_dashboard.py scans the same phantom (seed 3, GA 30)
+    # for 12 slices, and the screenshot it wrote (docs/dashboard.png,
+    # preview-4) counts 12 of 12 OK; the demo (docs/repartition/demo-after.txt)
+    # gives 12 of 12, and each of the six coverage soaks
+    # (docs/soak/coverage-on-off-2026-12-25/) 120 of 120. At least half OK
+    # leaves room for a flagged estimate or two and still fails a server whose
+    # estimates are wrong (jumps: LOW_CONFIDENCE; misses: FALLBACK).
+    assert statuses.count("OK") >= (SLICES + 1) // 2, statuses
     assert (scan_out / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # The recording, read by an independent MCAP reader, holds every exchange.

@@ -143,9 +143,21 @@ def test_dashboard_follows_a_live_scan(default_server, tmp_path):
         sent_indices = [s["index"] for s in stack["slices"]]
         assert sent_indices == list(range(SLICES))
         assert stack["extra_replies"] == 0
+        statuses = [s["status"] for s in stack["slices"]]
         for s in stack["slices"]:
-            assert s["status"] in ("OK", "LOW_CONFIDENCE", "FALLBACK", "ERROR")
+            assert s["status"] in ("OK", "LOW_CONFIDENCE", "FALLBACK"), statuses
             assert s["latency_ms"] > 0
+        # ERROR is a reply with no pose at all (no estimate and no confirmed
+        # pose yet, an undecodable or out-of-plan navigator, an unknown
+        # session, a stopped worker): a working server never sends it on these
+        # well-formed navigators. This test wrote docs/dashboard.png
+        # (preview-4, this scan: seed 3, GA 30), whose counts read 12 of 12
+        # OK; the demo (docs/repartition/demo-after.txt) gives 12 of 12, and
+        # each of the six coverage soaks (docs/soak/coverage-on-off-2026-12-25/)
+        # 120 of 120. At least half OK leaves room for a flagged estimate or
+        # two and still fails a server whose estimates are wrong (jumps:
+        # LOW_CONFIDENCE; misses: FALLBACK).
+        assert statuses.count("OK") >= SLICES // 2, statuses
 
         # The page ends on the last navigator the client sent, views included.
         last = str(sent_indices[-1])
