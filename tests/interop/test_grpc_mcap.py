@@ -9,6 +9,7 @@ import time
 import urllib.request
 
 import grpc
+import pytest
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from prometheus_client.parser import text_string_to_metric_families
@@ -23,6 +24,8 @@ from conftest import Server, _binary
 
 K = 4
 THICKNESS, SPACING = 3.0, 3.5
+# The burst's first navigator: 96 x 96 x 64 voxels (2.4 MB), slow to estimate.
+BIG = (96, 96, 64)
 
 
 def navigator(pb2, session_id, k, dims=(24, 24, 16), spacing=6.0):
@@ -54,7 +57,17 @@ def vec(v):
     return np.array([v.x, v.y, v.z])
 
 
-def test_stream_session_matches_T_times_P(server, stubs):
+@pytest.fixture
+def one_worker_server(tmp_path):
+    """One worker (pinned, not left to the default) and no deadline shedding:
+    the conditions under which the burst below must supersede."""
+    s = Server(tmp_path, "[workers]\nthreads = 1\nreply_budget_ms = 0\n")
+    yield s
+    s.stop()
+
+
+def test_stream_session_matches_T_times_P(one_worker_server, stubs):
+    server = one_worker_server
     pb2, pb2_grpc = stubs
     with grpc.insecure_channel(server.target) as ch:
         stub = pb2_grpc.PoseFeedbackStub(ch)
@@ -99,11 +112,27 @@ def test_stream_session_matches_T_times_P(server, stubs):
             raise AssertionError("unknown session must be refused")
         except grpc.RpcError as e:
             assert e.code() == grpc.StatusCode.NOT_FOUND
-        # A burst faster than the workers: every navigator still gets exactly
-        # one reply; the waiting ones are superseded by the newest.
-        burst = list(stub.Stream(iter([navigator(pb2, sid, k) for k in range(K)])))
+        # A burst faster than the worker: every navigator still gets exactly
+        # one reply; the waiting ones are superseded by the newest. The rule
+        # (worker.rs, `submit`): a navigator that arrives while an older one
+        # of its session still waits for a worker replaces it, and the older
+        # is answered at once. Superseding is certain here: there is one
+        # worker, and the burst's navigator 0 is BIG (590k voxels, which its
+        # decode and preprocessing each pass over: its estimate took 0.24 to
+        # 0.6 s in five debug-build runs on a 2-core machine, a small one
+        # 0.03 s), while navigators 1..3 (36 KB each) follow it on the same
+        # stream at once. Either the worker has taken navigator 0 when 1
+        # arrives (then 1 waits behind that long estimate and 2 replaces it;
+        # what those runs gave: 1 and 2 superseded), or it has not (then 1
+        # replaces 0). No shedding (reply_budget_ms = 0) and a queue with room,
+        # so no navigator is answered unestimated for another reason.
+        first = navigator(pb2, sid, 0, dims=BIG, spacing=144.0 / BIG[0])
+        burst = list(stub.Stream(iter([first] + [navigator(pb2, sid, k) for k in range(1, K)])))
         assert sorted(r.index for r in burst) == list(range(K))
         superseded = [r for r in burst if "superseded" in r.reason]
+        assert superseded, [(r.index, r.reason) for r in burst]
+        # The newest is never superseded: nothing came after it.
+        assert all(r.index != K - 1 for r in superseded), [(r.index, r.reason) for r in burst]
         # The safety table: a superseded navigator keeps the session's last
         # confirmed pose (FALLBACK); without one it is an ERROR without a pose.
         # Only an OK reply confirms a pose, and this untrained model's
@@ -133,7 +162,8 @@ def test_stream_session_matches_T_times_P(server, stubs):
             assert schema.encoding == "protobuf"
             assert type(decoded).DESCRIPTOR.full_name == schema.name
             if channel.topic == "/navigator":
-                assert len(decoded.voxels) == 24 * 24 * 16 * 4 or decoded.dims[2] == 15
+                sizes = (24 * 24 * 16 * 4, BIG[0] * BIG[1] * BIG[2] * 4)
+                assert len(decoded.voxels) in sizes or decoded.dims[2] == 15
             if channel.topic == "/head_pose":
                 # The official Foxglove classes read our bytes the same way.
                 official = PoseInFrame.FromString(message.data)
