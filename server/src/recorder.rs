@@ -136,13 +136,24 @@ impl RecorderHooks {
     }
 }
 
+/// A file that can be forced to the disk (in tests, a double that counts).
+trait SyncData: Write + Seek {
+    fn sync_data(&mut self) -> std::io::Result<()>;
+}
+
+impl SyncData for File {
+    fn sync_data(&mut self) -> std::io::Result<()> {
+        File::sync_data(self)
+    }
+}
+
 /// The recording file: a flush with [`Fsync::Exchange`] reaches the disk.
-struct DiskFile {
-    file: File,
+struct DiskFile<F> {
+    file: F,
     fsync: Fsync,
 }
 
-impl Write for DiskFile {
+impl<F: SyncData> Write for DiskFile<F> {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         self.file.write(buf)
     }
@@ -156,7 +167,7 @@ impl Write for DiskFile {
     }
 }
 
-impl Seek for DiskFile {
+impl<F: SyncData> Seek for DiskFile<F> {
     fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
         self.file.seek(pos)
     }
@@ -627,8 +638,96 @@ mod permissions {
         assert_eq!(failures.get(), 1);
     }
 
+    /// A file in memory that counts the times it was forced to the disk.
+    struct CountingFile {
+        bytes: std::io::Cursor<Vec<u8>>,
+        syncs: Arc<AtomicUsize>,
+    }
+
+    impl Write for CountingFile {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            self.bytes.write(buf)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Seek for CountingFile {
+        fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+            self.bytes.seek(pos)
+        }
+    }
+
+    impl SyncData for CountingFile {
+        fn sync_data(&mut self) -> std::io::Result<()> {
+            self.syncs.fetch_add(1, Ordering::SeqCst);
+            Ok(())
+        }
+    }
+
+    /// How many times a recording of `exchanges` exchanges under `fsync` was
+    /// forced to the disk, read after each exchange: the writer is on its own
+    /// thread, so each count is awaited.
+    fn syncs_per_exchange(fsync: Fsync, exchanges: u32) -> Vec<usize> {
+        let syncs = Arc::new(AtomicUsize::new(0));
+        let file = CountingFile {
+            bytes: std::io::Cursor::new(Vec::new()),
+            syncs: syncs.clone(),
+        };
+        let rec = Recorder::create_on(
+            PathBuf::from("count.mcap"),
+            "count",
+            DiskFile { file, fsync },
+            RecorderHooks::unregistered(fsync),
+        )
+        .expect("recorder");
+        let settled = |want: usize| {
+            let t = std::time::Instant::now();
+            while syncs.load(Ordering::SeqCst) < want
+                && t.elapsed() < std::time::Duration::from_secs(10)
+            {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            // Give a stray extra sync the chance to show.
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            syncs.load(Ordering::SeqCst)
+        };
+        let mut seen = vec![settled(0)];
+        for index in 0..exchanges {
+            rec.navigator(&v1::Navigator {
+                index,
+                ..Default::default()
+            });
+            rec.prescription(&v1::Prescription {
+                index,
+                ..Default::default()
+            });
+            let last = *seen.last().unwrap_or(&0);
+            seen.push(settled(last + usize::from(fsync == Fsync::Exchange)));
+        }
+        rec.close(&v1::SessionEnded::default());
+        seen.push(syncs.load(Ordering::SeqCst));
+        seen
+    }
+
+    /// `fsync = "exchange"` forces the file to the disk once per exchange, as
+    /// its chunk closes (and once for the header); `"never"` never does.
     #[test]
-    fn with_fsync_per_exchange_every_flush_reaches_the_file() {
+    fn fsync_per_exchange_syncs_once_per_exchange_and_never_means_never() {
+        let exchange = syncs_per_exchange(Fsync::Exchange, 4);
+        // The header, then one per exchange; the close adds its own chunk's.
+        assert_eq!(&exchange[..5], &[1, 2, 3, 4, 5], "{exchange:?}");
+        assert!(
+            exchange[5] >= 6,
+            "the closing chunk is synced too: {exchange:?}"
+        );
+        let never = syncs_per_exchange(Fsync::Never, 4);
+        assert!(never.iter().all(|&n| n == 0), "{never:?}");
+    }
+
+    #[test]
+    fn a_recording_on_disk_with_fsync_per_exchange_is_whole() {
         let tmp = tempfile::tempdir().expect("tempdir");
         let rec = Recorder::create(
             tmp.path(),

@@ -844,6 +844,96 @@ mod tests {
         );
     }
 
+    /// A finished recording cut at every byte of its last two exchange
+    /// chunks and of what follows them (the closing chunk, the summary, the
+    /// footer): each prefix replays exactly the exchanges whose chunk is
+    /// whole, with the answers the whole file holds, and says it was cut.
+    #[test]
+    fn every_cut_in_the_last_two_exchange_chunks_keeps_exactly_the_whole_exchanges() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let r = Recorder::create(dir.path(), "cuts", counter()).expect("recorder");
+        r.session_started(&v1::SessionStarted {
+            session_id: "cuts".into(),
+            ..Default::default()
+        });
+        let exchanges = 5u32;
+        for k in 0..exchanges {
+            r.navigator(&v1::Navigator {
+                voxels: crate::recorder::full_disk::incompressible(600, u64::from(k)),
+                ..navigator(k)
+            });
+            r.prescription(&prescription(
+                k,
+                v1::Status::Ok,
+                Some(pose(f64::from(k), 1.0)),
+            ));
+        }
+        let path = r.path().to_path_buf();
+        r.close(&v1::SessionEnded::default());
+        let bytes = std::fs::read(&path).expect("read");
+        let whole = Recording::parse(&bytes, "cuts.mcap").expect("whole file");
+        assert_eq!(whole.exchanges.len(), exchanges as usize);
+
+        // Where each exchange's chunk ends: the chunk that holds its answer.
+        let summary = mcap::Summary::read(&bytes)
+            .expect("summary")
+            .expect("a finished file has a summary");
+        let mut chunks: Vec<(u64, u64)> = summary
+            .chunk_indexes
+            .iter()
+            .map(|c| (c.chunk_start_offset, c.chunk_start_offset + c.chunk_length))
+            .collect();
+        chunks.sort_unstable();
+        let mut answered_by_end = Vec::new();
+        for index in &summary.chunk_indexes {
+            let end = index.chunk_start_offset + index.chunk_length;
+            for m in summary.stream_chunk(&bytes, index).expect("chunk") {
+                let m = m.expect("message");
+                if m.channel.topic == "/prescription" {
+                    let p = v1::Prescription::decode(&m.data[..]).expect("prescription");
+                    answered_by_end.push((end, p.index));
+                }
+            }
+        }
+        assert_eq!(
+            answered_by_end.len(),
+            exchanges as usize,
+            "one answer per exchange"
+        );
+        let exchange_ends: Vec<u64> = {
+            let mut e: Vec<u64> = answered_by_end.iter().map(|&(end, _)| end).collect();
+            e.dedup();
+            e
+        };
+        assert_eq!(
+            exchange_ends.len(),
+            exchanges as usize,
+            "each exchange closes a chunk of its own"
+        );
+        let second_last_start = chunks
+            .iter()
+            .find(|&&(_, end)| end == exchange_ends[exchange_ends.len() - 2])
+            .map(|&(start, _)| start)
+            .expect("the second-to-last exchange's chunk");
+
+        for keep in second_last_start as usize..bytes.len() {
+            let cut = Recording::parse(&bytes[..keep], "cuts.mcap")
+                .unwrap_or_else(|e| panic!("cut at {keep}: {e}"));
+            assert!(cut.truncated.is_some(), "cut at {keep} not reported");
+            let want: Vec<u32> = answered_by_end
+                .iter()
+                .filter(|&&(end, _)| end as usize <= keep)
+                .map(|&(_, index)| index)
+                .collect();
+            let got: Vec<u32> = cut.exchanges.iter().map(|e| e.navigator.index).collect();
+            assert_eq!(got, want, "cut at {keep}");
+            for (a, b) in cut.exchanges.iter().zip(&whole.exchanges) {
+                assert_eq!(a.navigator, b.navigator, "cut at {keep}");
+                assert_eq!(a.recorded, b.recorded, "cut at {keep}");
+            }
+        }
+    }
+
     #[test]
     fn a_recording_reads_back_as_exchanges() {
         let dir = tempfile::tempdir().expect("tempdir");

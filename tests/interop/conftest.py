@@ -2,6 +2,7 @@
 grpcio-tools (an independent protobuf compiler), and a running `e3pose serve`."""
 import json
 import os
+import resource
 import shutil
 import signal
 import socket
@@ -66,7 +67,8 @@ def permissive_bundle(dst: Path) -> Path:
 
 
 class Server:
-    def __init__(self, tmp: Path, config_text: str = "", calibration: dict | None = None):
+    def __init__(self, tmp: Path, config_text: str = "", calibration: dict | None = None,
+                 file_size_limit: int | None = None):
         self.grpc_port = _free_port()
         self.http_port = _free_port()
         self.record_dir = tmp / "recordings"
@@ -86,6 +88,10 @@ class Server:
              "--record-dir", str(self.record_dir)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )
+        if file_size_limit is not None:
+            # `ulimit -f` for the server alone, set before any session opens a
+            # recording: a disk that fills at that size.
+            resource.prlimit(self.proc.pid, resource.RLIMIT_FSIZE, (file_size_limit, file_size_limit))
         deadline = time.time() + 60
         while time.time() < deadline:
             if self.proc.poll() is not None:

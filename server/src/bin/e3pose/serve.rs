@@ -37,6 +37,7 @@ async fn serve(
     model: Model,
     security: e3pose_server::security::Security,
 ) -> anyhow::Result<()> {
+    survive_the_file_size_limit();
     let running = e3pose_server::serve::start_secured(&cfg, model, security).await?;
     tracing::info!(grpc = %running.grpc_addr, http = %running.http_addr, "e3pose serving");
     let stop = running.stopper();
@@ -46,6 +47,31 @@ async fn serve(
         let _ = stop.send(true);
     });
     running.wait().await
+}
+
+/// A file-size limit (`ulimit -f`, systemd `LimitFSIZE`) would kill the
+/// daemon mid-exam with SIGXFSZ once a recording reached it. With the signal
+/// caught, the write fails instead (EFBIG), and the recorder stops that
+/// recording and says so, as it does for a full disk; every session goes on.
+fn survive_the_file_size_limit() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::from_raw(libc::SIGXFSZ)) {
+            Ok(mut limit) => {
+                tokio::spawn(async move {
+                    while limit.recv().await.is_some() {
+                        tracing::warn!(
+                            "a write reached the file-size limit (SIGXFSZ); that recording stops"
+                        );
+                    }
+                });
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot catch SIGXFSZ: a file-size limit would stop the server")
+            }
+        }
+    }
 }
 
 async fn shutdown_signal() {
