@@ -297,6 +297,10 @@ def test_a_front_back_flip_is_the_true_head_turned_about_e_z():
         assert not is_front_back_flip(truth @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)), truth)
 
 
+def angle_between_rotations_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(a.T @ b) - 1.0) / 2.0))))
+
+
 def e3pose_binary() -> Path:
     target = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
     exe = target / "debug" / "e3pose"
@@ -367,14 +371,53 @@ def test_tiny_models_train_export_and_load_in_rust(heads, tmp_path, monkeypatch)
     assert all(isinstance(r["flip"], bool) for r in per_volume)
     assert (tmp_path / "oracle" / "worst_cases.png").stat().st_size > 0
     assert "Front/back flips" in (tmp_path / "oracle" / "metrics.md").read_text()
+    # The errors reported are those of the estimate each row holds, against
+    # its volume's true axes (poses.csv), recomputed here in numpy: the angle
+    # of R_est^T R_true, the angle between matching columns, and a flip when
+    # the estimate is within 30° of the truth turned 180° about e_z.
+    truth = {s.frame_id: s.axes.numpy() for s in D.load_split(heads, "all")}
+    half_turn_z = np.diag([-1.0, -1.0, 1.0])
     for row in per_volume:
-        for model in ("default", "cnn"):
-            assert 0 <= row[f"rot_err_deg[{model}]"] <= 180
-            assert all(0 <= a <= 180 for a in row[f"axis_err_deg[{model}]"])
+        r, t = np.asarray(row["rotation_index"]).reshape(3, 3), truth[row["frame_id"]]
+        assert row["rot_err_deg[default]"] == pytest.approx(angle_between_rotations_deg(r, t), abs=1e-6)
+        cos = (r * t).sum(0) / (np.linalg.norm(r, axis=0) * np.linalg.norm(t, axis=0))
+        assert row["axis_err_deg[default]"] == pytest.approx(np.degrees(np.arccos(np.clip(cos, -1, 1))), abs=1e-6)
+        assert row["flip"] == (angle_between_rotations_deg(r, t @ half_turn_z) < 30)
         # two models on the same crop give different poses
         assert row["rot_err_deg[default]"] != row["rot_err_deg[cnn]"]
     metrics = (tmp_path / "oracle" / "metrics.md").read_text()
     assert "| cnn |" in metrics and "| e_x ° | e_y ° | e_z ° |" in metrics
+
+    # Known answers, whatever the trained weights: a network that outputs the
+    # true axes (as rows, e_x signed for the file's handedness, which the
+    # rotation rule then applies) scores 0° on the rotation and on every axis,
+    # under both rules; the ablation, made to output the truth turned 180°
+    # about e_z, scores 180°, axes (180°, 180°, 0°), and a front/back flip.
+    def noting_segment(self, sample):
+        self.sample = sample
+        return true_brain(self, sample)
+
+    def known_rows(self, crop, model=None):
+        t = self.sample.axes.double()
+        if model is not None and model is not self.e3cnn:
+            t = t @ torch.from_numpy(half_turn_z)
+        t = t.clone()
+        t[:, 0] *= float(torch.sign(torch.linalg.det(t)))
+        return t.T.contiguous()
+    monkeypatch.setattr(evaluate.Pipeline, "segment", noting_segment)
+    monkeypatch.setattr(evaluate.Pipeline, "rows", known_rows)
+    evaluate.main(["--data", str(heads), "--split", "all", "--bundle", str(bundle), "--out", str(tmp_path / "known"),
+                   "--ablation", f"cnn={tmp_path / 'cnn'}"])
+    per_volume = json.loads((tmp_path / "known" / "per_volume.json").read_text())
+    assert [r["status"] for r in per_volume] == ["ok"] * 6
+    for row in per_volume:
+        both_rules = [k for k in row if k.startswith("rot_err_deg[default")]
+        assert len(both_rules) == 2 and all(row[k] == pytest.approx(0, abs=1e-4) for k in both_rules), row
+        assert row["axis_err_deg[default]"] == pytest.approx([0, 0, 0], abs=1e-4)
+        assert row["flip"] is False
+        assert row["rot_err_deg[cnn]"] == pytest.approx(180, abs=1e-4)
+        assert row["axis_err_deg[cnn]"] == pytest.approx([180, 180, 0], abs=1e-4)
+        assert row["flip[cnn]"] is True
 
     out = subprocess.run([str(e3pose_binary()), "estimate", "--model", str(bundle), "--backend", "cpu",
                           str(heads / "images" / "h000.nii.gz")], capture_output=True, text=True, timeout=300)
