@@ -132,6 +132,12 @@ pub struct LimitsConfig {
     /// Most sessions open at once; StartSession beyond it is refused with
     /// RESOURCE_EXHAUSTED (each open session holds a recording file).
     pub max_sessions: usize,
+    /// Seconds a client may take to send an HTTP request's headers; a slower
+    /// one is disconnected.
+    pub http_header_timeout_s: f64,
+    /// HTTP connections open at once (dashboard streams included); more are
+    /// closed on arrival and counted.
+    pub http_max_connections: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -376,6 +382,8 @@ impl Default for LimitsConfig {
             max_message_mib: 64,
             max_voxels: e3pose_proto::convert::DEFAULT_MAX_VOXELS,
             max_sessions: crate::session::MAX_SESSIONS,
+            http_header_timeout_s: 10.0,
+            http_max_connections: 128,
         }
     }
 }
@@ -438,6 +446,18 @@ impl Config {
             return Err(ConfigError::Invalid(format!(
                 "limits.max_sessions must be 1..={}",
                 crate::session::MAX_SESSIONS
+            )));
+        }
+        let t = self.limits.http_header_timeout_s;
+        if !(t.is_finite() && (0.1..=600.0).contains(&t)) {
+            return Err(ConfigError::Invalid(format!(
+                "limits.http_header_timeout_s must be 0.1..=600 seconds, got {t}"
+            )));
+        }
+        if !(1..=4096).contains(&self.limits.http_max_connections) {
+            return Err(ConfigError::Invalid(format!(
+                "limits.http_max_connections must be 1..=4096, got {}",
+                self.limits.http_max_connections
             )));
         }
         if self.limits.max_message_mib == 0 || self.limits.max_message_mib > 1024 {

@@ -17,6 +17,7 @@ pub mod dashboard;
 pub mod estimate;
 pub mod grpc;
 pub mod http;
+pub mod http_listener;
 pub mod live;
 pub mod metrics;
 pub mod observers;

@@ -31,6 +31,8 @@ pub struct Metrics {
     pub coverage_missed: IntCounter,
     /// Coverage observer work per job ("observe", "query").
     pub coverage_seconds: HistogramVec,
+    /// HTTP connections closed on arrival: the listener held its maximum.
+    pub http_refused: IntCounter,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -135,6 +137,11 @@ impl Metrics {
             &["job"],
         )
         .expect("static metric");
+        let http_refused = IntCounter::new(
+            "http_connections_refused_total",
+            "HTTP connections closed on arrival because limits.http_max_connections were open",
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -152,6 +159,7 @@ impl Metrics {
             Box::new(pose_sources.clone()),
             Box::new(coverage_missed.clone()),
             Box::new(coverage_seconds.clone()),
+            Box::new(http_refused.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -173,6 +181,7 @@ impl Metrics {
             pose_sources,
             coverage_missed,
             coverage_seconds,
+            http_refused,
         }
     }
 

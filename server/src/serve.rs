@@ -192,18 +192,27 @@ pub async fn start_secured(
         let _ = http_stop.wait_for(|s| *s).await;
         dashboard.close();
     };
+    let limits = crate::http_listener::HttpLimits {
+        header_timeout: std::time::Duration::from_secs_f64(config.limits.http_header_timeout_s),
+        max_connections: config.limits.http_max_connections,
+    };
+    let refused = state.observers.metrics.http_refused.clone();
     let http: std::pin::Pin<Box<dyn std::future::Future<Output = std::io::Result<()>> + Send>> =
         match &security.tls {
-            Some(tls) => Box::pin(
-                axum::serve(TlsListener::new(http_listener, tls.http.clone())?, app)
-                    .with_graceful_shutdown(http_shutdown)
-                    .into_future(),
-            ),
-            None => Box::pin(
-                axum::serve(http_listener, app)
-                    .with_graceful_shutdown(http_shutdown)
-                    .into_future(),
-            ),
+            Some(tls) => Box::pin(crate::http_listener::serve(
+                TlsListener::new(http_listener, tls.http.clone())?,
+                app,
+                limits,
+                refused,
+                http_shutdown,
+            )),
+            None => Box::pin(crate::http_listener::serve(
+                http_listener,
+                app,
+                limits,
+                refused,
+                http_shutdown,
+            )),
         };
     let mut grpc_builder = tonic::transport::Server::builder();
     if let Some(tls) = &security.tls {

@@ -17,22 +17,54 @@ use support::{client_with_session, navigator, oracle_model};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
-const ROUTES: [&str; 6] = [
+/// Every route the listener serves (`http.rs`, `dashboard/http.rs`).
+const ROUTES: [&str; 10] = [
     "/healthz",
     "/readyz",
     "/metrics",
     "/dashboard",
+    "/dashboard/dashboard.js",
+    "/dashboard/dashboard.css",
+    "/dashboard/favicon.svg",
     "/dashboard/api/sessions",
+    "/dashboard/api/session/00000000-0000-4000-8000-000000000000",
     "/dashboard/events",
 ];
 
 async fn server(dir: &std::path::Path) -> Running {
+    server_with(dir, |_| {}).await
+}
+
+async fn server_with(dir: &std::path::Path, edit: impl FnOnce(&mut Config)) -> Running {
     let mut cfg = Config::default();
     cfg.listen.grpc = "127.0.0.1:0".parse().expect("addr");
     cfg.listen.http = "127.0.0.1:0".parse().expect("addr");
     cfg.recording.dir = dir.to_path_buf();
     cfg.workers.threads = 1;
+    edit(&mut cfg);
+    cfg.validate().expect("valid config");
     start(&cfg, oracle_model()).await.expect("server starts")
+}
+
+/// Whether the server closes `c` (end of stream or reset) within `limit`,
+/// having sent nothing but, at most, an error response.
+async fn closed_within(c: &mut TcpStream, limit: Duration) -> Result<String, String> {
+    let t = std::time::Instant::now();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 1024];
+    loop {
+        let left = limit.saturating_sub(t.elapsed());
+        match tokio::time::timeout(left, c.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => return Ok(String::from_utf8_lossy(&got).into_owned()),
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            Err(_) => {
+                return Err(format!(
+                    "still open after {limit:?}; sent {:?}",
+                    String::from_utf8_lossy(&got)
+                ));
+            }
+        }
+    }
 }
 
 /// Sends `request` and returns what came back before the server closed or
@@ -134,6 +166,20 @@ async fn abuse_of_the_http_listener_is_refused_and_nothing_else_is_disturbed() {
             "POST {route} with 8 MiB: {reply:?}"
         );
     }
+    for route in ["/healthz", "/readyz", "/metrics", "/dashboard/api/sessions"] {
+        let mut get = format!(
+            "GET {route} HTTP/1.1\r\nHost: x\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+            8 << 20
+        )
+        .into_bytes();
+        get.extend(std::iter::repeat_n(0u8, 8 << 20));
+        let reply = exchange(s.http_addr, &get).await;
+        assert_eq!(
+            status_of(&reply),
+            Some(200),
+            "GET {route} with 8 MiB: {reply:?}"
+        );
+    }
     still_healthy(&s, "8 MiB bodies on every route").await;
 
     // Unknown methods and paths, a request line of garbage, raw binary.
@@ -173,5 +219,132 @@ async fn abuse_of_the_http_listener_is_refused_and_nothing_else_is_disturbed() {
     tokio::time::timeout(Duration::from_secs(60), s.shutdown())
         .await
         .expect("shutdown with abusers connected")
+        .expect("clean shutdown");
+}
+
+/// A client that sends half a request and waits is disconnected once
+/// `limits.http_header_timeout_s` has passed; connections beyond
+/// `limits.http_max_connections` are closed on arrival and counted. While the
+/// listener is full the gRPC port serves a scan, and once the slow clients
+/// are cut off the listener answers again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_headers_are_cut_off_and_connections_beyond_the_cap_are_refused() {
+    const CAP: usize = 16;
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = server_with(dir.path(), |cfg| {
+        cfg.limits.http_header_timeout_s = 1.0;
+        cfg.limits.http_max_connections = CAP;
+    })
+    .await;
+    let refused = || s.state.observers.metrics.http_refused.get();
+
+    let mut slow = Vec::new();
+    for _ in 0..CAP {
+        let mut c = TcpStream::connect(s.http_addr).await.expect("connect");
+        c.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+            .await
+            .expect("partial write");
+        slow.push(c);
+    }
+    // Let the accept loop take all of them before the next knocks.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(refused(), 0, "the cap was not reached yet");
+    let mut extra = TcpStream::connect(s.http_addr).await.expect("connect");
+    let _ = extra
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await;
+    let reply = closed_within(&mut extra, Duration::from_millis(900))
+        .await
+        .expect("a connection beyond the cap is closed at once");
+    assert!(
+        reply.is_empty(),
+        "nothing is served beyond the cap: {reply:?}"
+    );
+    assert_eq!(refused(), 1);
+    scan_still_served(&s).await;
+
+    // Each slow client is cut off (hyper answers 408 or just closes).
+    for (i, c) in slow.iter_mut().enumerate() {
+        let reply = closed_within(c, Duration::from_secs(5))
+            .await
+            .unwrap_or_else(|e| panic!("slow client {i}: {e}"));
+        assert!(
+            reply.is_empty() || status_of(&reply) == Some(408),
+            "slow client {i}: {reply:?}"
+        );
+    }
+    still_healthy(&s, "the slow clients were cut off").await;
+    assert_eq!(refused(), 1);
+
+    // A kept-alive connection that goes quiet after a request is cut off too.
+    let mut idle = TcpStream::connect(s.http_addr).await.expect("connect");
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .expect("write");
+    let t = std::time::Instant::now();
+    let reply = closed_within(&mut idle, Duration::from_secs(5))
+        .await
+        .unwrap_or_else(|e| panic!("an idle kept-alive connection: {e}"));
+    assert_eq!(status_of(&reply), Some(200), "{reply:?}");
+    assert!(
+        t.elapsed() >= Duration::from_millis(900),
+        "closed after {:?}, before the timeout",
+        t.elapsed()
+    );
+
+    tokio::time::timeout(Duration::from_secs(60), s.shutdown())
+        .await
+        .expect("shutdown")
+        .expect("clean shutdown");
+}
+
+/// A dashboard client that opens the event stream and never reads it, while
+/// a long scan floods it with events: the scan is answered in full, and the
+/// listener keeps answering others.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dashboard_stream_that_is_never_read_holds_nothing_up() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = server(dir.path()).await;
+    // A small receive window, so that the stream backs up into the server:
+    // 120 navigators make about 5 MB of events (measured once by reading them
+    // all), beyond what this window and the server's send buffer hold.
+    let socket = tokio::net::TcpSocket::new_v4().expect("socket");
+    socket.set_recv_buffer_size(4096).expect("SO_RCVBUF");
+    let mut deaf = socket.connect(s.http_addr).await.expect("connect");
+    deaf.write_all(b"GET /dashboard/events HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .expect("write");
+    let slices = 120u32;
+    let (mut c, id) = client_with_session(&s, slices).await;
+    let grid = Grid::centred(
+        [64, 64, 40],
+        &Rotation3::identity().into_inner(),
+        [3.0; 3],
+        Point3::new(0.0, 0.0, 0.0),
+    )
+    .expect("grid");
+    let head = Pose::new(
+        Rotation3::from_euler_angles(0.2, -0.1, 0.4),
+        Vector3::new(2.0, -3.0, 1.0),
+    );
+    let volume = navigator(&grid, &head);
+    for k in 0..slices {
+        let p = tokio::time::timeout(
+            Duration::from_secs(30),
+            c.estimate(navigator_from_volume(&id, k, 3.0 * f64::from(k), &volume)),
+        )
+        .await
+        .unwrap_or_else(|_| panic!("navigator {k} not answered in 30 s"))
+        .expect("estimate")
+        .into_inner();
+        assert_eq!(p.index, k);
+        assert_ne!(p.status, v1::Status::Error as i32, "{k}: {}", p.reason);
+    }
+    still_healthy(&s, "120 navigators' events at a client that never reads").await;
+    scan_still_served(&s).await;
+    drop(deaf);
+    tokio::time::timeout(Duration::from_secs(60), s.shutdown())
+        .await
+        .expect("shutdown")
         .expect("clean shutdown");
 }
