@@ -292,6 +292,27 @@ async fn slow_headers_are_cut_off_and_connections_beyond_the_cap_are_refused() {
         t.elapsed()
     );
 
+    // The limit is on reading requests, not on answering them: a dashboard
+    // stream open for several timeouts still gets the next exchange.
+    let mut stream = TcpStream::connect(s.http_addr).await.expect("connect");
+    stream
+        .write_all(b"GET /dashboard/events HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .expect("write");
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    scan_still_served(&s).await;
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&got).contains("event: exchange") {
+        match tokio::time::timeout(Duration::from_secs(10), stream.read(&mut buf)).await {
+            Ok(Ok(n)) if n > 0 => got.extend_from_slice(&buf[..n]),
+            other => panic!(
+                "the stream ended or stalled ({other:?}) after {:?}",
+                String::from_utf8_lossy(&got)
+            ),
+        }
+    }
+
     tokio::time::timeout(Duration::from_secs(60), s.shutdown())
         .await
         .expect("shutdown")
