@@ -8,6 +8,8 @@ pub mod confidence;
 pub mod coverage;
 pub mod eye_stage;
 pub mod model;
+#[cfg(feature = "test-support")]
+pub mod oracle;
 pub mod pipeline;
 pub mod prescription;
 pub mod safety;
