@@ -31,6 +31,12 @@ impl Oracle {
     }
 }
 
+impl Default for Oracle {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 fn centroid(data: &Array3<f32>, keep: impl Fn(Vector3<f64>, f32) -> bool) -> Vector3<f64> {
     let (mut s, mut n) = (Vector3::zeros(), 0.0);
     for ((i, j, k), &v) in data.indexed_iter() {

@@ -5,11 +5,8 @@
 //! truncation, slow-loris, unknown ids) that are refused while the
 //! listener keeps serving.
 
-mod support;
-
 use std::net::SocketAddr;
 use std::path::Path;
-use std::sync::Arc;
 use std::time::Duration;
 
 use e3pose_client_sim::bridge_client::erti::{ErtiClient, ErtiOptions, PingReply};
@@ -18,11 +15,10 @@ use e3pose_client_sim::bridge_client::{SliceFrame, erti as erti_client};
 use e3pose_core::geometry::{Orientation, StackPlan, prescribe};
 use e3pose_core::nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use e3pose_core::{Grid, Pose, Volume};
-use e3pose_engine::model::Model;
+use e3pose_engine::oracle::{navigator, oracle_model};
 use e3pose_proto::v1;
 use e3pose_server::config::{Config, PlanSource};
 use e3pose_server::serve::{Running, start};
-use support::{Oracle, config, navigator};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -46,12 +42,7 @@ async fn server(record_dir: &Path, tweak: impl FnOnce(&mut Config)) -> Running {
     cfg.mrd.enabled = true;
     cfg.mrd.listen = any;
     tweak(&mut cfg);
-    let model = Model {
-        id: "oracle-test".into(),
-        preprocess: config(),
-        eye_stage: None,
-        factory: Arc::new(|| Ok(Box::new(Oracle::new()) as Box<dyn e3pose_kernels::Backend>)),
-    };
+    let model = oracle_model();
     start(&cfg, model).await.expect("server starts")
 }
 
