@@ -81,30 +81,89 @@ fn a_small_run_writes_the_report_with_the_expected_structure() {
         points[2]["orientation_bin"],
         serde_json::json!([0.0, 180.0])
     );
-    for p in points {
+    let navs = r["navigators"].as_array().expect("navigators");
+    for (i, p) in points.iter().enumerate() {
+        assert_eq!(p["index"], i as u64);
         let ms = p["methods"].as_array().expect("methods");
         assert_eq!(ms.len(), 4);
-        for m in ms {
+        let here: Vec<&serde_json::Value> =
+            navs.iter().filter(|n| n["point"] == i as u64).collect();
+        assert_eq!(here.len(), 2, "point {i}: two navigators");
+        for (m, name) in ms.iter().zip(&methods) {
+            assert_eq!(m["method"], *name, "{m}");
             assert_eq!(m["n"], 2, "{m}");
-            let failures = m["failures"].as_u64().expect("failures");
-            assert!(failures <= 2);
+            // The summary recomputed from this point's navigators: the
+            // failures counted, the statistics over the others.
+            let errors: Vec<Option<f64>> = here
+                .iter()
+                .map(|n| {
+                    let o = n["outcomes"]
+                        .as_array()
+                        .expect("outcomes")
+                        .iter()
+                        .find(|o| o["method"] == *name)
+                        .expect("method present");
+                    o["error_deg"].as_f64()
+                })
+                .collect();
+            let mut ok: Vec<f64> = errors.iter().flatten().copied().collect();
+            ok.sort_by(f64::total_cmp);
+            assert_eq!(m["failures"], (errors.len() - ok.len()) as u64, "{m}");
             // statistics exactly when something succeeded
-            assert_eq!(m["mean_deg"].is_null(), failures == 2, "{m}");
-            if let Some(mean) = m["mean_deg"].as_f64() {
-                assert!((0.0..=180.0).contains(&mean), "{m}");
-                assert!(m["sd_deg"].as_f64().is_some() && m["median_deg"].as_f64().is_some());
+            assert_eq!(m["mean_deg"].is_null(), ok.is_empty(), "{m}");
+            assert_eq!(m["sd_deg"].is_null(), ok.is_empty(), "{m}");
+            assert_eq!(m["median_deg"].is_null(), ok.is_empty(), "{m}");
+            if ok.is_empty() {
+                continue;
+            }
+            let k = ok.len() as f64;
+            let mean = ok.iter().sum::<f64>() / k;
+            // sample sd (n - 1), 0 for a single value; median of 1 or 2 values
+            let sd = if ok.len() == 1 {
+                0.0
+            } else {
+                (ok.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (k - 1.0)).sqrt()
+            };
+            let median = if ok.len() % 2 == 1 {
+                ok[ok.len() / 2]
+            } else {
+                (ok[ok.len() / 2 - 1] + ok[ok.len() / 2]) / 2.0
+            };
+            for (key, want) in [("mean_deg", mean), ("sd_deg", sd), ("median_deg", median)] {
+                let got = m[key].as_f64().expect(key);
+                assert!(
+                    (got - want).abs() <= 1e-9 * want.abs().max(1.0),
+                    "point {i} {name} {key}: {got} vs {want} from {ok:?}"
+                );
             }
         }
         // motion-blind never fails: it does not look at the image
         assert_eq!(ms[1]["failures"], 0);
     }
+    // The lesion points' mean drawn diameter is their navigators' mean: 0 mm
+    // exactly where no lesion was asked for; the other studies have none.
+    for (i, p) in points.iter().enumerate() {
+        let drawn: Vec<f64> = navs
+            .iter()
+            .filter(|n| n["point"] == i as u64)
+            .map(|n| n["effective_lesion_mm"].as_f64().expect("drawn lesion"))
+            .collect();
+        match p["study"].as_str() {
+            Some("lesion") => {
+                let got = p["effective_lesion_mm_mean"].as_f64().expect("lesion");
+                let want = drawn.iter().sum::<f64>() / drawn.len() as f64;
+                assert!((got - want).abs() <= 1e-9 * want.max(1.0), "{p}: {drawn:?}");
+            }
+            _ => assert!(p["effective_lesion_mm_mean"].is_null(), "{p}"),
+        }
+    }
+    assert_eq!(points[3]["effective_lesion_mm_mean"], 0.0);
     assert!(
         points[4]["effective_lesion_mm_mean"]
             .as_f64()
             .expect("lesion")
             > 0.0
     );
-    let navs = r["navigators"].as_array().expect("navigators");
     assert_eq!(navs.len(), 5 * 2);
     for n in navs {
         let outcomes = n["outcomes"].as_array().expect("outcomes");
