@@ -4,6 +4,9 @@
 use std::path::PathBuf;
 use std::process::Command;
 
+use e3pose_proto::convert::status_name;
+use e3pose_proto::v1;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
@@ -62,6 +65,79 @@ fn demo_runs_a_short_stack_and_keeps_its_summary_recording_and_scan_json() {
         bytes.starts_with(MAGIC) && bytes.ends_with(MAGIC),
         "not a finished MCAP file"
     );
+    // Read through: one /navigator and one /prescription per slice, in index
+    // order, and the prescriptions are what scan.json says the client got.
+    let session = stack["session_id"].as_str().expect("session_id");
+    let (mut navigators, mut prescriptions) = (Vec::new(), Vec::new());
+    let (mut started, mut ended) = (Vec::new(), Vec::new());
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("message");
+        match m.channel.topic.as_str() {
+            "/navigator" => navigators.push(decode::<v1::Navigator>(&m.data)),
+            "/prescription" => prescriptions.push(decode::<v1::Prescription>(&m.data)),
+            "/session" => started.push(decode::<v1::SessionStarted>(&m.data)),
+            "/session_end" => ended.push(decode::<v1::SessionEnded>(&m.data)),
+            _ => {}
+        }
+    }
+    assert_eq!(started.len(), 1);
+    assert_eq!(started[0].session_id, session);
+    assert_eq!(
+        started[0].model_id,
+        stack["model_id"].as_str().expect("model")
+    );
+    assert_eq!(ended.len(), 1);
+    assert_eq!((ended[0].navigators, ended[0].prescriptions), (3, 3));
+    assert_eq!(navigators.len(), slices.len(), "one /navigator per slice");
+    assert_eq!(
+        prescriptions.len(),
+        slices.len(),
+        "one /prescription per slice"
+    );
+    for (k, n) in navigators.iter().enumerate() {
+        assert_eq!((n.session_id.as_str(), n.index), (session, k as u32));
+    }
+    for ((k, p), s) in prescriptions.iter().enumerate().zip(slices) {
+        assert_eq!((p.session_id.as_str(), p.index), (session, k as u32));
+        assert_eq!(
+            status_name(p.status),
+            s["status"].as_str().expect("status"),
+            "slice {k}: {}",
+            p.reason
+        );
+        assert_eq!(p.reason, s["reason"].as_str().expect("reason"), "slice {k}");
+        // a recorded plane exactly when scan.json has a prescription, and
+        // the same plane (centre and normal)
+        assert_eq!(
+            p.next_plane.is_some(),
+            !s["prescription"].is_null(),
+            "slice {k}"
+        );
+        if let Some(plane) = &p.next_plane {
+            let xyz = |v: &Option<v1::Vec3>| {
+                let v = v.as_ref().expect("vector");
+                [v.x, v.y, v.z]
+            };
+            for (key, recorded) in [
+                ("origin", xyz(&plane.origin)),
+                ("normal", xyz(&plane.normal)),
+            ] {
+                let reported: Vec<f64> = s["prescription"][key]
+                    .as_array()
+                    .expect(key)
+                    .iter()
+                    .map(|c| c.as_f64().expect("coordinate"))
+                    .collect();
+                assert_eq!(reported.len(), 3, "slice {k} {key}");
+                for (a, b) in recorded.iter().zip(&reported) {
+                    assert!(
+                        (a - b).abs() < 1e-9,
+                        "slice {k} {key}: {recorded:?} vs {reported:?}"
+                    );
+                }
+            }
+        }
+    }
     let png = std::fs::read(out.path().join("trajectory.png")).expect("trajectory.png");
     assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
     // four panels of plotters charts, not blank
@@ -78,4 +154,8 @@ fn demo_runs_a_short_stack_and_keeps_its_summary_recording_and_scan_json() {
         .filter(|p| *p != [255, 255, 255])
         .count();
     assert!(inked > pixels.len() / 3 / 100, "trajectory.png is blank");
+}
+
+fn decode<M: prost::Message + Default>(data: &[u8]) -> M {
+    M::decode(data).expect("a recorded message decodes")
 }
