@@ -87,8 +87,52 @@ pub struct SoakReport {
     /// Link failures (connect, call, closed stream); timeouts count as lost replies.
     pub link_errors: u64,
     pub first_link_errors: Vec<String>,
+    /// The model every opened session ran on, as StartSessionResponse named
+    /// it (None when no session opened). Sessions on different models fail
+    /// the run ([`SoakError::MixedModels`]).
+    pub model_id: Option<String>,
+    /// Per scanner, in start order: the session the server opened and the
+    /// model it named for it.
+    pub session_models: Vec<SessionModel>,
     #[serde(skip)]
     pub latencies_ms: Vec<f64>,
+}
+
+/// One scanner's session and the model the server said it runs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct SessionModel {
+    /// The scanner's number, 0-based, in start order.
+    pub scanner: usize,
+    /// None: the session never opened (its link error is counted).
+    pub session_id: Option<String>,
+    pub model_id: Option<String>,
+}
+
+/// Why a soak gave no single report.
+#[derive(Debug, thiserror::Error)]
+pub enum SoakError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// The server answered sessions of one run with different models (a
+    /// reload mid-run, or several servers behind one address): the
+    /// latencies mix models. The report is kept, to be written and read.
+    #[error("the soak's sessions ran on different models: {}", describe_models(.models))]
+    MixedModels {
+        /// Model id → the scanners whose sessions reported it.
+        models: BTreeMap<String, Vec<usize>>,
+        report: Box<SoakReport>,
+    },
+}
+
+fn describe_models(models: &BTreeMap<String, Vec<usize>>) -> String {
+    models
+        .iter()
+        .map(|(m, scanners)| {
+            let list: Vec<String> = scanners.iter().map(usize::to_string).collect();
+            format!("{m:?} (scanners {})", list.join(", "))
+        })
+        .collect::<Vec<_>>()
+        .join(" vs ")
 }
 
 impl SoakReport {
@@ -127,6 +171,8 @@ pub fn navigator_pool(
 
 #[derive(Debug, Default)]
 struct SessionTally {
+    /// The session id and model id StartSession returned.
+    opened: Option<(String, String)>,
     ledger: ReplyLedger,
     latencies_ms: Vec<f64>,
     stages: BTreeMap<&'static str, Vec<f64>>,
@@ -207,7 +253,10 @@ async fn one_session<L: PoseLink>(
         })
         .await;
     let session = match opened {
-        Ok(o) => o.session_id,
+        Ok(o) => {
+            tally.opened = Some((o.session_id.clone(), o.model_id));
+            o.session_id
+        }
         Err(e) => {
             tally.link_errors.push(e.to_string());
             return tally;
@@ -256,12 +305,15 @@ async fn one_session<L: PoseLink>(
 
 /// Runs the soak. `connect` makes one link per simulated scanner; `on_reply`
 /// sees every answered request (for progress).
+///
+/// Fails with [`SoakError::MixedModels`] (the report inside) when the
+/// sessions that opened did not all report the same model.
 pub async fn run_soak<L, F, Fut>(
     connect: F,
     config: &SoakConfig,
     pool: Arc<Vec<v1::Navigator>>,
     on_reply: OnReply,
-) -> Result<SoakReport, SimError>
+) -> Result<SoakReport, SoakError>
 where
     L: PoseLink + 'static,
     F: Fn() -> Fut,
@@ -269,7 +321,7 @@ where
 {
     config.validate()?;
     if pool.is_empty() {
-        return Err(SimError::param("navigator pool", "is empty"));
+        return Err(SimError::param("navigator pool", "is empty").into());
     }
     let slots = Arc::new(tokio::sync::Semaphore::new(config.concurrency));
     let t0 = Instant::now();
@@ -286,20 +338,34 @@ where
         );
         tasks.spawn(async move {
             let _slot = slots.acquire_owned().await;
-            one_session(link.await, n, cfg, pool, stagger, on_reply).await
+            (
+                n,
+                one_session(link.await, n, cfg, pool, stagger, on_reply).await,
+            )
         });
     }
     let mut total = SessionTally::default();
     let mut stages: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
     let mut link_errors = Vec::new();
+    let mut session_models: Vec<SessionModel> = (0..config.sessions)
+        .map(|scanner| SessionModel {
+            scanner,
+            session_id: None,
+            model_id: None,
+        })
+        .collect();
     while let Some(done) = tasks.join_next().await {
-        let t = match done {
+        let (n, t) = match done {
             Ok(t) => t,
             Err(e) => {
                 link_errors.push(format!("session task failed: {e}"));
                 continue;
             }
         };
+        if let Some((session, model)) = t.opened {
+            session_models[n].session_id = Some(session);
+            session_models[n].model_id = Some(model);
+        }
         total.ledger.merge(t.ledger);
         total.latencies_ms.extend(t.latencies_ms);
         for (k, v) in t.stages {
@@ -316,7 +382,13 @@ where
         link_errors.extend(t.link_errors);
     }
     let wall_s = t0.elapsed().as_secs_f64();
-    Ok(SoakReport {
+    let mut models: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+    for s in &session_models {
+        if let Some(m) = &s.model_id {
+            models.entry(m.clone()).or_default().push(s.scanner);
+        }
+    }
+    let report = SoakReport {
         sessions: config.sessions,
         concurrency: config.concurrency,
         duration_s: config.duration.as_secs_f64(),
@@ -350,8 +422,19 @@ where
         ledger: total.ledger.report(),
         link_errors: link_errors.len() as u64,
         first_link_errors: link_errors.into_iter().take(5).collect(),
+        model_id: (models.len() == 1)
+            .then(|| models.keys().next().cloned())
+            .flatten(),
+        session_models,
         latencies_ms: total.latencies_ms,
-    })
+    };
+    if models.len() > 1 {
+        return Err(SoakError::MixedModels {
+            models,
+            report: Box::new(report),
+        });
+    }
+    Ok(report)
 }
 
 /// Why the server answered without estimating, from the reply's reason (the
@@ -374,6 +457,14 @@ pub fn report_text(r: &SoakReport) -> String {
         "soak: {} sessions ({} at a time), {} navigators each at TR {} s; {:.1} s wall\n",
         r.sessions, r.concurrency, r.slices_per_session, r.tr_s, r.wall_s
     );
+    match (
+        &r.model_id,
+        r.session_models.iter().any(|m| m.model_id.is_some()),
+    ) {
+        (Some(m), _) => s.push_str(&format!("model: {m}\n")),
+        (None, true) => s.push_str("model: MIXED (see session_models)\n"),
+        (None, false) => s.push_str("model: none (no session opened)\n"),
+    }
     s.push_str(&format!(
         "requests {}  replies {}  throughput {:.2}/s  over the {} ms budget: {}\n",
         r.requests, r.replies, r.throughput_per_s, r.budget_ms, r.over_budget

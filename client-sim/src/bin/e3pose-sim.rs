@@ -889,7 +889,7 @@ fn soak(
     no_record: bool,
     out: &std::path::Path,
 ) -> Result<bool> {
-    use e3pose_client_sim::soak::{SoakConfig, navigator_pool, report_text, run_soak};
+    use e3pose_client_sim::soak::{SoakConfig, SoakError, navigator_pool, report_text, run_soak};
     use std::sync::Arc;
     let config = SoakConfig {
         sessions,
@@ -919,7 +919,7 @@ fn soak(
     });
     let timeout = std::time::Duration::from_secs_f64(reply_timeout);
     let server = server.clone();
-    let report = runtime()?.block_on(run_soak(
+    let outcome = runtime()?.block_on(run_soak(
         move || {
             let server = server.clone();
             async move { e3pose_client_sim::link::GrpcLink::connect(server, timeout).await }
@@ -927,8 +927,20 @@ fn soak(
         &config,
         Arc::new(navigators),
         on_reply,
-    ))?;
+    ));
     bar.finish_and_clear();
+    // Sessions on different models: keep the report (it names each
+    // session's model), then fail.
+    let (report, mixed) = match outcome {
+        Ok(report) => (report, None),
+        Err(e) => {
+            let message = e.to_string();
+            match e {
+                SoakError::MixedModels { report, .. } => (*report, Some(message)),
+                other => return Err(other.into()),
+            }
+        }
+    };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let json = out.join("soak.json");
     std::fs::write(&json, serde_json::to_string_pretty(&report)?)
@@ -950,6 +962,9 @@ fn soak(
     let mut stdout = std::io::stdout();
     write!(stdout, "{}", report_text(&report))?;
     writeln!(stdout, "wrote {} and {}", json.display(), png.display())?;
+    if let Some(message) = mixed {
+        anyhow::bail!("{message}; {} names each session's model", json.display());
+    }
     Ok(report.passed())
 }
 
