@@ -52,6 +52,17 @@ fn demo_runs_a_short_stack_and_keeps_its_summary_recording_and_scan_json() {
             ["OK", "LOW_CONFIDENCE", "FALLBACK", "ERROR"].contains(&status),
             "{status}"
         );
+        // The shipped model finds a pose on every demo navigator; the one
+        // ERROR a working server may send here is a navigator shed
+        // unestimated under load (this test can share two cores with the
+        // rest of the suite) before the session had a pose to fall back on.
+        let reason = s["reason"].as_str().expect("reason");
+        assert!(
+            status != "ERROR"
+                || reason.starts_with("deadline")
+                || reason.starts_with("server overloaded"),
+            "slice {k}: ERROR that was not shed: {reason}"
+        );
         assert!(s["latency_ms"].as_f64().expect("latency") > 0.0);
         // A slice with a prescription is scored against the true head.
         assert_eq!(s["prescription"].is_null(), s["obliqueness_deg"].is_null());

@@ -152,32 +152,20 @@ async fn abuse_of_the_http_listener_is_refused_and_nothing_else_is_disturbed() {
 
     // An oversized body on every route: a POST is refused with 405 whatever
     // it carries, and a GET with a body is answered as a GET.
-    for route in ROUTES {
-        let mut post = format!(
-            "POST {route} HTTP/1.1\r\nHost: x\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+    let gets = ["/healthz", "/readyz", "/metrics", "/dashboard/api/sessions"];
+    let cases = ROUTES.iter().map(|r| ("POST", *r, 405));
+    for (method, route, want) in cases.chain(gets.iter().map(|r| ("GET", *r, 200))) {
+        let mut request = format!(
+            "{method} {route} HTTP/1.1\r\nHost: x\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
             8 << 20
         )
         .into_bytes();
-        post.extend(std::iter::repeat_n(0u8, 8 << 20));
-        let reply = exchange(s.http_addr, &post).await;
+        request.extend(std::iter::repeat_n(0u8, 8 << 20));
+        let reply = exchange(s.http_addr, &request).await;
         assert_eq!(
             status_of(&reply),
-            Some(405),
-            "POST {route} with 8 MiB: {reply:?}"
-        );
-    }
-    for route in ["/healthz", "/readyz", "/metrics", "/dashboard/api/sessions"] {
-        let mut get = format!(
-            "GET {route} HTTP/1.1\r\nHost: x\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-            8 << 20
-        )
-        .into_bytes();
-        get.extend(std::iter::repeat_n(0u8, 8 << 20));
-        let reply = exchange(s.http_addr, &get).await;
-        assert_eq!(
-            status_of(&reply),
-            Some(200),
-            "GET {route} with 8 MiB: {reply:?}"
+            Some(want),
+            "{method} {route} with 8 MiB: {reply:?}"
         );
     }
     still_healthy(&s, "8 MiB bodies on every route").await;
