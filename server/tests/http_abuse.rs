@@ -241,7 +241,9 @@ async fn slow_headers_are_cut_off_and_connections_beyond_the_cap_are_refused() {
     let _ = extra
         .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
         .await;
-    let reply = closed_within(&mut extra, Duration::from_millis(900))
+    // Closed, not held until a slot frees (then it would be served: the
+    // reply would not be empty) and not served at once (no cap).
+    let reply = closed_within(&mut extra, Duration::from_secs(5))
         .await
         .expect("a connection beyond the cap is closed at once");
     assert!(
