@@ -470,15 +470,34 @@ fn nobody_watching_means_no_dashboard_work() {
     // A subscriber turns the drawing on.
     let mut rx = dashboard.subscribe();
     run(2);
-    let exchange = rx.blocking_recv().expect("exchange event");
-    assert_eq!(exchange.kind, "exchange");
-    let slices = rx.blocking_recv().expect("slices event");
-    assert_eq!(slices.kind, "slices");
-    wait_until(|| dashboard.stats().slices_built == 1);
+    // Navigator 1's aftermath runs after its reply, so it can still be
+    // running when the subscriber arrives: its slices are then drawn and
+    // sent too (a browser that connects just after a reply sees it). Those
+    // are told apart by their index and counted; navigator 2 must give one
+    // exchange event and one slices event.
+    let index = |e: &e3pose_server::dashboard::Event| -> u64 {
+        let v: serde_json::Value = serde_json::from_str(&e.json).expect("event JSON");
+        v["index"].as_u64().expect("slices index")
+    };
+    let (mut exchanges, mut slices, mut late) = (0, 0, 0);
+    while exchanges < 1 || slices < 1 {
+        let e = rx.blocking_recv().expect("an event");
+        match e.kind {
+            "exchange" => exchanges += 1,
+            "slices" if index(&e) == 2 => slices += 1,
+            "slices" if index(&e) == 1 => late += 1,
+            // The coverage observer's own events, when it sends any.
+            "coverage" => {}
+            other => panic!("unexpected {other} event: {}", e.json),
+        }
+    }
+    assert_eq!((exchanges, slices), (1, 1));
+    assert!(late <= 1, "navigator 1's slices sent {late} times");
+    wait_until(|| dashboard.stats().slices_built == 1 + late);
     // And its leaving turns it off again.
     drop(rx);
     run(3);
-    assert_eq!(dashboard.stats().slices_built, 1);
-    assert_eq!(dashboard.stats().events_sent, 2);
+    assert_eq!(dashboard.stats().slices_built, 1 + late);
+    assert_eq!(dashboard.stats().events_sent, 2 + late);
     pool.shutdown();
 }
