@@ -138,6 +138,12 @@ pub struct LimitsConfig {
     /// HTTP connections open at once (dashboard streams included); more are
     /// closed on arrival and counted.
     pub http_max_connections: usize,
+    /// Seconds a gRPC client may take, once connected, to send its first
+    /// bytes (the HTTP/2 preface or a TLS ClientHello); a silent one is
+    /// disconnected.
+    pub grpc_first_byte_timeout_s: f64,
+    /// gRPC connections open at once; more are closed on arrival and counted.
+    pub grpc_max_connections: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -384,6 +390,8 @@ impl Default for LimitsConfig {
             max_sessions: crate::session::MAX_SESSIONS,
             http_header_timeout_s: 10.0,
             http_max_connections: 128,
+            grpc_first_byte_timeout_s: 10.0,
+            grpc_max_connections: 64,
         }
     }
 }
@@ -458,6 +466,18 @@ impl Config {
             return Err(ConfigError::Invalid(format!(
                 "limits.http_max_connections must be 1..=4096, got {}",
                 self.limits.http_max_connections
+            )));
+        }
+        let t = self.limits.grpc_first_byte_timeout_s;
+        if !(t.is_finite() && (0.1..=600.0).contains(&t)) {
+            return Err(ConfigError::Invalid(format!(
+                "limits.grpc_first_byte_timeout_s must be 0.1..=600 seconds, got {t}"
+            )));
+        }
+        if !(1..=4096).contains(&self.limits.grpc_max_connections) {
+            return Err(ConfigError::Invalid(format!(
+                "limits.grpc_max_connections must be 1..=4096, got {}",
+                self.limits.grpc_max_connections
             )));
         }
         if self.limits.max_message_mib == 0 || self.limits.max_message_mib > 1024 {

@@ -16,6 +16,7 @@ pub mod coverage;
 pub mod dashboard;
 pub mod estimate;
 pub mod grpc;
+pub mod grpc_listener;
 pub mod http;
 pub mod http_listener;
 pub mod live;

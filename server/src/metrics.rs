@@ -33,6 +33,8 @@ pub struct Metrics {
     pub coverage_seconds: HistogramVec,
     /// HTTP connections closed on arrival: the listener held its maximum.
     pub http_refused: IntCounter,
+    /// gRPC connections closed on arrival: the listener held its maximum.
+    pub grpc_refused: IntCounter,
 }
 
 /// Buckets from 1 ms to 2 s, dense around the 1 s budget.
@@ -142,6 +144,11 @@ impl Metrics {
             "HTTP connections closed on arrival because limits.http_max_connections were open",
         )
         .expect("static metric");
+        let grpc_refused = IntCounter::new(
+            "grpc_connections_refused_total",
+            "gRPC connections closed on arrival because limits.grpc_max_connections were open",
+        )
+        .expect("static metric");
         for c in [
             Box::new(stage_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(replies.clone()),
@@ -160,6 +167,7 @@ impl Metrics {
             Box::new(coverage_missed.clone()),
             Box::new(coverage_seconds.clone()),
             Box::new(http_refused.clone()),
+            Box::new(grpc_refused.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -182,6 +190,7 @@ impl Metrics {
             coverage_missed,
             coverage_seconds,
             http_refused,
+            grpc_refused,
         }
     }
 

@@ -7,7 +7,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use e3pose_proto::v1::pose_feedback_server::PoseFeedbackServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::app::{App, RecordingSettings};
 use crate::bridge::erti_net::{self, Erti};
@@ -229,6 +228,16 @@ pub async fn start_secured(
         security.token.clone(),
     )));
     log_security(&security, grpc_addr, http_addr);
+    let grpc_incoming = crate::grpc_listener::incoming(
+        grpc_listener,
+        crate::grpc_listener::GrpcLimits {
+            first_byte_timeout: std::time::Duration::from_secs_f64(
+                config.limits.grpc_first_byte_timeout_s,
+            ),
+            max_connections: config.limits.grpc_max_connections,
+        },
+        state.observers.metrics.grpc_refused.clone(),
+    );
     let task_state = state.clone();
     let task = tokio::spawn(async move {
         let mut grpc_stop = stop_rx;
@@ -237,7 +246,7 @@ pub async fn start_secured(
             .add_service(reflection)
             .add_service(reflection_v1alpha)
             .add_service(service)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
+            .serve_with_incoming_shutdown(grpc_incoming, async move {
                 let _ = grpc_stop.wait_for(|s| *s).await;
             });
         let (g, h) = tokio::join!(grpc, http);
