@@ -7,28 +7,10 @@ mod support;
 
 use std::time::{Duration, Instant};
 
-use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
-use e3pose_core::{Grid, Pose};
 use e3pose_proto::convert::navigator_from_volume;
 use e3pose_proto::v1;
-use support::{client_with_session, navigator, oracle_server};
-use tokio::io::AsyncReadExt;
+use support::{client_with_session, closed_within, oracle_server, plain_navigator};
 use tokio::net::TcpStream;
-
-/// Reads until the server closes `c` (end of stream or reset), or `limit`
-/// passes; what it sent before closing is returned.
-async fn closed_within(c: &mut TcpStream, limit: Duration) -> Result<Vec<u8>, String> {
-    let t = Instant::now();
-    let mut got = Vec::new();
-    let mut buf = [0u8; 1024];
-    loop {
-        match tokio::time::timeout(limit.saturating_sub(t.elapsed()), c.read(&mut buf)).await {
-            Ok(Ok(0)) | Ok(Err(_)) => return Ok(got),
-            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
-            Err(_) => return Err(format!("still open after {limit:?}")),
-        }
-    }
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn silent_grpc_connections_are_cut_off_and_the_cap_holds() {
@@ -76,28 +58,13 @@ async fn silent_grpc_connections_are_cut_off_and_the_cap_holds() {
     // Room again: a scanner connects and is served, and its connection,
     // which spoke at once, outlives the limit.
     let (mut c, id) = client_with_session(&s, 2).await;
-    let grid = Grid::centred(
-        [64, 64, 40],
-        &Rotation3::identity().into_inner(),
-        [3.0; 3],
-        Point3::new(0.0, 0.0, 0.0),
-    )
-    .expect("grid");
-    let head = Pose::new(
-        Rotation3::from_euler_angles(0.2, -0.1, 0.4),
-        Vector3::new(2.0, -3.0, 1.0),
-    );
+    let volume = plain_navigator();
     for k in 0..2 {
         if k == 1 {
             tokio::time::sleep(Duration::from_millis(1500)).await;
         }
         let p = c
-            .estimate(navigator_from_volume(
-                &id,
-                k,
-                3.0 * f64::from(k),
-                &navigator(&grid, &head),
-            ))
+            .estimate(navigator_from_volume(&id, k, 3.0 * f64::from(k), &volume))
             .await
             .unwrap_or_else(|e| panic!("navigator {k}: {e}"))
             .into_inner();

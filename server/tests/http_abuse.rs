@@ -7,13 +7,11 @@ mod support;
 
 use std::time::Duration;
 
-use e3pose_core::nalgebra::{Point3, Rotation3, Vector3};
-use e3pose_core::{Grid, Pose};
 use e3pose_proto::convert::navigator_from_volume;
 use e3pose_proto::v1;
 use e3pose_server::config::Config;
 use e3pose_server::serve::{Running, start};
-use support::{client_with_session, navigator, oracle_model};
+use support::{client_with_session, oracle_model, plain_navigator};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -46,25 +44,11 @@ async fn server_with(dir: &std::path::Path, edit: impl FnOnce(&mut Config)) -> R
     start(&cfg, oracle_model()).await.expect("server starts")
 }
 
-/// Whether the server closes `c` (end of stream or reset) within `limit`,
-/// having sent nothing but, at most, an error response.
+/// [`support::closed_within`], with what was sent as text.
 async fn closed_within(c: &mut TcpStream, limit: Duration) -> Result<String, String> {
-    let t = std::time::Instant::now();
-    let mut got = Vec::new();
-    let mut buf = [0u8; 1024];
-    loop {
-        let left = limit.saturating_sub(t.elapsed());
-        match tokio::time::timeout(left, c.read(&mut buf)).await {
-            Ok(Ok(0)) | Ok(Err(_)) => return Ok(String::from_utf8_lossy(&got).into_owned()),
-            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
-            Err(_) => {
-                return Err(format!(
-                    "still open after {limit:?}; sent {:?}",
-                    String::from_utf8_lossy(&got)
-                ));
-            }
-        }
-    }
+    support::closed_within(c, limit)
+        .await
+        .map(|got| String::from_utf8_lossy(&got).into_owned())
 }
 
 /// Sends `request` and returns what came back before the server closed or
@@ -105,19 +89,9 @@ async fn still_healthy(s: &Running, after: &str) {
 
 async fn scan_still_served(s: &Running) {
     let (mut c, id) = client_with_session(s, 2).await;
-    let grid = Grid::centred(
-        [64, 64, 40],
-        &Rotation3::identity().into_inner(),
-        [3.0; 3],
-        Point3::new(0.0, 0.0, 0.0),
-    )
-    .expect("grid");
-    let head = Pose::new(
-        Rotation3::from_euler_angles(0.2, -0.1, 0.4),
-        Vector3::new(2.0, -3.0, 1.0),
-    );
+    let volume = plain_navigator();
     let p = c
-        .estimate(navigator_from_volume(&id, 0, 0.0, &navigator(&grid, &head)))
+        .estimate(navigator_from_volume(&id, 0, 0.0, &volume))
         .await
         .expect("estimate")
         .into_inner();
@@ -327,18 +301,7 @@ async fn a_dashboard_stream_that_is_never_read_holds_nothing_up() {
         .expect("write");
     let slices = 120u32;
     let (mut c, id) = client_with_session(&s, slices).await;
-    let grid = Grid::centred(
-        [64, 64, 40],
-        &Rotation3::identity().into_inner(),
-        [3.0; 3],
-        Point3::new(0.0, 0.0, 0.0),
-    )
-    .expect("grid");
-    let head = Pose::new(
-        Rotation3::from_euler_angles(0.2, -0.1, 0.4),
-        Vector3::new(2.0, -3.0, 1.0),
-    );
-    let volume = navigator(&grid, &head);
+    let volume = plain_navigator();
     for k in 0..slices {
         let p = tokio::time::timeout(
             Duration::from_secs(30),

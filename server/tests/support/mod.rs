@@ -266,3 +266,44 @@ pub async fn client_with_session(
         .session_id;
     (c, id)
 }
+
+/// The abuse tests' navigator: the synthetic head, turned and shifted a
+/// little, on an axis-aligned 64 × 64 × 40 grid of 3 mm voxels.
+pub fn plain_navigator() -> Volume {
+    let grid = Grid::centred(
+        [64, 64, 40],
+        &Rotation3::identity().into_inner(),
+        [3.0; 3],
+        Point3::new(0.0, 0.0, 0.0),
+    )
+    .expect("grid");
+    let head = e3pose_core::Pose::new(
+        Rotation3::from_euler_angles(0.2, -0.1, 0.4),
+        Vector3::new(2.0, -3.0, 1.0),
+    );
+    navigator(&grid, &head)
+}
+
+/// Reads `c` until the server closes it (end of stream or reset) and gives
+/// what it sent before closing; an error if it is still open after `limit`.
+pub async fn closed_within(
+    c: &mut tokio::net::TcpStream,
+    limit: std::time::Duration,
+) -> Result<Vec<u8>, String> {
+    use tokio::io::AsyncReadExt;
+    let t = std::time::Instant::now();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 1024];
+    loop {
+        match tokio::time::timeout(limit.saturating_sub(t.elapsed()), c.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => return Ok(got),
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            Err(_) => {
+                return Err(format!(
+                    "still open after {limit:?}; sent {:?}",
+                    String::from_utf8_lossy(&got)
+                ));
+            }
+        }
+    }
+}
