@@ -456,29 +456,31 @@ impl Config {
                 crate::session::MAX_SESSIONS
             )));
         }
-        let t = self.limits.http_header_timeout_s;
-        if !(t.is_finite() && (0.1..=600.0).contains(&t)) {
-            return Err(ConfigError::Invalid(format!(
-                "limits.http_header_timeout_s must be 0.1..=600 seconds, got {t}"
-            )));
-        }
-        if !(1..=4096).contains(&self.limits.http_max_connections) {
-            return Err(ConfigError::Invalid(format!(
-                "limits.http_max_connections must be 1..=4096, got {}",
-                self.limits.http_max_connections
-            )));
-        }
-        let t = self.limits.grpc_first_byte_timeout_s;
-        if !(t.is_finite() && (0.1..=600.0).contains(&t)) {
-            return Err(ConfigError::Invalid(format!(
-                "limits.grpc_first_byte_timeout_s must be 0.1..=600 seconds, got {t}"
-            )));
-        }
-        if !(1..=4096).contains(&self.limits.grpc_max_connections) {
-            return Err(ConfigError::Invalid(format!(
-                "limits.grpc_max_connections must be 1..=4096, got {}",
-                self.limits.grpc_max_connections
-            )));
+        let l = &self.limits;
+        for (timeout_key, timeout_s, max_key, max) in [
+            (
+                "http_header_timeout_s",
+                l.http_header_timeout_s,
+                "http_max_connections",
+                l.http_max_connections,
+            ),
+            (
+                "grpc_first_byte_timeout_s",
+                l.grpc_first_byte_timeout_s,
+                "grpc_max_connections",
+                l.grpc_max_connections,
+            ),
+        ] {
+            if !(timeout_s.is_finite() && (0.1..=600.0).contains(&timeout_s)) {
+                return Err(ConfigError::Invalid(format!(
+                    "limits.{timeout_key} must be 0.1..=600 seconds, got {timeout_s}"
+                )));
+            }
+            if !(1..=4096).contains(&max) {
+                return Err(ConfigError::Invalid(format!(
+                    "limits.{max_key} must be 1..=4096, got {max}"
+                )));
+            }
         }
         if self.limits.max_message_mib == 0 || self.limits.max_message_mib > 1024 {
             return Err(ConfigError::Invalid(

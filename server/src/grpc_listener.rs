@@ -8,16 +8,17 @@
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
-use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Duration;
 
 use futures::Stream;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio::sync::OwnedSemaphorePermit;
 use tokio::time::Sleep;
 use tonic::transport::server::{Connected, TcpConnectInfo};
+
+use crate::connection_cap::ConnectionCap;
 
 /// What one client may hold of the gRPC listener.
 #[derive(Debug, Clone, Copy)]
@@ -37,40 +38,27 @@ pub fn incoming(
     limits: GrpcLimits,
     refused: prometheus::IntCounter,
 ) -> impl Stream<Item = io::Result<Guarded>> {
-    let permits = Arc::new(Semaphore::new(limits.max_connections));
-    futures::stream::unfold(
-        (listener, permits, refused),
-        move |(listener, permits, refused)| async move {
-            loop {
-                match listener.accept().await {
-                    Ok((io, _)) => match permits.clone().try_acquire_owned() {
-                        Ok(permit) => {
-                            let _ = io.set_nodelay(true);
-                            let guarded = Guarded {
-                                io,
-                                deadline: Some(Box::pin(tokio::time::sleep(
-                                    limits.first_byte_timeout,
-                                ))),
-                                _permit: permit,
-                            };
-                            return Some((Ok(guarded), (listener, permits, refused)));
-                        }
-                        Err(_) => {
-                            refused.inc();
-                            tracing::warn!(
-                                max = limits.max_connections,
-                                "gRPC connection refused: the listener holds its maximum of open connections"
-                            );
-                        }
-                    },
-                    Err(e) => {
-                        tracing::warn!(error = %e, "gRPC accept failed; retrying");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                    }
+    let cap = ConnectionCap::new("gRPC", limits.max_connections, refused);
+    futures::stream::unfold((listener, cap), move |(listener, cap)| async move {
+        loop {
+            match listener.accept().await {
+                Ok((io, _)) => {
+                    let Some(permit) = cap.admit() else { continue };
+                    let _ = io.set_nodelay(true);
+                    let guarded = Guarded {
+                        io,
+                        deadline: Some(Box::pin(tokio::time::sleep(limits.first_byte_timeout))),
+                        _permit: permit,
+                    };
+                    return Some((Ok(guarded), (listener, cap)));
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "gRPC accept failed; retrying");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             }
-        },
-    )
+        }
+    })
 }
 
 /// An accepted connection: it fails its reads once the first-byte limit has

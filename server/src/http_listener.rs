@@ -6,7 +6,6 @@
 //! client on the network; the gRPC port is a listener of its own either way.
 
 use std::future::Future;
-use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Router;
@@ -17,8 +16,9 @@ use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
 use hyper_util::service::TowerToHyperService;
-use tokio::sync::Semaphore;
 use tower::ServiceExt;
+
+use crate::connection_cap::ConnectionCap;
 
 /// What one client may hold of the HTTP listener.
 #[derive(Debug, Clone, Copy)]
@@ -46,7 +46,7 @@ where
     L: Listener,
     L::Io: Unpin,
 {
-    let permits = Arc::new(Semaphore::new(limits.max_connections));
+    let cap = ConnectionCap::new("HTTP", limits.max_connections, refused);
     let graceful = GracefulShutdown::new();
     let mut builder = auto::Builder::new(TokioExecutor::new());
     builder
@@ -60,12 +60,7 @@ where
             _ = &mut shutdown => break,
             accepted = listener.accept() => accepted,
         };
-        let Ok(permit) = permits.clone().try_acquire_owned() else {
-            refused.inc();
-            tracing::warn!(
-                max = limits.max_connections,
-                "HTTP connection refused: the listener holds its maximum of open connections"
-            );
+        let Some(permit) = cap.admit() else {
             drop(io);
             continue;
         };

@@ -11,6 +11,7 @@ pub mod bridge;
 pub mod check;
 pub mod cli;
 pub mod config;
+pub mod connection_cap;
 pub mod convert;
 pub mod coverage;
 pub mod dashboard;
