@@ -68,12 +68,19 @@ impl CoverageConfig {
     /// What is wrong with these settings (empty when they are usable).
     pub fn problems(&self) -> Vec<String> {
         let mut out = Vec::new();
+        // The brain grid spans the head at this spacing: a fine one would ask
+        // for more voxels than any machine has (0.01 mm: about 10^12).
+        if !(self.grid_mm.is_finite() && (0.5..=10.0).contains(&self.grid_mm)) {
+            out.push(format!(
+                "grid_mm must be in [0.5, 10], got {}",
+                self.grid_mm
+            ));
+        }
         let mut positive = |name: &str, v: f64, hi: f64| {
             if !(v.is_finite() && v > 0.0 && v <= hi) {
                 out.push(format!("{name} must be in (0, {hi}], got {v}"));
             }
         };
-        positive("grid_mm", self.grid_mm, 10.0);
         positive("in_plane_fov_mm", self.in_plane_fov_mm, 1000.0);
         positive("motion_deg", self.motion_deg, 180.0);
         positive("motion_mm", self.motion_mm, 100.0);

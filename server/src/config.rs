@@ -609,6 +609,8 @@ mod tests {
         assert_eq!((c.coverage.grid_mm, c.coverage.mask_navigators), (0.5, 2));
         for (toml, name) in [
             ("[coverage]\ngrid_mm = 0\n", "coverage.grid_mm"),
+            // A grid so fine it could not be allocated.
+            ("[coverage]\ngrid_mm = 0.01\n", "coverage.grid_mm"),
             (
                 "[coverage]\nmask_navigators = 0\n",
                 "coverage.mask_navigators",
