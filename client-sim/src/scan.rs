@@ -551,31 +551,23 @@ async fn reacquire<L: PoseLink>(
     let list = link
         .reacquisition(n as u32, previous_slice.as_ref().map(plane_to_wire))
         .await?;
-    let listed: Vec<u32> = list
+    // The server's list as this scan can use it: slices of its plan, at most N.
+    let (listed, reasons): (Vec<u32>, Vec<String>) = list
         .as_ref()
         .map(|l| {
             l.slices
                 .iter()
-                .map(|s| s.slice_index)
-                .filter(|j| (*j as usize) < k)
+                .filter(|s| (s.slice_index as usize) < k)
                 .take(n)
-                .collect()
-        })
-        .unwrap_or_default();
-    let reasons = list
-        .as_ref()
-        .map(|l| {
-            l.slices
-                .iter()
-                .take(listed.len())
                 .map(|s| {
-                    v1::ReacquireReason::try_from(s.reason)
+                    let reason = v1::ReacquireReason::try_from(s.reason)
                         .map_or("UNKNOWN", |r| {
                             r.as_str_name().trim_start_matches("REACQUIRE_REASON_")
                         })
-                        .to_string()
+                        .to_string();
+                    (s.slice_index, reason)
                 })
-                .collect()
+                .unzip()
         })
         .unwrap_or_default();
     // N distinct random slices (a partial Fisher-Yates shuffle).
@@ -635,12 +627,12 @@ async fn reacquire<L: PoseLink>(
         for (rule, slices) in rules.iter().enumerate() {
             if let Some(j) = slices.get(i) {
                 let world = stack.plan.slices[*j as usize].transformed(&pose);
-                if rule == 0 || listed.len() <= i {
-                    previous_slice = Some(world);
-                }
                 landed[rule].push(world.transformed(&head_from_world));
             }
         }
+        // What the scanner acquired after this navigator: the slice it asked
+        // about (the server's, or the random one where the list ran out).
+        previous_slice = Some(stack.plan.slices[index as usize].transformed(&pose));
     }
     Ok(Reacquisition {
         count: n,
