@@ -237,9 +237,9 @@ impl SessionCoverage {
         self.navigators.push(nav);
     }
 
-    /// Counts a navigator whose observation never arrived.
-    pub fn missed(&mut self) {
-        self.missed += 1;
+    /// Counts navigators whose observations never arrived.
+    pub fn add_missed(&mut self, navigators: usize) {
+        self.missed += navigators;
     }
 
     /// Adds one trusted navigator's brain mask to the vote.
@@ -718,6 +718,16 @@ mod tests {
             Rotation3::from_euler_angles(0.3, -0.2, 0.9),
             Vector3::new(10.0, -25.0, 40.0),
         )
+    }
+
+    #[test]
+    fn navigators_the_observer_missed_are_named_in_the_list() {
+        let mut c = session_where(|k, _| k != 5);
+        assert!(!c.reacquisition(3, None).note.contains("not accounted"));
+        c.add_missed(1);
+        c.add_missed(2);
+        let note = c.reacquisition(3, None).note;
+        assert!(note.contains("3 navigators were not accounted"), "{note}");
     }
 
     #[test]

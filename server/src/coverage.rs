@@ -123,11 +123,11 @@ impl CoverageObserver {
             observation,
             brain,
         };
+        // Counted without the coverage lock, which the observer may hold for
+        // a whole snapshot: the reply path never waits on it.
         if let Err(TrySendError::Full(Job::Observe { session, .. })) = self.tx.try_send(job) {
             self.metrics.coverage_missed.inc();
-            if let Some(c) = &session.coverage {
-                c.lock().missed();
-            }
+            session.note_coverage_missed();
         }
     }
 
@@ -173,6 +173,7 @@ fn run(rx: Receiver<Job>, sinks: Sinks) {
                 let Some(c) = &session.coverage else { continue };
                 let t = Instant::now();
                 let mut c = c.lock();
+                c.add_missed(session.take_coverage_missed());
                 if let Some(b) = &brain {
                     c.add_brain(b);
                     session.set_wants_brain(c.wants_brain());
@@ -198,7 +199,11 @@ fn run(rx: Receiver<Job>, sinks: Sinks) {
             } => {
                 let Some(c) = &session.coverage else { continue };
                 let t = Instant::now();
-                let list = c.lock().reacquisition(count, last_slice.as_ref());
+                let list = {
+                    let mut c = c.lock();
+                    c.add_missed(session.take_coverage_missed());
+                    c.reacquisition(count, last_slice.as_ref())
+                };
                 metrics
                     .coverage_seconds
                     .with_label_values(&["query"])

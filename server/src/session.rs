@@ -46,6 +46,9 @@ pub struct Session {
     /// The brain still wants trusted masks (mirrors the coverage state, so
     /// the workers copy a mask only when it will be used).
     wants_brain: AtomicBool,
+    /// Observations the coverage observer could not take (its queue was
+    /// full), counted here without its lock and handed over by its thread.
+    coverage_missed: AtomicU32,
 }
 
 static OPENED: AtomicU64 = AtomicU64::new(0);
@@ -75,6 +78,7 @@ impl Session {
             claimed: AtomicBool::new(false),
             coverage: None,
             wants_brain: AtomicBool::new(false),
+            coverage_missed: AtomicU32::new(0),
         }
     }
 
@@ -91,6 +95,16 @@ impl Session {
 
     pub fn set_wants_brain(&self, wants: bool) {
         self.wants_brain.store(wants, Ordering::Relaxed);
+    }
+
+    /// One observation the coverage observer could not take.
+    pub fn note_coverage_missed(&self) {
+        self.coverage_missed.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// The observations missed since the last call.
+    pub fn take_coverage_missed(&self) -> usize {
+        self.coverage_missed.swap(0, Ordering::Relaxed) as usize
     }
 
     /// Marks the session as a bridge's; false if another already had it.
