@@ -556,7 +556,7 @@ pub struct FlipLink<L> {
     injection: FlipInjection,
     injected: Vec<u32>,
     /// Indices already sent.
-    seen: Vec<u32>,
+    seen: std::collections::HashSet<u32>,
 }
 
 impl<L> FlipLink<L> {
@@ -565,7 +565,7 @@ impl<L> FlipLink<L> {
             inner,
             injection,
             injected: Vec::new(),
-            seen: Vec::new(),
+            seen: std::collections::HashSet::new(),
         }
     }
 
@@ -590,8 +590,7 @@ impl<L: PoseLink> PoseLink for FlipLink<L> {
     async fn exchange(&mut self, navigator: v1::Navigator) -> Result<v1::Prescription, LinkError> {
         // Only a navigator's first send is a candidate: a re-acquisition
         // navigator of the same slice goes out as it is.
-        let first = !self.seen.contains(&navigator.index);
-        self.seen.push(navigator.index);
+        let first = self.seen.insert(navigator.index);
         let navigator = if first && self.injection.flips(navigator.index) {
             self.injected.push(navigator.index);
             half_turned_navigator(navigator)

@@ -32,7 +32,8 @@ pub struct AxisEstimate {
 }
 
 /// How the three predicted axes become a rotation. The bundle names it
-/// (`e3cnn.output_convention.rotation`, BUNDLE.md 5.4).
+/// (`e3cnn.output_convention.rotation`, BUNDLE.md 5.4; the names are read by
+/// `e3pose_kernels::manifest::RotationRuleName`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum RotationRule {
     /// The method's rule: all three axes, the sign of e_x chosen for det = +1.
@@ -42,22 +43,6 @@ pub enum RotationRule {
     /// network whose pseudovector is its weakest output; the vectors then
     /// decide the whole frame.
     SvdCrossVectors,
-}
-
-impl RotationRule {
-    /// The rule's name in a bundle manifest.
-    pub fn manifest_name(self) -> &'static str {
-        match self {
-            Self::SvdPseudovectorSign => "svd_pseudovector_sign",
-            Self::SvdCrossVectors => "svd_cross_vectors",
-        }
-    }
-
-    pub fn from_manifest_name(name: &str) -> Option<Self> {
-        [Self::SvdPseudovectorSign, Self::SvdCrossVectors]
-            .into_iter()
-            .find(|r| r.manifest_name() == name)
-    }
 }
 
 /// [`rotation_from_axes`] under `rule`. The norms reported are always the raw
@@ -237,17 +222,6 @@ mod tests {
             ),
             Err(AxisError::Degenerate { axis: "e_y", .. })
         ));
-    }
-
-    #[test]
-    fn rule_names_round_trip() {
-        for r in [
-            RotationRule::SvdPseudovectorSign,
-            RotationRule::SvdCrossVectors,
-        ] {
-            assert_eq!(RotationRule::from_manifest_name(r.manifest_name()), Some(r));
-        }
-        assert_eq!(RotationRule::from_manifest_name("svd"), None);
     }
 
     #[test]

@@ -159,8 +159,7 @@ pub const CONVENTION_ROW_IRREPS: [&str; 3] = ["1e", "1o", "1o"];
 
 /// The rule that turns the three output axes into a rotation (`BUNDLE.md`
 /// §5.4), by its manifest name; a bundle naming another is refused at load.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum RotationRuleName {
     /// `svd_pseudovector_sign`: the method's rule (the default).
     #[default]
@@ -283,12 +282,6 @@ impl OutputConvention {
     /// The convention as the manifest wrote it (`null` when absent).
     pub fn as_json(&self) -> &serde_json::Value {
         &self.raw
-    }
-}
-
-impl std::fmt::Display for OutputConvention {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        self.raw.fmt(f)
     }
 }
 
