@@ -7,12 +7,17 @@ use ndarray::Array3;
 use crate::backend::{Backend, BackendKind, KernelError, RawAxes, Segmentation};
 use crate::bundle::Bundle;
 use crate::cpu::CpuBackend;
-use crate::gpu::{AdapterPolicy, AdapterSummary, GpuBackend};
+use crate::gpu::{AdapterPolicy, AdapterSummary, GpuBackend, GpuDevice};
 
 /// The GPU backend with the CPU behind it: a device error, device loss or
 /// panic inside the GPU path at run time answers that call (and every later
 /// one) on the CPU, and leaves a notice for the caller to flag the reply.
 /// Input errors (shape, non-finite values) are not device failures.
+///
+/// The GPU device may be shared with other workers' backends: when it is
+/// lost, each of them falls back on its own next call (the loss is the
+/// device's, so every one sees [`KernelError::DeviceLost`]) and none touches
+/// the dead device again.
 #[derive(Debug)]
 pub struct GpuWithFallback {
     gpu: Option<Box<GpuBackend>>,
@@ -22,10 +27,26 @@ pub struct GpuWithFallback {
 }
 
 impl GpuWithFallback {
+    /// On a device of its own (a one-off; a server shares one, see [`Self::on_device`]).
     pub fn new(bundle: &Bundle, policy: AdapterPolicy) -> Result<Self, KernelError> {
+        Self::on_device(bundle, &GpuDevice::open(policy)?)
+    }
+
+    /// On a shared `device`.
+    pub fn on_device(bundle: &Bundle, device: &GpuDevice) -> Result<Self, KernelError> {
+        Self::with_cpu(bundle, device, CpuBackend::new(bundle))
+    }
+
+    /// On `device`, with `cpu`, which must be built from the same `bundle`
+    /// (a copy sharing its weights, see [`crate::EngineFactory`]).
+    pub(crate) fn with_cpu(
+        bundle: &Bundle,
+        device: &GpuDevice,
+        cpu: CpuBackend,
+    ) -> Result<Self, KernelError> {
         Ok(Self {
-            gpu: Some(Box::new(GpuBackend::new(bundle, policy)?)),
-            cpu: CpuBackend::new(bundle),
+            gpu: Some(Box::new(GpuBackend::on_device(bundle, device)?)),
+            cpu,
             failure: None,
             notice: None,
         })

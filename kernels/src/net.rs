@@ -3,6 +3,8 @@
 //! schedule and the buffer plan come from [`crate::plan`] (the lowering the
 //! GPU shares); this backend fuses everything the plan offers.
 
+use std::sync::Arc;
+
 use crate::bundle::{Bundle, Weights};
 use crate::conv::{Algorithm, ConvOp, ConvOpScratch, ConvSpec, Epilogue};
 use crate::graph::{E3Graph, E3Node, Graph, MAX_INPUTS, Node, UnetGraph, UnetNode, ValueInfo};
@@ -111,7 +113,9 @@ enum UnetOpC {
 #[derive(Debug, Clone)]
 pub struct UNet {
     graph: Graph<UnetNode>,
-    ops: Vec<UnetOpC>,
+    /// Packed weights and op parameters: immutable once built, so clones
+    /// (one per worker) share them and own only their buffers.
+    ops: Arc<[UnetOpC]>,
     /// The fused schedule run without an observer (see [`UnetStep`]).
     steps: Vec<UnetStep>,
     slots: Slots,
@@ -285,7 +289,8 @@ enum E3OpC {
 #[derive(Debug, Clone)]
 pub struct E3Cnn {
     graph: Graph<E3Node>,
-    ops: Vec<E3OpC>,
+    /// Shared by clones, as the U-Net's.
+    ops: Arc<[E3OpC]>,
     /// The fused schedule run without an observer (see [`E3Step`]).
     steps: Vec<E3Step>,
     slots: Slots,
@@ -556,5 +561,29 @@ impl E3Cnn {
             }
         }
         result
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn copies_share_the_packed_weights_and_not_the_buffers() {
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../train/fixtures/golden/tiny");
+        let bundle = Bundle::load(&dir).expect("golden tiny bundle loads");
+        let (unet, e3) = (UNet::new(&bundle), E3Cnn::new(&bundle));
+        let (mut unet2, mut e32) = (unet.clone(), e3.clone());
+        assert!(Arc::ptr_eq(&unet.ops, &unet2.ops));
+        assert!(Arc::ptr_eq(&e3.ops, &e32.ops));
+        // Running a copy leaves the original's buffers alone.
+        let n: usize = unet.input_dims().iter().product();
+        unet2.forward(&vec![0.5; n], None);
+        let s = e3.input_size();
+        e32.forward(&vec![0.5; s * s * s], None);
+        assert!(unet.slots.bufs.iter().flatten().all(|&v| v == 0.0));
+        assert!(e3.slots.bufs.iter().flatten().all(|&v| v == 0.0));
+        assert!(unet2.slots.bufs.iter().flatten().any(|&v| v != 0.0));
     }
 }

@@ -8,13 +8,14 @@
 
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use e3pose_kernels::conv::{ConvOp, ConvSpec};
 use e3pose_kernels::gpu::conv::TileShape;
 use e3pose_kernels::gpu::{self, shaders};
 use e3pose_kernels::{
-    AdapterPolicy, Backend, BackendKind, Bundle, CpuBackend, E3Cnn, Engine, GpuBackend,
-    KernelError, UNet,
+    AdapterPolicy, Backend, BackendKind, Bundle, CpuBackend, E3Cnn, Engine, EngineFactory,
+    GpuBackend, GpuDevice, KernelError, UNet,
 };
 use ndarray::Array3;
 
@@ -340,4 +341,192 @@ fn convolutions_match_cpu_across_shapes() {
         eprintln!("k={k} {c_in}->{c_out} {dims:?} elu={elu}: rel err {e:.2e}");
         assert!(e <= MAX_REL, "case {case}: conv off by {e:.3e}");
     }
+}
+
+/// The GPU answer of `engine` for the U-Net and the E3CNN against the CPU's
+/// for inputs of `seed`, at the parity tolerance.
+fn matches_cpu(engine: &mut Engine, bundle: &Bundle, seed: u64) {
+    let x = cube(bundle.unet_input_dims(), seed);
+    let a = engine.segment(&x).expect("GPU segments");
+    let b = CpuBackend::new(bundle).segment(&x).expect("CPU segments");
+    let e = rel_err(
+        a.probabilities.as_slice().expect("standard"),
+        b.probabilities.as_slice().expect("standard"),
+    );
+    assert!(e <= MAX_REL, "seed {seed}: probabilities off by {e:.3e}");
+    let s = bundle.e3cnn_input_size();
+    let c = cube([s; 3], seed + 10);
+    let a = engine.rotation_axes(&c).expect("GPU E3CNN");
+    let b = CpuBackend::new(bundle)
+        .rotation_axes(&c)
+        .expect("CPU E3CNN");
+    let fa: Vec<f32> = [a.e_x, a.e_y, a.e_z].concat();
+    let fb: Vec<f32> = [b.e_x, b.e_y, b.e_z].concat();
+    let e = rel_err(&fa, &fb);
+    assert!(e <= MAX_REL, "seed {seed}: axes {fa:?} vs {fb:?}");
+}
+
+fn shared_device_of(engine: &mut Engine) -> GpuDevice {
+    let Engine::Gpu(inner) = engine else {
+        panic!("not a GPU engine");
+    };
+    inner.gpu().expect("GPU still in use").device().clone()
+}
+
+/// The factory every worker builds its engine through (engine's `Model`):
+/// `None` where a developer machine has no adapter.
+fn gpu_factory(bundle: &Arc<Bundle>) -> Option<(EngineFactory, Engine)> {
+    let factory = EngineFactory::new(BackendKind::Gpu, bundle.clone());
+    match factory.engine() {
+        Ok(e) => Some((factory, e)),
+        Err(e) if !adapter_required(&e) => None,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// Workers built from one factory, on their own threads at once (building
+/// and running), share one device and one pipeline cache, and each still
+/// answers as the CPU does.
+#[test]
+fn workers_share_one_device_and_run_concurrently() {
+    let bundle = Arc::new(tiny());
+    let Some((factory, mut first)) = gpu_factory(&bundle) else {
+        return;
+    };
+    let slot = factory
+        .device_slot()
+        .expect("a GPU factory has a device slot");
+    let device = slot.current().expect("opened by the first engine");
+    assert!(shared_device_of(&mut first).same_device(&device));
+    let compiled = device.pipelines_compiled();
+    assert!(compiled > 0);
+    let workers = 3;
+    let engines: Vec<Engine> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
+                let (factory, bundle) = (&factory, &bundle);
+                s.spawn(move || {
+                    let mut engine = factory.engine().expect("engine on the shared device");
+                    for round in 0..2 {
+                        matches_cpu(&mut engine, bundle, 20 + 2 * w + round);
+                    }
+                    engine
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("worker thread"))
+            .collect()
+    });
+    assert_eq!(slot.opened(), 1, "one device for {} workers", workers + 1);
+    assert_eq!(
+        device.pipelines_compiled(),
+        compiled,
+        "later workers compiled pipelines again"
+    );
+    for mut e in engines {
+        assert_eq!(e.kind(), BackendKind::Gpu);
+        assert!(e.take_fallback_notice().is_none());
+        assert!(shared_device_of(&mut e).same_device(&device));
+    }
+    // The first worker, idle meanwhile, still answers.
+    matches_cpu(&mut first, &bundle, 40);
+}
+
+/// Two backends on one device, outside any factory, from two threads at once.
+#[test]
+fn backends_on_one_device_run_concurrently_from_two_threads() {
+    let bundle = tiny();
+    let device = match GpuDevice::open(AdapterPolicy::Any) {
+        Ok(d) => d,
+        Err(e) if !adapter_required(&e) => return,
+        Err(e) => panic!("{e}"),
+    };
+    let mut a = Engine::gpu_on(&bundle, &device).expect("first backend");
+    let compiled = device.pipelines_compiled();
+    let mut b = Engine::gpu_on(&bundle, &device).expect("second backend");
+    assert_eq!(device.pipelines_compiled(), compiled);
+    std::thread::scope(|s| {
+        let bundle = &bundle;
+        let ta = s.spawn(move || {
+            for seed in [50, 51, 52] {
+                matches_cpu(&mut a, bundle, seed);
+            }
+        });
+        let tb = s.spawn(move || {
+            for seed in [60, 61, 62] {
+                matches_cpu(&mut b, bundle, seed);
+            }
+        });
+        ta.join().expect("thread a");
+        tb.join().expect("thread b");
+    });
+}
+
+/// The shared device lost: every engine on it answers on the CPU, each
+/// reporting the device loss once, and none uses the GPU again; an engine
+/// built afterwards gets a freshly opened device instead of the dead one.
+#[test]
+fn losing_the_shared_device_fails_every_worker_over_to_the_cpu() {
+    let bundle = Arc::new(tiny());
+    let Some((factory, first)) = gpu_factory(&bundle) else {
+        return;
+    };
+    let mut engines = vec![first];
+    for _ in 0..2 {
+        engines.push(factory.engine().expect("engine on the shared device"));
+    }
+    let slot = factory.device_slot().expect("device slot");
+    let device = slot.current().expect("opened");
+    let x = cube(bundle.unet_input_dims(), 70);
+    let want = CpuBackend::new(&bundle).segment(&x).expect("CPU segments");
+    engines[0].segment(&x).expect("GPU segments");
+    device.simulate_loss();
+    assert!(device.is_lost());
+    for (i, e) in engines.iter_mut().enumerate() {
+        let got = e.segment(&x).expect("answered by the CPU");
+        assert_eq!(
+            got.probabilities, want.probabilities,
+            "worker {i}: not the CPU's answer"
+        );
+        let notice = e.take_fallback_notice().expect("the switch is reported");
+        assert!(
+            notice.contains("device lost") && notice.contains("CPU"),
+            "worker {i}: {notice}"
+        );
+        assert_eq!(e.kind(), BackendKind::Cpu);
+        assert!(e.adapter().is_none());
+        e.segment(&x).expect("still the CPU");
+        assert!(e.take_fallback_notice().is_none());
+    }
+    assert_eq!(slot.opened(), 1);
+    let mut later = factory.engine().expect("a worker rebuilt after the loss");
+    assert_eq!(slot.opened(), 2, "the dead device was handed out again");
+    assert_eq!(later.kind(), BackendKind::Gpu);
+    assert!(!shared_device_of(&mut later).same_device(&device));
+    matches_cpu(&mut later, &bundle, 71);
+}
+
+/// Device loss makes even a backend built on the dead device fail over at
+/// once, with the device's error, rather than run on it.
+#[test]
+fn a_backend_on_a_lost_device_reports_the_loss() {
+    let bundle = tiny();
+    let device = match GpuDevice::open(AdapterPolicy::Any) {
+        Ok(d) => d,
+        Err(e) if !adapter_required(&e) => return,
+        Err(e) => panic!("{e}"),
+    };
+    let mut gpu = GpuBackend::on_device(&bundle, &device).expect("backend");
+    device.simulate_loss();
+    let x = cube(bundle.unet_input_dims(), 80);
+    assert!(matches!(
+        gpu.segment(&x),
+        Err(KernelError::DeviceLost { .. })
+    ));
+    assert!(matches!(
+        GpuBackend::on_device(&bundle, &device),
+        Err(KernelError::DeviceLost { .. })
+    ));
 }

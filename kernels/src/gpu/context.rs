@@ -1,12 +1,12 @@
-//! The long-lived wgpu state of one GPU backend: adapter choice, device and
-//! queue, the one bind-group layout every shader uses, compiled pipelines
-//! (cached by shader, entry point and tile constants), buffer helpers, and
-//! the capture of device errors so that a failure surfaces as a
-//! [`KernelError`] instead of a panic.
+//! The long-lived wgpu state of one GPU device, shared by every backend of
+//! the process: adapter choice, device and queue, the one bind-group layout
+//! every shader uses, compiled pipelines (cached by shader, entry point and
+//! tile constants), buffer helpers, and the capture of device errors so
+//! that a failure surfaces as a [`KernelError`] instead of a panic.
 
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::sync::{Arc, Mutex, OnceLock, mpsc};
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use wgpu::util::DeviceExt;
@@ -141,18 +141,19 @@ pub fn hardware_adapter() -> Option<AdapterSummary> {
     list_adapters().into_iter().find(|a| !a.software)
 }
 
-/// A device failure seen by a wgpu callback, kept until the next check.
+/// Why the device was lost, as its callback said: sticky, so that every
+/// backend on the device sees it, not only the first to look.
 #[derive(Debug, Clone)]
-enum Fault {
-    Error(String),
-    Lost { reason: String, message: String },
+struct Lost {
+    reason: String,
+    message: String,
 }
 
-impl From<Fault> for KernelError {
-    fn from(f: Fault) -> Self {
-        match f {
-            Fault::Error(message) => KernelError::DeviceFault { message },
-            Fault::Lost { reason, message } => KernelError::DeviceLost { reason, message },
+impl From<&Lost> for KernelError {
+    fn from(l: &Lost) -> Self {
+        KernelError::DeviceLost {
+            reason: l.reason.clone(),
+            message: l.message.clone(),
         }
     }
 }
@@ -161,17 +162,40 @@ impl From<Fault> for KernelError {
 /// 2 output (read-write), 3 and 4 read-only tables or weights.
 const BINDINGS: u32 = 5;
 
+/// Compiled shader modules and pipelines, by WGSL text (tile constants
+/// included) and entry point.
+#[derive(Default)]
+struct Cache {
+    modules: HashMap<String, wgpu::ShaderModule>,
+    pipelines: HashMap<(String, &'static str), wgpu::ComputePipeline>,
+}
+
+/// One wgpu device and what every program on it shares: the queue, the
+/// bind-group layout, the pipeline cache. Everything is `&self`, because
+/// the workers of a process use one device from their own threads.
+///
+/// Device errors are captured with error scopes around each build and run.
+/// wgpu 30 (with its `std` feature, which this crate enables) keeps the scope
+/// stack per thread, keyed by the calling thread: an error lands in the scope
+/// of the thread whose call raised it. Each worker drives its backend from
+/// its own thread, so its scopes see its errors and no one else's, and
+/// concurrent runs need no lock. Loss is different: it belongs to the device,
+/// so it is kept in `lost` for every backend to see.
 pub(crate) struct Context {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub adapter: AdapterSummary,
     layout: wgpu::BindGroupLayout,
     pipeline_layout: wgpu::PipelineLayout,
-    modules: HashMap<String, wgpu::ShaderModule>,
-    pipelines: HashMap<(String, &'static str), wgpu::ComputePipeline>,
-    /// First uncaptured device error or loss since the last check.
-    fault: Arc<Mutex<Option<Fault>>>,
-    /// A 16-byte buffer bound where a shader declares a table it does not read.
+    cache: Mutex<Cache>,
+    lost: Arc<OnceLock<Lost>>,
+    /// An error no scope caught: raised outside every build and run (none of
+    /// our calls is), so no worker can be told it was theirs. The next build
+    /// or run on the device reports it, whoever's it is, rather than carry
+    /// on as if the device were sound.
+    stray: Arc<Mutex<Option<String>>>,
+    /// A 16-byte buffer bound where a shader declares a table it does not
+    /// read. Never written, so concurrent programs may all bind it.
     pub dummy: wgpu::Buffer,
 }
 
@@ -179,9 +203,17 @@ impl std::fmt::Debug for Context {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Context")
             .field("adapter", &self.adapter)
-            .field("pipelines", &self.pipelines.len())
+            .field("pipelines", &self.pipelines_compiled())
+            .field("lost", &self.lost.get())
             .finish_non_exhaustive()
     }
+}
+
+/// A poisoned lock here still guards sound data: a panic while compiling
+/// leaves at most a cache entry missing, and the stray-error slot is a
+/// plain `Option`.
+fn relock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 impl Context {
@@ -207,24 +239,22 @@ impl Context {
             adapter: Box::new(summary.clone()),
             message: e.to_string(),
         })?;
-        let fault: Arc<Mutex<Option<Fault>>> = Arc::default();
+        let stray: Arc<Mutex<Option<String>>> = Arc::default();
         {
-            let fault = fault.clone();
+            let stray = stray.clone();
+            // Without a handler wgpu panics on an error no scope caught.
             device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
-                if let Ok(mut f) = fault.lock() {
-                    f.get_or_insert_with(|| Fault::Error(e.to_string()));
-                }
+                relock(&stray).get_or_insert_with(|| e.to_string());
             }));
         }
+        let lost: Arc<OnceLock<Lost>> = Arc::default();
         {
-            let fault = fault.clone();
-            device.set_device_lost_callback(move |reason, msg| {
-                if let Ok(mut f) = fault.lock() {
-                    f.get_or_insert_with(|| Fault::Lost {
-                        reason: format!("{reason:?}"),
-                        message: msg,
-                    });
-                }
+            let lost = lost.clone();
+            device.set_device_lost_callback(move |reason, message| {
+                let _ = lost.set(Lost {
+                    reason: format!("{reason:?}"),
+                    message,
+                });
             });
         }
         let entry = |binding: u32| wgpu::BindGroupLayoutEntry {
@@ -257,43 +287,83 @@ impl Context {
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
-        Ok(Self {
+        let ctx = Self {
             device,
             queue,
             adapter: summary,
             layout,
             pipeline_layout,
-            modules: HashMap::new(),
-            pipelines: HashMap::new(),
-            fault,
+            cache: Mutex::default(),
+            lost,
+            stray,
             dummy,
-        })
+        };
+        ctx.check()?;
+        Ok(ctx)
     }
 
-    /// Fails with the first device error recorded since the last call.
+    /// Fails if the device is lost, or an error no scope caught is pending.
     pub fn check(&self) -> Result<(), KernelError> {
-        let taken = self.fault.lock().ok().and_then(|mut f| f.take());
-        match taken {
-            Some(f) => Err(f.into()),
+        if let Some(l) = self.lost.get() {
+            return Err(l.into());
+        }
+        match relock(&self.stray).take() {
+            Some(message) => Err(KernelError::DeviceFault { message }),
             None => Ok(()),
         }
     }
 
+    pub fn is_lost(&self) -> bool {
+        self.lost.get().is_some()
+    }
+
+    /// Runs `f`, which builds or runs programs on this device from the
+    /// calling thread, and fails with the first device error it caused, or
+    /// with the device's loss. A lost device is not touched again.
+    pub fn scoped<T>(&self, f: impl FnOnce() -> Result<T, KernelError>) -> Result<T, KernelError> {
+        self.check()?;
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let memory = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
+        let result = f();
+        // Popped innermost first, as wgpu requires.
+        let caught = [internal.pop(), memory.pop(), validation.pop()]
+            .into_iter()
+            .find_map(pollster::block_on);
+        // Loss explains whatever else failed after it; a device error explains
+        // a failed readback or wait.
+        self.check()?;
+        if let Some(e) = caught {
+            return Err(KernelError::DeviceFault {
+                message: e.to_string(),
+            });
+        }
+        result
+    }
+
+    /// Pipelines compiled on this device so far.
+    pub fn pipelines_compiled(&self) -> usize {
+        relock(&self.cache).pipelines.len()
+    }
+
     /// The pipeline for `entry` of `source` with `prefix` (WGSL constant
-    /// declarations) prepended; compiled once, then cached.
+    /// declarations) prepended; compiled once per device, then cached.
     pub fn pipeline(
-        &mut self,
+        &self,
         source: &str,
         prefix: &str,
         entry: &'static str,
     ) -> Result<wgpu::ComputePipeline, KernelError> {
         let text = format!("{prefix}{source}");
         let key = (text.clone(), entry);
-        if let Some(p) = self.pipelines.get(&key) {
+        // Held while compiling: two workers building at once compile each
+        // pipeline once, the second waiting for the first.
+        let mut cache = relock(&self.cache);
+        if let Some(p) = cache.pipelines.get(&key) {
             return Ok(p.clone());
         }
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = match self.modules.get(&text) {
+        let module = match cache.modules.get(&text) {
             Some(m) => m.clone(),
             None => {
                 let m = self
@@ -302,7 +372,7 @@ impl Context {
                         label: Some(entry),
                         source: wgpu::ShaderSource::Wgsl(text.clone().into()),
                     });
-                self.modules.insert(text.clone(), m.clone());
+                cache.modules.insert(text.clone(), m.clone());
                 m
             }
         };
@@ -317,13 +387,13 @@ impl Context {
                 cache: None,
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
-            self.modules.remove(&text);
+            cache.modules.remove(&text);
             return Err(KernelError::ShaderCompile {
                 entry,
                 message: e.to_string(),
             });
         }
-        self.pipelines.insert(key, pipeline.clone());
+        cache.pipelines.insert(key, pipeline.clone());
         Ok(pipeline)
     }
 
@@ -400,41 +470,22 @@ impl Context {
         out: &mut Vec<f32>,
     ) -> Result<(), KernelError> {
         let index = self.queue.submit([encoder.finish()]);
-        let mapped: Arc<Mutex<Option<Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
-        {
-            let mapped = mapped.clone();
-            staging.map_async(wgpu::MapMode::Read, ..(4 * len) as u64, move |r| {
-                if let Ok(mut m) = mapped.lock() {
-                    *m = Some(r);
-                }
-            });
-        }
-        self.device
-            .poll(wgpu::PollType::Wait {
-                submission_index: Some(index),
-                timeout: Some(RUN_TIMEOUT),
-            })
-            .map_err(|e| match e {
-                wgpu::PollError::Timeout => KernelError::Timeout(RUN_TIMEOUT),
-                other => KernelError::Wait {
-                    message: other.to_string(),
-                },
-            })?;
+        let (tx, rx) = mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, ..(4 * len) as u64, move |r| {
+            let _ = tx.send(r);
+        });
+        let waited = self.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(index),
+            timeout: Some(RUN_TIMEOUT),
+        });
         self.check()?;
-        let status = mapped.lock().ok().and_then(|mut m| m.take());
-        match status {
-            Some(Ok(())) => {}
-            Some(Err(e)) => {
-                return Err(KernelError::Readback {
-                    message: e.to_string(),
-                });
-            }
-            None => {
-                return Err(KernelError::Readback {
-                    message: "the GPU never finished the readback".to_owned(),
-                });
-            }
-        }
+        waited.map_err(|e| match e {
+            wgpu::PollError::Timeout => KernelError::Timeout(RUN_TIMEOUT),
+            other => KernelError::Wait {
+                message: other.to_string(),
+            },
+        })?;
+        self.await_mapping(&rx)?;
         {
             let view = staging.get_mapped_range(..(4 * len) as u64).map_err(|e| {
                 KernelError::Readback {
@@ -451,9 +502,50 @@ impl Context {
         Ok(())
     }
 
+    /// The result of a `map_async` whose submission has finished. On a
+    /// shared device another worker's poll may have collected the callback
+    /// and not yet run it when our own wait returns, so a missing result
+    /// is waited for (polling again meanwhile) instead of taken as a failure.
+    fn await_mapping(
+        &self,
+        rx: &mpsc::Receiver<Result<(), wgpu::BufferAsyncError>>,
+    ) -> Result<(), KernelError> {
+        let deadline = Instant::now() + RUN_TIMEOUT;
+        loop {
+            match rx.recv_timeout(Duration::from_millis(2)) {
+                Ok(Ok(())) => return Ok(()),
+                Ok(Err(e)) => {
+                    self.check()?;
+                    return Err(KernelError::Readback {
+                        message: e.to_string(),
+                    });
+                }
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    self.check()?;
+                    return Err(KernelError::Readback {
+                        message: "the GPU dropped the readback unfinished".to_owned(),
+                    });
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) if Instant::now() >= deadline => {
+                    return Err(KernelError::Readback {
+                        message: "the GPU never finished the readback".to_owned(),
+                    });
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    // A failed poll shows in the next recv or check.
+                    let _ = self.device.poll(wgpu::PollType::Poll);
+                    self.check()?;
+                }
+            }
+        }
+    }
+
     /// Test hook: loses the device, as a driver reset or unplugged GPU would.
+    /// wgpu reports the loss of a destroyed device on its next poll; polled
+    /// here, so every backend on it sees the loss before touching it again.
     pub fn destroy_device(&self) {
         self.device.destroy();
+        let _ = self.device.poll(wgpu::PollType::Poll);
     }
 }
 

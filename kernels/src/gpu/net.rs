@@ -80,7 +80,7 @@ fn voxels(v: &ValueInfo) -> usize {
 }
 
 struct Builder<'c> {
-    ctx: &'c mut Context,
+    ctx: &'c Context,
     dispatches: Vec<Dispatch>,
     owned: Vec<wgpu::Buffer>,
     slots: Vec<wgpu::Buffer>,
@@ -214,7 +214,7 @@ impl Builder<'_> {
     }
 }
 
-fn builder(ctx: &mut Context, plan: SlotPlan) -> Builder<'_> {
+fn builder(ctx: &Context, plan: SlotPlan) -> Builder<'_> {
     let SlotPlan { of_value, sizes } = plan;
     let slots = sizes
         .iter()
@@ -233,7 +233,7 @@ fn builder(ctx: &mut Context, plan: SlotPlan) -> Builder<'_> {
 
 impl Program {
     /// The U-Net. `keep_all` keeps every value readable (tests), unfused.
-    pub fn unet(ctx: &mut Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
+    pub fn unet(ctx: &Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
         let g = &bundle.unet.graph;
         let probs = bundle.unet.probs;
         let keep = kept(g.values.len(), keep_all, probs);
@@ -332,7 +332,7 @@ impl Program {
     }
 
     /// The E3CNN. `keep_all` keeps every value readable (tests).
-    pub fn e3cnn(ctx: &mut Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
+    pub fn e3cnn(ctx: &Context, bundle: &Bundle, keep_all: bool) -> Result<Self, KernelError> {
         let g = &bundle.e3cnn.graph;
         let out = bundle.e3cnn.output;
         let keep = kept(g.values.len(), keep_all, out);
@@ -591,7 +591,7 @@ fn gate_table(c_out: usize, segments: &[crate::manifest::GateSegment]) -> Vec<u3
 
 /// One convolution as its own program (tests against the CPU conv).
 pub(crate) fn conv_once(
-    ctx: &mut Context,
+    ctx: &Context,
     spec: &ConvSpec<'_>,
     input: &[f32],
     dims: [usize; 3],
