@@ -1,12 +1,13 @@
 //! A loaded model: its identity, its preprocessing, and a way to make one
-//! backend per worker (each worker owns its weights layout and scratch).
+//! backend per worker (each worker owns its scratch and GPU buffers; the
+//! GPU device and the CPU weights are shared by the process).
 
 use std::path::Path;
 use std::sync::Arc;
 
 use e3pose_core::{Connectivity, RotationRule};
 use e3pose_kernels::manifest::RotationRuleName;
-use e3pose_kernels::{Backend, BackendKind, Bundle, Engine, EyeStage, KernelError};
+use e3pose_kernels::{Backend, BackendKind, Bundle, EngineFactory, EyeStage, KernelError};
 use thiserror::Error;
 
 use crate::confidence::{Calibration, EYE_STAGE_DIR};
@@ -159,9 +160,12 @@ impl Model {
             calibration,
         };
         let id = m.model_id.clone();
-        let bundle = Arc::new(bundle);
+        // One factory per model, owned by the closure every worker builds its
+        // backend through: the workers share its GPU device (opened here, on
+        // the proving call below) and its CPU weights.
+        let engines = EngineFactory::new(kind, Arc::new(bundle));
         let factory: BackendFactory =
-            Arc::new(move || Ok(Box::new(Engine::new(kind, &bundle)?) as Box<dyn Backend>));
+            Arc::new(move || Ok(Box::new(engines.engine()?) as Box<dyn Backend>));
         // Prove the backend can be built before anyone relies on this model.
         factory().map_err(|source| ModelError::Backend {
             dir: d.clone(),
