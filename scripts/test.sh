@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The project's whole test suite: the Python lint (ruff), Rust (nextest), then
+# The project's whole test suite: Rust (nextest), then the Python lint (ruff),
 # the Python side (PyTorch + e3nn: exporter, equivariance, golden fixtures)
 # and the interop tests against independent peers (grpcio, mcap).
 # The Python venv is .venv unless E3POSE_VENV names another.
@@ -35,16 +35,8 @@ else
   echo "test.sh: not a Debian system (no dpkg-query): make sure the equivalents of ${debian_packages[*]} are installed" >&2
 fi
 command -v cargo-nextest >/dev/null || cargo install --locked cargo-nextest
-venv="${E3POSE_VENV:-.venv}"
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-fi
-"$venv/bin/python" -m pip install --quiet --no-cache-dir --disable-pip-version-check \
-  -r train/requirements.txt -r tests/interop/requirements.txt
-# Lint the Python side first: it takes seconds and fails fast (the rules are
-# in train/pyproject.toml).
-"$venv/bin/python" -m ruff check train
-# nextest also builds the e3pose binary that the interop tests start.
+# Rust first (nextest also builds the e3pose, e3pose-sim and e3pose-lab
+# binaries that the Python suites start).
 cargo nextest run --workspace --no-fail-fast
 # The networks again on the AVX2 and the portable code paths (a laptop
 # without AVX-512), against the same golden fixtures and symmetry checks.
@@ -52,6 +44,41 @@ for isa in avx2 generic; do
   E3POSE_CPU_ISA=$isa cargo nextest run -p e3pose-kernels --no-fail-fast \
     --test golden --test equivariance --test engine
 done
+
+# E3POSE_TEST_LEAN_DISK=1 (what .ci/run sets: a one-shot clone on a disk
+# shared with other machines, where two runs died of "No space left on
+# device"): once the Rust suites have passed, the build tree is cut down to
+# the three binaries the Python suites start before the multi-GB venv goes in.
+target="${CARGO_TARGET_DIR:-target}"
+if [ "${E3POSE_TEST_LEAN_DISK:-0}" = 1 ] && [ -d "$target/debug" ]; then
+  keep="$(mktemp -d -p "$target")"
+  for b in e3pose e3pose-sim e3pose-lab; do
+    if [ -e "$target/debug/$b" ]; then mv "$target/debug/$b" "$keep/"; fi
+  done
+  rm -rf "$target/debug"
+  mkdir -p "$target/debug"
+  find "$keep" -mindepth 1 -maxdepth 1 -exec mv {} "$target/debug/" \;
+  rmdir "$keep"
+  echo "test.sh: build tree cut to the e3pose, e3pose-sim and e3pose-lab binaries ($(du -sh "$target" | cut -f1) left)" >&2
+fi
+
+venv="${E3POSE_VENV:-.venv}"
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+# pip unpacks every wheel in TMPDIR before it installs any (PyPI's torch and
+# its CUDA runtime wheels: about 3 GB on top of the 6 GB venv). Where /dev/shm
+# has room, that transient copy stays in memory instead of on the disk.
+pip_tmp=""
+if [ -d /dev/shm ] && [ -w /dev/shm ] &&
+  [ "$(df -Pk /dev/shm | awk 'NR == 2 { print $4 }')" -gt $((6 * 1024 * 1024)) ]; then
+  pip_tmp="$(mktemp -d -p /dev/shm e3pose-pip.XXXXXX)"
+fi
+TMPDIR="${pip_tmp:-${TMPDIR:-/tmp}}" "$venv/bin/python" -m pip install --quiet --no-cache-dir \
+  --disable-pip-version-check -r train/requirements.txt -r tests/interop/requirements.txt
+[ -z "$pip_tmp" ] || rm -rf "$pip_tmp"
+# The Python lint (the rules are in train/pyproject.toml).
+"$venv/bin/python" -m ruff check train
 # Separate runs: each suite has its own conftest module.
 "$venv/bin/python" -m pytest train/tests -q
 "$venv/bin/python" -m pytest tests/interop -q
