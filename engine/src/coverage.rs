@@ -115,6 +115,13 @@ pub struct NavigatorObservation {
     pub time_s: f64,
     /// Its own estimate, when it passed every check (status OK).
     pub trusted_pose: Option<Pose>,
+    /// Its own estimate, when the reply sent it flagged as the session's
+    /// first, unconfirmed estimate; a later [`Self::vouches_for`] makes it
+    /// trusted.
+    pub unconfirmed_pose: Option<Pose>,
+    /// An earlier navigator whose unconfirmed estimate this one's OK reply
+    /// confirmed.
+    pub vouches_for: Option<u32>,
     /// The world plane prescribed for slice `index` (absent for ERROR replies).
     pub prescribed: Option<Plane>,
     /// The reply's pose was not a trusted estimate of this navigator
@@ -234,6 +241,17 @@ impl SessionCoverage {
     }
 
     pub fn observe(&mut self, nav: NavigatorObservation) {
+        if let Some(earlier) = nav.vouches_for
+            && let Some(n) = self
+                .navigators
+                .iter_mut()
+                .rev()
+                .find(|n| n.index == earlier)
+            && let Some(pose) = n.unconfirmed_pose.take()
+        {
+            n.trusted_pose = Some(pose);
+            n.untrusted_reply = false;
+        }
         self.navigators.push(nav);
     }
 
@@ -689,6 +707,8 @@ mod tests {
             index,
             time_s: 3.0 * index as f64,
             trusted_pose: Some(*pose),
+            unconfirmed_pose: None,
+            vouches_for: None,
             prescribed: Some(plan.slices[index as usize].transformed(pose)),
             untrusted_reply: false,
             previous_slice: None,
@@ -815,6 +835,35 @@ mod tests {
         assert_eq!(list.coverage_gap, Some(0.0));
         assert_eq!(list.slices.len(), 1, "{list:?}");
         assert_eq!(list.slices[0].slice_index, 6);
+        assert_eq!(list.slices[0].reason, ReacquireReason::LowConfidence);
+    }
+
+    #[test]
+    fn a_first_estimate_that_the_next_navigator_confirms_is_not_listed_as_untrusted() {
+        let unconfirmed_first = |k: u32, o: &mut NavigatorObservation| {
+            if k == 0 {
+                o.unconfirmed_pose = o.trusted_pose.take();
+                o.untrusted_reply = true;
+            }
+        };
+        let confirmed = session_where(|k, o| {
+            unconfirmed_first(k, o);
+            if k == 1 {
+                o.vouches_for = Some(0);
+            }
+            true
+        });
+        let list = confirmed.reacquisition(2, None);
+        assert!(list.slices.is_empty(), "{list:?}");
+        // Without the confirmation (the next navigator took its place), the
+        // slice stood on an untrusted pose.
+        let replaced = session_where(|k, o| {
+            unconfirmed_first(k, o);
+            true
+        });
+        let list = replaced.reacquisition(2, None);
+        assert_eq!(list.slices.len(), 1, "{list:?}");
+        assert_eq!(list.slices[0].slice_index, 0);
         assert_eq!(list.slices[0].reason, ReacquireReason::LowConfidence);
     }
 

@@ -123,6 +123,12 @@ pub struct Reply {
     pub followed: Option<Followed>,
     /// Absent when the pipeline made no estimate.
     pub estimate: Option<EstimateSummary>,
+    /// The earlier navigator whose own estimate was sent unconfirmed (the
+    /// session's first, under `confirm_first_estimate`) and which this OK
+    /// reply confirms: the slice prescribed from it stood on a pose that is
+    /// now confirmed. A confirmed jump vouches for nothing, since its
+    /// navigator's reply sent the old pose.
+    pub vouches_for: Option<u32>,
     pub timings: Option<ReplyTimings>,
 }
 
@@ -135,6 +141,7 @@ impl Reply {
             reason: reason.into(),
             followed: None,
             estimate: None,
+            vouches_for: None,
             timings: None,
         }
     }
@@ -291,7 +298,10 @@ impl Prescriber {
             );
         };
         let dropped = self.reference.pending.map(|j| j.index);
+        // Without a confirmed pose, the pending estimate was sent as it was.
+        let pending_was_sent = self.reference.confirmed.is_none();
         let mut estimate = None;
+        let mut vouches_for = None;
         let (status, reason, sent) = match outcome {
             Ok(est) => {
                 let c = &est.confidence;
@@ -343,15 +353,20 @@ impl Prescriber {
                         String::new(),
                         Some((est.pose, PoseSource::Estimate)),
                     ),
-                    (Verdict::ConfirmsJump { jump, why }, _) => (
-                        ReplyStatus::Ok,
-                        format!(
-                            "confirms the jump at navigator {} ({}); this pose is the new reference",
-                            jump.index,
-                            why.join("; ")
-                        ),
-                        Some((est.pose, PoseSource::Estimate)),
-                    ),
+                    (Verdict::ConfirmsJump { jump, why }, _) => {
+                        if pending_was_sent {
+                            vouches_for = Some(jump.index);
+                        }
+                        (
+                            ReplyStatus::Ok,
+                            format!(
+                                "confirms the jump at navigator {} ({}); this pose is the new reference",
+                                jump.index,
+                                why.join("; ")
+                            ),
+                            Some((est.pose, PoseSource::Estimate)),
+                        )
+                    }
                     (Verdict::FirstUnconfirmed, _) => (
                         ReplyStatus::LowConfidence,
                         "the session's first estimate: sent flagged, unconfirmed until the \
@@ -433,6 +448,7 @@ impl Prescriber {
             reason,
             followed,
             estimate,
+            vouches_for,
             timings: None,
         }
     }
@@ -452,6 +468,7 @@ impl Prescriber {
                 reason: format!("{why}; {}", keeping(&keep, None)),
                 followed: Some(self.follow(time_s, keep.pose, PoseSource::Confirmed, plane)),
                 estimate: None,
+                vouches_for: None,
                 timings: None,
             },
             _ => Reply::error(index, why),

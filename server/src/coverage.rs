@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use e3pose_core::Plane;
 use e3pose_engine::coverage::{BrainEvidence, NavigatorObservation, ReacquisitionList};
 use e3pose_engine::pipeline::PoseEstimate;
-use e3pose_engine::prescription::{Reply, ReplyStatus};
+use e3pose_engine::prescription::{PoseSource, Reply, ReplyStatus};
 use e3pose_proto::convert::plane_from_wire;
 use e3pose_proto::v1;
 use tokio::sync::oneshot;
@@ -98,10 +98,18 @@ impl CoverageObserver {
             return;
         }
         let trusted = reply.status == ReplyStatus::Ok;
+        let sent_own_estimate = reply
+            .followed
+            .is_some_and(|f| f.source == PoseSource::Estimate);
         let observation = NavigatorObservation {
             index: reply.index,
             time_s: navigator.acquisition_time_s,
             trusted_pose: reply.estimate.filter(|_| trusted).map(|e| e.pose),
+            unconfirmed_pose: reply
+                .estimate
+                .filter(|_| !trusted && sent_own_estimate)
+                .map(|e| e.pose),
+            vouches_for: reply.vouches_for,
             prescribed: reply.followed.map(|f| f.next_plane),
             untrusted_reply: !trusted,
             previous_slice: navigator
