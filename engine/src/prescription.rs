@@ -535,8 +535,18 @@ mod tests {
         Err(PipelineError::NoBrain(0.9))
     }
 
+    /// The rows after the first: the session's first plausible estimate is
+    /// taken at once, so each test starts from a confirmed navigator 0. The
+    /// default (held until the next navigator agrees) has its own tests.
+    fn taken_at_once() -> SafetyLimits {
+        SafetyLimits {
+            confirm_first_estimate: false,
+            ..SafetyLimits::default()
+        }
+    }
+
     fn run(s: &mut Prescriber, k: u32, outcome: Result<PoseEstimate, PipelineError>) -> Reply {
-        s.prescribe(k, 2.0 * k as f64, &outcome, &SafetyLimits::default())
+        s.prescribe(k, 2.0 * k as f64, &outcome, &taken_at_once())
     }
 
     /// The reply follows exactly `pose`: T, T·P for its slice, the FOV centre.
@@ -689,7 +699,7 @@ mod tests {
     fn with_one_confirmation_a_large_turn_is_confirmed_like_any_jump() {
         let limits = SafetyLimits {
             large_turn_confirmations: 1,
-            ..SafetyLimits::default()
+            ..taken_at_once()
         };
         let mut s = session();
         let mut go = |k: u32, pose: Pose| s.prescribe(k, 2.0 * k as f64, &good(pose), &limits);
@@ -785,7 +795,7 @@ mod tests {
         let statuses: Vec<ReplyStatus> = replies.iter().map(|p| p.status).collect();
         assert_eq!(statuses, [OK, OK, LOW, OK]);
         let flip = jumps(
-            &SafetyLimits::default(),
+            &taken_at_once(),
             &head(1),
             &turned_about_ez(&head(2), 180.0),
         );
@@ -963,8 +973,8 @@ mod tests {
         for k in 0..12 {
             let t = 2.0 * k as f64;
             let est = good(moving_head(t));
-            last_p = Some(predicted.prescribe(k, t, &est, &SafetyLimits::default()));
-            last_t = Some(tracked.prescribe(k, t, &est, &SafetyLimits::default()));
+            last_p = Some(predicted.prescribe(k, t, &est, &taken_at_once()));
+            last_t = Some(tracked.prescribe(k, t, &est, &taken_at_once()));
         }
         let (p, t) = (last_p.expect("replies"), last_t.expect("replies"));
         assert_eq!((p.status, t.status), (OK, OK));
@@ -1062,7 +1072,7 @@ mod tests {
         // The configured limit overrides the bundle's.
         let lenient = SafetyLimits {
             max_miss_probability: Some(0.8),
-            ..SafetyLimits::default()
+            ..taken_at_once()
         };
         let p = s.prescribe(2, 4.0, &Ok(miss.clone()), &lenient);
         assert_eq!(p.status, OK);
@@ -1074,11 +1084,9 @@ mod tests {
     }
 
     #[test]
-    fn a_flip_as_the_first_estimate_is_never_the_reference_when_first_estimates_are_held() {
-        let held = SafetyLimits {
-            confirm_first_estimate: true,
-            ..SafetyLimits::default()
-        };
+    fn by_default_a_flip_as_the_first_estimate_is_never_ok_nor_the_reference() {
+        let held = SafetyLimits::default();
+        assert!(held.confirm_first_estimate);
         let mut s = session();
         let flip = turned_about_ez(&head(0), 180.0);
         let p = s.prescribe(0, 0.0, &good(flip), &held);
@@ -1090,7 +1098,8 @@ mod tests {
         assert_follows(&s, &p, &flip);
         assert_eq!(confirmed(&s), None);
         // The true head disagrees with it: held again, in its place.
-        assert_eq!(s.prescribe(1, 2.0, &good(head(1)), &held).status, LOW);
+        let p = s.prescribe(1, 2.0, &good(head(1)), &held);
+        assert_eq!((p.status, p.vouches_for), (LOW, None));
         assert_eq!(confirmed(&s), None);
         // The head again: confirmed, and from here on the table as usual.
         let p = s.prescribe(2, 4.0, &good(head(2)), &held);
@@ -1101,8 +1110,21 @@ mod tests {
             "{}",
             p.reason
         );
+        // Navigator 1's reply sent its own estimate, now confirmed.
+        assert_eq!(p.vouches_for, Some(1));
         assert_eq!(confirmed(&s), Some((2, head(2))));
         assert_eq!(s.prescribe(3, 6.0, &good(flip), &held).status, LOW);
         assert_eq!(confirmed(&s), Some((2, head(2))));
+    }
+
+    #[test]
+    fn a_confirmed_jump_vouches_for_nothing() {
+        // Its navigator's reply sent the last confirmed pose, not the jump.
+        let mut s = session();
+        run(&mut s, 0, good(head(0)));
+        let jumped = turned_about_ez(&head(0), 90.0);
+        run(&mut s, 1, good(jumped));
+        let p = run(&mut s, 2, good(turned_about_ez(&jumped, 4.0)));
+        assert_eq!((p.status, p.vouches_for), (OK, None));
     }
 }

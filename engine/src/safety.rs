@@ -14,7 +14,9 @@
 //!
 //! | situation | status | pose sent | reference afterwards |
 //! |---|---|---|---|
-//! | every check passes: plausible, and within the motion limit of the confirmed pose (or the session's first plausible estimate) | OK, no reason | new | new; a pending jump is dropped |
+//! | every check passes: plausible, and within the motion limit of the confirmed pose | OK, no reason | new | new; a pending jump is dropped |
+//! | the session's first plausible estimate (no confirmed pose, none pending or the pending one disagrees; `confirm_first_estimate`, on by default) | LOW_CONFIDENCE, "the session's first estimate: sent flagged, unconfirmed until the next navigator agrees" | new, flagged | still none; the new pose becomes the pending estimate |
+//! | the next estimate agrees with the pending first estimate | OK, "confirms the jump at navigator 0 (the session's first estimate); this pose is the new reference" | new | new |
 //! | unconfirmed jump: plausible, beyond the motion limit of the confirmed pose, not confirming a pending jump | LOW_CONFIDENCE, "rotation jump 180° > 60° from the last confirmed pose (navigator 1); unconfirmed: keeping the last confirmed pose until the next navigator agrees" | confirmed | unchanged; the new pose becomes the pending jump (replacing an older one) |
 //! | jump confirmed: plausible, beyond the limit of the confirmed pose but within it of the pending jump, from a later navigator | OK, "confirms the jump at navigator 2 (rotation jump 90° > 60°); this pose is the new reference" | new (the confirming estimate) | new |
 //! | a large turn agreed with, not yet confirmed: as above, but the turn from the confirmed pose exceeds `large_turn_deg` (120°) and fewer than `large_turn_confirmations` (2) later navigators have agreed | LOW_CONFIDENCE, "agrees with the turn at navigator 2 (rotation jump 180° > 60°): 1 of 2 agreeing navigators a turn over 120° needs; keeping the last confirmed pose (navigator 1)" | confirmed | unchanged; the new pose becomes the pending turn, one more agreement counted |
@@ -36,9 +38,11 @@
 //! flip, good gives OK, OK, LOW_CONFIDENCE, LOW_CONFIDENCE, OK with the
 //! reference on the head throughout. A head that really turned that far
 //! (no fetal head does within one TR; a wrong reference does) is followed
-//! two navigators late. Three flips in a row are confirmed; so is a flip
-//! that is the session's first plausible estimate, having nothing to be
-//! judged against (see `confirm_first_estimate`).
+//! two navigators late. Three flips in a row are confirmed. A session's
+//! first plausible estimate has nothing to be judged against, so it is held
+//! (`confirm_first_estimate`, on by default): sent flagged, confirmed by the
+//! next agreeing navigator; a flip there is replaced by the next true
+//! estimate, and two flips at the start agree and are confirmed.
 //!
 //! A jump is confirmed only by the next navigator that reaches the pipeline:
 //! an implausible or failed estimate drops it, and a navigator answered
@@ -84,10 +88,12 @@ pub struct SafetyLimits {
     pub max_miss_probability: Option<f64>,
     /// Hold a session's first plausible estimate as unconfirmed until the
     /// next estimated navigator agrees with it (within the motion limits),
-    /// instead of taking it as the reference at once. Off by default. With
-    /// it, a front/back flip at the first navigator is never the reference:
-    /// it is sent flagged (LOW_CONFIDENCE), and the next true estimate
-    /// starts over.
+    /// instead of taking it as the reference at once. On by default: a
+    /// first estimate has nothing to be judged against, and a front/back
+    /// flip there would otherwise be sent as OK and become the reference.
+    /// Held, it is sent flagged (LOW_CONFIDENCE, its own pose), and the next
+    /// agreeing estimate confirms it (OK); one that disagrees takes its
+    /// place. Off restores taking the first plausible estimate at once.
     pub confirm_first_estimate: bool,
     /// A jump whose rotation from the confirmed pose exceeds this many
     /// degrees is a large turn (a front/back flip is 180°), which one
@@ -110,7 +116,7 @@ impl Default for SafetyLimits {
             max_rotation_jump_deg: 60.0,
             max_translation_jump_mm: 30.0,
             max_miss_probability: None,
-            confirm_first_estimate: false,
+            confirm_first_estimate: true,
             large_turn_deg: 120.0,
             large_turn_confirmations: 2,
         }
@@ -522,9 +528,26 @@ mod tests {
     }
 
     #[test]
-    fn judge_the_first_plausible_estimate_passes() {
+    fn judge_the_first_plausible_estimate_passes_when_not_held() {
+        let taken_at_once = SafetyLimits {
+            confirm_first_estimate: false,
+            ..limits()
+        };
         let e = test_estimate(pose(0.0, [0.0; 3]));
-        assert_eq!(judge(&limits(), &e, 0, &Reference::default()), Verdict::Ok);
+        assert_eq!(
+            judge(&taken_at_once, &e, 0, &Reference::default()),
+            Verdict::Ok
+        );
+    }
+
+    #[test]
+    fn by_default_the_first_plausible_estimate_is_held() {
+        assert!(SafetyLimits::default().confirm_first_estimate);
+        let e = test_estimate(pose(0.0, [0.0; 3]));
+        assert_eq!(
+            judge(&SafetyLimits::default(), &e, 0, &Reference::default()),
+            Verdict::FirstUnconfirmed
+        );
     }
 
     #[test]
@@ -649,9 +672,13 @@ mod tests {
     }
 
     #[test]
-    fn judge_holds_the_first_estimate_until_the_next_agrees_when_asked() {
+    fn judge_holds_the_first_estimate_until_the_next_agrees() {
         let held = SafetyLimits {
             confirm_first_estimate: true,
+            ..limits()
+        };
+        let taken_at_once = SafetyLimits {
+            confirm_first_estimate: false,
             ..limits()
         };
         let good = pose(0.0, [0.0; 3]);
@@ -684,9 +711,12 @@ mod tests {
             judge(&held, &test_estimate(good), 2, &f),
             Verdict::ConfirmsJump { jump, .. } if jump == at(1, good)
         ));
-        // A navigator cannot confirm itself; by default the first estimate passes.
+        // A navigator cannot confirm itself; not held, the first estimate passes.
         assert_eq!(judge(&held, &e, 0, &r), Verdict::FirstUnconfirmed);
-        assert_eq!(judge(&limits(), &e, 0, &Reference::default()), Verdict::Ok);
+        assert_eq!(
+            judge(&taken_at_once, &e, 0, &Reference::default()),
+            Verdict::Ok
+        );
     }
 
     #[test]

@@ -168,6 +168,23 @@ async fn until_closed(sock: &mut TcpStream) -> Vec<u8> {
     got
 }
 
+/// A served navigator under the default safety table: a session's first
+/// estimate is held until the next navigator agrees (LOW_CONFIDENCE, its own
+/// pose sent), every later one is OK.
+fn assert_served(status: &str, reason: &str, first_of_session: bool) {
+    if first_of_session {
+        assert_eq!(
+            (status, reason),
+            (
+                "LOW_CONFIDENCE",
+                "the session's first estimate: sent flagged, unconfirmed until the next navigator agrees"
+            )
+        );
+    } else {
+        assert_eq!(status, "OK", "{reason}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn erti_images_give_prescriptions_by_ping() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -234,7 +251,7 @@ async fn mrd_navigators_are_answered_in_text_and_close_ends_the_session() {
         let mut c = MrdClient::connect(addr, WAIT).expect("connect");
         for k in 0..SLICES {
             let r = c.exchange(&volume(k)).expect("reply");
-            assert_eq!(r.status, "OK", "{}", r.reason);
+            assert_served(&r.status, &r.reason, k == 0);
             assert_eq!(r.index, Some(k));
             check_frame(&r.frame.expect("matrix"), k);
             let centre = r.fov_centre.expect("fov centre");
@@ -387,7 +404,8 @@ async fn bad_mrd_streams_are_answered_recorded_and_closed() {
         raw.write_all(&flat).expect("write");
         drop(raw);
         let r = c.exchange(&volume(2)).expect("still served");
-        assert_eq!(r.status, "OK", "{}", r.reason);
+        // A new connection is a new session: its first estimate is held.
+        assert_served(&r.status, &r.reason, true);
         c.close().expect("close");
     })
     .await;

@@ -388,9 +388,13 @@ mod tests {
             ReplyStatus::Ok,
             "the reply itself is unchanged"
         );
+        // Its own reason (it confirms the held first estimate), then the note.
+        let (own, _) = next
+            .reason
+            .split_once("; not recorded (recording write failed")
+            .unwrap_or_else(|| panic!("{}", next.reason));
         assert!(
-            next.reason
-                .starts_with("not recorded (recording write failed"),
+            own.starts_with("confirms the jump at navigator 0 (the session's first estimate)"),
             "{}",
             next.reason
         );

@@ -165,7 +165,14 @@ async fn a_gpu_failure_is_answered_by_the_cpu_and_flagged() {
         assert!(p.pose.is_some(), "navigator {k} has no pose: {}", p.reason);
         statuses.push((p.status, p.reason));
     }
-    assert_eq!(statuses[0].0, v1::Status::Ok as i32, "{}", statuses[0].1);
+    // The session's first estimate, held until navigator 1 agrees.
+    assert_eq!(
+        (statuses[0].0, statuses[0].1.as_str()),
+        (
+            v1::Status::LowConfidence as i32,
+            support::HELD_FIRST_ESTIMATE
+        )
+    );
     assert_eq!(
         statuses[1].0,
         v1::Status::Fallback as i32,

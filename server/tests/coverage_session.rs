@@ -79,7 +79,7 @@ async fn stack_without_one_slice(c: &mut PoseFeedbackClient<Channel>, id: &str) 
         let mut nav = navigator_from_volume(id, k, 3.0 * k as f64, &volume);
         nav.previous_slice = previous;
         let p = c.estimate(nav).await.expect("estimate").into_inner();
-        assert_eq!(p.status, v1::Status::Ok as i32, "{}", p.reason);
+        support::assert_served(&p, k);
         previous = p.next_plane;
     }
     previous.expect("a prescription")

@@ -288,15 +288,18 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
     for k in 0..N {
         let nav = navigator_from_volume(&id, k, 3.0 * k as f64, &navigator(&grid(), &head(k)));
         let reply = c.estimate(nav).await.expect("estimate").into_inner();
-        assert_eq!(reply.status, v1::Status::Ok as i32, "{}", reply.reason);
+        support::assert_served(&reply, k);
         // Exactly one exchange event for this navigator, with its numbers.
         let (kind, ev) = sse.next_in_order().await;
         assert_eq!(kind, "exchange", "{ev}");
         assert_eq!(ev["session"], id.as_str());
         let p = &ev["point"];
         assert_eq!(p["index"], k);
-        assert_eq!(p["status"], "OK");
-        assert_eq!(ev["counts"]["OK"], k + 1);
+        // The held first estimate, then OK.
+        let status = if k == 0 { "LOW_CONFIDENCE" } else { "OK" };
+        assert_eq!(p["status"], status);
+        assert_eq!(ev["counts"]["LOW_CONFIDENCE"], 1);
+        assert_eq!(ev["counts"]["OK"], k);
         let total = reply.timings.as_ref().expect("timings").total_ms;
         assert_eq!(p["timings_ms"]["total"].as_f64(), Some(total));
         let from_first = p["rotation_deg"]["from_first"].as_f64().expect("angle");
@@ -343,9 +346,10 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
             assert_eq!(v["axes_px"].as_array().map(Vec::len), Some(3));
         }
     }
-    // One coverage event per navigator, in order, the last one kept for
+    // One coverage event per navigator from the first trusted brain on (the
+    // held first estimate brings none), in order, the last one kept for
     // browsers that connect later.
-    while sse.coverage.len() < N as usize {
+    while sse.coverage.len() < N as usize - 1 {
         let (kind, ev) = sse.next().await;
         if kind == "coverage" {
             sse.coverage.push(ev);
@@ -356,8 +360,8 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
         .iter()
         .filter_map(|c| c["index"].as_u64())
         .collect();
-    assert_eq!(indices, (0..N as u64).collect::<Vec<_>>());
-    let last = &sse.coverage[N as usize - 1];
+    assert_eq!(indices, (1..N as u64).collect::<Vec<_>>());
+    let last = &sse.coverage[N as usize - 2];
     assert_eq!(last["slices_acquired"], N);
     let view = &last["view"];
     let cells = view["uncovered"].as_array().expect("cells").len() as u64;
@@ -392,7 +396,9 @@ async fn every_exchange_is_one_event_and_its_slices_follow() {
         s.state.observers.dashboard.stats(),
         DashboardStats {
             slices_built: N as u64,
-            events_sent: 3 * N as u64,
+            // An exchange and a slices event per navigator, a coverage
+            // event for all but the first.
+            events_sent: 3 * N as u64 - 1,
             slices_dropped: 0
         }
     );
@@ -447,12 +453,13 @@ fn nobody_watching_means_no_dashboard_work() {
         })
         .expect("queued");
         let reply = rx.blocking_recv().expect("reply").expect("prescription");
-        assert_eq!(
-            reply.status,
-            e3pose_engine::prescription::ReplyStatus::Ok,
-            "{}",
-            reply.reason
-        );
+        // Estimated: the first held (its own pose, flagged), the second OK.
+        let expected = if k == 0 {
+            e3pose_engine::prescription::ReplyStatus::LowConfidence
+        } else {
+            e3pose_engine::prescription::ReplyStatus::Ok
+        };
+        assert_eq!(reply.status, expected, "{}", reply.reason);
     };
     run(0);
     run(1);

@@ -68,7 +68,7 @@ async fn silent_grpc_connections_are_cut_off_and_the_cap_holds() {
             .await
             .unwrap_or_else(|e| panic!("navigator {k}: {e}"))
             .into_inner();
-        assert_eq!(p.status, v1::Status::Ok as i32, "{k}: {}", p.reason);
+        support::assert_served(&p, k);
     }
     assert_eq!(refused(), 1);
     tokio::time::timeout(Duration::from_secs(60), s.shutdown())

@@ -82,7 +82,7 @@ fn nav(session: &str, k: u32) -> v1::Navigator {
 
 fn check_prescription(p: &v1::Prescription, k: u32) {
     assert_eq!(p.index, k);
-    assert_eq!(p.status, v1::Status::Ok as i32, "{}", p.reason);
+    support::assert_served(p, k);
     let pose = pose_from_wire(p.pose.as_ref().expect("pose"), "pose").expect("rigid pose");
     assert!(rotation_error(&pose.rotation, &head(k).rotation).to_degrees() < 4.0);
     // The plane must be exactly T_k · P_k.

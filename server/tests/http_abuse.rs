@@ -95,7 +95,7 @@ async fn scan_still_served(s: &Running) {
         .await
         .expect("estimate")
         .into_inner();
-    assert_eq!(p.status, v1::Status::Ok as i32, "{}", p.reason);
+    support::assert_served(&p, 0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

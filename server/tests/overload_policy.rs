@@ -165,8 +165,13 @@ fn newest_wins_overload_is_answered_and_nothing_is_lost() {
         .expect("rt");
     let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
     let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
-    assert_eq!((a0.index, a0.status), (0, ReplyStatus::Ok));
-    assert_eq!((b1.index, b1.status), (1, ReplyStatus::Ok));
+    // Both estimated, each its session's first estimate: held, flagged.
+    for (p, k) in [(&a0, 0), (&b1, 1)] {
+        assert_eq!(
+            (p.index, p.status, p.reason.as_str()),
+            (k, ReplyStatus::LowConfidence, support::HELD_FIRST_ESTIMATE)
+        );
+    }
     pool.shutdown();
 }
 
@@ -219,7 +224,10 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
         .expect("rt");
     let a0 = rt.block_on(a0).expect("a0 answered").expect("valid");
     let b0 = rt.block_on(b0).expect("b0 answered").expect("valid");
-    assert_eq!((a0.index, a0.status), (0, ReplyStatus::Ok));
+    assert_eq!(
+        (a0.index, a0.status, a0.reason.as_str()),
+        (0, ReplyStatus::LowConfidence, support::HELD_FIRST_ESTIMATE)
+    );
     assert!(b0.reason.contains("deadline"), "{}", b0.reason);
     assert_eq!(
         b0.status,
@@ -233,6 +241,10 @@ fn a_navigator_that_waited_past_the_deadline_is_answered_unestimated() {
     let (j, b1) = job(&b, 1);
     pool.submit(j).expect("queued");
     let b1 = rt.block_on(b1).expect("b1 answered").expect("valid");
-    assert_eq!((b1.index, b1.status), (1, ReplyStatus::Ok));
+    // b's first estimate: held, flagged.
+    assert_eq!(
+        (b1.index, b1.status, b1.reason.as_str()),
+        (1, ReplyStatus::LowConfidence, support::HELD_FIRST_ESTIMATE)
+    );
     pool.shutdown();
 }

@@ -21,6 +21,9 @@ fn a_recording_made_before_the_re_partition_replays_to_the_same_prescriptions() 
             "server/tests/fixtures/recording/pre-refactor-8-slices.mcap",
             "--backend",
             "cpu",
+            // The safety rules it was recorded under.
+            "--config",
+            "server/tests/fixtures/recording/recorded-with.toml",
             // Across CPUs (AVX-512 or AVX2) sums run in another order; the
             // statuses must not change at all.
             "--max-rot-deg",

@@ -44,7 +44,30 @@ async fn server(
     let mut cfg = Config::default();
     cfg.workers.reply_budget_ms = budget_ms;
     cfg.workers.queue_capacity = queue;
+    // The rows after the first start from a confirmed navigator 0: the
+    // session's first estimate is taken at once here. The default holds it
+    // until the next navigator agrees; `default_session` tests that, and the
+    // flip and turned-affine cases, under the shipped configuration.
+    cfg.safety.confirm_first_estimate = false;
     scripted_server(record_dir, script, cfg, config()).await
+}
+
+/// A server with the shipped safety configuration (it never sheds), a
+/// client, and a session open on it.
+async fn default_session() -> (
+    tempfile::TempDir,
+    Running,
+    PoseFeedbackClient<Channel>,
+    String,
+) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let script = Script::new();
+    let mut cfg = Config::default();
+    cfg.workers.reply_budget_ms = 0;
+    let s = scripted_server(dir.path(), &script, cfg, config()).await;
+    let mut c = client(&s).await;
+    let id = open(&mut c).await;
+    (dir, s, c, id)
 }
 
 /// A server whose model carries [`norm_calibration`], with the agreement
@@ -375,7 +398,7 @@ async fn a_failed_pipeline_without_a_confirmed_pose_is_an_error() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
-    let (_dir, s, mut c, id) = plain_session().await;
+    let (_dir, s, mut c, id) = default_session().await;
     let r0 = estimate(&mut c, &id, 0, &head(0)).await;
     let r1 = estimate(&mut c, &id, 1, &head(1)).await;
     // Good, good, the head turned 180° about its e_z (front/back), good.
@@ -384,7 +407,7 @@ async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
     let r3 = estimate(&mut c, &id, 3, &head(3)).await;
     assert_eq!(
         [r0.status, r1.status, r2.status, r3.status],
-        [OK, OK, LOW, OK],
+        [LOW, OK, LOW, OK],
         "{} / {}",
         r2.reason,
         r3.reason
@@ -407,7 +430,7 @@ async fn a_single_flip_is_not_ok_and_the_reference_stays_on_the_head() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_flips_in_a_row_are_not_ok_and_the_reference_stays_on_the_head() {
-    let (_dir, s, mut c, id) = plain_session().await;
+    let (_dir, s, mut c, id) = default_session().await;
     let r0 = estimate(&mut c, &id, 0, &head(0)).await;
     let r1 = estimate(&mut c, &id, 1, &head(1)).await;
     // Good, good, two front/back flips that agree with each other, good.
@@ -416,7 +439,7 @@ async fn two_flips_in_a_row_are_not_ok_and_the_reference_stays_on_the_head() {
     let r4 = estimate(&mut c, &id, 4, &head(4)).await;
     assert_eq!(
         [r0.status, r1.status, r2.status, r3.status, r4.status],
-        [OK, OK, LOW, LOW, OK],
+        [LOW, OK, LOW, LOW, OK],
         "{} / {} / {}",
         r2.reason,
         r3.reason,
@@ -447,7 +470,7 @@ async fn two_flips_in_a_row_are_not_ok_and_the_reference_stays_on_the_head() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_navigator_under_a_180_degree_turned_affine_is_not_followed() {
-    let (_dir, s, mut c, id) = plain_session().await;
+    let (_dir, s, mut c, id) = default_session().await;
     let mut replies = Vec::new();
     for k in 0..5u32 {
         let mut volume = navigator(&oblique_grid(), &head(k));
@@ -458,7 +481,8 @@ async fn a_navigator_under_a_180_degree_turned_affine_is_not_followed() {
         replies.push(c.estimate(n).await.expect("answered").into_inner());
     }
     let statuses: Vec<i32> = replies.iter().map(|p| p.status).collect();
-    assert_eq!(statuses, [OK, OK, LOW, OK, OK], "{}", replies[2].reason);
+    // The first is the held first estimate, confirmed by the second.
+    assert_eq!(statuses, [LOW, OK, LOW, OK, OK], "{}", replies[2].reason);
     assert!(
         replies[2].reason.starts_with("rotation jump 1"),
         "{}",
@@ -671,5 +695,39 @@ async fn a_held_first_estimate_is_flagged_until_the_next_navigator_agrees() {
         second.reason
     );
     assert_eq!(confirmed(&s, &id), Some(1));
+    s.shutdown().await.expect("clean shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn by_default_a_flip_at_the_first_navigator_is_never_ok_nor_the_reference() {
+    let (_dir, s, mut c, id) = default_session().await;
+    let flip = turned(&head(0), Vector3::z(), 180.0);
+    let r0 = estimate(&mut c, &id, 0, &flip).await;
+    assert_eq!(r0.status, LOW, "{}", r0.reason);
+    assert_eq!(r0.reason, support::HELD_FIRST_ESTIMATE);
+    // Nothing safer to send: the estimate itself goes out, flagged.
+    assert_reads(&r0, &flip);
+    assert_eq!((confirmed(&s, &id), pending(&s, &id)), (None, Some(0)));
+    // The true head disagrees with the flip and is held in its place.
+    let r1 = estimate(&mut c, &id, 1, &head(1)).await;
+    assert_eq!(
+        (r1.status, r1.reason.as_str()),
+        (LOW, support::HELD_FIRST_ESTIMATE)
+    );
+    assert_reads(&r1, &head(1));
+    assert_eq!((confirmed(&s, &id), pending(&s, &id)), (None, Some(1)));
+    // The head again: it confirms navigator 1, never the flip.
+    let r2 = estimate(&mut c, &id, 2, &head(2)).await;
+    assert_eq!(r2.status, OK, "{}", r2.reason);
+    assert!(
+        r2.reason
+            .starts_with("confirms the jump at navigator 1 (the session's first estimate)"),
+        "{}",
+        r2.reason
+    );
+    assert_reads(&r2, &head(2));
+    let r3 = estimate(&mut c, &id, 3, &head(3)).await;
+    assert_eq!((r3.status, r3.reason.as_str()), (OK, ""));
+    assert_eq!((confirmed(&s, &id), pending(&s, &id)), (Some(3), None));
     s.shutdown().await.expect("clean shutdown");
 }

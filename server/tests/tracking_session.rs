@@ -103,12 +103,20 @@ async fn with_tracking_configured_a_session_is_tracked_and_predicted_to_the_slic
     let mut c = client(&s).await;
     let id = open(&mut c, None).await;
     let replies = scan(&mut c, &id, 8, None).await;
-    assert!(replies.iter().all(|p| p.status == OK), "{replies:?}");
-    // The first reply has nothing to extrapolate from yet (zero velocity);
-    // every reply is the track predicted 1 s ahead.
     for p in &replies {
-        assert_eq!(p.pose_source, v1::PoseSource::Predicted as i32);
-        assert_eq!(p.predicted_ahead_s, 1.0);
+        support::assert_served(p, p.index);
+    }
+    // The held first estimate goes out as it is: the track begins when the
+    // next navigator confirms it. The second reply has nothing to
+    // extrapolate from yet (zero velocity); from there every reply is the
+    // track predicted 1 s ahead.
+    assert_eq!(replies[0].pose_source, v1::PoseSource::Estimate as i32);
+    assert_eq!(replies[0].predicted_ahead_s, 0.0);
+    for p in &replies {
+        if p.index > 0 {
+            assert_eq!(p.pose_source, v1::PoseSource::Predicted as i32);
+            assert_eq!(p.predicted_ahead_s, 1.0);
+        }
         let own =
             pose_from_wire(p.estimated_pose.as_ref().expect("estimate"), "pose").expect("rigid");
         let t = TR_S * p.index as f64;
@@ -136,7 +144,7 @@ async fn a_session_that_asks_for_raw_gets_each_estimate() {
     let mut c = client(&s).await;
     let id = open(&mut c, Some(v1::Tracking::Raw)).await;
     for p in scan(&mut c, &id, 4, None).await {
-        assert_eq!(p.status, OK);
+        support::assert_served(&p, p.index);
         assert_eq!(p.pose_source, v1::PoseSource::Estimate as i32);
         assert_eq!(p.predicted_ahead_s, 0.0);
         assert_eq!(p.pose, p.estimated_pose, "raw sends the estimate itself");
@@ -155,7 +163,7 @@ async fn a_half_turned_navigator_moves_neither_the_reply_nor_the_track() {
     let statuses: Vec<i32> = replies.iter().map(|p| p.status).collect();
     assert_eq!(
         statuses,
-        [OK, OK, OK, LOW, OK, OK, OK],
+        [LOW, OK, OK, LOW, OK, OK, OK],
         "{}",
         replies[3].reason
     );
@@ -168,9 +176,15 @@ async fn a_half_turned_navigator_moves_neither_the_reply_nor_the_track() {
         degrees(&own, &head(9.0)) > 150.0,
         "the navigator looks turned"
     );
-    // Every reply, the turned one's included, follows the real head.
+    // Every reply, the turned one's included, follows the real head: the
+    // held first estimate as it is, then the track.
     for p in &replies {
-        assert_eq!(p.pose_source, v1::PoseSource::Tracked as i32);
+        let source = if p.index == 0 {
+            v1::PoseSource::Estimate
+        } else {
+            v1::PoseSource::Tracked
+        };
+        assert_eq!(p.pose_source, source as i32);
         let t = TR_S * p.index as f64;
         let off = degrees(&sent(p), &head(t));
         assert!(off < 4.0, "navigator {}: {off:.1}° off the head", p.index);

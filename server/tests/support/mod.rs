@@ -18,6 +18,28 @@ use ndarray::Array3;
 #[allow(unused_imports)]
 pub use e3pose_engine::oracle::{Oracle, config, navigator, oracle_model};
 
+/// The reason of a session's first reply under the default safety table
+/// (`[safety] confirm_first_estimate`): its own estimate, sent flagged until
+/// the next navigator agrees with it.
+pub const HELD_FIRST_ESTIMATE: &str =
+    "the session's first estimate: sent flagged, unconfirmed until the next navigator agrees";
+
+/// What navigator `k` of a session whose estimates all agree gets under the
+/// default safety table: the first is held (LOW_CONFIDENCE, its own pose),
+/// every later one is OK (the second confirming the first).
+pub fn assert_served(p: &e3pose_proto::v1::Prescription, k: u32) {
+    use e3pose_proto::v1::Status;
+    if k == 0 {
+        assert_eq!(
+            (p.status, p.reason.as_str()),
+            (Status::LowConfidence as i32, HELD_FIRST_ESTIMATE),
+            "navigator 0"
+        );
+    } else {
+        assert_eq!(p.status, Status::Ok as i32, "navigator {k}: {}", p.reason);
+    }
+}
+
 /// What [`Scripted`] does with one navigator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Act {
