@@ -13,7 +13,6 @@ use e3pose_core::{Grid, Pose};
 use e3pose_engine::model::Model;
 use e3pose_engine::safety::SafetyLimits;
 use e3pose_proto::convert::navigator_from_volume;
-use e3pose_proto::v1;
 use e3pose_server::config::Config;
 use e3pose_server::dashboard::{Dashboard, DashboardStats};
 use e3pose_server::metrics::Metrics;

@@ -8,7 +8,6 @@ mod support;
 use std::time::{Duration, Instant};
 
 use e3pose_proto::convert::navigator_from_volume;
-use e3pose_proto::v1;
 use support::{client_with_session, closed_within, oracle_server, plain_navigator};
 use tokio::net::TcpStream;
 

@@ -16,6 +16,20 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# A session's first reply under the default safety table ([safety]
+# confirm_first_estimate): its own estimate, sent flagged until the next
+# navigator agrees with it.
+HELD_FIRST_ESTIMATE = "the session's first estimate: sent flagged, unconfirmed until the next navigator agrees"
+
+
+def assert_served(pb2, reply, k: int) -> None:
+    """Navigator k of a session whose estimates all agree: the first is held, the rest OK."""
+    if k == 0:
+        assert (reply.status, reply.reason) == (pb2.STATUS_LOW_CONFIDENCE, HELD_FIRST_ESTIMATE), reply.reason
+    else:
+        assert reply.status == pb2.STATUS_OK, reply.reason
+
+
 def _binary() -> Path:
     exe = os.environ.get("E3POSE_BIN")
     if exe:

@@ -20,7 +20,7 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
-from conftest import Server, _binary
+from conftest import Server, _binary, assert_served
 
 K = 4
 THICKNESS, SPACING = 3.0, 3.5
@@ -307,12 +307,17 @@ def test_confidence_and_tracking_fields_reach_grpcio_and_the_recording(tmp_path,
                 n.index, n.acquisition_time_s = k, 3.0 * k
                 replies.append(stub.Estimate(n))
             end = stub.EndSession(pb2.EndSessionRequest(session_id=started.session_id))
-        for r in replies:
-            assert r.status == pb2.STATUS_OK, r.reason
+        for k, r in enumerate(replies):
+            assert_served(pb2, r, k)
             assert r.HasField("p_error_over_30") and abs(r.p_error_over_30 - 0.2) < 1e-9
             assert abs(r.p_error_over_15 - 0.4) < 1e-9
             assert r.HasField("estimated_pose")
-            assert r.pose_source == pb2.POSE_SOURCE_PREDICTED and r.predicted_ahead_s == 1.0
+            # The held first estimate goes out as it is; the track begins
+            # when the next navigator confirms it.
+            if k == 0:
+                assert r.pose_source == pb2.POSE_SOURCE_ESTIMATE and r.predicted_ahead_s == 0.0
+            else:
+                assert r.pose_source == pb2.POSE_SOURCE_PREDICTED and r.predicted_ahead_s == 1.0
             assert r.timings.confidence_ms > 0  # one view ran
         with open(end.recording, "rb") as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -322,7 +327,7 @@ def test_confidence_and_tracking_fields_reach_grpcio_and_the_recording(tmp_path,
         assert recorded["/session"][0].tracking == pb2.TRACKING_PREDICTED
         assert recorded["/session"][0].slice_delay_s == 1.0
         assert [p.p_error_over_30 for p in recorded["/prescription"]] == [r.p_error_over_30 for r in replies]
-        assert all(p.pose_source == pb2.POSE_SOURCE_PREDICTED for p in recorded["/prescription"])
+        assert [p.pose_source for p in recorded["/prescription"]] == [r.pose_source for r in replies]
         # /metrics counts them.
         text = urllib.request.urlopen(f"http://127.0.0.1:{s.http_port}/metrics", timeout=10).read().decode()
         families = {f.name: f for f in text_string_to_metric_families(text)}
@@ -330,7 +335,7 @@ def test_confidence_and_tracking_fields_reach_grpcio_and_the_recording(tmp_path,
         assert count == [K]
         sources = {x.labels["source"]: x.value for x in families["e3pose_pose_source"].samples
                    if x.name.endswith("_total")}
-        assert sources == {"POSE_SOURCE_PREDICTED": K}
+        assert sources == {"POSE_SOURCE_ESTIMATE": 1, "POSE_SOURCE_PREDICTED": K - 1}
         # A confident miss (P 0.9 > 0.5) is never OK.
     finally:
         s.stop()

@@ -2,7 +2,7 @@
 client calls Reacquisition during the stack and reads the list EndSession
 returns, and the Python mcap readers decode every /reacquisition record."""
 import grpc
-from conftest import Server
+from conftest import Server, assert_served
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from test_grpc_mcap import SPACING, THICKNESS, constant_calibration, navigator
@@ -31,7 +31,7 @@ def test_reacquisition_reaches_grpcio_and_the_recording(tmp_path, stubs):
                 if previous is not None:
                     n.previous_slice.CopyFrom(previous)
                 r = stub.Estimate(n)
-                assert r.status == pb2.STATUS_OK, r.reason
+                assert_served(pb2, r, k)
                 previous = r.next_plane
             during = stub.Reacquisition(pb2.ReacquisitionRequest(session_id=sid, count=2, last_slice=previous))
             end = stub.EndSession(pb2.EndSessionRequest(session_id=sid, reacquire_count=2, last_slice=previous))
