@@ -65,6 +65,19 @@ async fn default_session() -> (
     let mut cfg = Config::default();
     cfg.workers.reply_budget_ms = 0;
     let s = scripted_server(dir.path(), &script, cfg, config()).await;
+    with_session(dir, s).await
+}
+
+/// `s`, a client and a session open on it (the folder must outlive the server).
+async fn with_session(
+    dir: tempfile::TempDir,
+    s: Running,
+) -> (
+    tempfile::TempDir,
+    Running,
+    PoseFeedbackClient<Channel>,
+    String,
+) {
     let mut c = client(&s).await;
     let id = open(&mut c).await;
     (dir, s, c, id)
@@ -106,9 +119,7 @@ async fn plain_session() -> (
     let dir = tempfile::tempdir().expect("tempdir");
     let script = Script::new();
     let s = plain(dir.path(), &script).await;
-    let mut c = client(&s).await;
-    let id = open(&mut c).await;
-    (dir, s, c, id)
+    with_session(dir, s).await
 }
 
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {
