@@ -41,46 +41,51 @@ async fn server(
     budget_ms: u64,
     queue: usize,
 ) -> Running {
+    scripted_server(record_dir, script, rows_config(budget_ms, queue), config()).await
+}
+
+/// The configuration the rows are tested under. The rows after the first
+/// start from a confirmed navigator 0: the session's first estimate is taken
+/// at once here. The default holds it until the next navigator agrees;
+/// `default_session` tests that, and the flip and turned-affine cases, under
+/// the shipped configuration.
+fn rows_config(budget_ms: u64, queue: usize) -> Config {
     let mut cfg = Config::default();
     cfg.workers.reply_budget_ms = budget_ms;
     cfg.workers.queue_capacity = queue;
-    // The rows after the first start from a confirmed navigator 0: the
-    // session's first estimate is taken at once here. The default holds it
-    // until the next navigator agrees; `default_session` tests that, and the
-    // flip and turned-affine cases, under the shipped configuration.
     cfg.safety.confirm_first_estimate = false;
-    scripted_server(record_dir, script, cfg, config()).await
+    cfg
 }
 
-/// A server with the shipped safety configuration (it never sheds), a
-/// client, and a session open on it.
-async fn default_session() -> (
+/// A server, a client and a session open on it (the folder must outlive the server).
+type OpenSession = (
     tempfile::TempDir,
     Running,
     PoseFeedbackClient<Channel>,
     String,
-) {
+);
+
+/// A server under `cfg` whose backend is the honest oracle, a client and a
+/// session open on it.
+async fn session_under(cfg: Config) -> OpenSession {
     let dir = tempfile::tempdir().expect("tempdir");
     let script = Script::new();
-    let mut cfg = Config::default();
-    cfg.workers.reply_budget_ms = 0;
     let s = scripted_server(dir.path(), &script, cfg, config()).await;
-    with_session(dir, s).await
-}
-
-/// `s`, a client and a session open on it (the folder must outlive the server).
-async fn with_session(
-    dir: tempfile::TempDir,
-    s: Running,
-) -> (
-    tempfile::TempDir,
-    Running,
-    PoseFeedbackClient<Channel>,
-    String,
-) {
     let mut c = client(&s).await;
     let id = open(&mut c).await;
     (dir, s, c, id)
+}
+
+/// A session on a server under the rows' configuration that never sheds.
+async fn plain_session() -> OpenSession {
+    session_under(rows_config(0, 32)).await
+}
+
+/// A session on a server with the shipped safety configuration (it never sheds).
+async fn default_session() -> OpenSession {
+    let mut cfg = Config::default();
+    cfg.workers.reply_budget_ms = 0;
+    session_under(cfg).await
 }
 
 /// A server whose model carries [`norm_calibration`], with the agreement
@@ -106,20 +111,6 @@ async fn calibrated_with(
 /// A server that never sheds.
 async fn plain(record_dir: &std::path::Path, script: &Arc<Script>) -> Running {
     server(record_dir, script, 0, 32).await
-}
-
-/// A server that never sheds, a client, and a session open on it (the
-/// folder must outlive the server).
-async fn plain_session() -> (
-    tempfile::TempDir,
-    Running,
-    PoseFeedbackClient<Channel>,
-    String,
-) {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let script = Script::new();
-    let s = plain(dir.path(), &script).await;
-    with_session(dir, s).await
 }
 
 async fn client(s: &Running) -> PoseFeedbackClient<Channel> {
